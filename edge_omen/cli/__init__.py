@@ -1,0 +1,86 @@
+"""The `edge-omen` command: maps flags onto the library and errors onto exit codes.
+
+Each command group is a module here with NAME, AUDIENCE (a key of AUDIENCES), HELP and
+add_parser(sub), which calls `sub.add_parser(NAME, description=HELP)`; COMMANDS lists them in the
+order `--help` shows them within each audience. Expected errors (EdgeOmenError) become one line on stderr and
+their documented exit code; anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from types import ModuleType
+
+from .. import __version__
+from ..errors import EXIT_INTERNAL, EXIT_USAGE, EdgeOmenError
+from . import config as config_cmd
+from . import demo, seq
+
+COMMANDS: tuple[ModuleType, ...] = (demo, seq, config_cmd)
+
+AUDIENCES = (
+    ("start", "Start here"),
+    ("vehicle", "On the vehicle"),
+    ("operator", "Fleet operators"),
+    ("engineer", "Engineers (vehicle or bench)"),
+    ("researcher", "Researchers"),
+)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.print_usage(sys.stderr)
+        sys.stderr.write(f"edge-omen: usage error: {message}\n")
+        raise SystemExit(EXIT_USAGE)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    lines = []
+    for key, title in AUDIENCES:
+        mods = [m for m in COMMANDS if m.AUDIENCE == key]
+        if mods:
+            lines.append(f"{title}:")
+            lines.extend(f"  {m.NAME:<12} {m.HELP}" for m in mods)
+            lines.append("")
+    lines.append("Exit codes are listed in the README; `edge-omen COMMAND --help` for a command's flags.")
+    parser = _Parser(
+        prog="edge-omen",
+        description="On-vehicle class-incremental motion forecasting (OMEN).",
+        epilog="\n".join(lines),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"edge-omen {__version__}")
+    parser.add_argument("--config", metavar="FILE", help="TOML configuration (default: $EDGE_OMEN_CONFIG)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="override one configuration value (repeatable)")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser,
+                                help="one of the commands below")
+    for m in COMMANDS:
+        m.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except EdgeOmenError as e:
+        sys.stderr.write(f"edge-omen: error: {e}\n")
+        return e.exit_code
+    except KeyboardInterrupt:
+        sys.stderr.write("edge-omen: interrupted\n")
+        return 130
+    except BrokenPipeError:
+        return 0
+    except Exception:
+        import traceback
+
+        traceback.print_exc()
+        sys.stderr.write("edge-omen: internal error: this is a bug, please report it with the traceback above\n")
+        return EXIT_INTERNAL
+
+
+def entry() -> None:
+    raise SystemExit(main())

@@ -1,0 +1,191 @@
+"""The one configuration object: TOML file, then EDGE_OMEN_* environment variables, then flags.
+
+Each section is a frozen dataclass; a field's `metadata` may bound it (`min`, `max`). Values are
+validated once here, so the rest of the code can trust them. Unknown sections or keys, wrong types and
+out-of-range values are errors that name the key, the value and what is accepted.
+
+Environment variables use a double underscore between section and key:
+`EDGE_OMEN_SEQUENCE__FLUSH_INTERVAL_S=0.5`. Flags use `--set sequence.flush_interval_s=0.5`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Mapping
+
+from .errors import ConfigError
+
+ENV_PREFIX = "EDGE_OMEN_"
+ENV_CONFIG_FILE = "EDGE_OMEN_CONFIG"
+
+
+def _bounded(default: Any, lo: float | None = None, hi: float | None = None, doc: str = "") -> Any:
+    return field(default=default, metadata={"min": lo, "max": hi, "doc": doc})
+
+
+@dataclass(frozen=True)
+class SequenceConfig:
+    """How sequence files are cut and written."""
+
+    keyframe_hz: float = _bounded(2.0, 0.1, 100.0, "keyframes per second (nuScenes: 2)")
+    duration_s: float = _bounded(20.0, 1.0, 3600.0, "length of one sequence file")
+    flush_interval_s: float = _bounded(1.0, 0.05, 60.0, "recorded time between flush + fsync")
+    chunk_bytes: int = _bounded(1024 * 1024, 4096, 256 * 1024 * 1024, "MCAP chunk size")
+    compression: Literal["zstd", "none"] = "zstd"
+
+
+@dataclass(frozen=True)
+class PathsConfig:
+    """Where the vehicle's state lives."""
+
+    state_dir: Path = Path("~/.local/state/edge-omen")
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    level: Literal["debug", "info", "warning", "error"] = "info"
+
+
+@dataclass(frozen=True)
+class Config:
+    sequence: SequenceConfig = SequenceConfig()
+    paths: PathsConfig = PathsConfig()
+    log: LogConfig = LogConfig()
+
+
+def load_config(
+    path: str | os.PathLike[str] | None = None,
+    env: Mapping[str, str] | None = None,
+    overrides: list[str] | None = None,
+) -> Config:
+    """Build the Config from defaults, then the TOML file, then the environment, then `--set` flags."""
+    env = os.environ if env is None else env
+    layers: list[tuple[str, dict[str, dict[str, Any]]]] = []
+    path = path or env.get(ENV_CONFIG_FILE) or None
+    if path is not None:
+        layers.append((str(path), _read_toml(Path(path))))
+    layers.append(("environment", _env_layer(env)))
+    layers.append(("--set", _flag_layer(overrides or [])))
+
+    sections: dict[str, dict[str, Any]] = {}
+    for origin, layer in layers:
+        for section, values in layer.items():
+            cls = _section_class(section, origin)
+            for key, value in values.items():
+                f = _field(cls, section, key, origin)
+                sections.setdefault(section, {})[key] = _coerce(cls, f, value, f"{section}.{key}", origin)
+    return Config(**{name: _section_class(name, "")(**vals) for name, vals in sections.items()})
+
+
+def config_to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
+    """Plain, TOML-shaped view (for `edge-omen config show`)."""
+    out: dict[str, dict[str, Any]] = {}
+    for f in dataclasses.fields(cfg):
+        out[f.name] = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(getattr(cfg, f.name)).items()}
+    return out
+
+
+def _read_toml(path: Path) -> dict[str, dict[str, Any]]:
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}", "pass an existing file with --config") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path} is not valid TOML: {e}") from None
+    for section, values in data.items():
+        if not isinstance(values, dict):
+            raise ConfigError(f"{path}: top-level key {section!r} must be a [section] table", _known_sections())
+    return data
+
+
+def _env_layer(env: Mapping[str, str]) -> dict[str, dict[str, Any]]:
+    layer: dict[str, dict[str, Any]] = {}
+    for name, value in env.items():
+        if not name.startswith(ENV_PREFIX) or name == ENV_CONFIG_FILE:
+            continue
+        section, sep, key = name[len(ENV_PREFIX):].lower().partition("__")
+        if not sep:
+            raise ConfigError(f"environment variable {name} is not of the form {ENV_PREFIX}SECTION__KEY")
+        layer.setdefault(section, {})[key] = value
+    return layer
+
+
+def _flag_layer(overrides: list[str]) -> dict[str, dict[str, Any]]:
+    layer: dict[str, dict[str, Any]] = {}
+    for item in overrides:
+        dotted, eq, value = item.partition("=")
+        section, dot, key = dotted.strip().partition(".")
+        if not eq or not dot:
+            raise ConfigError(f"--set {item!r} is not of the form section.key=value")
+        layer.setdefault(section, {})[key] = value.strip()
+    return layer
+
+
+def _known_sections() -> str:
+    return "known sections: " + ", ".join(f.name for f in dataclasses.fields(Config))
+
+
+def _section_class(section: str, origin: str) -> type:
+    for f in dataclasses.fields(Config):
+        if f.name == section:
+            return typing.get_type_hints(Config)[section]
+    raise ConfigError(f"{origin}: unknown config section [{section}]", _known_sections())
+
+
+def _field(cls: type, section: str, key: str, origin: str) -> dataclasses.Field[Any]:
+    for f in dataclasses.fields(cls):
+        if f.name == key:
+            return f
+    known = ", ".join(f.name for f in dataclasses.fields(cls))
+    raise ConfigError(f"{origin}: unknown key {section}.{key}", f"[{section}] accepts: {known}")
+
+
+def _coerce(cls: type, f: dataclasses.Field[Any], value: Any, name: str, origin: str) -> Any:
+    hint = typing.get_type_hints(cls)[f.name]
+    bad = lambda accepted: ConfigError(f"{origin}: {name} = {value!r} is invalid", f"expected {accepted}")  # noqa: E731
+    if typing.get_origin(hint) is Literal:
+        choices = typing.get_args(hint)
+        if value not in choices:
+            raise bad("one of " + ", ".join(repr(c) for c in choices))
+        return value
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("1", "true", "yes", "on", "0", "false", "no", "off"):
+            return value.lower() in ("1", "true", "yes", "on")
+        raise bad("true or false")
+    if hint in (int, float):
+        if isinstance(value, bool):
+            raise bad(f"a number ({hint.__name__})")
+        try:
+            number = hint(value) if isinstance(value, str) or hint is float else value
+        except ValueError:
+            raise bad(f"a number ({hint.__name__})") from None
+        if not isinstance(number, (int, float)) or (hint is int and not isinstance(number, int)):
+            raise bad(f"a number ({hint.__name__})")
+        if number != number or number in (float("inf"), float("-inf")):
+            raise bad("a finite number")
+        lo, hi = f.metadata.get("min"), f.metadata.get("max")
+        if (lo is not None and number < lo) or (hi is not None and number > hi):
+            raise bad(f"a value in [{lo}, {hi}]")
+        return number
+    if hint is Path:
+        if not isinstance(value, str) or not value:
+            raise bad("a path")
+        return Path(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise bad("a string")
+        return value
+    if typing.get_origin(hint) is tuple:
+        items = [s.strip() for s in value.split(",") if s.strip()] if isinstance(value, str) else value
+        if not isinstance(items, list) or not all(isinstance(s, str) for s in items):
+            raise bad("a list of strings")
+        return tuple(items)
+    raise AssertionError(f"config field {name} has unsupported type {hint}")
+
