@@ -64,8 +64,9 @@ def _recover_text(r: dict[str, Any]) -> str:
     if r["was_complete"] and not r["lost_anything"]:
         return f"{r['source']} was complete; rewrote {r['messages']} messages to {r['output']}"
     lines = [f"recovered {r['messages']} messages ({r['keyframes']} keyframes) into {r['output']}"]
-    if r["bytes_lost"]:
-        lines.append(f"  lost the last {human_bytes(r['bytes_lost'])}: {r['tail_problem']}")
+    if not r["was_complete"] and not r["data_end_seen"]:
+        lines.append(f"  the file ends without its summary: anything written after the last "
+                     f"{human_bytes(r['bytes_lost'])} (unreadable) is unknown; {r['tail_problem']}")
     for c in r["lost_chunks"]:
         lines.append(f"  skipped a corrupt chunk at byte {c['offset']} "
                      f"({(c['end_ns'] - c['start_ns']) / 1e9:.2f} s of data): {c['reason']}")

@@ -25,7 +25,9 @@ class RecoveryReport:
     messages: int = 0
     keyframes: int = 0
     last_keyframe_ns: int | None = None
-    bytes_lost: int = 0
+    data_end_seen: bool = False  # every data record was present; at most the summary was missing
+    bytes_lost: int = 0  # unreadable bytes at the torn tail
+    torn_record: str | None = None  # the kind of record the tail cut through (CHUNK: its messages are gone)
     tail_problem: str | None = None
     lost_chunks: list[LostChunk] = field(default_factory=list)
     orphan_messages: int = 0  # messages whose channel record was lost with a corrupt chunk
@@ -33,7 +35,7 @@ class RecoveryReport:
 
     @property
     def lost_anything(self) -> bool:
-        return bool(self.bytes_lost or self.lost_chunks or self.orphan_messages)
+        return not self.data_end_seen or bool(self.lost_chunks or self.orphan_messages)
 
 
 def default_output(src: Path) -> Path:
@@ -52,7 +54,7 @@ def recover(src: str | os.PathLike[str], out: str | os.PathLike[str] | None = No
     dst = Path(out) if out is not None else default_output(src)
     if dst.resolve() == src.resolve():
         raise OutputError(f"recovery output {dst} is the input itself", "choose another --out")
-    tmp = dst.with_name(dst.name + fmt.PART_SUFFIX)
+    tmp = dst.with_name(f".{dst.name}.recovering")
     size = src.stat().st_size
     state = ScanState(size)
     report = RecoveryReport(source=str(src), output=str(dst), was_complete=False)
@@ -101,7 +103,9 @@ def recover(src: str | os.PathLike[str], out: str | os.PathLike[str] | None = No
             pass
         raise durable.os_error(e, dst) from e
     report.was_complete = state.complete
-    report.bytes_lost = 0 if state.data_end_seen else state.bytes_lost
+    report.data_end_seen = state.data_end_seen
+    report.bytes_lost = state.bytes_lost
+    report.torn_record = state.torn_record
     report.tail_problem = state.tail_problem
     report.lost_chunks = state.lost_chunks
     report.messages = sum(topics.values())

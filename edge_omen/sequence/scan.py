@@ -53,6 +53,7 @@ class ScanState:
     good_bytes: int = 0  # offset just after the last record that parsed
     data_end_seen: bool = False  # every data record is present (only the summary may be missing)
     tail_problem: str | None = None  # why the scan stopped before the footer
+    torn_record: str | None = None  # the kind of record the tail cut through, when known
     lost_chunks: list[LostChunk] = field(default_factory=list)  # corrupt chunks skipped
 
     @property
@@ -79,6 +80,7 @@ def scan(f: BinaryIO, file_size: int, state: ScanState, *, where: object, skip_c
             return
         opcode, length = struct.unpack("<BQ", head)
         if start + 9 + length > file_size:
+            state.torn_record = _opname(opcode)
             state.tail_problem = (f"record at byte {start} ({_opname(opcode)}, {length} bytes) is cut off "
                                   f"by the end of the file at byte {file_size}")
             return

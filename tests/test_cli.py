@@ -1,0 +1,75 @@
+"""The CLI turns expected errors into one line and a documented exit code."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from edge_omen.cli import main
+from edge_omen.errors import EXIT_BAD_INPUT, EXIT_CONFIG, EXIT_NO_INPUT, EXIT_USAGE
+from edge_omen.sequence.sample import write_sample_sequence
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_help_groups_commands_by_user(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0
+    assert out.index("Start here:") < out.index("demo ") < out.index("Engineers (vehicle or bench):") < out.index("seq ")
+
+
+def test_seq_info_json_shape(tmp_path, capsys):
+    path = write_sample_sequence(tmp_path / "s.mcap", keyframes=4)
+    code, out, _ = run(capsys, "seq", "info", str(path), "--json")
+    info = json.loads(out)
+    assert code == 0
+    assert info["keyframes"] == 4 and info["complete"] and info["torn"] is None
+    assert info["cameras"] == ["CAM_FRONT", "CAM_BACK"] and info["duration_s"] == pytest.approx(1.99, abs=0.001)
+    assert info["classes"] == {"car": {"boxes": 8, "tracks": 2}, "pedestrian": {"boxes": 4, "tracks": 1}}
+    assert info["topics"]["/can"] == {"schema": "edge_omen.CanFrame", "messages": 200}
+
+
+def test_seq_recover_json(tmp_path, capsys):
+    path = write_sample_sequence(tmp_path / "s.mcap", keyframes=8)
+    torn = tmp_path / "t.mcap"
+    torn.write_bytes(path.read_bytes()[: path.stat().st_size * 2 // 5])
+    code, out, _ = run(capsys, "seq", "recover", str(torn), "--json")
+    r = json.loads(out)
+    assert code == 0 and r["output"] == str(tmp_path / "t.recovered.mcap")
+    assert r["lost_anything"] and 0 < r["keyframes"] < 8 and r["bytes_lost"] > 0 and r["torn_record"]
+    code, out, _ = run(capsys, "seq", "recover", str(torn))
+    assert f"recovered {r['messages']} messages ({r['keyframes']} keyframes)" in out
+    assert "the file ends without its summary" in out
+
+
+@pytest.mark.parametrize("argv, code, message", [
+    (["seq", "info", "/no/such.mcap"], EXIT_NO_INPUT, "sequence file not found: /no/such.mcap"),
+    (["seq", "info", "/etc/hostname"], EXIT_BAD_INPUT, "is not an MCAP file"),
+    (["seq", "recover", "/etc/hostname"], EXIT_BAD_INPUT, "is not an MCAP file"),
+    (["--set", "sequence.keyframe_hz=-1", "config"], EXIT_CONFIG, "sequence.keyframe_hz = '-1' is invalid"),
+    (["--config", "/no/such.toml", "config"], EXIT_CONFIG, "config file not found"),
+])
+def test_bad_input_gives_one_line_and_the_documented_code(capsys, argv, code, message):
+    got, out, err = run(capsys, *argv)
+    assert got == code
+    assert message in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_usage_errors_exit_2(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["seq", "frobnicate"])
+    assert e.value.code == EXIT_USAGE
+    assert "usage error" in capsys.readouterr().err
+
+
+def test_console_script_runs_as_a_process(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "edge_omen", "seq", "info", str(tmp_path / "x.mcap")],
+                          capture_output=True, text=True)
+    assert proc.returncode == EXIT_NO_INPUT and proc.stderr.startswith("edge-omen: error: sequence file not found")

@@ -1,0 +1,57 @@
+import pytest
+
+from edge_omen.config import Config, load_config
+from edge_omen.errors import ConfigError
+
+
+def test_defaults_serve_the_simulated_world():
+    cfg = load_config(env={})
+    assert cfg == Config()
+    assert cfg.sequence.keyframe_hz == 2.0 and cfg.sequence.duration_s == 20.0
+
+
+def test_layers_apply_in_order_file_env_flags(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text('[sequence]\nflush_interval_s = 0.5\nduration_s = 30\ncompression = "none"\n')
+    cfg = load_config(f, env={"EDGE_OMEN_SEQUENCE__DURATION_S": "40"}, overrides=["sequence.keyframe_hz=10"])
+    assert (cfg.sequence.flush_interval_s, cfg.sequence.duration_s, cfg.sequence.keyframe_hz) == (0.5, 40.0, 10.0)
+    assert cfg.sequence.compression == "none"
+    cfg = load_config(f, env={"EDGE_OMEN_SEQUENCE__DURATION_S": "40"}, overrides=["sequence.duration_s=50"])
+    assert cfg.sequence.duration_s == 50.0
+
+
+def test_config_file_from_environment(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text("[log]\nlevel = 'debug'\n")
+    assert load_config(env={"EDGE_OMEN_CONFIG": str(f)}).log.level == "debug"
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[sequence]\nflush_interval = 1\n", r"unknown key sequence.flush_interval .*accepts: keyframe_hz"),
+    ("[sequense]\n", r"unknown config section \[sequense\]"),
+    ("[sequence]\nkeyframe_hz = 'fast'\n", r"sequence.keyframe_hz = 'fast' is invalid .*a number"),
+    ("[sequence]\nkeyframe_hz = 0\n", r"sequence.keyframe_hz = 0 is invalid .*in \[0.1, 100.0\]"),
+    ("[sequence]\nchunk_bytes = 1.5\n", r"sequence.chunk_bytes = 1.5 is invalid .*\(int\)"),
+    ("[sequence]\ncompression = 'lz4'\n", r"compression = 'lz4' is invalid .*one of 'zstd', 'none'"),
+    ("[sequence]\ncompression = true\n", r"compression = True is invalid"),
+    ("sequence = 3\n", r"must be a \[section\] table"),
+    ("[sequence\n", r"is not valid TOML"),
+])
+def test_bad_files_name_key_value_and_what_is_accepted(tmp_path, text, message):
+    f = tmp_path / "c.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        load_config(f, env={})
+
+
+def test_bad_environment_and_flags():
+    with pytest.raises(ConfigError, match="environment: sequence.duration_s = 'x'"):
+        load_config(env={"EDGE_OMEN_SEQUENCE__DURATION_S": "x"})
+    with pytest.raises(ConfigError, match="not of the form EDGE_OMEN_SECTION__KEY"):
+        load_config(env={"EDGE_OMEN_DURATION": "3"})
+    with pytest.raises(ConfigError, match="not of the form section.key=value"):
+        load_config(env={}, overrides=["duration=3"])
+    with pytest.raises(ConfigError, match="a finite number"):
+        load_config(env={}, overrides=["sequence.duration_s=nan"])
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_config("/nonexistent.toml", env={})
