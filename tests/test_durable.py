@@ -45,3 +45,57 @@ def test_failed_write_keeps_the_old_file(tmp_path, monkeypatch):
 def test_missing_directory_is_a_named_error(tmp_path):
     with pytest.raises(OutputError, match="directory does not exist"):
         durable.atomic_write(tmp_path / "no" / "x", b"1")
+
+
+def _state(directory):
+    return {p.name: p.read_bytes() for p in sorted(directory.iterdir())}
+
+
+def test_power_cut_at_every_point_of_an_atomic_write_leaves_old_or_new(tmp_path):
+    p = tmp_path / "x"
+    durable.atomic_write(p, b"old")
+    with durable.simulate(durable.Faults()) as probe:
+        durable.atomic_write(p, b"new")
+    total = probe.ops
+    assert total >= 4
+    for cut in range(1, total + 1):
+        durable.atomic_write(p, b"old")
+        faults = durable.Faults(cut_at_op=cut)
+        with pytest.raises(durable.PowerCut), durable.simulate(faults):
+            durable.atomic_write(p, b"new")
+        faults.cut()
+        assert _state(tmp_path) in ({"x": b"old"}, {"x": b"new"}), cut
+
+
+def test_power_cut_drops_unsynced_data_and_unsynced_renames(tmp_path):
+    faults = durable.Faults()
+    with durable.simulate(faults):
+        with durable.create_file(tmp_path / "a") as f:
+            f.write(b"durable")
+            durable.fsync_file(f)
+            f.write(b" lost")
+        durable.fsync_dir(tmp_path)
+        with durable.create_file(tmp_path / "b") as f:  # created, but its directory never fsynced
+            f.write(b"gone")
+            durable.fsync_file(f)
+        os.replace(tmp_path / "a", tmp_path / "c")  # a rename outside the layer is not made durable...
+        faults.after_replace(("replace", str(tmp_path / "a"), str(tmp_path / "c"), None))
+    faults.cut()
+    assert _state(tmp_path) == {"a": b"durable"}
+
+
+def test_unlink_is_undone_unless_the_directory_was_fsynced(tmp_path):
+    (tmp_path / "keep").write_bytes(b"1")
+    (tmp_path / "drop").write_bytes(b"2")
+    faults = durable.Faults()
+    with durable.simulate(faults):
+        assert durable.durable_unlink(tmp_path / "drop")
+    faults.cut()
+    assert _state(tmp_path) == {"keep": b"1"}
+
+
+def test_enospc_is_injected_and_named(tmp_path):
+    with durable.simulate(durable.Faults(enospc_after_bytes=10)):
+        with pytest.raises(DiskError, match="disk full"):
+            durable.atomic_write(tmp_path / "x", b"0123456789abcdef")
+    assert list(tmp_path.iterdir()) == []

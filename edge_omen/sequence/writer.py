@@ -48,10 +48,8 @@ class SequenceWriter:
         self._last_flush_ns: int | None = None
         self._keyframes = 0
         self._closed = False
-        try:
-            self._file = open(self.part_path, "wb")
-        except OSError as e:
-            raise durable.os_error(e, self.part_path) from e
+        self._file = durable.create_file(self.part_path)
+        durable.fsync_dir(self.part_path.parent)  # so the .part file itself survives a power cut
         self._mcap = Writer(self._file, chunk_size=chunk_bytes,
                             compression=CompressionType.ZSTD if compression == "zstd" else CompressionType.NONE)
         self._mcap.start(profile="", library=f"edge-omen {__version__}")
