@@ -46,6 +46,24 @@ class PathsConfig:
     state_dir: Path = Path("~/.local/state/edge-omen")
 
 
+GiB = 1024**3
+
+
+@dataclass(frozen=True)
+class StoreConfig:
+    """Where sequences are kept and how much room they may take (see edge_omen/store/retention.py)."""
+
+    root: Path = Path("~/.local/state/edge-omen/store")
+    quota_bytes: int = _bounded(20 * GiB, 1, None, "the store never holds more than this")
+    free_low_bytes: int = _bounded(5 * GiB, 0, None, "evict when the filesystem has less free than this")
+    free_high_bytes: int = _bounded(8 * GiB, 0, None, "... and keep evicting until this much is free")
+
+    def __post_init__(self) -> None:
+        if self.free_high_bytes < self.free_low_bytes:
+            raise ConfigError(f"store.free_high_bytes ({self.free_high_bytes}) is below store.free_low_bytes "
+                              f"({self.free_low_bytes})", "the high watermark must be at least the low one")
+
+
 @dataclass(frozen=True)
 class LogConfig:
     level: Literal["debug", "info", "warning", "error"] = "info"
@@ -55,6 +73,7 @@ class LogConfig:
 class Config:
     sequence: SequenceConfig = SequenceConfig()
     paths: PathsConfig = PathsConfig()
+    store: StoreConfig = StoreConfig()
     log: LogConfig = LogConfig()
 
 

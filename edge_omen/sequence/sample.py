@@ -57,15 +57,19 @@ def _render(cam: CameraCalibration, boxes: list[Box3D]) -> tuple[np.ndarray, np.
     return img, mask
 
 
+SAMPLE_START_NS = 1_700_000_000_000_000_000
+
+
 def write_sample_sequence(path: str | os.PathLike[str], keyframes: int = 20, seed: int = 0,
-                          annotated: tuple[str, ...] = ("car", "pedestrian")) -> Path:
+                          annotated: tuple[str, ...] = ("car", "pedestrian"), start_ns: int = SAMPLE_START_NS,
+                          flush_interval_s: float = 1.0) -> Path:
     """Write a deterministic synthetic sequence of `keyframes` keyframes at 2 Hz."""
     rng = np.random.default_rng(seed)
     cams = sample_cameras()
-    start = 1_700_000_000_000_000_000
+    start = start_ns
     meta = SequenceMeta(sequence_id=Path(path).stem, source="sim", cameras=SAMPLE_CAMERAS,
                         annotated_classes=annotated, pose_source="sim", start_ns=start)
-    with SequenceWriter(path, meta, cams) as w:
+    with SequenceWriter(path, meta, cams, flush_interval_s=flush_interval_s) as w:
         for i in range(keyframes):
             t = i * 0.5
             t_ns = start + i * 500_000_000

@@ -1,0 +1,253 @@
+"""The store's SQLite catalog: schema migrations, typed rows, and the queries the store needs.
+
+SQLite in WAL mode with synchronous=FULL: a committed transaction survives a power cut, so the
+catalog is the store's journal. Files on disk change only in the order the store's methods document.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, Iterator
+
+from ..errors import BadInput, UnsupportedVersion
+
+PIN_REASONS = ("replay", "pack", "validation", "job", "operator")
+
+
+def _migrations() -> list[str]:
+    folder = resources.files(__package__).joinpath("schema")
+    return [folder.joinpath(n).read_text() for n in sorted(p.name for p in folder.iterdir() if p.name.endswith(".sql"))]
+
+
+@dataclass(frozen=True)
+class SequenceRow:
+    id: str
+    file: str
+    content_sha256: str | None
+    bytes: int
+    start_ns: int
+    end_ns: int
+    keyframes: int
+    source: str
+    cameras: tuple[str, ...]
+    classes: dict[str, int]
+    annotated_classes: tuple[str, ...]
+    sim_version: str | None
+    state: str
+    integrity: str
+    integrity_note: str | None
+    added_ns: int
+
+    @classmethod
+    def from_sql(cls, r: sqlite3.Row) -> SequenceRow:
+        d = dict(r)
+        d["cameras"] = tuple(json.loads(d["cameras"]))
+        d["classes"] = json.loads(d["classes"])
+        d["annotated_classes"] = tuple(json.loads(d["annotated_classes"]))
+        return cls(**d)
+
+    def to_sql(self) -> dict[str, Any]:
+        d = dict(self.__dict__)
+        d["cameras"] = json.dumps(list(self.cameras))
+        d["classes"] = json.dumps(self.classes, sort_keys=True)
+        d["annotated_classes"] = json.dumps(list(self.annotated_classes))
+        return d
+
+
+@dataclass(frozen=True)
+class Pin:
+    sequence_id: str
+    reason: str
+    ref: str
+    created_ns: int
+
+
+@dataclass(frozen=True)
+class LabelSetRow:
+    sequence_id: str
+    name: str
+    version: int
+    file: str
+    producer: dict[str, Any]
+    classes: tuple[str, ...]
+    boxes: int
+    created_ns: int
+
+    @classmethod
+    def from_sql(cls, r: sqlite3.Row) -> LabelSetRow:
+        d = dict(r)
+        d["producer"] = json.loads(d["producer"])
+        d["classes"] = tuple(json.loads(d["classes"]))
+        return cls(**d)
+
+
+class Catalog:
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        try:
+            self.db = sqlite3.connect(path, timeout=10.0, isolation_level=None)
+            self.db.row_factory = sqlite3.Row
+            self.db.execute("PRAGMA journal_mode=WAL")
+            self.db.execute("PRAGMA synchronous=FULL")
+            self.db.execute("PRAGMA foreign_keys=ON")
+            self._migrate()
+        except sqlite3.DatabaseError as e:
+            raise BadInput(f"store catalog {path} is unreadable: {e}",
+                           "move it aside and run `edge-omen store recover` to rebuild it from the files") from None
+
+    def _migrate(self) -> None:
+        migrations = _migrations()
+        self.db.execute("CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
+        row = self.db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+        version = int(row[0]) if row else 0
+        if version > len(migrations):
+            raise UnsupportedVersion(f"store catalog {self.path} has schema version {version}; this build "
+                                     f"knows up to {len(migrations)}", "upgrade edge-omen")
+        for v in range(version, len(migrations)):
+            with self.transaction():
+                for stmt in _statements(migrations[v]):
+                    self.db.execute(stmt)
+                self.db.execute("INSERT OR REPLACE INTO meta VALUES ('schema_version', ?)", (str(v + 1),))
+
+    @property
+    def schema_version(self) -> int:
+        return int(self.db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0])
+
+    def transaction(self) -> _Tx:
+        return _Tx(self.db)
+
+    def close(self) -> None:
+        self.db.close()
+
+    # --- sequences -------------------------------------------------------------------------------
+
+    def insert_sequence(self, row: SequenceRow) -> None:
+        d = row.to_sql()
+        cols = ", ".join(d)
+        self.db.execute(f"INSERT INTO sequences ({cols}) VALUES ({', '.join('?' * len(d))})", list(d.values()))
+
+    def update_sequence(self, sequence_id: str, **fields: Any) -> None:
+        for k in ("cameras", "annotated_classes"):
+            if k in fields:
+                fields[k] = json.dumps(list(fields[k]))
+        if "classes" in fields:
+            fields["classes"] = json.dumps(fields["classes"], sort_keys=True)
+        sets = ", ".join(f"{k} = ?" for k in fields)
+        self.db.execute(f"UPDATE sequences SET {sets} WHERE id = ?", [*fields.values(), sequence_id])
+
+    def delete_sequence_rows(self, sequence_id: str) -> None:
+        self.db.execute("DELETE FROM label_sets WHERE sequence_id = ?", (sequence_id,))
+        self.db.execute("DELETE FROM pins WHERE sequence_id = ?", (sequence_id,))
+        self.db.execute("DELETE FROM sequences WHERE id = ?", (sequence_id,))
+
+    def sequence(self, sequence_id: str) -> SequenceRow | None:
+        r = self.db.execute("SELECT * FROM sequences WHERE id = ?", (sequence_id,)).fetchone()
+        return None if r is None else SequenceRow.from_sql(r)
+
+    def sequence_by_hash(self, sha256: str) -> SequenceRow | None:
+        r = self.db.execute("SELECT * FROM sequences WHERE content_sha256 = ?", (sha256,)).fetchone()
+        return None if r is None else SequenceRow.from_sql(r)
+
+    def sequences(self, where: str = "1", params: tuple[Any, ...] = (), order: str = "start_ns, id",
+                  limit: int | None = None) -> list[SequenceRow]:
+        sql = f"SELECT * FROM sequences WHERE {where} ORDER BY {order}"
+        if limit is not None:
+            sql += f" LIMIT {int(limit)}"
+        return [SequenceRow.from_sql(r) for r in self.db.execute(sql, params)]
+
+    def eviction_candidates(self, limit: int) -> list[SequenceRow]:
+        """Oldest complete, unpinned sequences first (walks the start_ns index, no directory scan)."""
+        return self.sequences("state = 'complete' AND NOT EXISTS (SELECT 1 FROM pins p WHERE p.sequence_id = "
+                              "sequences.id)", limit=limit)
+
+    def total_bytes(self) -> int:
+        return int(self.db.execute("SELECT COALESCE(SUM(bytes), 0) FROM sequences WHERE state != 'deleting'"
+                                   ).fetchone()[0])
+
+    def pinned_bytes(self) -> int:
+        return int(self.db.execute(
+            "SELECT COALESCE(SUM(bytes), 0) FROM sequences WHERE id IN (SELECT sequence_id FROM pins)").fetchone()[0])
+
+    def count(self) -> int:
+        return int(self.db.execute("SELECT COUNT(*) FROM sequences").fetchone()[0])
+
+    # --- pins ------------------------------------------------------------------------------------
+
+    def add_pin(self, pin: Pin) -> None:
+        self.db.execute("INSERT OR IGNORE INTO pins VALUES (?, ?, ?, ?)",
+                        (pin.sequence_id, pin.reason, pin.ref, pin.created_ns))
+
+    def remove_pins(self, sequence_id: str, reason: str | None, ref: str | None) -> int:
+        sql, params = "DELETE FROM pins WHERE sequence_id = ?", [sequence_id]
+        if reason is not None:
+            sql, params = sql + " AND reason = ?", params + [reason]
+        if ref is not None:
+            sql, params = sql + " AND ref = ?", params + [ref]
+        return self.db.execute(sql, params).rowcount
+
+    def pins(self, sequence_id: str | None = None, reason: str | None = None, ref: str | None = None) -> list[Pin]:
+        clauses, params = [], []
+        for col, val in (("sequence_id", sequence_id), ("reason", reason), ("ref", ref)):
+            if val is not None:
+                clauses.append(f"{col} = ?")
+                params.append(val)
+        where = " AND ".join(clauses) or "1"
+        return [Pin(**dict(r)) for r in self.db.execute(f"SELECT * FROM pins WHERE {where} ORDER BY created_ns",
+                                                       params)]
+
+    # --- label sets ------------------------------------------------------------------------------
+
+    def insert_label_set(self, row: LabelSetRow) -> None:
+        self.db.execute("INSERT INTO label_sets VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                        (row.sequence_id, row.name, row.version, row.file, json.dumps(row.producer, sort_keys=True),
+                         json.dumps(list(row.classes)), row.boxes, row.created_ns))
+
+    def label_sets(self, sequence_id: str | None = None, name: str | None = None) -> list[LabelSetRow]:
+        clauses, params = [], []
+        for col, val in (("sequence_id", sequence_id), ("name", name)):
+            if val is not None:
+                clauses.append(f"{col} = ?")
+                params.append(val)
+        where = " AND ".join(clauses) or "1"
+        return [LabelSetRow.from_sql(r) for r in self.db.execute(
+            f"SELECT * FROM label_sets WHERE {where} ORDER BY sequence_id, name, version", params)]
+
+    def label_set_files(self) -> set[str]:
+        return {r[0] for r in self.db.execute("SELECT file FROM label_sets")}
+
+    # --- alarms ----------------------------------------------------------------------------------
+
+    def raise_alarm(self, name: str, message: str, now_ns: int) -> None:
+        self.db.execute("INSERT INTO alarms VALUES (?, ?, ?) ON CONFLICT (name) DO UPDATE SET message = excluded.message",
+                        (name, message, now_ns))
+
+    def clear_alarm(self, name: str) -> None:
+        self.db.execute("DELETE FROM alarms WHERE name = ?", (name,))
+
+    def alarms(self) -> dict[str, str]:
+        return {r[0]: r[1] for r in self.db.execute("SELECT name, message FROM alarms ORDER BY name")}
+
+
+class _Tx:
+    """BEGIN IMMEDIATE ... COMMIT, or ROLLBACK on an exception (PowerCut included)."""
+
+    def __init__(self, db: sqlite3.Connection) -> None:
+        self.db = db
+
+    def __enter__(self) -> sqlite3.Connection:
+        self.db.execute("BEGIN IMMEDIATE")
+        return self.db
+
+    def __exit__(self, et: type[BaseException] | None, *exc: object) -> None:
+        self.db.execute("COMMIT" if et is None else "ROLLBACK")
+
+
+def _statements(script: str) -> Iterator[str]:
+    lines = [ln.split("--", 1)[0] for ln in script.splitlines()]
+    for stmt in "\n".join(lines).split(";"):
+        if stmt.strip():
+            yield stmt.strip()

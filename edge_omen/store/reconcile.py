@@ -1,0 +1,160 @@
+"""Make the catalog and the files agree again after a crash or power cut (run at start-up).
+
+Finishes journalled deletions, recovers torn recordings (`NAME.mcap.part`), completes recordings
+whose rename happened but whose catalog update did not, adopts complete files the catalog does not
+know, marks catalogued files that are gone, quarantines files that cannot be read, and removes
+temporary files left by interrupted atomic writes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .. import durable
+from ..errors import BadInput, TruncatedInput
+from ..sequence import format as fmt
+from ..sequence.recover import recover
+from .catalog import LabelSetRow
+from .labels import read_label_set
+from .store import Store, _describe
+
+
+@dataclass
+class ReconcileReport:
+    finished_deletions: list[str] = field(default_factory=list)
+    recovered: list[dict] = field(default_factory=list)  # {"id", "keyframes", "lost"}
+    completed: list[str] = field(default_factory=list)
+    dropped_open: list[str] = field(default_factory=list)
+    adopted: list[str] = field(default_factory=list)
+    missing: list[str] = field(default_factory=list)
+    quarantined: list[dict] = field(default_factory=list)  # {"file", "reason"}
+    label_sets_adopted: list[str] = field(default_factory=list)
+    label_sets_dropped: list[str] = field(default_factory=list)
+    temp_files_removed: int = 0
+
+    @property
+    def changed(self) -> bool:
+        return any(v for k, v in self.__dict__.items())
+
+
+def reconcile(store: Store) -> ReconcileReport:
+    rep = ReconcileReport()
+    cat = store.catalog
+    for row in cat.sequences("state = 'deleting'"):
+        store._remove_files(row)
+        rep.finished_deletions.append(row.id)
+    rep.temp_files_removed = _remove_temp_files(store)
+
+    for part in sorted(store.sequences_dir.glob("*.mcap" + fmt.PART_SUFFIX)):
+        _recover_part(store, part, rep)
+    for row in cat.sequences("state = 'open'"):
+        if store.path_of(row).exists():
+            store.finish(row.id)
+            rep.completed.append(row.id)
+        else:
+            with cat.transaction():
+                cat.delete_sequence_rows(row.id)
+            rep.dropped_open.append(row.id)
+
+    known = {row.file for row in cat.sequences()}
+    for path in sorted(store.sequences_dir.glob("*.mcap")):
+        rel = str(path.relative_to(store.root))
+        if rel not in known:
+            _adopt(store, path, rep)
+    for row in cat.sequences("state = 'complete' AND integrity != 'missing'"):
+        if not store.path_of(row).exists():
+            with cat.transaction():
+                cat.update_sequence(row.id, integrity="missing", integrity_note="file not found at start-up")
+            rep.missing.append(row.id)
+
+    _reconcile_label_sets(store, rep)
+    return rep
+
+
+def _recover_part(store: Store, part: Path, rep: ReconcileReport) -> None:
+    sequence_id = part.name[: -len(".mcap" + fmt.PART_SUFFIX)]
+    final = part.with_name(f"{sequence_id}.mcap")
+    row = store.catalog.sequence(sequence_id)
+    try:
+        report = recover(part, final)
+    except TruncatedInput:  # torn before anything usable was written: nothing to keep
+        durable.durable_unlink(part)
+        if row is not None and row.state == "open":
+            with store.catalog.transaction():
+                store.catalog.delete_sequence_rows(sequence_id)
+        rep.dropped_open.append(sequence_id)
+        return
+    except BadInput as e:
+        store.quarantine(part, f"torn recording could not be recovered: {e}")
+        rep.quarantined.append({"file": part.name, "reason": str(e)})
+        if row is not None and row.state == "open":
+            with store.catalog.transaction():
+                store.catalog.delete_sequence_rows(sequence_id)
+        return
+    durable.durable_unlink(part)
+    lost = report.lost_anything
+    note = (f"recovered from a torn recording: {report.keyframes} keyframes kept; {report.tail_problem}"
+            if lost else None)
+    if row is not None:
+        store.finish(sequence_id, integrity="recovered" if lost else "ok", note=note)
+    else:
+        _adopt(store, final, rep, integrity="recovered" if lost else "ok", note=note)
+    rep.recovered.append({"id": sequence_id, "keyframes": report.keyframes, "lost": lost})
+
+
+def _adopt(store: Store, path: Path, rep: ReconcileReport, integrity: str = "ok", note: str | None = None) -> None:
+    from .catalog import SequenceRow
+
+    try:
+        fields = _describe(path)
+    except BadInput as e:
+        store.quarantine(path, f"unreadable sequence: {e}")
+        rep.quarantined.append({"file": path.name, "reason": str(e)})
+        return
+    sequence_id = path.name[: -len(".mcap")]
+    with store.catalog.transaction():
+        store.catalog.insert_sequence(SequenceRow(id=sequence_id, file=str(path.relative_to(store.root)),
+                                                  state="complete", integrity=integrity, integrity_note=note,
+                                                  added_ns=store.clock(), **fields))
+    rep.adopted.append(sequence_id)
+
+
+def _reconcile_label_sets(store: Store, rep: ReconcileReport) -> None:
+    cat = store.catalog
+    for row in cat.label_sets():
+        if not (store.root / row.file).exists():
+            with cat.transaction():
+                cat.db.execute("DELETE FROM label_sets WHERE file = ?", (row.file,))
+            rep.label_sets_dropped.append(row.file)
+    known = cat.label_set_files()
+    for path in sorted(store.labels_dir.glob("*/*.json")):
+        rel = str(path.relative_to(store.root))
+        if rel in known:
+            continue
+        try:
+            ls = read_label_set(path)
+        except BadInput:
+            store.quarantine(path, "unreadable label set")
+            rep.quarantined.append({"file": rel, "reason": "unreadable label set"})
+            continue
+        if cat.sequence(ls.sequence_id) is None or path.parent.name != ls.sequence_id:
+            durable.durable_unlink(path)  # its sequence is gone: the labels have nothing to label
+            rep.label_sets_dropped.append(rel)
+            continue
+        with cat.transaction():
+            cat.insert_label_set(LabelSetRow(sequence_id=ls.sequence_id, name=ls.name, version=ls.version,
+                                             file=rel, producer=ls.producer, classes=ls.classes, boxes=ls.boxes,
+                                             created_ns=store.clock()))
+        rep.label_sets_adopted.append(rel)
+
+
+def _remove_temp_files(store: Store) -> int:
+    n = 0
+    for folder in (store.sequences_dir, store.labels_dir, store.quarantine_dir, store.root):
+        for tmp in [*folder.glob(f".*{durable.TEMP_SUFFIX}"), *folder.glob("*/.*" + durable.TEMP_SUFFIX),
+                    *folder.glob(".*.recovering")]:
+            if durable.durable_unlink(tmp):
+                n += 1
+    return n
+

@@ -1,0 +1,61 @@
+"""Keep the store inside its bounds: a byte quota, and free-space watermarks with hysteresis.
+
+Eviction starts when the store holds more than its quota, or the filesystem has less free space than
+the low watermark; it deletes the oldest complete, unpinned sequences (from the catalog's index) until
+the store is within its quota and, if free space was low, until the high watermark is free again.
+Pinned and open sequences are never evicted: if they alone break a bound, an alarm is raised instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from .store import Store, free_bytes
+
+BATCH = 64  # candidates fetched per catalog query
+
+
+@dataclass
+class EvictionReport:
+    used_before: int
+    free_before: int
+    evicted: list[str] = field(default_factory=list)
+    freed_bytes: int = 0
+    alarm: str | None = None
+
+    @property
+    def used_after(self) -> int:
+        return self.used_before - self.freed_bytes
+
+
+def enforce(store: Store) -> EvictionReport:
+    """One retention pass. Cheap when nothing is to be done (two catalog sums and one statvfs)."""
+    used = store.catalog.total_bytes()
+    free = free_bytes(store.statvfs, store.root)
+    report = EvictionReport(used_before=used, free_before=free)
+    low_space = store.free_low_bytes > 0 and free < store.free_low_bytes
+
+    def satisfied() -> bool:
+        over_quota = used - report.freed_bytes > store.quota_bytes
+        short = low_space and free + report.freed_bytes < store.free_high_bytes
+        return not over_quota and not short
+
+    while not satisfied():
+        batch = store.catalog.eviction_candidates(BATCH)
+        if not batch:
+            break
+        for row in batch:
+            if satisfied():
+                break
+            report.freed_bytes += store.delete(row.id)
+            report.evicted.append(row.id)
+    if satisfied():
+        store.catalog.clear_alarm("store_over_bounds")
+    else:
+        used_after = used - report.freed_bytes
+        report.alarm = (f"nothing left to evict: store holds {used_after} B (quota {store.quota_bytes} B), "
+                        f"{store.catalog.pinned_bytes()} B of it pinned; "
+                        f"{free + report.freed_bytes} B free (low watermark {store.free_low_bytes} B)")
+        with store.catalog.transaction():
+            store.catalog.raise_alarm("store_over_bounds", report.alarm, store.clock())
+    return report

@@ -1,0 +1,291 @@
+"""The bounded store: sequence files plus their catalog, pins and label sets, kept consistent.
+
+Layout under the root:
+    catalog.sqlite            the catalog (WAL)
+    sequences/<id>.mcap       finished sequences (<id>.mcap.part while recording)
+    labels/<id>/<name>.v<N>.json  label sets
+    quarantine/               files that could not be read, each with a .reason.txt
+
+Order of operations (what keeps a crash harmless, see reconcile.py for the other half):
+- recording: catalog row 'open' first, then the file; the row becomes 'complete' after the rename;
+- deleting: row marked 'deleting' first, then the files go, then the rows;
+- label sets and ingested files: the file is made durable first, then catalogued.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from .. import durable
+from ..errors import BadInput, InputMissing, ResourceLimit
+from ..sequence import format as fmt
+from ..sequence.info import sequence_info
+from .catalog import PIN_REASONS, Catalog, LabelSetRow, Pin, SequenceRow
+from .labels import LabelSet, read_label_set, to_json, validate
+
+CATALOG_NAME = "catalog.sqlite"
+HASH_CHUNK_BYTES = 1024 * 1024
+
+
+class PinRefused(ResourceLimit):
+    """Pinning would make pinned data exceed the quota: refused rather than ever evicting a pin."""
+
+
+@dataclass(frozen=True)
+class Usage:
+    sequences: int
+    bytes: int
+    pinned_bytes: int
+    quota_bytes: int
+    free_bytes: int
+    alarms: dict[str, str]
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(HASH_CHUNK_BYTES):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def free_bytes(statvfs: Callable[[str], os.statvfs_result], root: Path) -> int:
+    st = statvfs(str(root))
+    return st.f_bavail * st.f_frsize
+
+
+class Store:
+    def __init__(self, root: str | os.PathLike[str], *, quota_bytes: int, free_low_bytes: int = 0,
+                 free_high_bytes: int = 0, statvfs: Callable[[str], os.statvfs_result] = os.statvfs,
+                 clock: Callable[[], int] = time.time_ns) -> None:
+        self.root = durable.make_dirs(root)
+        self.sequences_dir = durable.make_dirs(self.root / "sequences")
+        self.labels_dir = durable.make_dirs(self.root / "labels")
+        self.quarantine_dir = durable.make_dirs(self.root / "quarantine")
+        self.quota_bytes = quota_bytes
+        self.free_low_bytes = free_low_bytes
+        self.free_high_bytes = max(free_high_bytes, free_low_bytes)
+        self.statvfs = statvfs
+        self.clock = clock
+        self.catalog = Catalog(self.root / CATALOG_NAME)
+
+    @classmethod
+    def from_config(cls, cfg: "Config", **kw: object) -> Store:  # type: ignore[name-defined]  # noqa: F821
+        s = cfg.store
+        return cls(s.root.expanduser(), quota_bytes=s.quota_bytes, free_low_bytes=s.free_low_bytes,
+                   free_high_bytes=s.free_high_bytes, **kw)  # type: ignore[arg-type]
+
+    def close(self) -> None:
+        self.catalog.close()
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def path_of(self, row: SequenceRow) -> Path:
+        return self.root / row.file
+
+    # --- recording -------------------------------------------------------------------------------
+
+    def begin(self, sequence_id: str, *, start_ns: int, source: str, cameras: tuple[str, ...]) -> Path:
+        """Catalogue a sequence about to be recorded; returns the final path (the writer adds .part)."""
+        _check_id(sequence_id)
+        path = self.sequences_dir / f"{sequence_id}.mcap"
+        with self.catalog.transaction():
+            if self.catalog.sequence(sequence_id) is not None:
+                raise BadInput(f"sequence {sequence_id} already exists in the store")
+            self.catalog.insert_sequence(SequenceRow(
+                id=sequence_id, file=str(path.relative_to(self.root)), content_sha256=None, bytes=0,
+                start_ns=start_ns, end_ns=start_ns, keyframes=0, source=source, cameras=cameras, classes={},
+                annotated_classes=(), sim_version=None, state="open", integrity="ok", integrity_note=None,
+                added_ns=self.clock()))
+        return path
+
+    def finish(self, sequence_id: str, *, integrity: str = "ok", note: str | None = None) -> SequenceRow:
+        """Mark a recorded sequence complete once its file has its final name."""
+        row = self._row(sequence_id)
+        fields = _describe(self.path_of(row))
+        with self.catalog.transaction():
+            self.catalog.update_sequence(sequence_id, state="complete", integrity=integrity, integrity_note=note,
+                                         **fields)
+        return self._row(sequence_id)
+
+    # --- adding existing files (packs, imports) --------------------------------------------------
+
+    def add_file(self, src: str | os.PathLike[str], *, source: str | None = None) -> SequenceRow:
+        """Copy a complete sequence file into the store and catalogue it. Idempotent for the same content."""
+        src = Path(src)
+        if not src.exists():
+            raise InputMissing(src, "sequence file")
+        info = sequence_info(src)
+        if not info["complete"]:
+            raise BadInput(f"{src} is torn ({info['torn']['problem']})", "run `edge-omen seq recover` on it first")
+        sequence_id = info["sequence_id"]
+        _check_id(sequence_id)
+        digest = file_sha256(src)
+        existing = self.catalog.sequence(sequence_id)
+        if existing is not None:
+            if existing.content_sha256 == digest:
+                return existing
+            raise BadInput(f"sequence {sequence_id} is already in the store with different content",
+                           "sequence ids must be unique")
+        dst = self.sequences_dir / f"{sequence_id}.mcap"
+        tmp = self.sequences_dir / f".{sequence_id}.mcap{durable.TEMP_SUFFIX}"
+        try:
+            with open(src, "rb") as i, durable.create_file(tmp) as o:
+                shutil.copyfileobj(i, o, HASH_CHUNK_BYTES)
+                durable.fsync_file(o)
+            durable.durable_replace(tmp, dst)
+        except OSError as e:
+            raise durable.os_error(e, dst) from e
+        fields = _describe(dst, info, digest)
+        if source is not None:
+            fields["source"] = source
+        with self.catalog.transaction():
+            self.catalog.insert_sequence(SequenceRow(id=sequence_id, file=str(dst.relative_to(self.root)),
+                                                     state="complete", integrity="ok", integrity_note=None,
+                                                     added_ns=self.clock(), **fields))
+        return self._row(sequence_id)
+
+    # --- queries ---------------------------------------------------------------------------------
+
+    def get(self, sequence_id: str) -> SequenceRow:
+        return self._row(sequence_id)
+
+    def find_by_hash(self, sha256: str) -> SequenceRow | None:
+        return self.catalog.sequence_by_hash(sha256)
+
+    def usage(self) -> Usage:
+        return Usage(sequences=self.catalog.count(), bytes=self.catalog.total_bytes(),
+                     pinned_bytes=self.catalog.pinned_bytes(), quota_bytes=self.quota_bytes,
+                     free_bytes=free_bytes(self.statvfs, self.root), alarms=self.catalog.alarms())
+
+    # --- pins ------------------------------------------------------------------------------------
+
+    def pin(self, sequence_id: str, reason: str, ref: str = "") -> None:
+        """Protect a sequence from eviction. Refused (PinRefused) if pinned data would exceed the quota."""
+        if reason not in PIN_REASONS:
+            raise BadInput(f"pin reason {reason!r} is not one of {', '.join(PIN_REASONS)}")
+        row = self._row(sequence_id)
+        if row.state == "deleting":
+            raise BadInput(f"sequence {sequence_id} is being deleted")
+        with self.catalog.transaction():
+            already = bool(self.catalog.pins(sequence_id))
+            pinned = self.catalog.pinned_bytes() + (0 if already else row.bytes)
+            refused = pinned > self.quota_bytes
+            if refused:
+                msg = (f"pinning {sequence_id} would make pinned data {pinned} B exceed the quota "
+                       f"{self.quota_bytes} B")
+                self.catalog.raise_alarm("pins_exceed_quota", msg, self.clock())
+            else:
+                self.catalog.add_pin(Pin(sequence_id, reason, ref, self.clock()))
+        if refused:
+            raise PinRefused(msg, "raise store.quota_bytes or unpin something")
+
+    def unpin(self, sequence_id: str, reason: str | None = None, ref: str | None = None) -> int:
+        self._row(sequence_id)
+        with self.catalog.transaction():
+            n = self.catalog.remove_pins(sequence_id, reason, ref)
+            if self.catalog.pinned_bytes() <= self.quota_bytes:
+                self.catalog.clear_alarm("pins_exceed_quota")
+        return n
+
+    # --- label sets ------------------------------------------------------------------------------
+
+    def write_label_set(self, ls: LabelSet) -> LabelSetRow:
+        """Write a new version of a label set beside its sequence (file first, then the catalog)."""
+        self._row(ls.sequence_id)
+        _check_id(ls.name)
+        validate(ls)
+        versions = [r.version for r in self.catalog.label_sets(ls.sequence_id, ls.name)]
+        version = max(versions, default=0) + 1
+        folder = durable.make_dirs(self.labels_dir / ls.sequence_id)
+        path = folder / f"{ls.name}.v{version}.json"
+        stamped = LabelSet(**{**ls.__dict__, "version": version})
+        durable.atomic_write_json(path, to_json(stamped))
+        row = LabelSetRow(sequence_id=ls.sequence_id, name=ls.name, version=version,
+                          file=str(path.relative_to(self.root)), producer=ls.producer, classes=ls.classes,
+                          boxes=ls.boxes, created_ns=self.clock())
+        with self.catalog.transaction():
+            self.catalog.insert_label_set(row)
+        return row
+
+    def label_sets(self, sequence_id: str | None = None, name: str | None = None) -> list[LabelSetRow]:
+        return self.catalog.label_sets(sequence_id, name)
+
+    def latest_label_set(self, sequence_id: str, name: str) -> LabelSetRow | None:
+        rows = self.catalog.label_sets(sequence_id, name)
+        return rows[-1] if rows else None
+
+    def read_label_set(self, row: LabelSetRow) -> LabelSet:
+        return read_label_set(self.root / row.file)
+
+    # --- deletion --------------------------------------------------------------------------------
+
+    def delete(self, sequence_id: str, *, force: bool = False) -> int:
+        """Remove a sequence and its label sets, journalled: mark, remove files, drop rows. Returns bytes freed."""
+        row = self._row(sequence_id)
+        if row.state == "open":
+            raise BadInput(f"sequence {sequence_id} is being recorded")
+        if self.catalog.pins(sequence_id) and not force:
+            raise BadInput(f"sequence {sequence_id} is pinned", "unpin it first")
+        with self.catalog.transaction():
+            self.catalog.update_sequence(sequence_id, state="deleting")
+        self._remove_files(row)
+        return row.bytes
+
+    def _remove_files(self, row: SequenceRow) -> None:
+        for ls in self.catalog.label_sets(row.id):
+            durable.durable_unlink(self.root / ls.file)
+        folder = self.labels_dir / row.id
+        durable.durable_unlink(self.path_of(row))
+        durable.durable_unlink(self.path_of(row).with_name(Path(row.file).name + fmt.PART_SUFFIX))
+        if folder.exists() and not any(folder.iterdir()):
+            folder.rmdir()
+            durable.fsync_dir(self.labels_dir)
+        with self.catalog.transaction():
+            self.catalog.delete_sequence_rows(row.id)
+
+    def quarantine(self, path: Path, reason: str) -> Path:
+        """Move an unreadable file out of the way, with a note saying why."""
+        dst = self.quarantine_dir / path.name
+        n = 1
+        while dst.exists():
+            dst = self.quarantine_dir / f"{path.name}.{n}"
+            n += 1
+        durable.atomic_write(dst.with_name(dst.name + ".reason.txt"), reason + "\n")
+        durable.durable_replace(path, dst)
+        durable.fsync_dir(path.parent)
+        return dst
+
+    def _row(self, sequence_id: str) -> SequenceRow:
+        row = self.catalog.sequence(sequence_id)
+        if row is None:
+            raise InputMissing(sequence_id, "sequence")
+        return row
+
+
+def _describe(path: Path, info: dict | None = None, digest: str | None = None) -> dict:
+    """Catalog fields read from a finished file."""
+    info = info or sequence_info(path)
+    return dict(content_sha256=digest or file_sha256(path), bytes=info["bytes"],
+                start_ns=info["start_ns"] or 0, end_ns=info["end_ns"] or 0, keyframes=info["keyframes"],
+                source=info["source"], cameras=tuple(info["cameras"]),
+                classes={k: v["boxes"] for k, v in info["classes"].items()},
+                annotated_classes=tuple(info["annotated_classes"]), sim_version=info["sim_version"])
+
+
+def _check_id(name: str) -> None:
+    """Ids become file names: keep them to a safe alphabet."""
+    ok = name and len(name) <= 128 and all(c.isalnum() or c in "-_." for c in name) and not name.startswith(".")
+    if not ok:
+        raise BadInput(f"id {name!r} is not a safe name (letters, digits, '-', '_', '.'; at most 128)")
+

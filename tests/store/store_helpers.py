@@ -1,0 +1,44 @@
+"""Shared by the store tests: a fake disk, recording through the store, the consistency check."""
+
+import os
+from pathlib import Path
+
+from edge_omen.sequence import format as fmt
+from edge_omen.sequence.sample import SAMPLE_START_NS, write_sample_sequence
+from edge_omen.store.store import Store
+
+
+class FakeDisk:
+    """statvfs for a filesystem of `capacity` bytes holding the store's sequence files plus `other` bytes."""
+
+    def __init__(self, root: Path, capacity: int, other: int = 0) -> None:
+        self.root, self.capacity, self.other = root, capacity, other
+
+    def __call__(self, path: str) -> os.statvfs_result:
+        used = sum(p.stat().st_size for p in (self.root / "sequences").iterdir()) + self.other
+        free = max(0, self.capacity - used)
+        return os.statvfs_result((4096, 1, free, free, free, 0, 0, 0, 0, 255))
+
+
+def record(store: Store, sequence_id: str, index: int = 0, keyframes: int = 4, **kw) -> Path:
+    """Record a sample sequence through the store, as the recorder does: begin, write, finish."""
+    start = SAMPLE_START_NS + index * 10**11
+    path = store.begin(sequence_id, start_ns=start, source="sim", cameras=("CAM_FRONT", "CAM_BACK"))
+    write_sample_sequence(path, keyframes=keyframes, start_ns=start, **kw)
+    store.finish(sequence_id)
+    return path
+
+
+def assert_consistent(store: Store) -> None:
+    """Catalog and files agree: every row's file exists with its size, every file has a row."""
+    rows = store.catalog.sequences()
+    assert all(r.state == "complete" for r in rows), [(r.id, r.state) for r in rows]
+    for r in rows:
+        p = store.path_of(r)
+        assert p.exists() and p.stat().st_size == r.bytes, r.id
+    files = {str(p.relative_to(store.root)) for p in store.sequences_dir.iterdir()}
+    assert files == {r.file for r in rows}, files ^ {r.file for r in rows}
+    labels = {str(p.relative_to(store.root)) for p in store.labels_dir.rglob("*") if p.is_file()}
+    assert labels == {ls.file for ls in store.label_sets()}
+    leftovers = [p for p in store.root.rglob("*") if p.name.endswith((".tmp", ".part", ".recovering"))]
+    assert not [p for p in leftovers if p.parent != store.quarantine_dir], leftovers

@@ -1,0 +1,64 @@
+from edge_omen.store.retention import enforce
+from edge_omen.store.store import Store
+
+from store_helpers import FakeDisk, assert_consistent, record
+
+
+def _store(tmp_path, n, **kw):
+    s = Store(tmp_path / "s", **kw)
+    for i in range(n):
+        record(s, f"seq-{i:02d}", i, keyframes=2)
+    return s
+
+
+def test_tiny_quota_evicts_exactly_the_oldest_unpinned(tmp_path):
+    s = _store(tmp_path, 8, quota_bytes=10**9)
+    size = s.get("seq-00").bytes
+    s.pin("seq-00", "replay", "b1")
+    s.pin("seq-03", "validation")
+    s.quota_bytes = size * 4 + size // 2  # room for four and a half sequences
+    report = enforce(s)
+    assert report.evicted == ["seq-01", "seq-02", "seq-04", "seq-05"]
+    assert sorted(r.id for r in s.catalog.sequences()) == ["seq-00", "seq-03", "seq-06", "seq-07"]
+    assert report.alarm is None and s.catalog.total_bytes() <= s.quota_bytes
+    assert enforce(s).evicted == []  # nothing more to do
+    assert_consistent(s)
+
+
+def test_open_sequences_are_never_evicted(tmp_path):
+    s = _store(tmp_path, 3, quota_bytes=10**9)
+    s.begin("live", start_ns=0, source="drive", cameras=("CAM_FRONT",))  # the oldest, but still recording
+    s.quota_bytes = 1
+    report = enforce(s)
+    assert report.evicted == ["seq-00", "seq-01", "seq-02"]
+    assert s.get("live").state == "open"
+
+
+def test_free_space_watermarks_have_hysteresis(tmp_path):
+    s = _store(tmp_path, 10, quota_bytes=10**9)
+    size = s.get("seq-00").bytes
+    used = s.catalog.total_bytes()
+    disk = FakeDisk(s.root, capacity=used + 100 * size)
+    s.statvfs = disk
+    s.free_low_bytes, s.free_high_bytes = 2 * size, 5 * size
+    assert enforce(s).evicted == []  # plenty free
+    disk.other = 100 * size - int(1.5 * size)  # something else filled the disk: 1.5 sequences free
+    report = enforce(s)
+    # below the low mark: evict until the high mark (5 sequences) is free again, not just the low one
+    assert report.evicted == ["seq-00", "seq-01", "seq-02", "seq-03"]
+    assert 5 * size <= disk(str(s.root)).f_bavail * 4096
+    disk.other += size  # now between the marks: no eviction (hysteresis)
+    assert enforce(s).evicted == []
+    assert_consistent(s)
+
+
+def test_pins_alone_over_the_quota_raise_an_alarm_and_delete_nothing_pinned(tmp_path):
+    s = _store(tmp_path, 3, quota_bytes=10**9)
+    for i in range(3):
+        s.pin(f"seq-{i:02d}", "pack", "p1")
+    s.quota_bytes = s.get("seq-00").bytes
+    report = enforce(s)
+    assert report.evicted == [] and "nothing left to evict" in report.alarm
+    assert "store_over_bounds" in s.usage().alarms and s.catalog.count() == 3
+    s.quota_bytes = 10**9
+    assert enforce(s).alarm is None and "store_over_bounds" not in s.usage().alarms
