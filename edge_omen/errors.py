@@ -61,8 +61,8 @@ class ConfigError(EdgeOmenError):
 class InputMissing(EdgeOmenError):
     exit_code = EXIT_NO_INPUT
 
-    def __init__(self, path: object, what: str = "file") -> None:
-        super().__init__(f"{what} not found: {path}", "check the path")
+    def __init__(self, path: object, what: str = "file", hint: str = "check the path") -> None:
+        super().__init__(f"{what} not found: {path}", hint)
 
 
 class BadInput(EdgeOmenError):

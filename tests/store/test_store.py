@@ -120,3 +120,19 @@ def test_garbage_catalog_is_a_named_error(tmp_path):
     (tmp_path / "s" / "catalog.sqlite").write_bytes(b"not a database" * 100)
     with pytest.raises(BadInput, match="catalog .* is unreadable"):
         Store(tmp_path / "s", quota_bytes=1)
+
+
+def test_catalog_contract_matches_the_migrations(store):
+    from pathlib import Path
+
+    doc = (Path(__file__).parents[2] / "storage" / "catalog.md").read_text()
+    table = doc.split("<!-- tables:", 1)[1].split("\n\n", 1)[0]
+    documented = {}
+    for line in table.splitlines():
+        if line.startswith("| `"):
+            cells = [c.strip() for c in line.split("|")[1:3]]
+            documented[cells[0].strip("`")] = [c.strip() for c in cells[1].split(",")]
+    actual = {name: [r[1] for r in store.catalog.db.execute(f"PRAGMA table_info({name})")] for name in documented}
+    assert documented == actual
+    tables = {r[0] for r in store.catalog.db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    assert tables == set(documented) | {"meta"}

@@ -1,0 +1,61 @@
+import json
+
+import pytest
+
+from edge_omen.cli import main
+from edge_omen.errors import EXIT_BAD_INPUT, EXIT_NO_INPUT, EXIT_RESOURCE
+from edge_omen.store.store import Store
+
+from store_helpers import record
+
+
+@pytest.fixture
+def root(tmp_path):
+    s = Store(tmp_path / "st", quota_bytes=10**9)
+    for i in range(3):
+        record(s, f"seq-{i}", i, keyframes=2)
+    s.close()
+    return tmp_path / "st"
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, (json.loads(out) if "--json" in argv and out else out), err
+
+
+def test_ls_show_pin_unpin(root, capsys):
+    code, rows, _ = run(capsys, "store", "--root", str(root), "ls", "--json")
+    assert code == 0 and [r["id"] for r in rows] == ["seq-0", "seq-1", "seq-2"]
+    assert rows[0]["classes"] == {"car": 4, "pedestrian": 2} and rows[0]["pins"] == []
+    assert run(capsys, "store", "--root", str(root), "pin", "seq-1", "--reason", "replay", "--ref", "b1")[0] == 0
+    _, rows, _ = run(capsys, "store", "--root", str(root), "ls", "--pinned", "--json")
+    assert [(r["id"], r["pins"]) for r in rows] == [("seq-1", ["replay:b1"])]
+    _, shown, _ = run(capsys, "store", "--root", str(root), "show", "seq-1", "--json")
+    assert shown["pins"][0]["reason"] == "replay" and shown["path"].endswith("sequences/seq-1.mcap")
+    _, res, _ = run(capsys, "store", "--root", str(root), "unpin", "seq-1", "--json")
+    assert res == {"sequence": "seq-1", "removed": 1}
+    _, rows, _ = run(capsys, "store", "--root", str(root), "ls", "--class", "car", "--source", "sim", "--json")
+    assert len(rows) == 3
+    _, rows, _ = run(capsys, "store", "--root", str(root), "ls", "--class", "bus", "--json")
+    assert rows == []
+
+
+def test_du_gc_and_verify(root, capsys):
+    _, du, _ = run(capsys, "store", "--root", str(root), "du", "--json")
+    assert du["sequences"] == 3 and du["by_source"]["sim"]["sequences"] == 3 and du["alarms"] == {}
+    one = du["bytes"] // 3
+    _, gc, _ = run(capsys, "--set", f"store.quota_bytes={one + one // 2}", "store", "--root", str(root), "gc", "--json")
+    assert gc["evicted"] == ["seq-0", "seq-1"] and gc["alarm"] is None
+    (root / "sequences" / "seq-2.mcap").write_bytes(b"\x89MCAP0\r\nbroken")
+    code, ver, _ = run(capsys, "store", "--root", str(root), "verify", "--json")
+    assert code == EXIT_BAD_INPUT and ver["bad"][0]["sequence_id"] == "seq-2"
+
+
+def test_errors_are_one_line(root, tmp_path, capsys):
+    code, _, err = run(capsys, "store", "--root", str(tmp_path / "nowhere"), "ls")
+    assert code == EXIT_NO_INPUT and err.startswith("edge-omen: error: store not found") and err.count("\n") == 1
+    code, _, err = run(capsys, "store", "--root", str(root), "show", "nope")
+    assert code == EXIT_NO_INPUT and "sequence not found: nope" in err
+    code, _, err = run(capsys, "--set", "store.quota_bytes=10", "store", "--root", str(root), "pin", "seq-0")
+    assert code == EXIT_RESOURCE and "exceed the quota" in err
