@@ -11,6 +11,7 @@ Environment variables use a double underscore between section and key:
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tomllib
 import typing
@@ -26,6 +27,10 @@ ENV_CONFIG_FILE = "EDGE_OMEN_CONFIG"
 
 def _bounded(default: Any, lo: float | None = None, hi: float | None = None, doc: str = "") -> Any:
     return field(default=default, metadata={"min": lo, "max": hi, "doc": doc})
+
+
+def _numbers(length: int, default: Any = dataclasses.MISSING, doc: str = "") -> Any:
+    return field(default=default, metadata={"length": length, "doc": doc})
 
 
 @dataclass(frozen=True)
@@ -65,8 +70,70 @@ class StoreConfig:
 
 
 @dataclass(frozen=True)
+class CameraConfig:
+    """One camera of the rig: where frames come from and its calibration (rectified pinhole)."""
+
+    name: str  # CAM_FRONT, ...; also its frame id
+    source: str  # "v4l2:/dev/video0", "file:drive.mp4", "rtsp://...", "spool:/run/edge-omen/cam_front"
+    width: int
+    height: int
+    K: tuple[float, ...] = _numbers(9, doc="intrinsics, 3x3 row-major, for width x height")
+    translation: tuple[float, ...] = _numbers(3, doc="camera position in base_link, metres")
+    yaw_deg: float = _bounded(0.0, -360.0, 360.0, "viewing direction about +z, 0 = forward, 90 = left")
+    pitch_down_deg: float = _bounded(0.0, -90.0, 90.0, "tilt below the horizon")
+    fps: float = _bounded(12.0, 0.1, 120.0, "capture rate the source is read at")
+    mjpeg: bool = True  # take JPEG bytes straight from a V4L2 device when it offers MJPG
+    jpeg_quality: int = _bounded(90, 10, 100, "when frames must be encoded here")
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """The drive recorder (edge_omen/record)."""
+
+    vehicle: str = "sim-vehicle"  # part of every recorded sequence id
+    source: Literal["sim", "sensors"] = "sim"  # the simulated vehicle, or the cameras/CAN/pose below
+    frame_hz: float = _bounded(2.0, 0.1, 120.0, "camera frames kept per second (keyframes: sequence.keyframe_hz)")
+    gap_s: float = _bounded(2.0, 0.1, 600.0, "no camera frame for this long ends the sequence")
+    camera_queue_frames: int = _bounded(256, 8, 100_000, "frames buffered before camera frames are dropped")
+    can_queue_frames: int = _bounded(200_000, 1000, 10_000_000, "CAN frames buffered before CAN is dropped")
+    cameras: tuple[CameraConfig, ...] = ()
+
+
+@dataclass(frozen=True)
+class CanConfig:
+    """The CAN bus (python-can) and how vehicle state is decoded from it."""
+
+    interface: str = "virtual"  # any python-can interface (socketcan on the vehicle), or "replay"
+    channel: str = "can0"
+    bitrate: int = _bounded(500_000, 10_000, 8_000_000, "bits per second")
+    fd: bool = False
+    replay_log: str = ""  # candump .log, .asc or .blf, with interface = "replay"
+    replay_realtime: bool = True  # replay with the log's timing (False: as fast as possible)
+    dbc: str = ""  # DBC for vehicle state; empty = the simulated vehicle's
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """Where the ego pose comes from."""
+
+    source: Literal["sim", "odometry", "gnss"] = "sim"  # odometry: CAN speed + yaw rate
+    nmea: str = ""  # gnss: an NMEA log file or serial device
+
+
+@dataclass(frozen=True)
 class LogConfig:
     level: Literal["debug", "info", "warning", "error"] = "info"
+
+
+@dataclass(frozen=True)
+class SegmentConfig:
+    """The open-vocabulary segmenter (a YOLO-seg ONNX export) the pseudo-label filter asks for masks."""
+
+    model: Path = Path(__file__).parent / "segment" / "models" / "sim_segmenter.onnx"
+    runtime: Literal["opencv", "onnxruntime"] = "opencv"
+    score_threshold: float = _bounded(0.25, 0.0, 1.0, "keep detections scoring above this (Ultralytics conf)")
+    nms_iou: float = _bounded(0.7, 0.0, 1.0, "NMS IoU threshold, v8-layout models only (Ultralytics iou)")
+    threads: int = _bounded(2, 1, 64, "CPU threads of the segmenter's runtime")
 
 
 @dataclass(frozen=True)
@@ -74,7 +141,11 @@ class Config:
     sequence: SequenceConfig = SequenceConfig()
     paths: PathsConfig = PathsConfig()
     store: StoreConfig = StoreConfig()
+    record: RecordConfig = RecordConfig()
+    can: CanConfig = CanConfig()
+    pose: PoseConfig = PoseConfig()
     log: LogConfig = LogConfig()
+    segment: SegmentConfig = SegmentConfig()
 
 
 def load_config(
@@ -187,7 +258,7 @@ def _coerce(cls: type, f: dataclasses.Field[Any], value: Any, name: str, origin:
             raise bad(f"a number ({hint.__name__})") from None
         if not isinstance(number, (int, float)) or (hint is int and not isinstance(number, int)):
             raise bad(f"a number ({hint.__name__})")
-        if number != number or number in (float("inf"), float("-inf")):
+        if not math.isfinite(number):
             raise bad("a finite number")
         lo, hi = f.metadata.get("min"), f.metadata.get("max")
         if (lo is not None and number < lo) or (hi is not None and number > hi):
@@ -202,9 +273,41 @@ def _coerce(cls: type, f: dataclasses.Field[Any], value: Any, name: str, origin:
             raise bad("a string")
         return value
     if typing.get_origin(hint) is tuple:
+        elem = typing.get_args(hint)[0]
+        if dataclasses.is_dataclass(elem):
+            if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+                raise bad(f"a list of tables ([[{name}]] in TOML)")
+            return tuple(_build(elem, v, f"{name}[{i}]", origin) for i, v in enumerate(value))
         items = [s.strip() for s in value.split(",") if s.strip()] if isinstance(value, str) else value
-        if not isinstance(items, list) or not all(isinstance(s, str) for s in items):
-            raise bad("a list of strings")
-        return tuple(items)
+        if not isinstance(items, list):
+            raise bad(f"a list of {elem.__name__}")
+        if elem is str:
+            if not all(isinstance(v, str) for v in items):
+                raise bad("a list of strings")
+            return tuple(items)
+        try:
+            numbers = tuple(elem(v) if isinstance(v, str) else v for v in items)
+        except ValueError:
+            raise bad(f"a list of numbers ({elem.__name__})") from None
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in numbers):
+            raise bad(f"a list of finite numbers ({elem.__name__})")
+        length = f.metadata.get("length")
+        if length is not None and len(numbers) != length:
+            raise bad(f"exactly {length} numbers")
+        return tuple(float(v) if elem is float else v for v in numbers)
     raise AssertionError(f"config field {name} has unsupported type {hint}")
+
+
+def _build(cls: type, values: dict[str, Any], name: str, origin: str) -> Any:
+    """One nested table (e.g. a camera) -> its dataclass, every key checked and coerced."""
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    out = {}
+    for key, value in values.items():
+        if key not in known:
+            raise ConfigError(f"{origin}: unknown key {name}.{key}", f"accepted: {', '.join(known)}")
+        out[key] = _coerce(cls, known[key], value, f"{name}.{key}", origin)
+    missing = [k for k, f in known.items() if f.default is dataclasses.MISSING and k not in out]
+    if missing:
+        raise ConfigError(f"{origin}: {name} lacks {', '.join(missing)}", "these keys have no default")
+    return cls(**out)
 

@@ -55,3 +55,54 @@ def test_bad_environment_and_flags():
         load_config(env={}, overrides=["sequence.duration_s=nan"])
     with pytest.raises(ConfigError, match="config file not found"):
         load_config("/nonexistent.toml", env={})
+
+
+def test_cameras_are_an_array_of_tables(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text("""
+[record]
+source = "sensors"
+[[record.cameras]]
+name = "CAM_FRONT"
+source = "v4l2:/dev/video0"
+width = 1600
+height = 900
+K = [1266.4, 0, 816.3, 0, 1266.4, 491.5, 0, 0, 1]
+translation = [1.7, 0.0, 1.5]
+[[record.cameras]]
+name = "CAM_BACK"
+source = "file:back.mp4"
+width = 1600
+height = 900
+K = [800, 0, 800, 0, 800, 450, 0, 0, 1]
+translation = [-1.0, 0.0, 1.5]
+yaw_deg = 180
+""")
+    cams = load_config(f, env={}).record.cameras
+    assert [c.name for c in cams] == ["CAM_FRONT", "CAM_BACK"]
+    assert cams[0].K[0] == 1266.4 and isinstance(cams[0].K[1], float) and cams[1].yaw_deg == 180.0
+
+
+@pytest.mark.parametrize("extra, message", [
+    ("K = [1, 2, 3]", r"record.cameras\[0\].K = \[1, 2, 3\] is invalid .*exactly 9 numbers"),
+    ("K = [1, 0, 0, 0, 1, 0, 0, 0, 'x']", r"a list of numbers \(float\)"),
+    ("lens = 'wide'", r"unknown key record.cameras\[0\].lens"),
+])
+def test_bad_camera_tables(tmp_path, extra, message):
+    base = {"K": "K = [1, 0, 0, 0, 1, 0, 0, 0, 1]"}
+    lines = ["[[record.cameras]]", 'name = "C"', 'source = "file:x"', "width = 4", "height = 4",
+             "translation = [0, 0, 0]"]
+    lines.append(extra if extra.startswith("K") else base["K"])
+    if not extra.startswith("K"):
+        lines.append(extra)
+    f = tmp_path / "c.toml"
+    f.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ConfigError, match=message):
+        load_config(f, env={})
+
+
+def test_camera_table_missing_required_keys(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text('[[record.cameras]]\nname = "C"\n')
+    with pytest.raises(ConfigError, match=r"record.cameras\[0\] lacks source, width, height, K, translation"):
+        load_config(f, env={})
