@@ -121,9 +121,14 @@ class CanFrame:
     dlc: int | None = None  # None: len(data)
     channel: str | None = None
 
+    def __post_init__(self) -> None:
+        if self.dlc is None:
+            object.__setattr__(self, "dlc", len(self.data))
+
     @property
     def length(self) -> int:
-        return len(self.data) if self.dlc is None else self.dlc
+        assert self.dlc is not None
+        return self.dlc
 
     @classmethod
     def from_can(cls, msg: "can.Message") -> CanFrame:  # type: ignore[name-defined]  # noqa: F821

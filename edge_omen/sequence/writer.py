@@ -52,8 +52,12 @@ class SequenceWriter:
         durable.fsync_dir(self.part_path.parent)  # so the .part file itself survives a power cut
         self._mcap = Writer(self._file, chunk_size=chunk_bytes,
                             compression=CompressionType.ZSTD if compression == "zstd" else CompressionType.NONE)
-        self._mcap.start(profile="", library=f"edge-omen {__version__}")
-        self._mcap.add_metadata(fmt.METADATA_NAME, fmt.meta_to_record(meta))
+        try:
+            self._mcap.start(profile="", library=f"edge-omen {__version__}")
+            self._mcap.add_metadata(fmt.METADATA_NAME, fmt.meta_to_record(meta))
+        except OSError as e:
+            self._file.close()
+            raise durable.os_error(e, self.part_path) from e
         schema_ids: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         for topic, spec in fmt.topic_names(meta.cameras):

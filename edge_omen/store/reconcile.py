@@ -47,7 +47,7 @@ def reconcile(store: Store) -> ReconcileReport:
     rep.temp_files_removed = _remove_temp_files(store)
 
     for part in sorted(store.sequences_dir.glob("*.mcap" + fmt.PART_SUFFIX)):
-        _recover_part(store, part, rep)
+        recover_recording(store, part, rep)
     for row in cat.sequences("state = 'open'"):
         if store.path_of(row).exists():
             store.finish(row.id)
@@ -72,7 +72,9 @@ def reconcile(store: Store) -> ReconcileReport:
     return rep
 
 
-def _recover_part(store: Store, part: Path, rep: ReconcileReport) -> None:
+def recover_recording(store: Store, part: Path, rep: ReconcileReport | None = None) -> None:
+    """Turn a torn recording (NAME.mcap.part) into a complete, catalogued sequence, or drop it if empty."""
+    rep = rep if rep is not None else ReconcileReport()
     sequence_id = part.name[: -len(".mcap" + fmt.PART_SUFFIX)]
     final = part.with_name(f"{sequence_id}.mcap")
     row = store.catalog.sequence(sequence_id)

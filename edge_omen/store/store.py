@@ -118,6 +118,15 @@ class Store:
                                          **fields)
         return self._row(sequence_id)
 
+    def abort(self, sequence_id: str) -> None:
+        """Forget a recording that never got going (its file could not even be started)."""
+        row = self._row(sequence_id)
+        if row.state != "open":
+            raise BadInput(f"sequence {sequence_id} is not being recorded")
+        durable.durable_unlink(self.path_of(row).with_name(Path(row.file).name + fmt.PART_SUFFIX))
+        with self.catalog.transaction():
+            self.catalog.delete_sequence_rows(sequence_id)
+
     # --- adding existing files (packs, imports) --------------------------------------------------
 
     def add_file(self, src: str | os.PathLike[str], *, source: str | None = None) -> SequenceRow:

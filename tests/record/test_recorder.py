@@ -1,0 +1,150 @@
+
+import cv2
+import numpy as np
+import pytest
+
+from edge_omen import durable
+from edge_omen.record.keyframes import KeyframeSelector, interpolate
+from edge_omen.record.recorder import Recorder, RecorderSettings
+from edge_omen.record.samples import CameraFrame, PoseSample
+from edge_omen.sequence import format as fmt
+from edge_omen.sequence.reader import SequenceReader
+from edge_omen.sequence.records import CanFrame, Pose
+from edge_omen.sequence.sample import sample_cameras
+from edge_omen.store.store import Store
+from store_helpers import FakeDisk
+
+T0 = 1_800_000_000_000_000_000
+CAMS = sample_cameras(32, 24)
+JPG = cv2.imencode(".jpg", np.zeros((24, 32, 3), np.uint8))[1].tobytes()
+
+
+def drive(rec: Recorder, seconds: float, fps=12.0, can_hz=100.0, pose_hz=50.0, jitter_ns=3_000_000, seed=0,
+          start=T0):
+    """Feed a recorder as a real rig would: free-running cameras with jitter, CAN, pose."""
+    rng = np.random.default_rng(seed)
+    events = []
+    for ci, cam in enumerate(CAMS):
+        for k in range(int(seconds * fps)):
+            t = start + int(k * 1e9 / fps) + ci * 7_000_000 + int(rng.integers(0, jitter_ns))
+            events.append((t, "frame", CameraFrame(cam.name, t, JPG)))
+    for k in range(int(seconds * can_hz)):
+        t = start + int(k * 1e9 / can_hz)
+        events.append((t, "can", CanFrame(t, 0x100 + k % 7, bytes([k % 256, 1, 2]), is_fd=k % 5 == 0,
+                                           bitrate_switch=k % 5 == 0, channel="can0")))
+    for k in range(int(seconds * pose_hz) + 1):
+        t = start + int(k * 1e9 / pose_hz)
+        events.append((t, "pose", PoseSample(t, Pose.from_xy_yaw(k * 0.1, 0.0, 0.0), "odometry")))
+    events.sort(key=lambda e: e[0])
+    sent = {"can": []}
+    for t, kind, item in events:
+        if kind == "frame":
+            rec.submit_frame(item)
+        elif kind == "can":
+            rec.submit_can(item)
+            sent["can"].append(item)
+        else:
+            rec.submit_pose(item)
+        rec.step()
+    return sent
+
+
+def test_keyframes_pick_the_nearest_frame_of_every_camera_and_interpolate_the_pose(tmp_path):
+    store = Store(tmp_path / "s", quota_bytes=10**9)
+    rec = Recorder(store, CAMS, RecorderSettings(duration_s=20.0, pose_source="odometry"))
+    sent = drive(rec, 45.0)
+    rec.close()
+    rows = store.catalog.sequences()
+    assert [r.keyframes for r in rows][:2] == [40, 40] and len(rows) == 3
+    assert rec.stats.frames_dropped == 0 and rec.stats.can_dropped == 0
+    can_back = []
+    for row in rows:
+        r = SequenceReader(store.path_of(row))
+        for kf in r.keyframes():
+            for cam, t in kf.image_times_ns.items():
+                assert abs(t - kf.timestamp_ns) <= 1e9 / 12 / 2 + 3e6 + 7e6 * 2  # nearest of a 12 Hz stream
+            # odometry moved 0.1 m per 20 ms sample: the pose at the tick is interpolated between samples
+            expected_x = (kf.timestamp_ns - T0) / 20e6 * 0.1
+            assert kf.ego_pose.translation[0] == pytest.approx(expected_x, abs=1e-6)
+        can_back += [fmt.decode_can(m.data) for m in r.messages({"/can"})]
+    assert can_back == sent["can"]  # every CAN frame, exactly, in order, across the sequence split
+
+
+def test_only_keyframe_images_are_written_at_the_default_rate(tmp_path):
+    store = Store(tmp_path / "s", quota_bytes=10**9)
+    rec = Recorder(store, CAMS, RecorderSettings(duration_s=10.0))
+    drive(rec, 10.0)
+    rec.close()
+    row = store.catalog.sequences()[0]
+    images = sum(1 for _ in SequenceReader(store.path_of(row)).messages({"/camera/CAM_FRONT/image"}))
+    assert images == row.keyframes == 20
+
+
+def test_higher_frame_rate_writes_frames_between_keyframes(tmp_path):
+    store = Store(tmp_path / "s", quota_bytes=10**9)
+    rec = Recorder(store, CAMS, RecorderSettings(duration_s=10.0, frame_hz=6.0))
+    drive(rec, 10.0)
+    rec.close()
+    row = store.catalog.sequences()[0]
+    images = sum(1 for _ in SequenceReader(store.path_of(row)).messages({"/camera/CAM_FRONT/image"}))
+    assert 55 <= images <= 61 and row.keyframes >= 19
+    assert len(list(SequenceReader(store.path_of(row)).keyframes())) == row.keyframes
+
+
+def test_a_gap_in_camera_frames_starts_a_new_sequence(tmp_path):
+    store = Store(tmp_path / "s", quota_bytes=10**9)
+    rec = Recorder(store, CAMS, RecorderSettings(duration_s=60.0))
+    drive(rec, 5.0)
+    drive(rec, 5.0, start=T0 + 10 * 10**9, seed=1)
+    rec.close()
+    assert len(store.catalog.sequences()) == 2
+
+
+def test_full_camera_queue_drops_frames_before_can(tmp_path):
+    store = Store(tmp_path / "s", quota_bytes=10**9)
+    rec = Recorder(store, CAMS, RecorderSettings(camera_queue_frames=8, can_queue_frames=1000))
+    for k in range(50):  # the writer is stalled: nobody calls step()
+        rec.submit_frame(CameraFrame("CAM_FRONT", T0 + k, JPG))
+        rec.submit_can(CanFrame(T0 + k, 1, b"\x00"))
+    assert (rec.stats.frames_dropped, rec.stats.can_dropped) == (42, 0)
+    rec.close()
+
+
+def test_disk_full_keeps_recording_alive_evicts_and_reports(tmp_path):
+    store = Store(tmp_path / "s", quota_bytes=10**9)
+    rec = Recorder(store, CAMS, RecorderSettings(duration_s=5.0))
+    drive(rec, 12.0)  # two finished sequences and one open
+    first = store.catalog.sequences()[0]
+    # the filesystem is now nearly full: below the low watermark, and writes fail
+    store.statvfs = FakeDisk(store.root, capacity=store.catalog.total_bytes() + 2 * first.bytes)
+    store.free_low_bytes = store.free_high_bytes = 3 * first.bytes
+    with durable.simulate(durable.Faults(enospc_after_bytes=3_000)):
+        drive(rec, 6.0, start=T0 + 12 * 10**9, seed=2)
+    assert rec.stats.disk_errors >= 1 and "disk full" in rec.stats.last_error
+    assert store.catalog.sequence(first.id) is None  # the write failure made room by evicting the oldest
+    drive(rec, 6.0, start=T0 + 18 * 10**9, seed=3)  # the disk has room again
+    rec.close()
+    rows = store.catalog.sequences()
+    assert all(r.state == "complete" for r in rows)
+    assert rec.stats.sequences_salvaged >= 1
+    assert sum(r.keyframes for r in rows if r.start_ns >= T0 + 18 * 10**9) >= 10  # recording resumed
+
+
+def test_selector_skips_a_tick_without_a_near_frame():
+    sel = KeyframeSelector(("A", "B"), 500_000_000, 500_000_000, stall_ns=2 * 10**9)
+    sel.add_pose(PoseSample(0, Pose.identity(), "sim"))
+    sel.add_pose(PoseSample(10**10, Pose.identity(), "sim"))
+    out = []
+    for t in (0, 500_000_000, 1_000_000_000, 1_500_000_000):
+        sel.add_frame(CameraFrame("A", t, b"a"))
+        out += sel.poll()
+    for t in (0, 1_000_000_000, 1_500_000_000):  # B misses the 0.5 s tick
+        sel.add_frame(CameraFrame("B", t, b"b"))
+        out += sel.poll()
+    assert [e.keyframe_ns for e in out] == [0, 1_000_000_000, 1_500_000_000] and sel.incomplete == 1
+
+
+def test_pose_interpolation_is_slerp():
+    a, b = Pose.from_xy_yaw(0, 0, 0.0), Pose.from_xy_yaw(2, 4, 1.0)
+    m = interpolate(a, b, 0.25)
+    assert m.translation == pytest.approx((0.5, 1.0, 0.0)) and m.yaw == pytest.approx(0.25)
