@@ -1,0 +1,92 @@
+"""Multi-view deformable aggregation: sample image features at each instance's keypoints in every camera.
+
+Per instance: keypoints (keypoints.py) -> project into every camera with its lidar2img (ego -> pixels
+times depth) -> divide by depth (clamped at 1e-5) -> normalise to [-1, 1] -> `grid_sample` each FPN
+level (bilinear, zero padding, align_corners=False) -> weight with a softmax over cameras x levels x points
+(per channel group) predicted from `feature + anchor embedding + camera embedding` -> sum -> project ->
+add to the feature [DeformableFeatureAggregation, without its CUDA op]. Points behind a camera get weight 0.
+The levels are sampled one at a time so the working memory stays at one level's samples.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .config import ModelConfig
+from .keypoints import KeypointsGenerator
+
+MIN_DEPTH = 1e-5
+
+
+def project_points(points: torch.Tensor, lidar2img: torch.Tensor, image_hw: tuple[int, int]
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ego points (B, N, P, 3), lidar2img (B, C, 4, 4) -> grid (B, C, N, P, 2) in [-1, 1], in_front (B, C, N, P).
+
+    lidar2img maps to OpenCV pixel coordinates (pixel centres at integers); grid_sample with
+    align_corners=False puts pixel centres at (i + 0.5) / size, hence the half-pixel shift.
+    """
+    h, w = image_hw
+    ones = torch.ones_like(points[..., :1])
+    homo = torch.cat([points, ones], dim=-1)  # (B, N, P, 4)
+    cam = torch.einsum("bcij,bnpj->bcnpi", lidar2img.to(points.dtype), homo)  # (B, C, N, P, 4)
+    depth = cam[..., 2]
+    in_front = depth > MIN_DEPTH
+    uv = cam[..., :2] / depth.clamp(min=MIN_DEPTH)[..., None]  # (B, C, N, P, 2) pixels
+    size = points.new_tensor([w, h])
+    grid = (uv + 0.5) / size * 2.0 - 1.0
+    return grid, in_front
+
+
+def camera_features(lidar2img: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
+    """(B, C, 4, 4) -> (B, C, 12): the projection scaled to image units, a camera's identity for its embedding."""
+    h, w = image_hw
+    scale = lidar2img.new_tensor([1.0 / w, 1.0 / h, 1.0]).view(1, 1, 3, 1)
+    return (lidar2img[:, :, :3, :] * scale).flatten(2)  # (B, C, 12)
+
+
+class DeformableAggregation(nn.Module):
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        d, c = cfg.embed_dim, cfg.fpn_channels
+        self.num_levels = len(cfg.fpn_levels)
+        self.num_points = cfg.num_points
+        self.num_groups = cfg.num_groups
+        self.keypoints = KeypointsGenerator(cfg)
+        self.camera_encoder = nn.Sequential(nn.Linear(12, d), nn.ReLU(inplace=True), nn.LayerNorm(d),
+                                            nn.Linear(d, d), nn.ReLU(inplace=True), nn.LayerNorm(d))
+        self.weights_fc = nn.Linear(d, self.num_levels * self.num_points * self.num_groups)
+        self.output_proj = nn.Linear(c, d)
+        self.drop = nn.Dropout(cfg.dropout)
+        nn.init.zeros_(self.weights_fc.weight)  # start from uniform weights
+        nn.init.zeros_(self.weights_fc.bias)
+
+    def forward(self, feature: torch.Tensor, box: torch.Tensor, anchor_embed: torch.Tensor,
+                feature_maps: list[torch.Tensor], lidar2img: torch.Tensor, image_hw: tuple[int, int]
+                ) -> torch.Tensor:
+        """feature/anchor_embed (B, N, D), box (B, N, 11), maps [(B*C, F, H_l, W_l)], lidar2img (B, C, 4, 4)."""
+        b, n, _ = feature.shape
+        n_cam = lidar2img.shape[1]
+        points = self.keypoints(box, feature)  # (B, N, P, 3)
+        grid, in_front = project_points(points, lidar2img, image_hw)  # (B, C, N, P, 2), (B, C, N, P)
+
+        cam_embed = self.camera_encoder(camera_features(lidar2img, image_hw))  # (B, C, D)
+        query = (feature + anchor_embed)[:, :, None, :] + cam_embed[:, None, :, :]  # (B, N, C, D)
+        logits = self.weights_fc(query)  # (B, N, C, L*P*G)
+        logits = logits.reshape(b, n, n_cam * self.num_levels * self.num_points, self.num_groups)
+        weights = logits.softmax(dim=2)  # over cameras x levels x points, per group
+        weights = weights.reshape(b, n, n_cam, self.num_levels, self.num_points, self.num_groups)
+        weights = weights * in_front.permute(0, 2, 1, 3)[:, :, :, None, :, None].to(weights.dtype)
+
+        flat_grid = grid.reshape(b * n_cam, n, self.num_points, 2)  # (B*C, N, P, 2)
+        out = feature.new_zeros(b, n, self.num_groups, feature_maps[0].shape[1] // self.num_groups)
+        for level, fmap in enumerate(feature_maps):  # one level at a time: bounded working memory
+            f = fmap.shape[1]
+            sampled = F.grid_sample(fmap, flat_grid, mode="bilinear", padding_mode="zeros",
+                                    align_corners=False)  # (B*C, F, N, P)
+            sampled = sampled.reshape(b, n_cam, self.num_groups, f // self.num_groups, n, self.num_points)
+            w = weights[:, :, :, level]  # (B, N, C, P, G)
+            out = out + torch.einsum("bkgfnp,bnkpg->bngf", sampled, w)  # (B, N, G, F/G)
+        out = self.output_proj(out.reshape(b, n, -1))  # (B, N, D)
+        return feature + self.drop(out)

@@ -1,0 +1,98 @@
+"""The model's hyper-parameters: one frozen dataclass, stored verbatim in every checkpoint.
+
+Sizes are the compact ones of spec/model.md (SparseDrive-S in brackets). The class list is *not* part of
+the config: it lives in the checkpoint beside it and grows with `expand_classes`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from ..errors import BadInput
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    # --- input -------------------------------------------------------------------------------------
+    image_height: int = 128  # every camera is resized to this before the encoder
+    image_width: int = 352
+    # --- image encoder + FPN ---------------------------------------------------------------------
+    encoder_channels: tuple[int, ...] = (16, 32, 64, 96, 128)  # stages at strides 2, 4, 8, 16, 32
+    fpn_levels: tuple[int, ...] = (1, 2, 3)  # indices into the stages: strides 4, 8, 16
+    fpn_channels: int = 64  # 128 doubles the encoder's cost (the stride-4 level dominates)
+    norm_groups: int = 8  # GroupNorm, not BatchNorm: gradient accumulation and DDP stay exact
+    # --- instances ---------------------------------------------------------------------------------
+    embed_dim: int = 128  # D [256]
+    num_heads: int = 4  # [8]
+    num_anchors: int = 128  # N [900]
+    num_temporal: int = 64  # instances carried to the next frame [600]
+    num_decoder_layers: int = 3  # the first is single-frame, the rest also attend to carried ones [6]
+    ffn_ratio: int = 2
+    dropout: float = 0.0
+    # --- keypoints + deformable aggregation ------------------------------------------------------------
+    num_learnable_points: int = 6  # + 7 fixed = 13 keypoints per instance
+    fixed_point_scale: float = 0.45
+    num_groups: int = 4  # channel groups, each with its own softmax weights over cams x levels x points
+    # --- temporal instance bank ----------------------------------------------------------------------
+    confidence_decay: float = 0.6  # carried score = max(decay * previous, current)
+    max_time_gap_s: float = 2.0  # a larger gap between frames resets the bank
+    default_time_interval_s: float = 0.5  # dt used on the first frame (keyframes are at 2 Hz)
+    track_threshold: float = 0.05  # a slot scoring at least this gets a track id (if it has none)
+    history_length: int = 3  # previous frames each carried agent remembers for the motion head
+    # --- motion head ---------------------------------------------------------------------------------
+    num_modes: int = 6  # K
+    future_steps: int = 12  # T, at 2 Hz: 6 s
+    motion_layers: int = 2  # blocks of (history attention, agent-agent attention, FFN)
+    motion_interaction_agents: int = 32  # every agent attends to the top-M agents by score
+    # --- misc --------------------------------------------------------------------------------------------
+    max_range_m: float = 60.0  # scale of positions in the anchor embedding; anchors are clamped to it
+
+    @property
+    def num_fixed_points(self) -> int:
+        return 7
+
+    @property
+    def num_points(self) -> int:
+        return self.num_fixed_points + self.num_learnable_points
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - set(known))
+        if unknown:
+            raise BadInput(f"model config has unknown keys {unknown}", "written by a newer edge-omen?")
+        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**kw)
+
+    def validate(self) -> None:
+        if self.embed_dim % self.num_heads:
+            raise BadInput(f"embed_dim {self.embed_dim} must be divisible by num_heads {self.num_heads}")
+        if self.fpn_channels % self.num_groups:
+            raise BadInput(f"fpn_channels {self.fpn_channels} must be divisible by num_groups {self.num_groups}")
+        if not 0 < self.num_temporal < self.num_anchors:
+            raise BadInput(f"num_temporal {self.num_temporal} must be in (0, num_anchors={self.num_anchors})")
+        if self.num_decoder_layers < 2:
+            raise BadInput("num_decoder_layers must be at least 2 (one single-frame + one temporal)")
+        if max(self.fpn_levels) >= len(self.encoder_channels):
+            raise BadInput(f"fpn_levels {self.fpn_levels} refer to missing encoder stages")
+
+
+PRESETS: dict[str, ModelConfig] = {
+    "default": ModelConfig(),
+    # milliseconds per frame: for tests and smoke runs, not for results
+    "tiny": ModelConfig(image_height=32, image_width=64, encoder_channels=(8, 8, 16, 16, 16), fpn_channels=16,
+                        embed_dim=32, num_heads=2, num_anchors=16, num_temporal=8, num_decoder_layers=2,
+                        num_learnable_points=2, num_groups=2, motion_layers=1, motion_interaction_agents=4,
+                        num_modes=3, future_steps=4, history_length=2),
+}
+
+
+def preset(name: str) -> ModelConfig:
+    if name not in PRESETS:
+        raise BadInput(f"unknown model preset {name!r}", "one of " + ", ".join(PRESETS))
+    return PRESETS[name]

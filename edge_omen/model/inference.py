@@ -1,0 +1,94 @@
+"""Running a trained model over a sequence: keyframes in time order, the instance bank carried along, and
+each keyframe's detections decoded into `Prediction` records (ego frame of that keyframe).
+
+Score = max class probability x centerness probability (Sparse4Dv3). Every returned detection has a
+track id (the bank gives one to each slot that reaches `track_threshold`, and `min_score` is never below
+it). Modes are sorted by mode score, descending; mode scores are the softmax over the K mode logits.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Iterator
+
+import numpy as np
+import torch
+
+from ..prediction import Prediction
+from ..sequence.reader import SequenceReader
+from ..sequence.records import Keyframe
+from .box import decode_box
+from .inputs import frame_input
+from .instance_bank import BankState
+from .sparse_drive import FrameOutput, SparseDrive
+
+DEFAULT_MIN_SCORE = 0.05
+DEFAULT_MAX_DETECTIONS = 100
+
+
+def decode(out: FrameOutput, classes: list[str], b: int = 0, min_score: float = DEFAULT_MIN_SCORE,
+           max_detections: int = DEFAULT_MAX_DETECTIONS) -> list[Prediction]:
+    """Batch element b of a frame's output -> predictions, best score first."""
+    score = out.score[b]  # (N,)
+    order = torch.argsort(score, descending=True)[:max_detections]
+    order = order[score[order] >= min_score]
+    labels = out.cls[-1][b].argmax(dim=-1)  # (N,)
+    boxes = out.boxes[-1][b].detach().numpy()
+    preds = []
+    for i in order.tolist():
+        fields = decode_box(boxes[i])
+        centre = np.asarray(fields["center"][:2])
+        if out.trajectories is not None and out.mode_logits is not None:
+            probs = out.mode_logits[b, i].detach().softmax(dim=-1).numpy()  # (K,)
+            rank = np.argsort(-probs, kind="stable")
+            modes = out.trajectories[b, i].detach().numpy()[rank] + centre  # (K, T, 2)
+            mode_scores = probs[rank]
+        else:
+            modes, mode_scores = np.zeros((0, 0, 2)), np.zeros(0)
+        preds.append(Prediction(
+            track_id=int(out.track_id[b, i]),
+            label=classes[int(labels[i])],
+            score=float(score[i]),
+            center=fields["center"],  # type: ignore[arg-type]
+            size=fields["size"],  # type: ignore[arg-type]
+            yaw=float(fields["yaw"]),  # type: ignore[arg-type]
+            velocity=fields["velocity"],  # type: ignore[arg-type]
+            modes=modes.astype(np.float32),
+            mode_scores=mode_scores.astype(np.float32),
+            keypoints=out.keypoints[b, i].detach().numpy().astype(np.float32),
+            motion_query=None if out.motion_query is None else out.motion_query[b, i].detach().numpy().astype(np.float32),
+        ))
+    return preds
+
+
+class Tracker:
+    """Feeds keyframes of one sequence, in order, to the model and keeps its instance bank between them."""
+
+    def __init__(self, model: SparseDrive, cameras: tuple[str, ...], min_score: float = DEFAULT_MIN_SCORE,
+                 max_detections: int = DEFAULT_MAX_DETECTIONS) -> None:
+        if min_score < model.cfg.track_threshold:
+            raise ValueError(f"min_score {min_score} is below the model's track_threshold {model.cfg.track_threshold}")
+        self.model = model.eval()
+        self.cameras = cameras
+        self.min_score = min_score
+        self.max_detections = max_detections
+        self.state: BankState | None = None
+
+    def reset(self) -> None:
+        self.state = None
+
+    @torch.no_grad()
+    def step(self, kf: Keyframe, where: str = "") -> tuple[list[Prediction], FrameOutput]:
+        frame = frame_input(kf, self.cameras, self.model.image_hw, where)
+        out, self.state = self.model(frame, self.state)
+        return decode(out, self.model.classes, 0, self.min_score, self.max_detections), out
+
+
+def predict_sequence(model: SparseDrive, path: str | os.PathLike[str], min_score: float = DEFAULT_MIN_SCORE,
+                     max_detections: int = DEFAULT_MAX_DETECTIONS) -> Iterator[tuple[Keyframe, list[Prediction]]]:
+    """Every keyframe of a sequence file with its predictions, in time order."""
+    reader = SequenceReader(path)
+    tracker = Tracker(model, tuple(reader.meta.cameras), min_score, max_detections)
+    for kf in reader.keyframes(with_gt=False):
+        preds, _ = tracker.step(kf, str(path))
+        yield kf, preds

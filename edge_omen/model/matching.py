@@ -1,0 +1,55 @@
+"""Hungarian assignment of predictions to labels, per frame and batch element [Sparse4D's SparseBox3DTarget].
+
+cost = 2 x focal classification cost + 0.25 x weighted L1 box cost, with box weights
+[2, 2, 2, .5, .5, .5, 0, 0, 0, 0, 0] over x, y, z, log w, log l, log h, sin, cos, vx, vy, vz (yaw and
+velocity do not steer the assignment). The cost matrix is built with tensor ops in one go; only the
+assignment itself (scipy's linear_sum_assignment) runs per batch element. Labels of weight 0 take part
+like any other: they claim a prediction, which then gets no loss (losses.py).
+"""
+
+from __future__ import annotations
+
+import torch
+from scipy.optimize import linear_sum_assignment
+
+COST_CLS = 2.0
+COST_BOX = 0.25
+COST_BOX_DIMS = (2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0)
+FOCAL_ALPHA = 0.25
+FOCAL_GAMMA = 2.0
+
+
+def focal_cost(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """logits (N, C), labels (M,) -> (N, M): focal loss of calling prediction n label m's class, minus not."""
+    p = logits.sigmoid()[:, labels]  # (N, M)
+    eps = 1e-8
+    pos = FOCAL_ALPHA * (1 - p).pow(FOCAL_GAMMA) * -(p + eps).log()
+    neg = (1 - FOCAL_ALPHA) * p.pow(FOCAL_GAMMA) * -(1 - p + eps).log()
+    return pos - neg
+
+
+def cost_matrix(logits: torch.Tensor, boxes: torch.Tensor, labels: torch.Tensor, gt_boxes: torch.Tensor
+                ) -> torch.Tensor:
+    """(N, C), (N, 11), (M,), (M, 11) -> (N, M) assignment cost."""
+    w = boxes.new_tensor(COST_BOX_DIMS)
+    box_cost = torch.cdist(boxes * w, gt_boxes * w, p=1)  # (N, M)
+    cost = COST_CLS * focal_cost(logits, labels) + COST_BOX * box_cost
+    return torch.nan_to_num(cost, nan=1e6, posinf=1e6, neginf=-1e6)
+
+
+@torch.no_grad()
+def hungarian(logits: torch.Tensor, boxes: torch.Tensor, labels: torch.Tensor, gt_boxes: torch.Tensor
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """One batch element -> (prediction indices, label indices), both (min(N, M),) int64."""
+    if len(labels) == 0:
+        empty = torch.empty(0, dtype=torch.long)
+        return empty, empty
+    cost = cost_matrix(logits.float(), boxes.float(), labels, gt_boxes.float()).numpy()
+    rows, cols = linear_sum_assignment(cost)
+    return torch.as_tensor(rows, dtype=torch.long), torch.as_tensor(cols, dtype=torch.long)
+
+
+def match_batch(logits: torch.Tensor, boxes: torch.Tensor, labels: list[torch.Tensor],
+                gt_boxes: list[torch.Tensor]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(B, N, C), (B, N, 11) and per-element labels/boxes -> per element (pred idx, gt idx)."""
+    return [hungarian(logits[b].detach(), boxes[b].detach(), labels[b], gt_boxes[b]) for b in range(len(labels))]

@@ -1,0 +1,157 @@
+"""The compact SparseDrive: images of one keyframe (+ the bank state of the previous one) -> detections,
+track ids, keypoints, motion queries and K trajectories per detection.
+
+    images ─▶ ImageEncoder+FPN ─▶ feature maps (3 levels)
+    InstanceBank.get ─▶ N anchors + N_t carried instances (moved into this frame)
+    DecoderLayer 0 (single-frame) ─▶ InstanceBank.update (carried first, best fresh after)
+    DecoderLayer 1..L-1 (temporal + self attention) ─▶ boxes, class logits, quality per layer
+    MotionHead (history + agent-agent attention) ─▶ motion queries, mode logits, trajectories
+    InstanceBank.cache ─▶ state for the next keyframe, track ids
+
+Training streams consecutive keyframes of a sequence through `forward`, one frame per optimiser step,
+with the returned (detached) state handed to the next frame, as SparseDrive does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from .anchors import AnchorEncoder, default_motion_anchors, ring_anchors
+from .config import ModelConfig
+from .decoder import CNS, PRIOR_LOGIT, DecoderLayer
+from .encoder import ImageEncoder
+from .instance_bank import BankState, InstanceBank
+from .motion import MotionHead
+
+
+@dataclass
+class FrameInput:
+    """One keyframe for a batch of B sequences."""
+
+    images: torch.Tensor  # (B, N_cam, 3, H, W) uint8, BGR, already at the model's input size
+    lidar2img: torch.Tensor  # (B, N_cam, 4, 4) float32: ego point -> (u*d, v*d, d, 1) in input pixels
+    timestamp: torch.Tensor  # (B,) float64 seconds
+    ego_pose: torch.Tensor  # (B, 4, 4) float64: base_link in map
+
+    def select(self, rows: torch.Tensor | list[int]) -> FrameInput:
+        """Some batch elements only (a micro-batch)."""
+        return FrameInput(self.images[rows], self.lidar2img[rows], self.timestamp[rows], self.ego_pose[rows])
+
+
+@dataclass
+class FrameOutput:
+    boxes: list[torch.Tensor]  # per decoder layer (B, N, 11)
+    cls: list[torch.Tensor]  # per decoder layer (B, N, C) logits
+    quality: list[torch.Tensor]  # per decoder layer (B, N, 2) logits: centerness, yawness
+    feature: torch.Tensor  # (B, N, D) final instance features
+    score: torch.Tensor  # (B, N) max class probability x centerness probability (detached)
+    track_id: torch.Tensor  # (B, N) int64, -1: none
+    keypoints: torch.Tensor  # (B, N, P, 3) the last layer's keypoints of the final boxes
+    mode_logits: torch.Tensor | None = None  # (B, N, K)
+    trajectories: torch.Tensor | None = None  # (B, N, K, T, 2) relative to the box centre, ego frame
+    motion_query: torch.Tensor | None = None  # (B, N, D)
+    extras: dict[str, torch.Tensor] = field(default_factory=dict)
+
+
+class SparseDrive(nn.Module):
+    def __init__(self, cfg: ModelConfig, classes: list[str] | tuple[str, ...],
+                 anchors: np.ndarray | torch.Tensor | None = None,
+                 motion_anchors: np.ndarray | torch.Tensor | None = None) -> None:
+        super().__init__()
+        cfg.validate()
+        if not classes or len(set(classes)) != len(classes):
+            raise ValueError(f"classes must be a non-empty list of distinct names, got {classes}")
+        self.cfg = cfg
+        self.classes = list(classes)
+        c = len(self.classes)
+        if anchors is None:
+            anchors = ring_anchors(cfg.num_anchors, cfg.max_range_m * 0.8)
+        if motion_anchors is None:
+            motion_anchors = np.stack([default_motion_anchors(cfg.num_modes, cfg.future_steps)] * c)
+        self.encoder = ImageEncoder(cfg)
+        self.bank = InstanceBank(cfg, torch.as_tensor(anchors))
+        self.anchor_encoder = AnchorEncoder(cfg)
+        self.layers = nn.ModuleList(DecoderLayer(cfg, c, temporal=i > 0) for i in range(cfg.num_decoder_layers))
+        self.motion = MotionHead(cfg, torch.as_tensor(motion_anchors))
+
+    @property
+    def image_hw(self) -> tuple[int, int]:
+        return self.cfg.image_height, self.cfg.image_width
+
+    def forward(self, frame: FrameInput, state: BankState | None = None, with_motion: bool = True
+                ) -> tuple[FrameOutput, BankState]:
+        b = frame.images.shape[0]
+        maps = self.encoder(frame.images)  # [(B*N_cam, F, H_l, W_l)] x levels
+        lidar2img = frame.lidar2img.float()
+        feature, anchor, carried, dt = self.bank.get(b, state, frame.timestamp, frame.ego_pose)
+        temp_feature = temp_embed = temp_valid = None
+        if carried is not None:
+            temp_feature, temp_embed, temp_valid = carried.feature, self.anchor_encoder(carried.anchor), carried.valid
+        anchor_embed = self.anchor_encoder(anchor)
+        boxes, clss, quals = [], [], []
+        for i, layer in enumerate(self.layers):
+            feature, box, cls, quality = layer(feature, anchor, anchor_embed, temp_feature, temp_embed, temp_valid,
+                                               maps, lidar2img, self.image_hw, dt)
+            boxes.append(box)
+            clss.append(cls)
+            quals.append(quality)
+            if i == 0:
+                feature, box = self.bank.update(feature, box, cls, carried)
+            anchor = box.detach()  # the next layer refines from here; gradients flow through the features
+            anchor_embed = self.anchor_encoder(anchor)
+
+        final_box = boxes[-1]
+        score = (clss[-1].detach().sigmoid().max(dim=-1).values * quals[-1][..., CNS].detach().sigmoid())  # (B, N)
+        keypoints = self.layers[-1].aggregation.keypoints(final_box.detach(), feature)  # (B, N, P, 3)
+        history = self.bank.history(state, carried, b)
+        out = FrameOutput(boxes=boxes, cls=clss, quality=quals, feature=feature, score=score,
+                          track_id=torch.empty(0), keypoints=keypoints)
+        if with_motion:
+            hist_feature, hist_anchor, hist_valid = history
+            hist_embed = self.anchor_encoder(hist_anchor)  # (B, N, H, D)
+            out.mode_logits, out.trajectories, out.motion_query = self.motion(
+                feature, anchor_embed, final_box, score, clss[-1], hist_feature, hist_embed, hist_valid)
+        new_state, out.track_id = self.bank.cache(feature, final_box, score, state, carried, history,
+                                                  frame.timestamp, frame.ego_pose)
+        return out, new_state
+
+    # --- class-incremental surgery -----------------------------------------------------------------
+
+    @torch.no_grad()
+    def expand_classes(self, new_names: list[str] | tuple[str, ...],
+                       motion_anchors: np.ndarray | torch.Tensor | dict[str, np.ndarray] | None = None) -> None:
+        """Append classes: one more classifier row per decoder layer (weights 0, bias -4.595 = logit of 0.01)
+        and one more (K, T, 2) motion-anchor table each. Every old row is left untouched, so old-class
+        outputs stay exactly the same right after expansion.
+
+        motion_anchors: (len(new), K, T, 2), or {name: (K, T, 2)}, or None for the generic anchors
+        (for a new class, pass k-means over its ground-truth trajectories: anchors.kmeans_motion_anchors).
+        """
+        new_names = list(new_names)
+        clash = [n for n in new_names if n in self.classes]
+        if clash or len(set(new_names)) != len(new_names) or not new_names:
+            raise ValueError(f"new classes must be new and distinct: {new_names} (have {self.classes})")
+        k, t = self.cfg.num_modes, self.cfg.future_steps
+        if motion_anchors is None:
+            table = np.stack([default_motion_anchors(k, t)] * len(new_names))
+        elif isinstance(motion_anchors, dict):
+            table = np.stack([np.asarray(motion_anchors[n]) if n in motion_anchors else default_motion_anchors(k, t)
+                              for n in new_names])
+        else:
+            table = np.asarray(motion_anchors)
+        if table.shape != (len(new_names), k, t, 2):
+            raise ValueError(f"motion anchors for {new_names} must be ({len(new_names)}, {k}, {t}, 2), got {table.shape}")
+        for layer in self.layers:
+            old = layer.refine.cls[-1]
+            new = nn.Linear(old.in_features, old.out_features + len(new_names))
+            new.weight.zero_()
+            new.weight[:old.out_features] = old.weight
+            new.bias.fill_(PRIOR_LOGIT)
+            new.bias[:old.out_features] = old.bias
+            layer.refine.cls[-1] = new
+        self.motion.anchors = torch.cat([self.motion.anchors, torch.as_tensor(table, dtype=torch.float32)])
+        self.classes += new_names

@@ -1,0 +1,101 @@
+"""Checkpoints load safely and exactly; decoded predictions are well-formed (modes sorted by score)."""
+
+import io
+import pickle
+import zipfile
+
+import numpy as np
+import pytest
+import torch
+
+from edge_omen.errors import BadInput, InputMissing
+from edge_omen.model import CheckpointMeta, decode, load_checkpoint, read_meta, save_checkpoint
+
+
+class Evil:
+    def __reduce__(self):
+        return (print, ("pwned",))
+
+
+def test_round_trip_gives_identical_outputs(tiny_model, tiny_cfg, make_frame, tmp_path):
+    path = tmp_path / "m.pt"
+    meta = CheckpointMeta(classes=[], model_config={}, sim_version="sim-7", stages=[1, 2],
+                          history=[{"epoch": 0, "loss": 1.5}], scores={"car": {"AP": 0.5}})
+    tiny_model.eval()
+    save_checkpoint(path, tiny_model, meta)
+    model, meta2, extra = load_checkpoint(path)
+    assert meta2.classes == ["car", "pedestrian"] and meta2.sim_version == "sim-7"
+    assert meta2.history == [{"epoch": 0, "loss": 1.5}] and meta2.scores == {"car": {"AP": 0.5}}
+    assert read_meta(path).model_config == tiny_cfg.to_dict()
+    frame = make_frame(tiny_cfg)
+    with torch.no_grad():
+        a, _ = tiny_model(frame)
+        b, _ = model(frame)
+    assert torch.equal(a.boxes[-1], b.boxes[-1]) and torch.equal(a.trajectories, b.trajectories)
+
+
+def test_half_precision_checkpoint_is_smaller_and_close(tiny_model, tiny_cfg, make_frame, tmp_path):
+    tiny_model.eval()
+    save_checkpoint(tmp_path / "f.pt", tiny_model, CheckpointMeta([], {}))
+    save_checkpoint(tmp_path / "h.pt", tiny_model, CheckpointMeta([], {}), half=True)
+    assert (tmp_path / "h.pt").stat().st_size < 0.7 * (tmp_path / "f.pt").stat().st_size
+    model, _, _ = load_checkpoint(tmp_path / "h.pt")
+    frame = make_frame(tiny_cfg)
+    with torch.no_grad():
+        a, _ = tiny_model(frame)
+        b, _ = model(frame)
+    assert torch.allclose(a.boxes[-1], b.boxes[-1], atol=0.05, rtol=0.01)
+
+
+def test_checkpoint_with_a_pickled_object_is_refused(tiny_model, tmp_path, capsys):
+    path = tmp_path / "evil.pt"
+    save_checkpoint(path, tiny_model, CheckpointMeta([], {}))
+    obj = torch.load(path, weights_only=True)
+    obj["extra"] = {"payload": Evil()}
+    torch.save(obj, path)
+    with pytest.raises(BadInput, match="pickled Python object"):
+        load_checkpoint(path)
+    with pytest.raises(BadInput, match="pickled Python object"):
+        read_meta(path)
+    assert "pwned" not in capsys.readouterr().out
+
+
+def test_a_plain_pickle_is_refused(tmp_path):
+    path = tmp_path / "p.pt"
+    path.write_bytes(pickle.dumps({"state_dict": Evil()}))
+    with pytest.raises(BadInput):
+        load_checkpoint(path)
+
+
+def test_garbage_and_foreign_files_are_refused(tmp_path):
+    (tmp_path / "g.pt").write_bytes(b"not a checkpoint at all")
+    with pytest.raises(BadInput):
+        load_checkpoint(tmp_path / "g.pt")
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
+    with pytest.raises(BadInput, match="not an edge-omen-model checkpoint"):
+        load_checkpoint(tmp_path / "other.pt")
+    with pytest.raises(InputMissing):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_decoded_modes_are_sorted_by_score(tiny_model, tiny_cfg, make_frame):
+    model = tiny_model.eval()
+    with torch.no_grad():
+        for layer in model.layers:
+            layer.refine.cls[-1].bias.fill_(3.0)  # every slot confident
+        torch.nn.init.normal_(model.motion.cls[-1].weight, std=1.0)  # distinct mode scores
+        out, _ = model(make_frame(tiny_cfg, batch=1))
+    preds = decode(out, model.classes, min_score=0.05, max_detections=10)
+    assert len(preds) == 10
+    assert [p.score for p in preds] == sorted((p.score for p in preds), reverse=True)
+    for p in preds:
+        assert p.modes.shape == (tiny_cfg.num_modes, tiny_cfg.future_steps, 2)
+        assert np.all(np.diff(p.mode_scores) <= 0) and p.mode_scores.sum() == pytest.approx(1.0, abs=1e-5)
+        assert p.keypoints.shape == (tiny_cfg.num_points, 3) and p.motion_query.shape == (tiny_cfg.embed_dim,)
+        assert p.track_id >= 1 and p.label in model.classes
+    # modes are absolute positions: the centre plus the relative trajectory of the same mode
+    i = int(torch.argsort(out.score[0], descending=True)[0])
+    probs = out.mode_logits[0, i].softmax(-1)
+    best = int(torch.argmax(probs))
+    rel = out.trajectories[0, i, best].numpy()
+    assert np.allclose(preds[0].modes[0], rel + np.asarray(preds[0].center[:2]), atol=1e-5)

@@ -1,0 +1,73 @@
+import math
+
+import pytest
+import torch
+
+from edge_omen.model.aggregation import project_points
+from edge_omen.model.box import BOX_DIM
+from edge_omen.model.config import ModelConfig, preset
+from edge_omen.errors import BadInput
+
+
+
+def test_forward_shapes(tiny_model, tiny_cfg, make_frame):
+    cfg = tiny_cfg
+    out, state = tiny_model(make_frame(cfg, batch=2, n_cam=3))
+    b, n, c = 2, cfg.num_anchors, 2
+    assert len(out.boxes) == len(out.cls) == len(out.quality) == cfg.num_decoder_layers
+    assert out.boxes[-1].shape == (b, n, BOX_DIM) and out.cls[-1].shape == (b, n, c)
+    assert out.quality[-1].shape == (b, n, 2)
+    assert out.keypoints.shape == (b, n, cfg.num_points, 3)
+    assert out.mode_logits.shape == (b, n, cfg.num_modes)
+    assert out.trajectories.shape == (b, n, cfg.num_modes, cfg.future_steps, 2)
+    assert out.motion_query.shape == (b, n, cfg.embed_dim)
+    assert out.track_id.shape == (b, n) and out.score.shape == (b, n)
+    assert ((out.score >= 0) & (out.score <= 1)).all()
+    assert state.feature.shape == (b, cfg.num_temporal, cfg.embed_dim)
+    assert state.hist_feature.shape == (b, cfg.num_temporal, cfg.history_length, cfg.embed_dim)
+    # the second frame runs with carried instances, with and without the motion head
+    out2, _ = tiny_model(make_frame(cfg, batch=2, n_cam=3, t=0.5), state, with_motion=False)
+    assert out2.trajectories is None and out2.boxes[-1].shape == (b, n, BOX_DIM)
+
+
+def test_backward_reaches_every_parameter(tiny_model, tiny_cfg, make_frame):
+    out, state = tiny_model(make_frame(tiny_cfg))
+    out, _ = tiny_model(make_frame(tiny_cfg, t=0.5), state)  # temporal attention runs on the second frame
+    loss = sum(x.square().mean() for x in out.boxes + out.cls + out.quality)
+    loss = loss + out.trajectories.square().mean() + out.mode_logits.square().mean()
+    loss.backward()
+    missing = [n for n, p in tiny_model.named_parameters() if p.grad is None]
+    assert missing == []
+
+
+def test_projection_of_a_known_point(tiny_cfg, lidar2img):
+    cfg = tiny_cfg
+    l2i = lidar2img(cfg, 2)[None]  # camera 0 looks along +x, camera 1 along -x
+    pts = torch.tensor([[[[10.0, 0.0, 1.6], [-10.0, 0.0, 1.6]]]])  # (1, 1, 2, 3)
+    grid, in_front = project_points(pts, l2i, (cfg.image_height, cfg.image_width))
+    assert in_front[0, 0, 0, 0] and not in_front[0, 0, 0, 1]
+    assert in_front[0, 1, 0, 1] and not in_front[0, 1, 0, 0]
+    # straight ahead at camera height: the principal point, i.e. the image centre up to the 5-degree tilt
+    u = (grid[0, 0, 0, 0, 0] + 1) / 2 * cfg.image_width - 0.5
+    v = (grid[0, 0, 0, 0, 1] + 1) / 2 * cfg.image_height - 0.5
+    f = cfg.image_width / 2
+    assert u == pytest.approx(cfg.image_width / 2, abs=1e-3)
+    assert v == pytest.approx(cfg.image_height / 2 - f * math.tan(0.05), abs=1e-2)
+
+
+def test_config_round_trip_and_validation():
+    tiny = preset("tiny")
+    d = tiny.to_dict()
+    assert ModelConfig.from_dict(d) == tiny
+    with pytest.raises(BadInput):
+        ModelConfig.from_dict({**d, "bogus": 1})
+    with pytest.raises(BadInput):
+        ModelConfig(num_temporal=200).validate()
+
+
+def test_default_model_size():
+    from edge_omen.model import SparseDrive
+
+    model = SparseDrive(ModelConfig(), ["car"])
+    n = sum(p.numel() for p in model.parameters())
+    assert 1e6 < n < 4e6  # "a few MB" shipped as float16
