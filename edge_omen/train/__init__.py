@@ -1,0 +1,7 @@
+"""Training the model: clips of sequences with their targets (data), batches (sampler), the loop (loop)."""
+
+from .data import ClipDataset, collate, find_sequences
+from .loop import TrainConfig, build_model, train
+from .sampler import ClipSampler
+
+__all__ = ["ClipDataset", "ClipSampler", "TrainConfig", "build_model", "collate", "find_sequences", "train"]

@@ -1,0 +1,92 @@
+"""The training loop on tiny models: it runs, logs, splits batches exactly, and (slow) learns."""
+
+import copy
+
+import pytest
+import torch
+
+from edge_omen.model.config import preset
+from edge_omen.model.losses import LossNorm, total_loss
+from edge_omen.train import ClipDataset, TrainConfig, build_model, collate, train
+from edge_omen.train.loop import lr_factor, stage_parameters
+
+TINY = preset("tiny")
+HW = (TINY.image_height, TINY.image_width)
+
+
+def _dataset(sample_dir, clip_length=4):
+    return ClipDataset(sample_dir, ["car", "pedestrian"], HW, clip_length=clip_length, future_steps=TINY.future_steps)
+
+
+def test_short_run_logs_and_history(sample_dir):
+    ds = _dataset(sample_dir)
+    torch.manual_seed(0)
+    model = build_model(ds, TINY)
+    records = []
+    cfg = TrainConfig(epochs_stage1=1, epochs_stage2=1, clip_length=4, log_every=2, warmup_steps=2)
+    motion_before = copy.deepcopy(model.motion.state_dict())
+    history = train(model, ds, cfg, [1], records.append, progress=False)
+    assert [r["event"] for r in records][0] == "start" and records[-1]["event"] == "end"
+    assert any(r["event"] == "step" for r in records) and history[0]["stage"] == 1
+    assert all(torch.equal(v, model.motion.state_dict()[k]) for k, v in motion_before.items())  # stage 1: frozen
+    history = train(model, ds, cfg, [2], records.append, progress=False)
+    assert "motion_reg" in history[-1]
+    assert not all(torch.equal(v, model.motion.state_dict()[k]) for k, v in motion_before.items())
+
+
+def test_micro_batches_give_the_full_batch_gradient(sample_dir):
+    """What gradient accumulation (training issue) needs: per-sample features and a shared normaliser."""
+    ds = _dataset(sample_dir)
+    torch.manual_seed(0)
+    model = build_model(ds, TINY)
+    clips = [ds.load_clip(*c) for c in ds.clips[:2]]
+
+    def grads(rows_list):
+        model.zero_grad(set_to_none=True)
+        states = [None] * len(rows_list)
+        for f in range(2):
+            frame, targets = collate(clips, f)
+            norm = LossNorm.of(targets)
+            model.zero_grad(set_to_none=True)
+            for m, rows in enumerate(rows_list):
+                out, states[m] = model(frame.select(rows), states[m])
+                loss, _ = total_loss(out, [targets[r] for r in rows], True, norm)
+                loss.backward()
+        return {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+    full, split = grads([[0, 1]]), grads([[0], [1]])
+    assert full.keys() == split.keys()
+    for n in full:
+        assert torch.allclose(full[n], split[n], atol=1e-5, rtol=1e-4), n
+
+
+def test_schedule_and_stage_parameters(sample_dir):
+    assert lr_factor(0.0, 0, 10) == pytest.approx(0.1)
+    assert lr_factor(0.0, 100, 10) == pytest.approx(1.0)
+    assert lr_factor(1.0, 100, 10) == pytest.approx(1e-3)
+    model = build_model(_dataset(sample_dir), TINY)
+    assert len(stage_parameters(model, 2)) > len(stage_parameters(model, 1))
+
+
+def test_time_budget_stops_training(sample_dir):
+    ds = _dataset(sample_dir)
+    model = build_model(ds, TINY)
+    records = []
+    cfg = TrainConfig(epochs_stage1=1000, clip_length=4, max_minutes=0.05)
+    train(model, ds, cfg, [1], records.append, progress=False)
+    assert records[-1]["minutes"] < 0.5
+
+
+@pytest.mark.slow
+def test_a_short_training_lowers_the_loss(sample_dir):
+    ds = _dataset(sample_dir)
+    torch.manual_seed(0)
+    model = build_model(ds, TINY)
+    records = []
+    cfg = TrainConfig(epochs_stage1=8, epochs_stage2=3, clip_length=4, lr_stage1=2e-3, lr_stage2=1e-3,
+                      warmup_steps=10, log_every=1)
+    history = train(model, ds, cfg, [1, 2], records.append, progress=False)
+    s1 = [h for h in history if h["stage"] == 1]
+    s2 = [h for h in history if h["stage"] == 2]
+    assert s1[-1]["loss"] < 0.7 * s1[0]["loss"]
+    assert s2[-1]["motion_reg"] < s2[0]["motion_reg"]
