@@ -5,11 +5,13 @@ Every metric works on av2 category names internally, because av2's class speeds
 tolerances. Inputs may use either vocabulary, in any letter case; `canonical()` turns a name into its av2
 category or raises.
 
-The project map (docs/metrics.md says why): nuScenes-style project classes cover a vehicle whether parked
-or ridden, so each maps to the av2 category of the same name; av2's mean class speeds for those
-(BICYCLE 0.97, MOTORCYCLE 1.58 m/s) are also the closest to nuScenes' own mean speeds. The e-scooter
-(ridden, the paper's motivating new class) has no av2 category of its own and maps to WHEELED_RIDER
-("person riding a wheeled device: skateboard, scooter, segway").
+The project map (docs/metrics.md says why): car, pedestrian, truck, bus map to the av2 category of the
+same name, trailer to VEHICULAR_TRAILER. The two-wheelers (motorcycle, bicycle) and the e-scooter, the
+paper's motivating new class, are forecast because they are ridden and move, so they map to av2's rider
+categories, MOTORCYCLIST, BICYCLIST and WHEELED_RIDER ("person riding a wheeled device: skateboard,
+scooter, segway"), whose class speeds set the tolerances; av2 keeps the unridden MOTORCYCLE / BICYCLE /
+WHEELED_DEVICE for parked ones, which the project does not tell apart. The simulated world
+(edge_omen/sim/classes.py) uses the same map.
 """
 
 from __future__ import annotations
@@ -54,13 +56,13 @@ PROJECT_TO_AV2: dict[str, str] = {
     "truck": "TRUCK",
     "trailer": "VEHICULAR_TRAILER",
     "bus": "BUS",
-    "motorcycle": "MOTORCYCLE",
-    "bicycle": "BICYCLE",
-    "e-scooter": "WHEELED_RIDER",
+    "motorcycle": "MOTORCYCLIST",
+    "bicycle": "BICYCLIST",
+    "scooter": "WHEELED_RIDER",  # the e-scooter, ridden
 }
 AV2_TO_PROJECT: dict[str, str] = {v: k for k, v in PROJECT_TO_AV2.items()}
 # Other spellings of project classes accepted on input.
-_ALIASES: dict[str, str] = {"escooter": "e-scooter", "e_scooter": "e-scooter", "scooter": "e-scooter"}
+_ALIASES: dict[str, str] = {"e-scooter": "scooter", "escooter": "scooter", "e_scooter": "scooter"}
 
 # nuScenes detection/tracking evaluation ranges (detection_cvpr_2019 / tracking_nips_2019 configs) for the
 # project classes; classes without a nuScenes counterpart use DEFAULT_DETECTION_RANGE_M.
@@ -70,9 +72,9 @@ DETECTION_RANGE_M: dict[str, float] = {
     "BUS": 50.0,
     "VEHICULAR_TRAILER": 50.0,
     "PEDESTRIAN": 40.0,
-    "MOTORCYCLE": 40.0,
-    "BICYCLE": 40.0,
-    "WHEELED_RIDER": 40.0,  # e-scooter: a two-wheeler, like bicycle and motorcycle
+    "MOTORCYCLIST": 40.0,
+    "BICYCLIST": 40.0,
+    "WHEELED_RIDER": 40.0,  # the e-scooter: a two-wheeler, like bicycle and motorcycle
 }
 DEFAULT_DETECTION_RANGE_M = 50.0
 

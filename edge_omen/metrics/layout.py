@@ -164,8 +164,8 @@ def _timestamp(v: object, where: str) -> int:
     raise BadInput(f"{where}: timestamp_ns {v!r} is not an integer")
 
 
-def _array(v: object, where: str, field: str, shape: tuple[int | None, ...], alt: tuple[int | None, ...] = ()
-           ) -> np.ndarray:
+def _array(v: object, where: str, field: str, shape: tuple[int | None, ...], alt: tuple[int | None, ...] = (),
+           shape_text: str = "") -> np.ndarray:
     """A finite float array of `shape` (None = any size; `alt` = another accepted shape)."""
     try:
         a = np.asarray(v, dtype=np.float64)
@@ -175,7 +175,8 @@ def _array(v: object, where: str, field: str, shape: tuple[int | None, ...], alt
         if want and a.ndim == len(want) and all(w is None or w == s for w, s in zip(want, a.shape)):
             break
     else:
-        wanted = " or ".join(str(tuple("N" if w is None else w for w in s)) for s in (shape, alt) if s)
+        wanted = shape_text or " or ".join("(" + ", ".join("N" if w is None else str(w) for w in s) + ")"
+                                           for s in (shape, alt) if s)
         raise BadInput(f"{where}: field {field!r} has shape {a.shape}, expected {wanted}")
     if a.size and not np.isfinite(a).all():
         bad = np.argwhere(~np.isfinite(a))[0]
@@ -321,7 +322,7 @@ def load_predictions(obj: object, gt: GroundTruth, source: str = "predictions") 
             where = f"{where_f} agent {ai}"
             _require(a, where, _PRED_REQUIRED, "a predicted agent")
             cur = _array(a["current_translation_m"], where, "current_translation_m", (2,), (3,))
-            m = _array(a["prediction_m"], where, "prediction_m", (None, None, 2))
+            m = _array(a["prediction_m"], where, "prediction_m", (None, None, 2), shape_text="(K, T, 2)")
             if m.shape[0] < 1 or m.shape[1] < 1:
                 raise BadInput(f"{where}: field 'prediction_m' has shape {m.shape}: needs at least one mode "
                                "and one step")
