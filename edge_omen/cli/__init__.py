@@ -15,9 +15,9 @@ from types import ModuleType
 from .. import __version__
 from ..errors import EXIT_INTERNAL, EXIT_USAGE, EdgeOmenError
 from . import config as config_cmd
-from . import demo, metrics, seq, store
+from . import demo, metrics, segment, seq, store
 
-COMMANDS: tuple[ModuleType, ...] = (demo, seq, store, metrics, config_cmd)
+COMMANDS: tuple[ModuleType, ...] = (demo, seq, store, segment, metrics, config_cmd)
 
 AUDIENCES = (
     ("start", "Start here"),

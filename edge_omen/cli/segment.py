@@ -1,0 +1,146 @@
+"""`edge-omen segment`: inspect, run, train and evaluate the open-vocabulary segmenter (YOLO-seg ONNX)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+from ..config import load_config
+from ..durable import atomic_write
+from ..errors import OutputError, UsageError
+from .output import add_json_flag, emit, table
+
+NAME = "segment"
+AUDIENCE = "engineer"
+HELP = "the open-vocabulary segmenter: inspect, run, train, evaluate (YOLO-seg ONNX)"
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(NAME, description=HELP)
+    s = p.add_subparsers(dest="segment_command", required=True, metavar="SUBCOMMAND")
+
+    info = s.add_parser("info", help="names, input size, layout and runtime support of a model")
+    info.add_argument("model", type=Path, nargs="?", help="ONNX file (default: segment.model)")
+    add_json_flag(info)
+    info.set_defaults(func=cmd_info)
+
+    run = s.add_parser("run", help="segment a sequence's keyframes: counts per camera, overlay PNGs")
+    run.add_argument("--model", type=Path, help="ONNX file (default: segment.model)")
+    run.add_argument("--sequence", type=Path, required=True, metavar="FILE")
+    run.add_argument("--classes", help="comma-separated class names to return (default: all the model knows)")
+    run.add_argument("--out", type=Path, metavar="DIR", help="write one overlay PNG per keyframe and camera here")
+    run.add_argument("--runtime", choices=("opencv", "onnxruntime"), help="default: segment.runtime")
+    run.add_argument("--keyframes", type=int, metavar="N", help="only the first N keyframes")
+    add_json_flag(run)
+    run.set_defaults(func=cmd_run)
+
+
+def _settings(args: argparse.Namespace) -> Any:
+    """The [segment] section with this command's flags applied."""
+    overrides = list(args.overrides)
+    model = getattr(args, "model", None)
+    if model is not None:
+        overrides.append(f"segment.model={model}")
+    if getattr(args, "runtime", None):
+        overrides.append(f"segment.runtime={args.runtime}")
+    return load_config(args.config, overrides=overrides).segment
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from ..segment.runtime import RUNTIMES, GraphRunner, support
+    from ..segment.selftest import check
+    from ..segment.yolo import read_yolo_seg
+
+    cfg = _settings(args)
+    info = read_yolo_seg(cfg.model)
+    runtimes: dict[str, str] = {}
+    for rt in RUNTIMES:
+        why = support(rt, info.layout)
+        if why is None:
+            try:
+                check(rt, info.layout, cfg.threads)
+                GraphRunner(info, rt, cfg.threads)
+                why = "ok"
+            except Exception as e:  # noqa: BLE001  (an EdgeOmenError with its reason, shown per runtime)
+                why = str(e)
+        runtimes[rt] = why
+    result = info.summary() | {"runtimes": runtimes}
+    extra = {k: v for k, v in info.onnx.metadata.items() if k in ("sim_version", "train_command", "date")}
+    result |= extra
+    emit(args, result, _info_text)
+    return 0
+
+
+def _info_text(r: dict[str, Any]) -> str:
+    lines = [
+        f"{r['path']}: YOLO-seg, {r['layout']} layout ({r['layout_from']}), input {r['imgsz'][0]}x{r['imgsz'][1]}, "
+        f"stride {r['stride']}, batch {r['batch']}, opset {r['opset']}",
+        f"  {r['nc']} classes: {', '.join(r['names'])}",
+        "  outputs: " + ", ".join(f"{o['name']} {o['shape']}" for o in r["outputs"]),
+    ]
+    if r.get("description"):
+        lines.append(f"  {r['description']} ({r.get('author', '')}; {r.get('license', '')})")
+    if r.get("sim_version"):
+        lines.append(f"  trained on the simulated world {r['sim_version']}: {r.get('train_command', '')}")
+    lines.extend(f"  runtime {rt}: {why}" for rt, why in r["runtimes"].items())
+    return "\n".join(lines)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from ..segment.overlay import draw, encode_png
+    from ..segment.segmenter import OnnxSegmenter
+    from ..sequence.reader import SequenceReader
+
+    if args.keyframes is not None and args.keyframes < 1:
+        raise UsageError("--keyframes must be at least 1")
+    cfg = _settings(args)
+    seg = OnnxSegmenter.from_config(cfg)
+    classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else list(seg.vocabulary)
+    if not classes:
+        raise UsageError("--classes names no class", f"the model knows: {', '.join(seg.vocabulary)}")
+    reader = SequenceReader(args.sequence)
+    if args.out:
+        try:
+            args.out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise OutputError(f"cannot create {args.out}: {e.strerror}") from None
+    frames: list[dict[str, Any]] = []
+    totals = dict.fromkeys(classes, 0)
+    overlays: list[str] = []
+    seconds = 0.0
+    for kf in reader.keyframes(with_gt=False):
+        if args.keyframes is not None and len(frames) >= args.keyframes:
+            break
+        images = {cam: kf.image(cam) for cam in kf.images}
+        t0 = time.perf_counter()
+        result = seg.segment(images, classes).require_known()
+        seconds += time.perf_counter() - t0
+        counts = result.counts()
+        for per_cam in counts.values():
+            for c, n in per_cam.items():
+                totals[c] += n
+        frames.append({"index": kf.index, "cameras": counts})
+        if args.out:
+            for cam, insts in result.items():
+                path = args.out / f"kf{kf.index:04d}_{cam}.png"
+                atomic_write(path, encode_png(draw(images[cam], insts, f"{cam} kf {kf.index}")))
+                overlays.append(str(path))
+    out = {"model": str(cfg.model), "runtime": seg.runtime, "layout": seg.info.layout,
+           "sequence": str(args.sequence), "classes": classes, "keyframes": len(frames), "totals": totals,
+           "ms_per_keyframe": round(1000 * seconds / max(len(frames), 1), 1), "frames": frames,
+           "overlays": overlays}
+    emit(args, out, _run_text)
+    return 0
+
+
+def _run_text(r: dict[str, Any]) -> str:
+    lines = [f"{r['sequence']}: {r['keyframes']} keyframes with {Path(r['model']).name} on {r['runtime']} "
+             f"({r['layout']}), {r['ms_per_keyframe']} ms per keyframe"]
+    rows = [[f["index"], cam, *(c[k] for k in r["classes"])] for f in r["frames"] for cam, c in f["cameras"].items()]
+    lines.append(table(rows, ["keyframe", "camera", *r["classes"]]))
+    lines.append("total: " + ", ".join(f"{k} {v}" for k, v in r["totals"].items()))
+    if r["overlays"]:
+        lines.append(f"wrote {len(r['overlays'])} overlay PNGs to {Path(r['overlays'][0]).parent}")
+    return "\n".join(lines)

@@ -1,0 +1,40 @@
+"""Tiny YOLO-seg models of both layouts, built and exported at test time (about a second each)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import torch
+
+from edge_omen.segment.export import export_onnx
+from edge_omen.segment.runtime import RUNTIMES, support
+from edge_omen.segment.selftest import selftest_model
+
+torch.set_num_threads(2)
+
+IMGSZ = (96, 160)
+NAMES = ("car", "pedestrian", "truck")
+
+
+@dataclass
+class Tiny:
+    layout: str
+    path: Path
+    model: torch.nn.Module
+
+
+def installed_runtimes(layout: str) -> list[str]:
+    return [r for r in RUNTIMES if support(r, layout) is None]  # type: ignore[arg-type]
+
+
+@pytest.fixture(scope="session")
+def tiny(tmp_path_factory) -> dict[str, Tiny]:
+    out = {}
+    for layout in ("v8", "end2end"):
+        model = selftest_model(7, IMGSZ, NAMES, max_det=60)
+        path = tmp_path_factory.mktemp("models") / f"tiny_{layout}.onnx"
+        path.write_bytes(export_onnx(model, layout))
+        out[layout] = Tiny(layout, path, model)
+    return out
