@@ -63,13 +63,17 @@ def classify(current: np.ndarray, first: np.ndarray, final: np.ndarray, steps: n
     return np.where(d_static < threshold, STATIC, np.where(d_linear < threshold, LINEAR, NONLINEAR))
 
 
-def trajectory_profile(current: np.ndarray, future: np.ndarray, class_speed: float, horizon_steps: int = 6,
+def trajectory_profile(current: np.ndarray, future: np.ndarray, cls: str | float, horizon_steps: int = 6,
                        scaling: Scaling = "horizon") -> str:
-    """Profile of one trajectory: current (2,), future (L, 2) with 1 <= L (av2 uses L <= N)."""
+    """Profile of one GT trajectory, as mAP_f classifies it: current (2,), future (L, 2), 1 <= L <= N
+    (av2 cuts futures at N). cls: a class name (either vocabulary) or a class speed in m/s."""
+    from .classes import canonical, class_speed
+
     future = np.asarray(future, dtype=np.float64).reshape(-1, 2)
     if len(future) < 1:
         raise BadInput("a trajectory needs at least one future point to have a profile")
+    speed = class_speed(canonical(cls, "trajectory_profile")) if isinstance(cls, str) else float(cls)
     L = np.array([len(future)])
-    thr = 1.0 + scalar_at(L, horizon_steps, scaling) * class_speed
+    thr = 1.0 + scalar_at(L, horizon_steps, scaling) * speed
     cur = np.asarray(current, dtype=np.float64).reshape(1, 2)
     return PROFILES[int(classify(cur, future[:1], future[-1:], L, thr)[0])]

@@ -71,3 +71,17 @@ def test_accuracy_matrix_picture(tmp_path):
     assert back.shape == img.shape
     # the car's first cell is coloured by its value, the pedestrian's first cell is the grey "n/a"
     assert not np.array_equal(back[80, 160], back[110, 160])
+
+
+def test_trajectory_profile_for_one_track():
+    from edge_omen.metrics.profiles import trajectory_profile
+
+    still = np.zeros((6, 2)) + 0.3
+    assert trajectory_profile((0, 0), still, "car") == "static"
+    straight = np.cumsum(np.tile([5.0, 0.0], (6, 1)), axis=0)  # 10 m/s along x
+    assert trajectory_profile((0, 0), straight, "car") == "linear"
+    turn = straight.copy()
+    turn[3:, 1] += [4.0, 8.0, 12.0]
+    assert trajectory_profile((0, 0), turn, "REGULAR_VEHICLE") == "non-linear"
+    # one future step is never non-linear: its linear extrapolation is the step itself
+    assert trajectory_profile((0, 0), [[3.0, 4.0]], 0.0) == "linear"
