@@ -3,18 +3,20 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 from pathlib import Path
 from typing import Any
 
+from ..durable import atomic_write
 from ..errors import BadInput
 from ..metrics.classes import project_name
 from ..metrics.detection import DetectionSettings
 from ..metrics.epa import EpaSettings
-from ..metrics.evaluate import evaluate
+from ..metrics.evaluate import evaluate, gt_layout, read_sequence
 from ..metrics.forecast import ForecastSettings, forecast_map
 from ..metrics.forgetting import AccuracyMatrix
-from ..metrics.layout import load_ground_truth, load_json, load_predictions
+from ..metrics.layout import load_ground_truth, load_json, load_predictions, to_jsonable
 from ..metrics.profiles import PROFILES
 from ..metrics.tables import accuracy_matrix_table, percent
 from ..metrics.tracking import TrackingSettings
@@ -54,6 +56,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="one range for detection AP and AMOTA (default: the nuScenes range of each class)")
     add_json_flag(r)
     r.set_defaults(func=cmd_report)
+
+    t = s.add_parser("gt", help="write the av2-layout GT of sequence files (map frame) for --gt",
+                     description="The GT file `forecast` and `report` read, from the annotations of sequence "
+                                 "files: every annotated box of every keyframe, in the map frame.")
+    t.add_argument("sequences", nargs="+", type=Path, metavar="SEQ.mcap")
+    t.add_argument("--out", type=Path, required=True, metavar="GT.json")
+    add_json_flag(t)
+    t.set_defaults(func=cmd_gt)
 
     g = s.add_parser("forgetting", help="the accuracy matrix and FPP from one report per step",
                      description="Reads `edge-omen metrics report --json` outputs, one per incremental step, "
@@ -127,6 +137,15 @@ def cmd_report(args: argparse.Namespace) -> int:
                       EpaSettings(horizon_steps=args.horizon_steps, score_threshold=args.epa_score_threshold),
                       det, TrackingSettings(max_range_m=args.detection_range))
     emit(args, report.to_dict(), lambda _: report.markdown())
+    return 0
+
+
+def cmd_gt(args: argparse.Namespace) -> int:
+    layout = gt_layout([read_sequence(p) for p in args.sequences])
+    atomic_write(args.out, json.dumps(to_jsonable(layout)) + "\n")
+    result = {"out": str(args.out), "sequences": len(layout), "frames": sum(len(f) for f in layout.values()),
+              "boxes": sum(len(fr["track_id"]) for f in layout.values() for fr in f)}
+    emit(args, result, lambda r: f"{r['sequences']} sequences, {r['frames']} frames, {r['boxes']} boxes -> {r['out']}")
     return 0
 
 

@@ -131,6 +131,19 @@ class Predictions:
         return out, sc
 
 
+def to_jsonable(x: Any) -> Any:
+    """A layout (numpy arrays, numpy scalars, int keys) as plain JSON-ready Python values."""
+    if isinstance(x, Mapping):
+        return {str(k): to_jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
 def load_json(path: str | os.PathLike[str], what: str) -> Any:
     p = Path(path)
     if not p.exists():

@@ -135,3 +135,26 @@ def test_empty_inputs_give_nan_or_zero(tmp_path, capsys):
                                                           "mAP_F": 0.0, "ADE": 50.0, "FDE": 50.0}
     assert math.isclose(out["av2"]["mAP_F"], 0.0)
     assert np.isfinite(out["av2"]["ADE"])
+
+
+def test_gt_from_sequences_then_report(tmp_path, capsys):
+    from edge_omen.metrics.evaluate import prediction_layout, read_sequence
+    from edge_omen.metrics.layout import to_jsonable
+    from edge_omen.prediction import Prediction
+    from edge_omen.sequence.sample import write_sample_sequence
+
+    seq = write_sample_sequence(tmp_path / "s.mcap", keyframes=14)
+    gt_path = tmp_path / "gt.json"
+    assert main(["metrics", "gt", str(seq), "--out", str(gt_path), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["frames"] == 14
+    frames = read_sequence(seq)
+    # detections only (every mode standing still), with track ids: AP and AMOTA 1, forecasts poor
+    preds = {"s": {t: [Prediction(b.track_id, b.label, 0.9, b.center, b.size, b.yaw, b.velocity,
+                                  np.tile(np.array(b.center[:2]), (6, 12, 1)), np.linspace(0.5, 0.1, 6))
+                       for b in boxes] for t, boxes in zip(frames.timestamps_ns, frames.boxes)}}
+    pred_path = tmp_path / "pred.json"
+    pred_path.write_text(json.dumps(to_jsonable(prediction_layout([frames], preds, 12))))
+    assert main(["metrics", "report", "--gt", str(gt_path), "--pred", str(pred_path), "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["summary"]["All"]["AP"] == pytest.approx(1.0) and rep["summary"]["All"]["AMOTA"] == pytest.approx(1.0)
+    assert rep["summary"]["car"]["AP_f_linear"] < 0.5
