@@ -1,0 +1,239 @@
+"""Writing simulated sequences: world → renderer → SequenceWriter, deterministic from (seed, index).
+
+Sequence i of a dataset depends only on (seed, i, SIM_VERSION), never on how many sequences are made or
+how many processes make them, and nothing reads a clock: the start time is derived from the seed.
+Per keyframe the file gets, in order: CAN frames and ego poses since the last keyframe (poses at
+every 20 Hz tick), one JPEG per camera, then annotations (`--classes` only), every object's ground
+truth and the instance masks, then the keyframe marker.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from .. import durable
+from ..errors import OutputError, UsageError
+from ..sequence.records import Box3D, Pose, SequenceMeta
+from ..sequence.writer import SequenceWriter
+from . import SIM_VERSION
+from .classes import CLASS_NAMES
+from .ego import CENTRE_AHEAD_M
+from .render import Frame, Renderer
+from .rig import Preset
+from .scene import SceneOptions, sample_world
+from .vehicle_can import VehicleCan
+from .world import WorldState
+
+TICK_NS = 50_000_000  # world step: 20 Hz
+GT_RANGE_M = 80.0  # objects within this distance of the ego get boxes (and mask ids)
+START_EPOCH_NS = 1_735_689_600 * 10**9  # 2025-01-01T00:00:00Z
+SEED_DOMAIN = 0x0E0E  # separates these seeds from any other use of the same numbers
+MANIFEST = "dataset.json"
+
+
+@dataclass(frozen=True)
+class SequenceSummary:
+    path: str
+    sequence_id: str
+    index: int
+    keyframes: int
+    bytes: int
+    layout: str
+    time_of_day: str
+    weather: str
+    ego_plan: str
+    objects: int  # distinct tracks with ground truth
+    annotated_boxes: int
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    out: Path
+    sequences: int
+    seed: int
+    preset: Preset
+    classes: tuple[str, ...] = CLASS_NAMES  # annotated
+    only: tuple[str, ...] = CLASS_NAMES  # present at all
+    keyframes: int | None = None  # None: the preset's
+    options: SceneOptions = field(default_factory=SceneOptions)
+    jpeg_quality: int | None = None
+
+
+def sequence_id(seed: int, index: int) -> str:
+    return f"sim-{seed}-{index:05d}"
+
+
+def start_ns(seed: int, index: int) -> int:
+    """A start time from the seed: whole seconds within a year after 2025-01-01, 20 s apart per index."""
+    return START_EPOCH_NS + ((seed * 7919 + index * 20) % (365 * 86400)) * 10**9
+
+
+def rngs(seed: int, index: int, n: int = 3) -> list[np.random.Generator]:
+    return [np.random.default_rng(s) for s in np.random.SeedSequence([SEED_DOMAIN, seed, index]).spawn(n)]
+
+
+def validate(spec: DatasetSpec) -> None:
+    if spec.sequences < 1:
+        raise UsageError(f"--sequences must be at least 1, got {spec.sequences}")
+    if spec.seed < 0:
+        raise UsageError(f"--seed must be a non-negative integer, got {spec.seed}")
+    if spec.keyframes is not None and spec.keyframes < 1:
+        raise UsageError(f"--keyframes must be at least 1, got {spec.keyframes}")
+    missing = set(spec.classes) - set(spec.only)
+    if missing:
+        raise UsageError(f"--classes names {', '.join(sorted(missing))}, which --only leaves out of the world",
+                         "annotated classes must be among the classes that appear")
+
+
+def generate_sequence(path: str | os.PathLike[str], spec: DatasetSpec, index: int) -> SequenceSummary:
+    """Write sequence `index` of the dataset `spec` to `path`."""
+    preset = spec.preset
+    keyframes = spec.keyframes or preset.keyframes
+    world_rng, render_rng, can_rng = rngs(spec.seed, index)
+    kf_ns = int(round(1e9 / preset.keyframe_hz))
+    ticks_per_kf = kf_ns // TICK_NS
+    if ticks_per_kf * TICK_NS != kf_ns:
+        raise UsageError(f"keyframe rate {preset.keyframe_hz} Hz is not a whole number of {TICK_NS / 1e6:g} ms ticks")
+    duration = keyframes / preset.keyframe_hz
+    options = replace(spec.options, only=spec.only, duration_s=duration)
+    world = sample_world(world_rng, options)
+    cams = preset.calibrations()
+    renderer = Renderer(world.scene, cams, render_rng)
+    can = VehicleCan(can_rng)
+    tick_s = TICK_NS / 1e9
+    while world.t < options.warmup_s - 1e-9:
+        world.step(tick_s)
+    t0 = start_ns(spec.seed, index)
+    quality = spec.jpeg_quality or preset.jpeg_quality
+    look = world.scene.look
+    ego_plan = world.ego.plan.kind
+    meta = SequenceMeta(
+        sequence_id=sequence_id(spec.seed, index), source="sim", cameras=tuple(c.name for c in cams),
+        keyframe_hz=preset.keyframe_hz, annotated_classes=spec.classes, sim_version=SIM_VERSION,
+        pose_source="sim", start_ns=t0,
+        extra={"seed": str(spec.seed), "index": str(index), "preset": preset.name,
+               "layout": world.scene.roadmap.layout, "time_of_day": look.time_of_day, "weather": look.weather,
+               "ego_plan": ego_plan, "only": ",".join(spec.only)},
+    )
+    tracks: set[int] = set()
+    annotated = 0
+    with SequenceWriter(path, meta, cams) as w:
+        now_ns = t0
+        prev = world.ego.snapshot(world.t)
+        w.write_pose(now_ns, _pose(prev))
+        for k in range(keyframes):
+            if k:
+                for _ in range(ticks_per_kf):
+                    world.step(tick_s)
+                    cur = world.ego.snapshot(world.t)
+                    for frame in can.frames(now_ns, now_ns + TICK_NS, prev, cur):
+                        w.write_can(frame)
+                    now_ns += TICK_NS
+                    w.write_pose(now_ns, _pose(cur))
+                    prev = cur
+            state = world.state()
+            gt_ids = _in_range(state)
+            frame = renderer.render(state, mask_ids=gt_ids)
+            times = {}
+            for cam in cams:
+                ok, jpg = cv2.imencode(".jpg", frame.images[cam.name], [cv2.IMWRITE_JPEG_QUALITY, quality])
+                if not ok:
+                    raise OutputError(f"could not encode the {cam.name} image as JPEG")
+                w.write_image(cam.name, now_ns, jpg.tobytes())
+                times[cam.name] = now_ns
+            gt = ground_truth(state, frame, gt_ids)
+            labelled = [b for b in gt if b.label in spec.classes]
+            tracks.update(b.track_id for b in gt)
+            annotated += len(labelled)
+            w.write_keyframe(now_ns, times, boxes=labelled, gt_boxes=gt, gt_masks=frame.masks)
+    size = Path(path).stat().st_size
+    return SequenceSummary(str(path), meta.sequence_id, index, keyframes, size, world.scene.roadmap.layout,
+                           look.time_of_day, look.weather, ego_plan, len(tracks), annotated)
+
+
+def _pose(s: object) -> Pose:
+    return Pose.from_xy_yaw(s.x, s.y, s.yaw)  # type: ignore[attr-defined]
+
+
+def _in_range(state: WorldState) -> set[int]:
+    ego = state.ego
+    cx, cy = ego.x + CENTRE_AHEAD_M * math.cos(ego.yaw), ego.y + CENTRE_AHEAD_M * math.sin(ego.yaw)
+    return {o.track_id for o in state.objects if math.hypot(o.x - cx, o.y - cy) < GT_RANGE_M}
+
+
+def ground_truth(state: WorldState, frame: Frame, ids: set[int]) -> list[Box3D]:
+    """Boxes of the objects in `ids`, in the ego frame (base_link) of the state."""
+    ego = state.ego
+    c, s = math.cos(ego.yaw), math.sin(ego.yaw)
+    out = []
+    for o in state.objects:
+        if o.track_id not in ids:
+            continue
+        dx, dy = o.x - ego.x, o.y - ego.y
+        yaw = (o.yaw - ego.yaw + math.pi) % (2 * math.pi) - math.pi
+        out.append(Box3D(
+            track_id=o.track_id, label=o.label,
+            center=(c * dx + s * dy, -s * dx + c * dy, o.size[2] / 2),
+            size=o.size, yaw=yaw, velocity=(c * o.vx + s * o.vy, -s * o.vx + c * o.vy),
+            visibility=round(frame.visibility.get(o.track_id, 0.0), 4),
+        ))
+    return out
+
+
+# --- datasets -------------------------------------------------------------------------------------
+
+
+def _target(spec: DatasetSpec, index: int) -> Path:
+    return spec.out / f"{sequence_id(spec.seed, index)}.mcap"
+
+
+def _one(args: tuple[DatasetSpec, int]) -> SequenceSummary:
+    spec, index = args
+    cv2.setNumThreads(1)
+    return generate_sequence(_target(spec, index), spec, index)
+
+
+def generate_dataset(spec: DatasetSpec, jobs: int = 1, overwrite: bool = False) -> Iterator[SequenceSummary]:
+    """Write every sequence of `spec` (yielded as each finishes), then the dataset manifest."""
+    validate(spec)
+    if jobs < 1:
+        raise UsageError(f"--jobs must be at least 1, got {jobs}")
+    try:
+        spec.out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise durable.os_error(e, spec.out) from e
+    if not spec.out.is_dir():
+        raise OutputError(f"{spec.out} is not a directory")
+    existing = [p for p in (_target(spec, i) for i in range(spec.sequences)) if p.exists()]
+    if existing and not overwrite:
+        raise OutputError(f"{existing[0]} already exists ({len(existing)} of the {spec.sequences} files do)",
+                          "use another --out or pass --overwrite")
+    work = [(spec, i) for i in range(spec.sequences)]
+    done: list[SequenceSummary] = []
+    if jobs == 1:
+        for item in work:
+            done.append(_one(item))
+            yield done[-1]
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            for summary in pool.map(_one, work):
+                done.append(summary)
+                yield summary
+    durable.atomic_write_json(spec.out / MANIFEST, manifest(spec, done))
+
+
+def manifest(spec: DatasetSpec, done: list[SequenceSummary]) -> dict[str, object]:
+    return {
+        "sim_version": SIM_VERSION, "seed": spec.seed, "preset": spec.preset.name,
+        "keyframes": spec.keyframes or spec.preset.keyframes, "classes": list(spec.classes), "only": list(spec.only),
+        "sequences": [asdict(s) | {"path": Path(s.path).name} for s in done],
+    }
+
