@@ -114,59 +114,76 @@ def _interpolate(b: _Boxes, frame_ts: np.ndarray) -> _Boxes:
                   np.concatenate([b.score, score])[keep])
 
 
-def _per_frame(b: _Boxes, num_frames: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(track ids, xy, scores) of each frame, boxes in order (b is sorted by frame)."""
-    bounds = np.searchsorted(b.frame, np.arange(num_frames + 1))
-    return [(b.track[s:e], b.xy[s:e], b.score[s:e]) for s, e in zip(bounds[:-1], bounds[1:])]
+@dataclass
+class _Frame:
+    """One frame of one class: GT track ids, hypothesis ids and scores, and which pairs are within the gate."""
+
+    gids: list[int]
+    hids: np.ndarray
+    hsc: np.ndarray
+    d: np.ndarray  # (G, H) distances
+    ok: np.ndarray  # (G, H) d < gate
 
 
-def _accumulate(frames_by_log: list[list[int]], gt: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
-                pr: list[tuple[np.ndarray, np.ndarray, np.ndarray]], threshold: float | None, gate: float
+def _frames(g: _Boxes, h: _Boxes, num_frames: int, gate: float) -> list[_Frame]:
+    """Per-frame association inputs (boxes in list order; both sorted by frame), computed once per class."""
+    gb = np.searchsorted(g.frame, np.arange(num_frames + 1))
+    hb = np.searchsorted(h.frame, np.arange(num_frames + 1))
+    out = []
+    for f in range(num_frames):
+        gs, ge, hs, he = gb[f], gb[f + 1], hb[f], hb[f + 1]
+        diff = g.xy[gs:ge, None, :] - h.xy[None, hs:he, :]
+        d = np.sqrt((diff * diff).sum(-1))
+        out.append(_Frame(g.track[gs:ge].tolist(), h.track[hs:he], h.score[hs:he], d, d < gate))
+    return out
+
+
+def _accumulate(frames_by_log: list[list[int]], frames: list[_Frame], threshold: float | None
                 ) -> tuple[int, int, int, int, list[float]]:
     """One MOT pass: (matches, switches, misses, false positives, scores of the matches)."""
     matches = switches = misses = fps = 0
     scores: list[float] = []
-    for frames in frames_by_log:
+    for log_frames in frames_by_log:
         last: dict[int, int] = {}  # GT track -> hypothesis it was last matched to
-        for f in frames:
-            gids, gxy, _ = gt[f]
-            hids, hxy, hsc = pr[f]
+        for f in log_frames:
+            fr = frames[f]
+            hids, hsc, d, ok = fr.hids, fr.hsc, fr.d, fr.ok
             if threshold is not None and len(hids):
                 k = hsc >= threshold
-                hids, hxy, hsc = hids[k], hxy[k], hsc[k]
-            ng, nh = len(gids), len(hids)
+                if not k.all():
+                    hids, hsc, d, ok = hids[k], hsc[k], d[:, k], ok[:, k]
+            ng, nh = len(fr.gids), len(hids)
             if ng == 0 or nh == 0:
                 misses += ng
                 fps += nh
                 continue
-            diff = gxy[:, None, :] - hxy[None, :, :]
-            d = np.sqrt((diff * diff).sum(-1))
-            ok = d < gate
             g_done = np.zeros(ng, dtype=bool)
             h_done = np.zeros(nh, dtype=bool)
-            pos = {int(h): j for j, h in enumerate(hids)}
-            for i, o in enumerate(gids.tolist()):  # 1. keep the previous association where still valid
+            pos = {h: j for j, h in enumerate(hids.tolist())}
+            done = 0
+            for i, o in enumerate(fr.gids):  # 1. keep the previous association where still valid
                 j = pos.get(last.get(o, -1))
                 if j is not None and not h_done[j] and ok[i, j]:
                     g_done[i] = h_done[j] = True
                     matches += 1
+                    done += 1
                     scores.append(float(hsc[j]))
-            free = ok & ~g_done[:, None] & ~h_done[None, :]
+            free = ok & ~g_done[:, None] & ~h_done[None, :] if done else ok
             if free.any():  # 2. Hungarian on the rest
                 rows, cols = linear_sum_assignment(np.where(free, d, _BIG))
                 for i, j in zip(rows.tolist(), cols.tolist()):
                     if not free[i, j]:
                         continue
-                    o, h = int(gids[i]), int(hids[j])
+                    o, h = fr.gids[i], int(hids[j])
                     if o in last and last[o] != h:
                         switches += 1
                     else:
                         matches += 1
                         scores.append(float(hsc[j]))
                     last[o] = h
-                    g_done[i] = h_done[j] = True
-            misses += int((~g_done).sum())
-            fps += int((~h_done).sum())
+                    done += 1
+            misses += ng - done
+            fps += nh - done
     return matches, switches, misses, fps, scores
 
 
@@ -213,8 +230,8 @@ def amota(gt: GroundTruth, preds: Predictions, settings: TrackingSettings | None
         if num_gt == 0:
             out[c] = ClassTracking(float("nan"), 0, rec_interp.tolist(), [float("nan")] * NUM_THRESHOLDS, 0)
             continue
-        g_frames, p_frames = _per_frame(gc, gt.num_frames), _per_frame(pc, gt.num_frames)
-        *_, scores = _accumulate(frames_by_log, g_frames, p_frames, None, s.distance_m)
+        frames = _frames(gc, pc, gt.num_frames, s.distance_m)
+        *_, scores = _accumulate(frames_by_log, frames, None)
         motar = [float("nan")] * NUM_THRESHOLDS
         switches_at_lowest = 0
         if scores:
@@ -227,7 +244,7 @@ def amota(gt: GroundTruth, preds: Predictions, settings: TrackingSettings | None
                 if math.isnan(t):
                     continue
                 if t not in cache:
-                    m, sw, mi, fp, _ = _accumulate(frames_by_log, g_frames, p_frames, t, s.distance_m)
+                    m, sw, mi, fp, _ = _accumulate(frames_by_log, frames, t)
                     cache[t] = (_motar(m, sw, mi, fp, num_gt), sw)
                 motar[t_i] = cache[t][0]
             reached = [t for t in thresholds.tolist() if not math.isnan(t)]
