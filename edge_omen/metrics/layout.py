@@ -104,6 +104,7 @@ class Predictions:
     index_in_frame: np.ndarray  # (P,) position in its frame's list (for messages)
     has_tracks: bool  # every agent carries a track id
     dropped_frames: int  # prediction frames with no GT frame (av2 ignores them)
+    source: str = "predictions"  # for messages
 
     def __len__(self) -> int:
         return len(self.frame)
@@ -112,12 +113,12 @@ class Predictions:
         idx = np.flatnonzero(keep) if keep.dtype == bool else keep
         return Predictions(self.frame[idx], self.cat[idx], self.score[idx], self.xy[idx],
                            [self.modes[i] for i in idx], [self.mode_scores[i] for i in idx], self.track[idx],
-                           self.index_in_frame[idx], self.has_tracks, self.dropped_frames)
+                           self.index_in_frame[idx], self.has_tracks, self.dropped_frames, self.source)
 
     def where(self, i: int, gt: GroundTruth) -> str:
         """Names prediction i for an error message."""
         f = int(self.frame[i])
-        return (f"predictions: log {gt.logs[int(gt.frame_log[f])]!r} timestamp_ns {int(gt.frame_ts[f])} "
+        return (f"{self.source}: log {gt.logs[int(gt.frame_log[f])]!r} timestamp_ns {int(gt.frame_ts[f])} "
                 f"agent {int(self.index_in_frame[i])}")
 
     def stacked_modes(self, steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -172,8 +173,6 @@ def _timestamp(v: object, where: str) -> int:
         return int(v)
     if isinstance(v, str) and v.strip().lstrip("-").isdigit():
         return int(v.strip())
-    if isinstance(v, (float, np.floating)) and math.isfinite(v) and float(v).is_integer():
-        return int(v)
     raise BadInput(f"{where}: timestamp_ns {v!r} is not an integer")
 
 
@@ -372,4 +371,5 @@ def load_predictions(obj: object, gt: GroundTruth, source: str = "predictions") 
         index_in_frame=np.asarray(pos, dtype=np.int64),
         has_tracks=all_tracked,
         dropped_frames=dropped,
+        source=source,
     )

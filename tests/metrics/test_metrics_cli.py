@@ -98,6 +98,7 @@ def test_forgetting_from_step_reports(tmp_path, capsys):
     (lambda gt, pr: pr["log"][str(ts(4))][0].update(prediction_m=[[[0, 0]] * 4] * 6),
      "has 4 steps, the horizon is 6"),
     (lambda gt, pr: pr["log"].__setitem__("12x", []), "key '12x': timestamp_ns '12x' is not an integer"),
+    (lambda gt, pr: gt["log"][0].__setitem__("timestamp_ns", 1.5e12), "frame 0: timestamp_ns 1500000000000.0 is not an integer"),
 ])
 def test_bad_input_names_the_record_and_field(tmp_path, capsys, mutate, message):
     gt, pr = _world()
