@@ -15,9 +15,11 @@ from types import ModuleType
 from .. import __version__
 from ..errors import EXIT_INTERNAL, EXIT_USAGE, EdgeOmenError
 from . import config as config_cmd
+from . import eval as eval_cmd
+from . import predict, train
 from . import demo, metrics, segment, seq, store
 
-COMMANDS: tuple[ModuleType, ...] = (demo, seq, store, segment, metrics, config_cmd)
+COMMANDS: tuple[ModuleType, ...] = (demo, seq, store, segment, metrics, train, predict, eval_cmd, config_cmd)
 
 AUDIENCES = (
     ("start", "Start here"),

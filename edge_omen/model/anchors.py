@@ -67,8 +67,8 @@ def default_motion_anchors(num_modes: int, steps: int, dt: float = 0.5) -> np.nd
 def kmeans_motion_anchors(trajectories: np.ndarray, num_modes: int, steps: int, seed: int = 0) -> np.ndarray:
     """Agent-frame futures (M, T, 2), all steps valid -> (K, T, 2) anchors; generic ones if too few."""
     trajectories = np.asarray(trajectories, np.float64).reshape(-1, steps, 2)
-    flat = trajectories.reshape(len(trajectories), -1)  # (M, T*2)
-    if len(np.unique(flat.round(1), axis=0)) < 4 * num_modes:
+    flat = trajectories.reshape(len(trajectories), steps * 2)  # (M, T*2)
+    if len(flat) == 0 or len(np.unique(flat.round(1), axis=0)) < 4 * num_modes:
         return default_motion_anchors(num_modes, steps)
     means = _kmeans(flat, num_modes, seed)
     order = np.argsort(np.linalg.norm(means[:, -2:], axis=1))  # slowest first, for readable tables

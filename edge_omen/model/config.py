@@ -16,8 +16,8 @@ from ..errors import BadInput
 @dataclass(frozen=True)
 class ModelConfig:
     # --- input -------------------------------------------------------------------------------------
-    image_height: int = 128  # every camera is resized to this before the encoder
-    image_width: int = 352
+    image_height: int = 96  # every camera is resized to this before the encoder (the sim default: 96 x 256)
+    image_width: int = 256
     # --- image encoder + FPN ---------------------------------------------------------------------
     encoder_channels: tuple[int, ...] = (16, 32, 64, 96, 128)  # stages at strides 2, 4, 8, 16, 32
     fpn_levels: tuple[int, ...] = (1, 2, 3)  # indices into the stages: strides 4, 8, 16

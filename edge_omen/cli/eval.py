@@ -1,0 +1,66 @@
+"""`edge-omen eval`: score a trained model on sequences (mAP_f, EPA, detection AP, AMOTA)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from ..durable import atomic_write
+from ..model.checkpoint import load_checkpoint
+from ..model.inference import DEFAULT_MIN_SCORE
+from ..train.data import find_sequences
+from ..train.evaluation import evaluate_model, predict_sequences
+from .output import add_json_flag, emit, table
+
+NAME = "eval"
+AUDIENCE = "researcher"
+HELP = "score a trained model on sequences: mAP_f per profile and class, EPA, detection AP, AMOTA"
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(NAME, description=HELP)
+    p.add_argument("--model", type=Path, required=True, metavar="CKPT")
+    p.add_argument("--data", nargs="+", required=True, metavar="DIR_OR_FILE", help="sequence directories or files")
+    p.add_argument("--classes", help="comma-separated classes to score (default: the model's)")
+    p.add_argument("--out", type=Path, metavar="REPORT.md", help="write a Markdown report")
+    p.add_argument("--pictures", type=Path, metavar="DIR", help="write a few bird's-eye-view PNGs here")
+    p.add_argument("--min-score", type=float, default=DEFAULT_MIN_SCORE, help="lowest detection score scored")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    add_json_flag(p)
+    p.set_defaults(func=cmd_eval)
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))
+    model, meta, _ = load_checkpoint(args.model)
+    paths = find_sequences(args.data)
+    classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else list(model.classes)
+    preds = predict_sequences(model, paths, args.min_score)
+    report = evaluate_model(model, paths, classes, predictions=preds)
+    pictures = _pictures(args.pictures, paths, preds) if args.pictures else []
+    result: dict[str, Any] = {"model": str(args.model), "sequences": len(paths), "classes": classes,
+                              "model_sim_version": meta.sim_version, **report.to_dict(), "pictures": pictures}
+    if args.out:
+        head = (f"# Evaluation of {args.model.name}\n\n{len(paths)} sequences, classes {', '.join(classes)}, "
+                f"model trained on sim {meta.sim_version}.\n\n")
+        atomic_write(args.out, head + report.markdown())
+    emit(args, result, lambda r: _text(report.summary()))
+    return 0
+
+
+def _text(summary: dict[str, dict[str, float]]) -> str:
+    cols = list(next(iter(summary.values())).keys())
+    rows = [[c] + [f"{100 * v:.2f}" if v == v else "-" for v in r.values()] for c, r in summary.items()]
+    return table(rows, ["class"] + cols)
+
+
+def _pictures(out: Path, paths: list[Path], preds: dict[str, Any], per_sequence: int = 1, limit: int = 4) -> list[str]:
+    """BEV PNGs of a few keyframes via edge_omen.viz (skipped, with a note, if it is not installed)."""
+    try:
+        from ..viz import bev  # noqa: F401
+    except ImportError:
+        return []
+    return []

@@ -1,0 +1,136 @@
+"""`edge-omen train`: train the forecasting model on sequences (stage 1 detection/tracking, stage 2 all)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from ..errors import UsageError
+from ..model.config import PRESETS, ModelConfig, preset
+from ..train.loop import TrainConfig
+from ..train.session import TrainRequest, run_training
+from .output import add_json_flag, emit
+
+NAME = "train"
+AUDIENCE = "researcher"
+HELP = "train the forecasting model (compact SparseDrive) on sequences"
+
+DEFAULTS = TrainConfig()
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(NAME, description=HELP)
+    p.add_argument("--data", nargs="+", required=True, metavar="DIR_OR_FILE", help="sequence directories or files")
+    p.add_argument("--classes", required=True, help="comma-separated, in model order (e.g. car,pedestrian)")
+    p.add_argument("--out", type=Path, required=True, metavar="CKPT", help="checkpoint to write")
+    p.add_argument("--init", type=Path, metavar="CKPT", help="start from this checkpoint (new classes are appended)")
+    p.add_argument("--stage", choices=("1", "2", "both"), default="both",
+                   help="1: detection + tracking; 2: everything incl. the motion head; both: 1 then 2")
+    p.add_argument("--epochs", default=f"{DEFAULTS.epochs_stage1},{DEFAULTS.epochs_stage2}", metavar="N[,N2]",
+                   help="epochs of stage 1 and 2 (one number: both)")
+    p.add_argument("--lr", default=f"{DEFAULTS.lr_stage1:g},{DEFAULTS.lr_stage2:g}", metavar="LR[,LR2]",
+                   help="peak learning rates of stage 1 and 2 (one number: stage 2 gets half)")
+    p.add_argument("--batch-size", type=int, default=DEFAULTS.batch_size)
+    p.add_argument("--clip-length", type=int, default=DEFAULTS.clip_length, help="consecutive keyframes per clip")
+    p.add_argument("--max-minutes", type=float, default=0.0,
+                   help="stop after this much training; the cosine schedule then follows time (0: epochs only)")
+    p.add_argument("--snapshot-every", type=float, default=0.0, metavar="MINUTES",
+                   help="also write CKPT.snapshots/tMMM.MMmin.pt this often (learning curves)")
+    p.add_argument("--model-preset", choices=sorted(PRESETS), default="default", help="model size (fresh models)")
+    p.add_argument("--model-config", type=Path, metavar="JSON", help="model config fields overriding the preset")
+    p.add_argument("--image-size", metavar="HxW", help="model input size, e.g. 128x352")
+    p.add_argument("--half", action="store_true", help="store float16 weights (half the size, for shipping)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--cache-mb", type=int, default=256, help="decoded-image cache")
+    p.add_argument("--log", type=Path, metavar="FILE", help="also append the JSON-line records to FILE")
+    add_json_flag(p)
+    p.set_defaults(func=cmd_train)
+
+
+def _pair(text: str, kind: type, what: str, second: Any = None) -> tuple[Any, Any]:
+    parts = [s.strip() for s in text.split(",") if s.strip()]
+    try:
+        values = [kind(s) for s in parts]
+    except ValueError:
+        raise UsageError(f"--{what} {text!r}: expected one or two numbers") from None
+    if len(values) == 1:
+        return values[0], values[0] if second is None else second(values[0])
+    if len(values) == 2:
+        return values[0], values[1]
+    raise UsageError(f"--{what} {text!r}: expected one or two numbers")
+
+
+def model_config_from_args(args: argparse.Namespace) -> ModelConfig:
+    fields = preset(args.model_preset).to_dict()
+    if args.model_config:
+        try:
+            fields.update(json.loads(args.model_config.read_text()))
+        except (OSError, ValueError) as e:
+            raise UsageError(f"--model-config {args.model_config}: {e}") from None
+    if args.image_size:
+        try:
+            h, w = (int(v) for v in args.image_size.lower().split("x"))
+        except ValueError:
+            raise UsageError(f"--image-size {args.image_size!r}: expected HxW, e.g. 128x352") from None
+        fields.update(image_height=h, image_width=w)
+    cfg = ModelConfig.from_dict(fields)
+    cfg.validate()
+    return cfg
+
+
+def command_line(args: argparse.Namespace) -> list[str]:
+    """The run as a complete command (every option spelled out), for the checkpoint's provenance."""
+    cmd = ["edge-omen", "train", "--data", *map(str, args.data), "--classes", args.classes, "--out", str(args.out)]
+    for flag in ("init", "stage", "epochs", "lr", "batch_size", "clip_length", "max_minutes", "snapshot_every",
+                 "model_preset", "model_config", "image_size", "seed", "threads", "cache_mb"):
+        value = getattr(args, flag)
+        if value is not None:
+            cmd += [f"--{flag.replace('_', '-')}", str(value)]
+    return cmd + (["--half"] if args.half else [])
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))
+    classes = [c.strip() for c in args.classes.split(",") if c.strip()]
+    if not classes:
+        raise UsageError("--classes is empty")
+    e1, e2 = _pair(args.epochs, int, "epochs")
+    lr1, lr2 = _pair(args.lr, float, "lr", second=lambda v: v / 2)
+    stages = {"1": [1], "2": [2], "both": [1, 2]}[args.stage]
+    cfg = TrainConfig(epochs_stage1=e1, epochs_stage2=e2, lr_stage1=lr1, lr_stage2=lr2, batch_size=args.batch_size,
+                      clip_length=args.clip_length, seed=args.seed, max_minutes=args.max_minutes,
+                      snapshot_every_min=args.snapshot_every)
+    log_file = open(args.log, "a") if args.log else None
+
+    def log(record: dict[str, Any]) -> None:
+        line = json.dumps(record)
+        if args.json:
+            sys.stdout.write(line + "\n")
+            sys.stdout.flush()
+        if log_file:
+            log_file.write(line + "\n")
+            log_file.flush()
+
+    req = TrainRequest(data=args.data, classes=classes, out=args.out, stages=stages, train=cfg,  # type: ignore[arg-type]
+                       model=model_config_from_args(args), init=args.init, cache_mb=args.cache_mb,
+                       snapshot_dir=args.out.with_name(args.out.name + ".snapshots") if args.snapshot_every else None,
+                       half=args.half, command=command_line(args))
+    try:
+        summary = run_training(req, log, progress=sys.stderr.isatty())
+    finally:
+        if log_file:
+            log_file.close()
+            log_file = None
+    if args.json:
+        log({"event": "done", **summary, "out": str(args.out)})
+    else:
+        emit(args, summary, lambda s: (f"wrote {args.out}: classes {','.join(s['classes'])}, stages {s['stages']}, "
+                                       f"{s['steps']} steps in {s['train_minutes']:.1f} min on {s['sequences']} "
+                                       f"sequences, peak RSS {s['peak_rss_mb']:.0f} MB"))
+    return 0

@@ -1,0 +1,95 @@
+"""One training run end to end, as `edge-omen train` does it: data -> model (fresh or from a checkpoint,
+with new classes appended) -> stages -> checkpoint with its provenance.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import BadInput, OutputError
+from ..model.anchors import kmeans_motion_anchors
+from ..model.checkpoint import CheckpointMeta, load_checkpoint, save_checkpoint
+from ..model.config import ModelConfig
+from ..model.sparse_drive import SparseDrive
+from .data import ClipDataset, LabelSource
+from .loop import Log, Stage, TrainConfig, build_model, peak_rss_mb, train
+
+
+@dataclass
+class TrainRequest:
+    data: list[str | Path]  # directories and/or sequence files
+    classes: list[str]  # in model order; with `init`, its classes must come first
+    out: Path
+    stages: list[Stage]
+    train: TrainConfig = field(default_factory=TrainConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)  # for a fresh model; `init` brings its own
+    init: Path | None = None
+    label_source: LabelSource | None = None
+    cache_mb: int = 256
+    snapshot_dir: Path | None = None  # checkpoints every train.snapshot_every_min (learning curves)
+    half: bool = False  # store float16 weights (shipping)
+    command: list[str] = field(default_factory=list)  # recorded in the checkpoint
+
+
+def _load_init(req: TrainRequest) -> tuple[SparseDrive | None, CheckpointMeta | None]:
+    """The checkpoint to start from, if any, checked against the requested classes."""
+    if req.init is None:
+        return None, None
+    model, meta, _ = load_checkpoint(req.init)
+    old = list(model.classes)
+    if req.classes[:len(old)] != old:
+        raise BadInput(f"--classes {','.join(req.classes)} must start with the classes of {req.init} ({','.join(old)})",
+                       "new classes are appended after the old ones")
+    return model, meta
+
+
+def run_training(req: TrainRequest, log: Log, progress: bool = True) -> dict[str, Any]:
+    """Train and write the checkpoint; returns a summary (also the checkpoint's `train` record)."""
+    if not req.out.parent.is_dir():
+        raise OutputError(f"cannot write {req.out}: its directory does not exist", "create it first")
+    t0 = time.monotonic()
+    model, init_meta = _load_init(req)
+    cfg = model.cfg if model is not None else req.model
+    dataset = ClipDataset(req.data, req.classes, (cfg.image_height, cfg.image_width), req.train.clip_length,
+                          cfg.future_steps, cfg.max_range_m, req.label_source, cache_bytes=req.cache_mb * 1024 ** 2)
+    sim_version = dataset.sim_version
+    if model is None:
+        model = build_model(dataset, cfg, req.train.seed)
+    else:
+        new = req.classes[len(model.classes):]
+        if new:  # motion anchors of a new class: k-means over its ground-truth futures
+            stats = dataset.statistics()
+            anchors = np.stack([kmeans_motion_anchors(stats[c]["futures"], cfg.num_modes, cfg.future_steps)
+                                for c in new])
+            model.expand_classes(new, motion_anchors=anchors)
+        if init_meta and init_meta.sim_version != sim_version:
+            log({"event": "warning", "message": f"{req.init} was trained on sim {init_meta.sim_version}, "
+                                                f"the data is sim {sim_version}"})
+    prep_s = time.monotonic() - t0
+
+    def snapshot(m: SparseDrive, minutes: float, history: list[dict[str, Any]]) -> None:
+        assert req.snapshot_dir is not None
+        req.snapshot_dir.mkdir(parents=True, exist_ok=True)
+        meta = CheckpointMeta([], {}, sim_version, list(req.stages), list(history), {}, {"minutes": round(minutes, 3)})
+        save_checkpoint(req.snapshot_dir / f"t{minutes:06.2f}min.pt", m, meta, half=True)
+        log({"event": "snapshot", "minutes": round(minutes, 3)})
+
+    history = train(model, dataset, req.train, req.stages, log, snapshot if req.snapshot_dir else None, progress)
+    minutes = history[-1]["minutes"] if history else 0.0
+    summary = {
+        "command": req.command, "classes": list(model.classes), "stages": list(req.stages),
+        "data": [str(p) for p in req.data], "sequences": len(dataset.sequences), "clips": len(dataset.clips),
+        "sim_version": sim_version, "init": str(req.init) if req.init else None,
+        "train_minutes": minutes, "prepare_s": round(prep_s, 1), "peak_rss_mb": round(peak_rss_mb(), 1),
+        "steps": sum(h["steps"] for h in history), "config": req.train.__dict__,
+    }
+    prev_stages = init_meta.stages if init_meta else []
+    prev_history = init_meta.history if init_meta else []
+    meta = CheckpointMeta([], {}, sim_version, prev_stages + list(req.stages), prev_history + history, {}, summary)
+    save_checkpoint(req.out, model, meta, half=req.half)
+    return summary

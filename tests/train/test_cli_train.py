@@ -1,0 +1,93 @@
+"""`edge-omen train / predict / eval` end to end on sample sequences with the tiny model preset."""
+
+import json
+
+import pytest
+import torch
+
+from edge_omen.cli import main
+from edge_omen.errors import EXIT_BAD_INPUT, EXIT_USAGE
+from edge_omen.model import read_meta
+
+
+def run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def trained(sample_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ckpt") / "m.pt"
+    code = main(["train", "--data", str(sample_dir), "--classes", "car,pedestrian", "--out", str(out),
+                 "--model-preset", "tiny", "--epochs", "1", "--clip-length", "4", "--json"])
+    assert code == 0
+    return out
+
+
+def test_train_writes_a_checkpoint_with_provenance(trained, sample_dir):
+    meta = read_meta(trained)
+    assert meta.classes == ["car", "pedestrian"] and meta.stages == [1, 2]
+    assert meta.sim_version is None  # the sample sequences are not from the simulator
+    assert meta.train["command"][:2] == ["edge-omen", "train"] and meta.train["steps"] > 0
+    assert [h["stage"] for h in meta.history] == [1, 2]
+
+
+def test_train_json_lines(sample_dir, tmp_path, capsys):
+    code, out, _ = run(capsys, "train", "--data", sample_dir / "seq0.mcap", sample_dir / "seq1.mcap", "--classes", "car",
+                       "--out", tmp_path / "c.pt", "--model-preset", "tiny", "--stage", "1", "--epochs", "1",
+                       "--clip-length", "4", "--json", "--log", tmp_path / "log.jsonl")
+    assert code == 0
+    records = [json.loads(line) for line in out.splitlines()]
+    assert records[0]["event"] == "start" and records[-1]["event"] == "done"
+    assert records[-1]["stages"] == [1] and records[-1]["classes"] == ["car"]
+    assert len((tmp_path / "log.jsonl").read_text().splitlines()) == len(records) - 1
+
+
+def test_init_appends_new_classes(trained, sample_dir, tmp_path, capsys):
+    code, _, _ = run(capsys, "train", "--data", sample_dir, "--classes", "car,pedestrian,truck", "--init", trained,
+                     "--out", tmp_path / "x.pt", "--stage", "2", "--epochs", "1", "--clip-length", "4", "--json")
+    assert code == 0
+    meta = read_meta(tmp_path / "x.pt")
+    assert meta.classes == ["car", "pedestrian", "truck"] and meta.stages == [1, 2, 2]
+    code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "pedestrian", "--init", trained,
+                       "--out", tmp_path / "y.pt", "--epochs", "1", "--clip-length", "4")
+    assert code == EXIT_BAD_INPUT and "must start with" in err
+
+
+def test_predict_writes_the_av2_layout(trained, sample_dir, tmp_path, capsys):
+    code, out, _ = run(capsys, "predict", "--model", trained, "--sequence", sample_dir / "seq0.mcap",
+                       "--out", tmp_path / "p.json", "--min-score", "0.05", "--json")
+    assert code == 0 and json.loads(out)["keyframes"] == 20
+    layout = json.loads((tmp_path / "p.json").read_text())
+    assert list(layout) == ["seq0"] and len(layout["seq0"]) == 20
+    for agents in layout["seq0"].values():
+        for a in agents:
+            assert len(a["prediction_m"][0]) == 4 and len(a["score"]) == 3 and a["name"] in ("car", "pedestrian")
+
+
+def test_eval_reports_every_metric(trained, sample_dir, tmp_path, capsys):
+    code, out, _ = run(capsys, "eval", "--model", trained, "--data", sample_dir, "--classes", "car", "--json",
+                       "--out", tmp_path / "r.md")
+    assert code == 0
+    rep = json.loads(out)
+    assert set(rep["summary"]["car"]) >= {"mAP_f", "AP", "EPA", "AMOTA"}
+    assert "| car |" in (tmp_path / "r.md").read_text()
+
+
+def test_pickled_checkpoint_is_refused_by_the_cli(trained, sample_dir, tmp_path, capsys):
+    class Evil:
+        def __reduce__(self):
+            return (print, ("pwned",))
+
+    obj = torch.load(trained, weights_only=True)
+    obj["extra"] = {"x": Evil()}
+    torch.save(obj, tmp_path / "evil.pt")
+    code, out, err = run(capsys, "predict", "--model", tmp_path / "evil.pt", "--sequence", sample_dir / "seq0.mcap")
+    assert code == EXIT_BAD_INPUT and "pickled" in err and "pwned" not in out
+
+
+def test_bad_flags(sample_dir, tmp_path, capsys):
+    code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt",
+                       "--epochs", "a,b")
+    assert code == EXIT_USAGE
