@@ -2,8 +2,8 @@
 
 Every metric works on av2 category names internally, because av2's class speeds
 (`CATEGORY_TO_VELOCITY_M_PER_S`, av2 0.3.6 `evaluation/forecasting/constants.py`) set the forecasting
-tolerances. Inputs may use either vocabulary, in any letter case; `canonical()` turns a name into its av2
-category or raises.
+tolerances. Inputs may use either vocabulary; `canonical()` turns a name into its av2 category or raises
+(the vocabularies overlap, see there for the order).
 
 The project map (docs/metrics.md says why): car, pedestrian, truck, bus map to the av2 category of the
 same name, trailer to VEHICULAR_TRAILER. The two-wheelers (motorcycle, bicycle) and the e-scooter, the
@@ -80,16 +80,24 @@ DEFAULT_DETECTION_RANGE_M = 50.0
 
 
 def canonical(name: object, where: str = "") -> str:
-    """The av2 category of a class name given in av2's or the project's vocabulary (any letter case)."""
-    if not isinstance(name, str) or not name:
+    """The av2 category of a class name.
+
+    The two vocabularies overlap ("bicycle" is a project class, BICYCLE an av2 category), so the order
+    matters: a name written exactly as an av2 category (upper case, as av2 writes them) is that
+    category; otherwise a project class or alias in any letter case; otherwise an av2 category in any
+    letter case ("regular_vehicle"). So "bicycle" -> BICYCLIST and "BICYCLE" -> BICYCLE.
+    """
+    if not isinstance(name, str) or not name.strip():
         raise BadInput(f"{where}: class name {name!r} is not a non-empty string")
-    upper = name.strip().upper()
-    if upper in CATEGORY_TO_VELOCITY_M_PER_S:
-        return upper
-    lower = name.strip().lower()
+    stripped = name.strip()
+    if stripped in CATEGORY_TO_VELOCITY_M_PER_S:
+        return stripped
+    lower = stripped.lower()
     lower = _ALIASES.get(lower, lower)
     if lower in PROJECT_TO_AV2:
         return PROJECT_TO_AV2[lower]
+    if stripped.upper() in CATEGORY_TO_VELOCITY_M_PER_S:
+        return stripped.upper()
     raise BadInput(f"{where}: unknown class {name!r}",
                    "use an av2 category (e.g. REGULAR_VEHICLE) or a project class "
                    f"({', '.join(PROJECT_TO_AV2)})")

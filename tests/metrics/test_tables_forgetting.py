@@ -85,3 +85,15 @@ def test_trajectory_profile_for_one_track():
     assert trajectory_profile((0, 0), turn, "REGULAR_VEHICLE") == "non-linear"
     # one future step is never non-linear: its linear extrapolation is the step itself
     assert trajectory_profile((0, 0), [[3.0, 4.0]], 0.0) == "linear"
+
+
+def test_class_names_project_first_unless_written_as_av2():
+    from edge_omen.metrics.classes import canonical, project_name
+
+    assert canonical("bicycle") == "BICYCLIST" and canonical("BICYCLE") == "BICYCLE"
+    assert canonical("Motorcycle") == "MOTORCYCLIST" and canonical("MOTORCYCLE") == "MOTORCYCLE"
+    assert canonical("e-scooter") == canonical("scooter") == "WHEELED_RIDER"
+    assert canonical("regular_vehicle") == "REGULAR_VEHICLE" and canonical("car") == "REGULAR_VEHICLE"
+    assert project_name("BICYCLIST") == "bicycle" and project_name("DOG") == "DOG"
+    with pytest.raises(BadInput, match="unknown class 'unicorn'"):
+        canonical("unicorn", "here")
