@@ -17,9 +17,10 @@ from ..errors import EXIT_INTERNAL, EXIT_USAGE, EdgeOmenError
 from . import config as config_cmd
 from . import eval as eval_cmd
 from . import predict, train
-from . import demo, metrics, segment, seq, store
+from . import demo, metrics, segment, seq, sim, store
 
-COMMANDS: tuple[ModuleType, ...] = (demo, seq, store, segment, metrics, train, predict, eval_cmd, config_cmd)
+COMMANDS: tuple[ModuleType, ...] = (demo, seq, store, sim, segment, metrics, train, predict, eval_cmd,
+                                    config_cmd)
 
 AUDIENCES = (
     ("start", "Start here"),

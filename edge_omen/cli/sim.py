@@ -1,0 +1,148 @@
+"""`edge-omen sim`: generate simulated sequences, preview them, report their class and motion mix."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+from .output import add_json_flag, emit, human_bytes, table
+
+NAME = "sim"
+AUDIENCE = "researcher"
+HELP = "the simulated driving world: generate sequences, preview them, report their mix"
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from ..sim.ego import PLAN_KINDS
+    from ..sim.look import TIMES, WEATHERS
+    from ..sim.rig import DEFAULT_PRESET, PRESETS
+    from ..sim.roads import LAYOUTS
+
+    p = sub.add_parser(NAME, description=HELP)
+    s = p.add_subparsers(dest="sim_command", required=True, metavar="SUBCOMMAND")
+    g = s.add_parser("generate", help="write N deterministic sequences (same seed and version: same bytes)")
+    g.add_argument("--out", type=Path, required=True, help="directory for the .mcap files and dataset.json")
+    g.add_argument("--sequences", type=int, required=True, metavar="N")
+    g.add_argument("--seed", type=int, required=True, metavar="S")
+    g.add_argument("--preset", default=DEFAULT_PRESET, metavar="NAME",
+                   help=f"camera rig and length: {', '.join(PRESETS)} (default {DEFAULT_PRESET})")
+    g.add_argument("--classes", nargs="+", metavar="CLASS",
+                   help="classes to annotate (default: all); others still appear, unlabelled")
+    g.add_argument("--only", nargs="+", metavar="CLASS", help="classes that appear at all (default: all)")
+    g.add_argument("--keyframes", type=int, metavar="K", help="keyframes per sequence (default: the preset's)")
+    g.add_argument("--layout", choices=LAYOUTS, help="road layout of every sequence (default: sampled)")
+    g.add_argument("--time-of-day", choices=TIMES, help="(default: sampled)")
+    g.add_argument("--weather", choices=WEATHERS, help="(default: sampled)")
+    g.add_argument("--ego-plan", choices=PLAN_KINDS, help="what the ego does (default: sampled)")
+    g.add_argument("--jobs", type=int, default=1, metavar="J", help="processes (default 1)")
+    g.add_argument("--overwrite", action="store_true", help="replace sequence files that already exist")
+    add_json_flag(g)
+    g.set_defaults(func=cmd_generate)
+    v = s.add_parser("preview", help="PNG of one keyframe: cameras with boxes beside a bird's-eye view")
+    v.add_argument("file", type=Path)
+    v.add_argument("--out", type=Path, required=True, metavar="PNG")
+    v.add_argument("--keyframe", type=int, default=0, metavar="I")
+    v.add_argument("--scale", type=float, default=2.0, help="camera image enlargement (default 2)")
+    add_json_flag(v)
+    v.set_defaults(func=cmd_preview)
+    m = s.add_parser("mix", help="class mix and motion-profile mix (static/linear/non-linear) of sequences")
+    m.add_argument("paths", type=Path, nargs="+", help="sequence files or directories of them")
+    m.add_argument("--markdown", action="store_true", help="print the tables as Markdown")
+    add_json_flag(m)
+    m.set_defaults(func=cmd_mix)
+    r = s.add_parser("presets", help="the camera rigs and their sizes")
+    add_json_flag(r)
+    r.set_defaults(func=cmd_presets)
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from ..sim.classes import parse_classes
+    from ..sim.generate import DatasetSpec, generate_dataset
+    from ..sim.rig import preset
+    from ..sim.scene import SceneOptions
+
+    only = parse_classes(args.only, "--only")
+    spec = DatasetSpec(
+        out=args.out, sequences=args.sequences, seed=args.seed, preset=preset(args.preset),
+        classes=parse_classes(args.classes, "--classes") if args.classes else only, only=only,
+        keyframes=args.keyframes,
+        options=SceneOptions(layout=args.layout, time_of_day=args.time_of_day, weather=args.weather,
+                             ego_plan=args.ego_plan),
+    )
+    start = time.perf_counter()
+    done = []
+    columns = (TextColumn("sim generate"), BarColumn(), MofNCompleteColumn(), TextColumn("sequences"),
+               TimeRemainingColumn())
+    with Progress(*columns, console=Console(stderr=True), transient=True) as bar:
+        task = bar.add_task("generate", total=args.sequences)
+        for summary in generate_dataset(spec, jobs=args.jobs, overwrite=args.overwrite):
+            done.append(summary)
+            bar.advance(task)
+    elapsed = time.perf_counter() - start
+    keyframes = sum(s.keyframes for s in done)
+    size = sum(s.bytes for s in done)
+    from ..sim import SIM_VERSION
+
+    result = {
+        "out": str(args.out), "sim_version": SIM_VERSION, "seed": args.seed, "preset": spec.preset.name,
+        "classes": list(spec.classes), "only": list(spec.only), "sequences": len(done), "keyframes": keyframes,
+        "bytes": size, "bytes_per_keyframe": round(size / keyframes), "elapsed_s": round(elapsed, 3),
+        "keyframes_per_s": round(keyframes / elapsed, 2), "files": [Path(s.path).name for s in done],
+    }
+    emit(args, result, _generate_text)
+    return 0
+
+
+def _generate_text(r: dict[str, Any]) -> str:
+    return (f"wrote {r['sequences']} sequences ({r['keyframes']} keyframes, {human_bytes(r['bytes'])}, "
+            f"{human_bytes(r['bytes_per_keyframe'])} per keyframe) to {r['out']} in {r['elapsed_s']:.1f} s "
+            f"({r['keyframes_per_s']:.1f} keyframes/s); preset {r['preset']}, sim {r['sim_version']}, "
+            f"seed {r['seed']}")
+
+
+def cmd_preview(args: argparse.Namespace) -> int:
+    from ..viz.preview import write_preview
+
+    out = write_preview(args.file, args.out, args.keyframe, scale=args.scale)
+    emit(args, {"file": str(args.file), "keyframe": args.keyframe, "png": str(out)},
+         lambda r: f"wrote {r['png']} (keyframe {r['keyframe']} of {r['file']})")
+    return 0
+
+
+def cmd_mix(args: argparse.Namespace) -> int:
+    from ..errors import InputMissing, UsageError
+    from ..sim.mix import dataset_mix, markdown
+
+    files: list[Path] = []
+    for p in args.paths:
+        if p.is_dir():
+            files += sorted(p.glob("*.mcap"))
+        elif p.exists():
+            files.append(p)
+        else:
+            raise InputMissing(p, "sequence file or directory")
+    if not files:
+        raise UsageError(f"no .mcap sequence files in {', '.join(map(str, args.paths))}")
+    mix = dataset_mix(files)
+    if args.markdown and not args.json:
+        print(markdown(mix))
+        return 0
+    emit(args, mix.to_dict(), lambda d: markdown(mix))
+    return 0
+
+
+def cmd_presets(args: argparse.Namespace) -> int:
+    from ..sim.rig import PRESETS
+
+    result = {name: {"cameras": [c.name for c in p.cameras], "width": p.width, "height": p.height,
+                     "keyframes": p.keyframes, "keyframe_hz": p.keyframe_hz, "description": p.description}
+              for name, p in PRESETS.items()}
+    emit(args, result, lambda r: table([[n, len(v["cameras"]), f"{v['height']}x{v['width']}", v["keyframes"],
+                                          v["description"]] for n, v in r.items()],
+                                        ["preset", "cameras", "size", "keyframes", "what"]))
+    return 0
