@@ -96,6 +96,8 @@ class RecordConfig:
     gap_s: float = _bounded(2.0, 0.1, 600.0, "no camera frame for this long ends the sequence")
     camera_queue_frames: int = _bounded(256, 8, 100_000, "frames buffered before camera frames are dropped")
     can_queue_frames: int = _bounded(200_000, 1000, 10_000_000, "CAN frames buffered before CAN is dropped")
+    # JPEG gains nothing from zstd, which costs the recorder half its headroom (bench/recorder.py)
+    compression: Literal["zstd", "none"] = "none"
     cameras: tuple[CameraConfig, ...] = ()
 
 
@@ -110,6 +112,14 @@ class CanConfig:
     replay_log: str = ""  # candump .log, .asc or .blf, with interface = "replay"
     replay_realtime: bool = True  # replay with the log's timing (False: as fast as possible)
     dbc: str = ""  # DBC for vehicle state; empty = the simulated vehicle's
+    # Signal names in the DBC that carry the vehicle state (edge_omen/record/vehicle_state.py).
+    speed_signal: str = "VehicleSpeed"  # m/s
+    yaw_rate_signal: str = "YawRate"  # rad/s, counter-clockwise positive
+    steering_signal: str = "SteeringAngle"  # rad
+    gear_signal: str = "Gear"  # value table with P, R, N, D
+    ignition_signal: str = "Ignition"  # 0/1
+    charging_signal: str = "Charging"  # 0/1
+    soc_signal: str = "StateOfCharge"  # percent
 
 
 @dataclass(frozen=True)

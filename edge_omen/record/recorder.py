@@ -68,6 +68,7 @@ class RecorderStats:
     sequences_salvaged: int = 0
     bytes_finished: int = 0
     disk_errors: int = 0
+    errors: int = 0  # unexpected failures caught at the loop boundary
     last_error: str | None = None
     open_sequence: str | None = None
     finished: list[str] = field(default_factory=list)
@@ -119,7 +120,13 @@ class Recorder:
     def run(self, stop: threading.Event) -> None:
         """Write until `stop` is set and the queues are drained; then finish the open sequence."""
         while True:
-            busy = self.step(wait_s=0.02)
+            try:
+                busy = self.step(wait_s=0.02)
+            except Exception as e:  # the loop boundary: a bad sample must not stop recording
+                self.stats.errors += 1
+                self.stats.last_error = repr(e)
+                log.exception("event=recorder_error error=%r", e)
+                busy = True
             if stop.is_set() and not busy:
                 break
         self.close()
@@ -157,7 +164,7 @@ class Recorder:
         self.stats.open_sequence = None
         try:
             writer.close()
-            row = self.store.finish(seq_id)  # type: ignore[arg-type]
+            row = self.store.finish(seq_id, summary=writer.summary())  # type: ignore[arg-type]
         except (DiskError, OutputError) as e:
             self._disk_error(e, writer, seq_id)  # type: ignore[arg-type]
             return

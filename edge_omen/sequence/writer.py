@@ -9,9 +9,12 @@ Rules that make a sequence survive a crash (storage/sequence.md):
 
 from __future__ import annotations
 
+import hashlib
 import os
+from collections import Counter
 from pathlib import Path
 from types import TracebackType
+from typing import IO, Any
 
 import cv2
 import numpy as np
@@ -21,6 +24,21 @@ from .. import __version__, durable
 from ..errors import BadInput, OutputError
 from . import format as fmt
 from .records import Box3D, CameraCalibration, CanFrame, Pose, SequenceMeta
+
+
+class _HashingFile:
+    """Hashes every byte on its way to the file, so finishing a sequence needs no second read."""
+
+    def __init__(self, f: IO[bytes]) -> None:
+        self._f = f
+        self.sha256 = hashlib.sha256()
+
+    def write(self, data: bytes) -> int:
+        self.sha256.update(data)
+        return self._f.write(data)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._f, name)
 
 
 class SequenceWriter:
@@ -48,7 +66,11 @@ class SequenceWriter:
         self._last_flush_ns: int | None = None
         self._keyframes = 0
         self._closed = False
-        self._file = durable.create_file(self.part_path)
+        self._file = _HashingFile(durable.create_file(self.part_path))
+        self._first_ns: int | None = None
+        self._last_ns: int | None = None
+        self._labels: Counter[str] = Counter()
+        self._size = 0
         durable.fsync_dir(self.part_path.parent)  # so the .part file itself survives a power cut
         self._mcap = Writer(self._file, chunk_size=chunk_bytes,
                             compression=CompressionType.ZSTD if compression == "zstd" else CompressionType.NONE)
@@ -115,6 +137,7 @@ class SequenceWriter:
             raise BadInput(f"keyframe at {t_ns} has no image for {sorted(missing)}")
         if boxes is not None:
             self._add("/annotations", t_ns, fmt.encode_boxes(t_ns, boxes))
+            self._labels.update(b.label for b in boxes)
             self._add("/annotations/scene", t_ns, fmt.encode_scene(t_ns, boxes))
         if gt_boxes is not None:
             self._add("/gt/instances", t_ns, fmt.encode_boxes(t_ns, gt_boxes))
@@ -146,7 +169,8 @@ class SequenceWriter:
             return self.path
         try:
             self._mcap.finish()
-            durable.fsync_file(self._file)
+            durable.fsync_file(self._file)  # type: ignore[arg-type]
+            self._size = self._file.tell()
             self._file.close()
             durable.durable_replace(self.part_path, self.path)
         except OSError as e:
@@ -170,6 +194,15 @@ class SequenceWriter:
     def keyframes(self) -> int:
         return self._keyframes
 
+    def summary(self) -> dict[str, Any]:
+        """What the store catalogues about the finished file (the fields of `store._describe`)."""
+        if not self._closed or not self.path.exists():
+            raise OutputError(f"{self.path} is not finished")
+        return dict(content_sha256=self._file.sha256.hexdigest(), bytes=self._size,
+                    start_ns=self._first_ns or 0, end_ns=self._last_ns or 0, keyframes=self._keyframes,
+                    source=self.meta.source, cameras=tuple(self.meta.cameras), classes=dict(self._labels),
+                    annotated_classes=tuple(self.meta.annotated_classes), sim_version=self.meta.sim_version)
+
     def __enter__(self) -> SequenceWriter:
         return self
 
@@ -191,6 +224,8 @@ class SequenceWriter:
             self._mcap.add_message(self._channels[topic], log_time=t_ns, publish_time=t_ns, data=data)
         except OSError as e:
             raise durable.os_error(e, self.part_path) from e
+        self._first_ns = t_ns if self._first_ns is None else min(self._first_ns, t_ns)
+        self._last_ns = t_ns if self._last_ns is None else max(self._last_ns, t_ns)
         if self._last_flush_ns is None:
             self._last_flush_ns = t_ns
         elif t_ns - self._last_flush_ns >= self._flush_ns:

@@ -6,6 +6,7 @@ catalog is the store's journal. Files on disk change only in the order the store
 
 from __future__ import annotations
 
+import functools
 import json
 import sqlite3
 from dataclasses import dataclass
@@ -21,6 +22,17 @@ PIN_REASONS = ("replay", "pack", "validation", "job", "operator")
 def _migrations() -> list[str]:
     folder = resources.files(__package__).joinpath("schema")
     return [folder.joinpath(n).read_text() for n in sorted(p.name for p in folder.iterdir() if p.name.endswith(".sql"))]
+
+
+@functools.lru_cache(maxsize=4096)
+def _names(text: str) -> tuple[str, ...]:
+    """Camera and class lists repeat across rows: parse each distinct one once (store ls on 100k rows)."""
+    return tuple(json.loads(text))
+
+
+@functools.lru_cache(maxsize=4096)
+def _counts(text: str) -> tuple[tuple[str, int], ...]:
+    return tuple(json.loads(text).items())
 
 
 @dataclass(frozen=True)
@@ -45,9 +57,9 @@ class SequenceRow:
     @classmethod
     def from_sql(cls, r: sqlite3.Row) -> SequenceRow:
         d = dict(r)
-        d["cameras"] = tuple(json.loads(d["cameras"]))
-        d["classes"] = json.loads(d["classes"])
-        d["annotated_classes"] = tuple(json.loads(d["annotated_classes"]))
+        d["cameras"] = _names(d["cameras"])
+        d["classes"] = dict(_counts(d["classes"]))
+        d["annotated_classes"] = _names(d["annotated_classes"])
         return cls(**d)
 
     def to_sql(self) -> dict[str, Any]:
@@ -89,7 +101,8 @@ class Catalog:
     def __init__(self, path: Path) -> None:
         self.path = path
         try:
-            self.db = sqlite3.connect(path, timeout=10.0, isolation_level=None)
+            # serialized SQLite (threadsafety 3): the recorder's writer thread may use a store opened elsewhere
+            self.db = sqlite3.connect(path, timeout=10.0, isolation_level=None, check_same_thread=False)
             self.db.row_factory = sqlite3.Row
             self.db.execute("PRAGMA journal_mode=WAL")
             self.db.execute("PRAGMA synchronous=FULL")

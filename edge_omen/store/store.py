@@ -109,10 +109,15 @@ class Store:
                 added_ns=self.clock()))
         return path
 
-    def finish(self, sequence_id: str, *, integrity: str = "ok", note: str | None = None) -> SequenceRow:
-        """Mark a recorded sequence complete once its file has its final name."""
+    def finish(self, sequence_id: str, *, integrity: str = "ok", note: str | None = None,
+               summary: dict | None = None) -> SequenceRow:
+        """Mark a recorded sequence complete once its file has its final name.
+
+        `summary` is the writer's own account of the file (SequenceWriter.summary()); without it the
+        file is read back to describe it.
+        """
         row = self._row(sequence_id)
-        fields = _describe(self.path_of(row))
+        fields = summary if summary is not None else _describe(self.path_of(row))
         with self.catalog.transaction():
             self.catalog.update_sequence(sequence_id, state="complete", integrity=integrity, integrity_note=note,
                                          **fields)

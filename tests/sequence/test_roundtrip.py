@@ -145,3 +145,22 @@ def test_storage_contract_lists_exactly_the_topics_the_writer_registers():
     for t in fmt.TOPICS:
         if t.encoding == "json":
             assert (Path(__file__).parents[2] / "storage" / "schemas" / f"{t.schema}.json").exists()
+
+
+def test_writer_summary_equals_what_a_reader_finds(tmp_path):
+    from edge_omen.store.store import _describe
+
+    path = tmp_path / "rt.mcap"
+    cams = sample_cameras(32, 24)
+    meta = SequenceMeta(sequence_id="rt", source="drive", cameras=tuple(c.name for c in cams),
+                        annotated_classes=("car",), start_ns=5)
+    w = SequenceWriter(path, meta, cams)
+    for i in range(3):
+        t = 5 + i * 500_000_000
+        for c in cams:
+            w.write_image(c.name, t, b"\xff\xd8 not really a jpeg")
+        w.write_pose(t, Pose.identity())
+        w.write_can(CanFrame(t + 7, 1, b"\x01"))
+        w.write_keyframe(t, {c.name: t for c in cams}, boxes=[Box3D(1, "car", (1, 2, 0.5), (4, 2, 1.5), 0.0)] * i)
+    w.close()
+    assert w.summary() == _describe(path)

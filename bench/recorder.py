@@ -1,0 +1,164 @@
+"""Recorder throughput and store operations at scale. Prints one JSON line.
+
+Feeds the recorder as fast as it accepts: six cameras of pre-encoded 1600x900 JPEG at 12 Hz (every
+frame kept) plus 1000 CAN frames and 50 poses per second of drive. Reports the sustainable rate as a
+multiple of real time (headroom), CPU seconds per second of drive, drops, and the bytes per second
+written against a plain sequential write of the same number of bytes, measured in the same run.
+Then times `store ls` and one eviction pass over a 100,000-sequence catalog.
+
+    .venv/bin/python bench/recorder.py [--seconds 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from edge_omen.geometry import camera_rotation, make_transform
+from edge_omen.record.recorder import Recorder, RecorderSettings
+from edge_omen.record.samples import CameraFrame, PoseSample
+from edge_omen.sequence.records import CameraCalibration, CanFrame, Pose
+from edge_omen.store.catalog import SequenceRow
+from edge_omen.store.retention import enforce
+from edge_omen.store.store import Store
+
+CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT")
+FPS, CAN_HZ, POSE_HZ = 12, 1000, 50
+W, H = 1600, 900
+
+
+def cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+VARIANTS = 8  # distinct frames per camera, so zstd cannot find whole repeated frames in a chunk
+
+
+def street_jpegs(rng: np.random.Generator, n: int = len(CAMERAS) * VARIANTS) -> list[bytes]:
+    """1600x900 JPEGs with the texture of a street scene (gradients, edges, noise), ~q90."""
+    out = []
+    for i in range(n):
+        img = np.zeros((H, W, 3), np.uint8)
+        img[: H // 2] = np.linspace(200, 120, H // 2, dtype=np.uint8)[:, None, None]
+        img[H // 2:] = 70
+        for _ in range(40):
+            x, y = int(rng.integers(0, W - 200)), int(rng.integers(H // 3, H - 100))
+            cv2.rectangle(img, (x, y), (x + int(rng.integers(40, 300)), y + int(rng.integers(30, 200))),
+                          tuple(int(c) for c in rng.integers(0, 255, 3)), -1)
+        img = cv2.add(img, rng.integers(0, 12, img.shape, dtype=np.uint8))
+        out.append(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes())
+    return out
+
+
+def rig() -> list[CameraCalibration]:
+    k = (1266.0, 0.0, 800.0, 0.0, 1266.0, 450.0, 0.0, 0.0, 1.0)
+    return [CameraCalibration(c, W, H, k, Pose.from_matrix(make_transform(camera_rotation(math.radians(60 * i)),
+                                                                          (1.0, 0.0, 1.6))))
+            for i, c in enumerate(CAMERAS)]
+
+
+def bench_recorder(seconds: int, root: Path, jpegs: list[bytes], compression: str) -> dict:
+    store = Store(root / f"store-{compression}", quota_bytes=10**12)
+    rec = Recorder(store, rig(), RecorderSettings(frame_hz=FPS, duration_s=20.0, camera_queue_frames=256,
+                                                  compression=compression))
+    stop = threading.Event()
+    writer = threading.Thread(target=rec.run, args=(stop,))
+    t0_ns = 1_800_000_000_000_000_000
+    cpu0, wall0 = cpu_s(), time.perf_counter()
+    writer.start()
+    can_per_frame = CAN_HZ // FPS
+    for k in range(seconds * FPS):
+        t = t0_ns + k * 10**9 // FPS
+        while rec._cam_q.qsize() > 200:  # accept as fast as the recorder takes, no faster
+            time.sleep(0.0005)
+        for j in range(can_per_frame):
+            tc = t + j * 10**9 // CAN_HZ
+            rec.submit_can(CanFrame(tc, 0x100 + j % 16, (j & 0xFFFF).to_bytes(2, "little") + b"\x00" * 6,
+                                    channel="can0"))
+        if k % (FPS // 4 or 1) == 0:
+            for j in range(POSE_HZ // 4):
+                tp = t + j * 10**9 // POSE_HZ
+                rec.submit_pose(PoseSample(tp, Pose.from_xy_yaw(tp / 1e9 % 1000, 0.0, 0.0), "odometry"))
+        for i, c in enumerate(CAMERAS):
+            data = jpegs[(k % VARIANTS) * len(CAMERAS) + i]
+            rec.submit_frame(CameraFrame(c, t + i * 2_000_000, data))
+    stop.set()
+    writer.join()
+    wall = time.perf_counter() - wall0
+    cpu = cpu_s() - cpu0
+    written = sum(r.bytes for r in store.catalog.sequences())
+    # the same bytes, written plainly: 1 MiB blocks, fsync once per second of drive
+    plain = root / f"plain-{compression}.bin"
+    block = os.urandom(1 << 20)
+    per_second = written // seconds
+    p0 = time.perf_counter()
+    with open(plain, "wb") as f:
+        for _ in range(seconds):
+            left = per_second
+            while left > 0:
+                n = min(left, len(block))
+                f.write(block[:n])
+                left -= n
+            f.flush()
+            os.fsync(f.fileno())
+    plain_s = time.perf_counter() - p0
+    plain.unlink()
+    s = rec.stats
+    return {"compression": compression, "drive_s": seconds, "headroom_x": round(seconds / wall, 2), "cpu_s_per_drive_s": round(cpu / seconds, 3),
+            "frames_dropped": s.frames_dropped, "can_dropped": s.can_dropped, "keyframes": s.keyframes,
+            "bytes_per_drive_s": written // seconds, "write_mb_per_s": round(written / wall / 1e6, 1),
+            "plain_write_mb_per_s": round(written / plain_s / 1e6, 1),
+            "write_ratio": round((written / wall) / (written / plain_s), 2)}
+
+
+def bench_catalog(root: Path, n: int = 100_000) -> dict:
+    store = Store(root / "big", quota_bytes=10**15)
+    rows = [SequenceRow(id=f"drive-{i:06d}", file=f"sequences/drive-{i:06d}.mcap", content_sha256="0" * 64,
+                        bytes=30 * 2**20, start_ns=i * 20 * 10**9, end_ns=(i + 1) * 20 * 10**9, keyframes=40,
+                        source="drive", cameras=CAMERAS, classes={}, annotated_classes=(), sim_version=None,
+                        state="complete", integrity="ok", integrity_note=None, added_ns=0).to_sql() for i in range(n)]
+    cols = ", ".join(rows[0])
+    with store.catalog.transaction() as db:
+        db.executemany(f"INSERT INTO sequences ({cols}) VALUES ({', '.join('?' * len(rows[0]))})",
+                       [list(r.values()) for r in rows])
+        db.executemany("INSERT INTO pins VALUES (?, 'replay', 'b', 0)", [(f"drive-{i:06d}",) for i in range(0, n, 97)])
+    t0 = time.perf_counter()
+    listed = store.catalog.sequences()
+    ls_s = time.perf_counter() - t0
+    store.quota_bytes = store.catalog.total_bytes() - 1000 * 30 * 2**20  # one pass must evict 1000
+    t0 = time.perf_counter()
+    report = enforce(store)
+    evict_s = time.perf_counter() - t0
+    assert len(listed) == n and len(report.evicted) == 1000
+    return {"catalog_sequences": n, "store_ls_s": round(ls_s, 3), "evict_1000_of_100k_s": round(evict_s, 3),
+            "evict_ms_per_sequence": round(evict_s / 1000 * 1e3, 3)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=int, default=20)
+    args = ap.parse_args()
+    jpegs = street_jpegs(np.random.default_rng(0))
+    with tempfile.TemporaryDirectory(dir=os.environ.get("BENCH_DIR")) as d:
+        runs = [bench_recorder(args.seconds, Path(d), jpegs, c) for c in ("none", "zstd")]
+        out = {"bench": "recorder", "runs": runs,
+               "zstd_vs_none_headroom": round(runs[1]["headroom_x"] / runs[0]["headroom_x"], 2),
+               **bench_catalog(Path(d))}
+    json.dump(out, sys.stdout)
+    sys.stdout.write("\n")
+
+
+if __name__ == "__main__":
+    main()
