@@ -29,6 +29,8 @@ PED_DECEL = 2.0  # m/s²
 KERB_WAIT_M = 0.4  # a waiting pedestrian stands this far before the carriageway
 GAP_ACCEPT_S = 5.0  # a pedestrian crosses unsignalised when no vehicle is closer in time than this
 NO_GAP = math.inf
+PULL_OUT_M = 12.0  # road length over which a vehicle leaves the kerb
+MIN_LATERAL_M = 15.0  # the shortest lane change
 
 
 @dataclass
@@ -89,19 +91,28 @@ def idm_accel(v: float, v_des: float, gap: float, v_lead: float, a: float, b: fl
 
 @dataclass
 class LateralMove:
-    """A smooth move of the lateral offset from d0 to d1 (lane change, pulling out or over)."""
+    """A smooth move of the lateral offset from d0 to d1 over a stretch of road (lane change, pulling
+    out or over). Tied to distance, not time, so the heading it adds (atan of the slope) stays that of a
+    real vehicle whatever its speed."""
 
-    t0: float
-    duration: float
+    s0: float
+    length: float
     d0: float
     d1: float
 
-    def offset(self, t: float) -> float:
-        u = min(max((t - self.t0) / self.duration, 0.0), 1.0)
+    def offset(self, s: float) -> float:
+        u = min(max((s - self.s0) / self.length, 0.0), 1.0)
         return self.d0 + (self.d1 - self.d0) * (1.0 - math.cos(math.pi * u)) / 2.0
 
-    def done(self, t: float) -> bool:
-        return t >= self.t0 + self.duration
+    def slope(self, s: float) -> float:
+        """d(offset)/ds."""
+        u = (s - self.s0) / self.length
+        if not 0.0 < u < 1.0:
+            return 0.0
+        return (self.d1 - self.d0) * math.pi * math.sin(math.pi * u) / (2.0 * self.length)
+
+    def done(self, s: float) -> bool:
+        return s >= self.s0 + self.length
 
 
 @dataclass
@@ -148,7 +159,7 @@ class Driver(Agent):
             return
         if self.pull_out:
             self.pull_out = False
-            self.move = LateralMove(t, self.lane_change_s, self.d, 0.0)
+            self.move = LateralMove(self.s, PULL_OUT_M, self.d, 0.0)
         ahead = ctx.ahead.get(self.track_id, Obstacle())
         gap, v_lead = ahead.gap, ahead.speed
         stop_gap = self._planned_stop_gap(t, half)
@@ -172,9 +183,8 @@ class Driver(Agent):
             self.alive = False
             return
         x, y, h = route.path.at(self.s, self.d)
-        if self.move is not None and not self.move.done(t):
-            dd = (self.move.offset(t + dt) - self.move.offset(t)) / dt
-            h += math.atan2(dd, max(self.v, 1.0))
+        if self.move is not None:
+            h += math.atan(self.move.slope(self.s))
         self._moved(x, y, h, dt)
 
     def _planned_stop_gap(self, t: float, half: float) -> float | None:
@@ -213,8 +223,8 @@ class Driver(Agent):
         route = self.route
         assert route is not None
         if self.move is not None:
-            self.d = self.move.offset(t)
-            if self.move.done(t):
+            self.d = self.move.offset(self.s)
+            if self.move.done(self.s):
                 self.move = None
             return
         if not self.lane_changes or t < self.lane_changes[0] or self.v < 3.0:
@@ -229,7 +239,7 @@ class Driver(Agent):
             self.lane_changes[0] = t + 1.0
             return
         self.lane_changes.pop(0)
-        self.move = LateralMove(t, self.lane_change_s, self.d, target)
+        self.move = LateralMove(self.s, max(self.v * self.lane_change_s, MIN_LATERAL_M), self.d, target)
 
 
 @dataclass
@@ -289,8 +299,8 @@ class Walker(Agent):
             self._hold_until = t + self.pauses.pop(0)[1]
             target, self.v = 0.0, 0.0
         for c in self.crossings:
-            if self.s < c.s0 - KERB_WAIT_M and c.s0 - self.s < 4.0 and not self._may_cross(c, ctx):
-                stop_at = c.s0 - KERB_WAIT_M
+            if self.s < c.s0 and c.s0 - self.s < 4.0 and not self._may_cross(c, ctx):
+                stop_at = max(c.s0 - KERB_WAIT_M, self.s)
                 break
         if stop_at is not None:
             room = stop_at - self.s

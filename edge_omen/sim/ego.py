@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-from .agents import Driver, LateralMove, StepContext
+from .agents import PULL_OUT_M, Driver, LateralMove, StepContext
 
 EGO_SIZE = (4.8, 1.9, 1.6)  # length, width, height (m)
 WHEELBASE_M = 2.85
@@ -26,7 +26,8 @@ ROLLING_N = 0.011 * MASS_KG * 9.81
 AUX_KW = 0.4
 DRIVE_EFFICIENCY = 0.88
 REGEN_SHARE = 0.6
-PULL_S = 4.0  # duration of pulling out of or into the kerb
+PULL_S = 4.0  # duration of pulling into the kerb at speed
+PULL_OVER_MIN_M = 15.0
 IGNITION_START_S = 0.6  # cranking phase before ON
 
 PlanKind = Literal["drive", "parked", "park_then_drive", "drive_then_park"]
@@ -122,13 +123,13 @@ class Ego(Driver):
                 self.ignition = "ON"
             if t >= plan.switch_t and self.gear == "P":
                 self.gear = "D"
-                self.move = LateralMove(t, PULL_S, self.d, 0.0)
+                self.move = LateralMove(self.s, PULL_OUT_M, self.d, 0.0)
                 self._parked_since = None
         if plan.kind == "drive_then_park" and t >= plan.switch_t and self.move is None and self._parked_since is None:
             if abs(self.d - self.kerb_d) > 0.05:
-                self.move = LateralMove(t, PULL_S, self.d, self.kerb_d)
+                self.move = LateralMove(self.s, self._pull_over_m(), self.d, self.kerb_d)
         super().step(dt, ctx)
-        if self.move is not None and self.v < 0.01 and self.move.done(t):
+        if self.move is not None and self.v < 0.01 and self.move.done(self.s):
             self.d, self.move = self.move.d1, None  # stopped (holding) just as the pull-over ended
         if plan.kind == "drive_then_park" and t >= plan.switch_t and self.v < 0.01 and self.move is None:
             if self._parked_since is None:
@@ -144,9 +145,12 @@ class Ego(Driver):
             self.curvature = self.yaw_rate / self.v
         self._battery(dt)
 
+    def _pull_over_m(self) -> float:
+        return max(self.v * PULL_S, PULL_OVER_MIN_M)
+
     def stop_distance(self) -> float:
-        """Pulling over: leave room to finish moving to the kerb before standing still."""
-        return max(super().stop_distance(), self.v * PULL_S * 1.2 + 5.0)
+        """Pulling over: stand still only once at the kerb."""
+        return max(super().stop_distance(), self._pull_over_m() + 2.0)
 
     def _battery(self, dt: float) -> None:
         v = self.v

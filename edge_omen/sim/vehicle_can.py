@@ -18,6 +18,7 @@ from typing import Any
 
 import cantools
 import numpy as np
+from cantools.database.namedsignalvalue import NamedSignalValue
 
 from ..errors import BadInput
 from ..sequence.records import CanFrame
@@ -135,7 +136,8 @@ class VehicleCan:
 
 
 def decode(frame: CanFrame) -> tuple[str, dict[str, Any]]:
-    """(message name, signals) of a frame of this vehicle; a bad id or checksum is BadInput."""
+    """(message name, signals) of a frame of this vehicle, choices as their names ("P", "ON");
+    an unknown id, a wrong length or a bad checksum is BadInput."""
     db = load_dbc()
     try:
         msg = db.get_message_by_frame_id(frame.arbitration_id)
@@ -146,7 +148,7 @@ def decode(frame: CanFrame) -> tuple[str, dict[str, Any]]:
     values = msg.decode(frame.data, decode_choices=True)
     if "Checksum" in values and values["Checksum"] != checksum(msg.frame_id, frame.data):
         raise BadInput(f"CAN frame {msg.name} at {frame.timestamp_ns} ns fails its checksum")
-    return msg.name, dict(values)
+    return msg.name, {k: (str(v) if isinstance(v, NamedSignalValue) else v) for k, v in values.items()}
 
 
 def _interpolate(a: EgoState, b: EgoState, f: float) -> EgoState:
