@@ -202,20 +202,26 @@ def _one(args: tuple[DatasetSpec, int]) -> SequenceSummary:
 
 
 def generate_dataset(spec: DatasetSpec, jobs: int = 1, overwrite: bool = False) -> Iterator[SequenceSummary]:
-    """Write every sequence of `spec` (yielded as each finishes), then the dataset manifest."""
+    """Check everything, then write every sequence of `spec` (yielded as each finishes) and the manifest.
+
+    Bad arguments and unusable output directories raise here, before anything is written."""
     validate(spec)
     if jobs < 1:
         raise UsageError(f"--jobs must be at least 1, got {jobs}")
+    if spec.out.exists() and not spec.out.is_dir():
+        raise OutputError(f"{spec.out} exists and is not a directory", "pass a directory to --out")
     try:
         spec.out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise durable.os_error(e, spec.out) from e
-    if not spec.out.is_dir():
-        raise OutputError(f"{spec.out} is not a directory")
     existing = [p for p in (_target(spec, i) for i in range(spec.sequences)) if p.exists()]
     if existing and not overwrite:
         raise OutputError(f"{existing[0]} already exists ({len(existing)} of the {spec.sequences} files do)",
                           "use another --out or pass --overwrite")
+    return _generate(spec, jobs)
+
+
+def _generate(spec: DatasetSpec, jobs: int) -> Iterator[SequenceSummary]:
     work = [(spec, i) for i in range(spec.sequences)]
     done: list[SequenceSummary] = []
     if jobs == 1:

@@ -190,7 +190,7 @@ def _lamp_pools(img: np.ndarray, tex: _Canvas, scene: Scene) -> None:
     r = int(LAMP_POOL_M / RES_M)
     yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
     pool = np.exp(-(xx ** 2 + yy ** 2) / (2 * (r / 2.2) ** 2)).astype(np.float32)[..., None] * \
-        np.array([60.0, 120.0, 150.0], np.float32)
+        np.array([45.0, 70.0, 85.0], np.float32)
     for p in scene.props:
         if p.kind != "lamp":
             continue

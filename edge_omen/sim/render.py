@@ -78,7 +78,7 @@ class _View:
         self.k = cal.k_matrix
         self.cam_from_ego = cal.ego_to_camera()
         ego_from_cam = cal.extrinsic.matrix()
-        u, v = np.meshgrid(np.arange(self.w) + 0.5, np.arange(self.h) + 0.5)
+        u, v = np.meshgrid(np.arange(self.w, dtype=np.float64), np.arange(self.h, dtype=np.float64))  # centres
         rays_cam = np.stack([(u - self.k[0, 2]) / self.k[0, 0], (v - self.k[1, 2]) / self.k[1, 1],
                              np.ones_like(u)], axis=-1)
         rays = rays_cam @ ego_from_cam[:3, :3].T  # (H, W, 3) in ego axes

@@ -23,7 +23,7 @@ TAILLIGHT: BGR = (35, 30, 190)
 SKIN: tuple[BGR, ...] = ((150, 185, 225), (110, 150, 200), (70, 100, 150), (50, 70, 105))
 HAIR: tuple[BGR, ...] = ((20, 20, 25), (40, 60, 90), (90, 140, 190), (180, 180, 180))
 HELMET: tuple[BGR, ...] = ((240, 240, 240), (20, 20, 20), (0, 140, 255), (200, 60, 20), (40, 40, 220))
-LIT_WINDOW: BGR = (120, 200, 240)
+LIT_WINDOW: BGR = (95, 165, 205)
 
 # Panel kinds: how a panel's colour changes with light and state.
 PLAIN, LAMP, WINDOW, SIGNAL_RED, SIGNAL_AMBER, SIGNAL_GREEN = range(6)
@@ -250,14 +250,17 @@ def building(size: tuple[float, float, float], colour: BGR, rng: np.random.Gener
     b = _Builder(size)
     b.box((-l / 2, l / 2), (-w / 2, w / 2), (0.0, h), colour, 0)
     floors = max(int(h / floor_h), 1)
-    for f in range(floors):
-        z0 = f * floor_h + 0.9
-        z1 = z0 + 0.45 * floor_h
-        if z1 > h - 0.4:
-            break
-        lit = bool(rng.random() < 0.45)
-        for axis, at, span in (("+x", l / 2, w), ("-x", -l / 2, w), ("+y", w / 2, l), ("-y", -w / 2, l)):
-            b.panel(axis, at, (-span / 2 + 0.8, span / 2 - 0.8), (z0, z1), GLASS, WINDOW, lit=lit)
+    bay = float(rng.uniform(3.0, 6.0))  # width of one window bay along a facade
+    for axis, at, span in (("+x", l / 2, w), ("-x", -l / 2, w), ("+y", w / 2, l), ("-y", -w / 2, l)):
+        bays = max(int((span - 1.0) / bay), 1)
+        edges = np.linspace(-span / 2 + 0.6, span / 2 - 0.6, bays + 1)
+        for f in range(floors):
+            z0 = f * floor_h + 0.9
+            z1 = z0 + 0.45 * floor_h
+            if z1 > h - 0.4:
+                break
+            for a, c in zip(edges[:-1], edges[1:]):
+                b.panel(axis, at, (a + 0.35, c - 0.35), (z0, z1), GLASS, WINDOW, lit=bool(rng.random() < 0.3))
     return b.build()
 
 

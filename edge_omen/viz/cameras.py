@@ -15,8 +15,9 @@ NEAR_M = 0.1
 SHIFT = 3
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 # Edges of geometry.box_corners' order (bottom face 0-3 counter-clockwise from front-left, top 4-7).
-EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))
-FRONT_EDGES = ((0, 7), (3, 4))  # a cross on the front face shows the heading
+EDGES = ((1, 2), (5, 6), (0, 1), (3, 2), (4, 5), (7, 6), (1, 5), (2, 6))
+FRONT_EDGES = ((0, 3), (4, 7), (0, 4), (3, 7))  # the front face, drawn lighter: it shows the heading
+BOX_ALPHA = 0.8  # boxes are blended over the image so the object stays visible under its box
 SURROUND_ROWS = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
 LABEL_BAR = (24, 24, 24)
 
@@ -43,14 +44,16 @@ def draw_box(img: np.ndarray, cam: CameraCalibration, center: Sequence[float], s
     pts = geometry.transform(cam.ego_to_camera(), corners)
     k = cam.k_matrix
     drawn = False
-    for i, j in EDGES + FRONT_EDGES:
-        seg = _segment(pts[i], pts[j])
-        if seg is None:
-            continue
-        uv = [(k[0, 0] * p[0] / p[2] + k[0, 2], k[1, 1] * p[1] / p[2] + k[1, 2]) for p in seg]
-        fixed = [(int(round(u * scale * (1 << SHIFT))), int(round(v * scale * (1 << SHIFT)))) for u, v in uv]
-        cv2.line(img, fixed[0], fixed[1], colour, thickness, cv2.LINE_AA, SHIFT)
-        drawn = True
+    light = tuple(min(int(c + (255 - c) * 0.6), 255) for c in colour)
+    for edges, col in ((EDGES, colour), (FRONT_EDGES, light)):
+        for i, j in edges:
+            seg = _segment(pts[i], pts[j])
+            if seg is None:
+                continue
+            uv = [(k[0, 0] * p[0] / p[2] + k[0, 2], k[1, 1] * p[1] / p[2] + k[1, 2]) for p in seg]
+            fixed = [(int(round(u * scale * (1 << SHIFT))), int(round(v * scale * (1 << SHIFT)))) for u, v in uv]
+            cv2.line(img, fixed[0], fixed[1], col, thickness, cv2.LINE_AA, SHIFT)
+            drawn = True
     if drawn and label:
         top = pts[4:][np.argmin(pts[4:, 1])]
         if top[2] > NEAR_M:
@@ -65,7 +68,8 @@ def overlay(img: np.ndarray, cam: CameraCalibration, boxes: Sequence[Box3D] = ()
             predictions: Sequence[Prediction] = (), *, scale: float = 2.0, unlabelled: Sequence[str] = (),
             show_ids: bool = True) -> np.ndarray:
     """The camera image enlarged by `scale` with GT boxes (thin) and predictions (thick) drawn on it."""
-    out = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR)
+    base = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR)
+    out = base.copy()
     for b in boxes:
         if b.visibility <= 0.0:
             continue
@@ -74,7 +78,7 @@ def overlay(img: np.ndarray, cam: CameraCalibration, boxes: Sequence[Box3D] = ()
     for p in predictions:
         draw_box(out, cam, p.center, p.size, p.yaw, class_colour(p.label), scale, 2,
                  f"{p.track_id} {p.score:.2f}" if show_ids else None)
-    return out
+    return cv2.addWeighted(out, BOX_ALPHA, base, 1.0 - BOX_ALPHA, 0.0)
 
 
 def _rows(names: Sequence[str]) -> list[list[str]]:

@@ -59,8 +59,8 @@ def test_every_mask_pixel_lies_inside_its_projected_3d_box(sim_files, name):
                 uv, depth = cam.project(boxes[tid].corners())
                 if (depth < 0.2).any():
                     continue  # straddles the camera plane: its hull is not the projection
-                hull = np.zeros_like(mask, np.uint8)
-                cv2.fillConvexPoly(hull, cv2.convexHull(np.round(uv).astype(np.int32)), 1)
+                hull = np.zeros_like(mask, np.uint8)  # pixel centres at integer coordinates, as OpenCV draws
+                cv2.fillConvexPoly(hull, cv2.convexHull(np.round(uv * 16).astype(np.int32)), 1, cv2.LINE_8, 4)
                 hull = cv2.dilate(hull, np.ones((3, 3), np.uint8))
                 outside = np.count_nonzero((mask == tid) & (hull == 0))
                 assert outside == 0, f"{name} kf {kf.index} {cname}: {outside} pixels of track {tid} outside its box"

@@ -1,0 +1,105 @@
+"""--classes limits what is annotated, --only what exists; bad input gives one line and its exit code."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from edge_omen.cli import main
+from edge_omen.errors import EXIT_BAD_INPUT, EXIT_CANT_CREATE, EXIT_NO_INPUT, EXIT_USAGE
+from edge_omen.sequence.reader import SequenceReader
+from edge_omen.sim.generate import DatasetSpec, generate_sequence
+from edge_omen.sim.rig import preset
+from edge_omen.sim.scene import SceneOptions
+
+
+def _labels(path):
+    annotated, gt = set(), set()
+    boxes = []
+    for kf in SequenceReader(path).keyframes(with_images=False):
+        annotated |= {b.label for b in kf.boxes}
+        gt |= {b.label for b in kf.gt_boxes}
+        boxes.append(sorted((b.track_id, b.label, b.center) for b in kf.gt_boxes))
+    return annotated, gt, boxes
+
+
+def test_classes_choose_the_annotations_and_leave_the_world_alone(tmp_path):
+    options = SceneOptions(density=1.0)
+    full = generate_sequence(tmp_path / "all.mcap", DatasetSpec(tmp_path, 1, 31, preset("tiny"), options=options), 0)
+    cars = generate_sequence(tmp_path / "cars.mcap", DatasetSpec(tmp_path, 1, 31, preset("tiny"), classes=("car",),
+                                                                 options=options), 0)
+    a_full, gt_full, boxes_full = _labels(full.path)
+    a_cars, gt_cars, boxes_cars = _labels(cars.path)
+    assert a_cars == {"car"} and len(gt_cars) > 2 and gt_cars == gt_full == a_full
+    assert boxes_cars == boxes_full, "annotating fewer classes must not change the world"
+    assert SequenceReader(cars.path).meta.annotated_classes == ("car",)
+
+
+def test_only_limits_which_classes_appear_at_all(tmp_path):
+    spec = DatasetSpec(tmp_path, 1, 32, preset("tiny"), classes=("pedestrian",), only=("car", "pedestrian"),
+                       options=SceneOptions(density=1.0))
+    s = generate_sequence(tmp_path / "only.mcap", spec, 0)
+    annotated, gt, _ = _labels(s.path)
+    assert gt == {"car", "pedestrian"} and annotated == {"pedestrian"}
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_generate_preview_and_mix_from_the_command_line(tmp_path, capsys):
+    code, out, err = run(capsys, "sim", "generate", "--out", str(tmp_path / "d"), "--sequences", "2", "--seed", "4",
+                         "--preset", "tiny", "--keyframes", "3", "--classes", "car,pedestrian", "--json")
+    r = json.loads(out)
+    assert code == 0 and r["sequences"] == 2 and r["keyframes"] == 6 and r["classes"] == ["car", "pedestrian"]
+    assert r["files"] == ["sim-4-00000.mcap", "sim-4-00001.mcap"] and r["bytes_per_keyframe"] > 1000
+    png = tmp_path / "p.png"
+    code, out, _ = run(capsys, "sim", "preview", str(tmp_path / "d" / r["files"][0]), "--out", str(png),
+                       "--keyframe", "2", "--json")
+    assert code == 0 and json.loads(out)["png"] == str(png) and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    code, out, _ = run(capsys, "sim", "mix", str(tmp_path / "d"), "--json")
+    mix = json.loads(out)
+    assert code == 0 and mix["sequences"] == 2 and mix["keyframes"] == 6
+    assert sum(v["share"] for v in mix["classes"].values()) == pytest.approx(1.0, abs=1e-3)
+
+
+@pytest.mark.parametrize("argv, code, message", [
+    (["sim", "generate", "--out", "{tmp}/x", "--sequences", "1", "--seed", "1", "--preset", "huge"], EXIT_USAGE,
+     "unknown sim preset 'huge'"),
+    (["sim", "generate", "--out", "{tmp}/x", "--sequences", "1", "--seed", "1", "--classes", "unicorn"], EXIT_USAGE,
+     "--classes: unknown class unicorn"),
+    (["sim", "generate", "--out", "{tmp}/x", "--sequences", "0", "--seed", "1"], EXIT_USAGE,
+     "--sequences must be at least 1"),
+    (["sim", "generate", "--out", "{tmp}/x", "--sequences", "1", "--seed", "-3"], EXIT_USAGE,
+     "--seed must be a non-negative integer"),
+    (["sim", "generate", "--out", "{tmp}/x", "--sequences", "1", "--seed", "1", "--classes", "bus", "--only", "car"],
+     EXIT_USAGE, "--classes names bus, which --only leaves out"),
+    (["sim", "generate", "--out", "{tmp}/file", "--sequences", "1", "--seed", "1"], EXIT_CANT_CREATE, "{tmp}/file"),
+    (["sim", "preview", "{tmp}/none.mcap", "--out", "{tmp}/p.png"], EXIT_NO_INPUT, "sequence file not found"),
+    (["sim", "preview", "{tmp}/file", "--out", "{tmp}/p.png"], EXIT_BAD_INPUT, "not an MCAP file"),
+    (["sim", "preview", "{seq}", "--out", "{tmp}/p.jpg"], EXIT_USAGE, "--out must name a .png file"),
+    (["sim", "preview", "{seq}", "--out", "{tmp}/p.png", "--keyframe", "7"], EXIT_USAGE,
+     "--keyframe 7 is not one of them"),
+    (["sim", "preview", "{seq}", "--out", "{tmp}/no/dir/p.png"], EXIT_CANT_CREATE, "is not a directory"),
+    (["sim", "mix", "{tmp}/empty"], EXIT_USAGE, "no .mcap sequence files"),
+    (["sim", "mix", "{tmp}/none"], EXIT_NO_INPUT, "not found"),
+])
+def test_bad_input_gives_one_line_and_the_documented_code(tmp_path, capsys, sim_files, argv, code, message):
+    (tmp_path / "file").write_text("not a sequence")
+    (tmp_path / "empty").mkdir()
+    fill = lambda s: s.replace("{tmp}", str(tmp_path)).replace("{seq}", str(sim_files["parked"]))  # noqa: E731
+    got, out, err = run(capsys, *[fill(a) for a in argv])
+    assert got == code, err
+    assert fill(message) in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_existing_files_are_kept_unless_overwrite(tmp_path, capsys):
+    args = ["sim", "generate", "--out", str(tmp_path), "--sequences", "1", "--seed", "2", "--preset", "tiny",
+            "--keyframes", "1"]
+    assert run(capsys, *args)[0] == 0
+    code, _, err = run(capsys, *args)
+    assert code == EXIT_CANT_CREATE and "already exists" in err and "--overwrite" in err
+    assert run(capsys, *args, "--overwrite")[0] == 0
