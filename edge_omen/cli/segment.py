@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,32 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--keyframes", type=int, metavar="N", help="only the first N keyframes")
     add_json_flag(run)
     run.set_defaults(func=cmd_run)
+
+    tr = s.add_parser("train", help="train the simulated-world segmenter on simulated sequences, export ONNX")
+    tr.add_argument("--data", type=Path, nargs="+", required=True, metavar="PATH",
+                    help="simulated sequences (.mcap files or directories of them)")
+    tr.add_argument("--out", type=Path, required=True, metavar="M.onnx")
+    tr.add_argument("--layout", choices=("v8", "end2end"), default="v8", help="output layout (default: v8)")
+    tr.add_argument("--minutes", type=float, default=30.0, help="training time budget (default: 30)")
+    tr.add_argument("--imgsz", default="128,352", metavar="H,W", help="model input size (default: 128,352)")
+    tr.add_argument("--width", type=int, default=16, help="network width (channels at stride 2; default: 16)")
+    tr.add_argument("--batch", type=int, default=16)
+    tr.add_argument("--every", type=int, default=1, metavar="N", help="use every N-th keyframe (default: 1)")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--export-both", action="store_true",
+                    help="also write the other layout beside --out (M.end2end.onnx or M.v8.onnx), same weights")
+    add_json_flag(tr)
+    tr.set_defaults(func=cmd_train)
+
+    ev = s.add_parser("eval", help="mask precision and recall per class at IoU 0.5 on simulated sequences")
+    ev.add_argument("--model", type=Path, help="ONNX file (default: segment.model)")
+    ev.add_argument("--data", type=Path, nargs="+", required=True, metavar="PATH")
+    ev.add_argument("--runtime", choices=("opencv", "onnxruntime"), help="default: segment.runtime")
+    ev.add_argument("--every", type=int, default=1, metavar="N", help="every N-th keyframe (default: 1)")
+    ev.add_argument("--min-pixels", type=int, default=None, metavar="P",
+                    help="ignore ground-truth instances with fewer visible pixels (default: 30)")
+    add_json_flag(ev)
+    ev.set_defaults(func=cmd_eval)
 
 
 def _settings(args: argparse.Namespace) -> Any:
@@ -144,3 +171,66 @@ def _run_text(r: dict[str, Any]) -> str:
     if r["overlays"]:
         lines.append(f"wrote {len(r['overlays'])} overlay PNGs to {Path(r['overlays'][0]).parent}")
     return "\n".join(lines)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import shlex
+    import sys
+
+    from .. import sim
+    from ..train.data import find_sequences
+    from ..segment.train import TrainConfig, train
+    from ..sequence.reader import SequenceReader
+    from ..sim.classes import CLASS_NAMES
+
+    try:
+        h, w = (int(v) for v in args.imgsz.split(","))
+    except ValueError:
+        raise UsageError(f"--imgsz {args.imgsz!r} is not H,W") from None
+    files = find_sequences(args.data)
+    versions = {SequenceReader(f).meta.sim_version for f in files}
+    if None in versions or len(versions) != 1:
+        raise UsageError(f"--data must be simulated sequences of one world version, found {sorted(map(str, versions))}")
+    (version,) = versions
+    if version != sim.SIM_VERSION:
+        sys.stderr.write(f"edge-omen: warning: the data is sim {version}, this build's world is {sim.SIM_VERSION}\n")
+    command = "edge-omen segment train " + " ".join(shlex.quote(a) for a in sys.argv[3:] if a != "--json") \
+        if sys.argv[1:3] == ["segment", "train"] else "edge-omen segment train (called from Python)"
+    cfg = TrainConfig(tuple(args.data), args.out, CLASS_NAMES, args.layout, args.minutes, (h, w), args.width,
+                      args.batch, every=args.every, seed=args.seed,
+                      extra_metadata={"sim_version": version, "train_command": command}, export_both=args.export_both)
+    report = train(cfg, log=(lambda m: sys.stderr.write(m + "\n")))
+    emit(args, asdict(report) | {"sim_version": version, "train_command": command},
+         lambda r: f"trained {r['out']}: {r['steps']} steps, {r['images']} images in {r['seconds'] / 60:.1f} min, "
+                   f"{r['parameters']} parameters, {r['bytes'] / 1e6:.2f} MB ({r['layout']} layout, sim {version})")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from ..train.data import find_sequences
+    from ..segment.evaluate import MIN_PIXELS, evaluate
+    from ..segment.segmenter import OnnxSegmenter
+
+    cfg = _settings(args)
+    seg = OnnxSegmenter.from_config(cfg)
+    if args.every < 1:
+        raise UsageError("--every must be at least 1")
+    result = evaluate(seg, find_sequences(args.data), every=args.every,
+                      min_pixels=MIN_PIXELS if args.min_pixels is None else args.min_pixels)
+    result = {"model": str(cfg.model), "runtime": seg.runtime, "layout": seg.info.layout,
+              "score_threshold": cfg.score_threshold} | result
+    emit(args, result, _eval_text)
+    return 0
+
+
+def _eval_text(r: dict[str, Any]) -> str:
+    def f(v: Any) -> str:
+        return "-" if v is None else f"{v:.3f}"
+
+    rows = [[c, s["instances"], s["tp"], s["fp"], s["fn"], f(s["precision"]), f(s["recall"]), s["confused"],
+             s["small"], f(s["small_recall"])] for c, s in (r["classes"] | {"all": r["all"]}).items()]
+    head = (f"{Path(r['model']).name} on {r['runtime']} ({r['layout']}), {r['keyframes']} keyframes / {r['images']} "
+            f"images, mask IoU >= {r['iou']}, score > {r['score_threshold']}, instances of >= {r['min_pixels']} px, "
+            f"{r['ms_per_keyframe']} ms per keyframe")
+    return head + "\n" + table(rows, ["class", "instances", "tp", "fp", "fn", "precision", "recall", "confused",
+                                      "small", "small recall"])

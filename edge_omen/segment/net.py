@@ -58,10 +58,6 @@ class Block(nn.Module):
         return x + self.pw(self.dw(x))
 
 
-def _branch(c: int, out: int) -> nn.Sequential:
-    return nn.Sequential(ConvBN(c, c, 3), nn.Conv2d(c, out, 1))
-
-
 @dataclass
 class RawOutput:
     """What the training loss needs, flattened over all levels' anchors."""
@@ -89,14 +85,17 @@ class SegNet(nn.Module):
         f = 4 * c  # pyramid width
         self.lat = nn.ModuleList([ConvBN(4 * c, f, 1), ConvBN(6 * c, f, 1), ConvBN(8 * c, f, 1)])
         self.fuse = nn.ModuleList([Block(f), Block(f)])
-        self.box = nn.ModuleList([_branch(f, 4) for _ in STRIDES])
-        self.cls_o2m = nn.ModuleList([_branch(f, cfg.nc) for _ in STRIDES])
-        self.cls_o2o = nn.ModuleList([_branch(f, cfg.nc) for _ in STRIDES])
-        self.coef = nn.ModuleList([_branch(f, NUM_MASKS) for _ in STRIDES])
-        self.proto = nn.Sequential(ConvBN(f + 2 * c, f, 3), ConvBN(f, f, 3), nn.Conv2d(f, NUM_MASKS, 1))
+        # per level, shared by its four heads: depthwise 3x3 + pointwise (YOLO26's cheap head convs)
+        self.stem = nn.ModuleList([nn.Sequential(ConvBN(f, f, 3, groups=f), ConvBN(f, f, 1)) for _ in STRIDES])
+        self.box = nn.ModuleList([nn.Conv2d(f, 4, 1) for _ in STRIDES])
+        self.cls_o2m = nn.ModuleList([nn.Conv2d(f, cfg.nc, 1) for _ in STRIDES])
+        self.cls_o2o = nn.ModuleList([nn.Conv2d(f, cfg.nc, 1) for _ in STRIDES])
+        self.coef = nn.ModuleList([nn.Conv2d(f, NUM_MASKS, 1) for _ in STRIDES])
+        self.proto = nn.Sequential(ConvBN(f + 2 * c, NUM_MASKS, 1), ConvBN(NUM_MASKS, NUM_MASKS, 3),
+                                   nn.Conv2d(NUM_MASKS, NUM_MASKS, 1))
         for branches in (self.cls_o2m, self.cls_o2o):
             for b in branches:
-                nn.init.constant_(b[-1].bias, -4.6)  # prior score 0.01, as Ultralytics' bias_init
+                nn.init.constant_(b.bias, -4.6)  # prior score 0.01, as Ultralytics' bias_init
         anchors, strides = make_anchors(cfg.imgsz)
         self.register_buffer("anchors", anchors, persistent=False)  # (N, 2) anchor centres, input pixels
         self.register_buffer("strides", strides, persistent=False)  # (N, 1)
@@ -111,13 +110,13 @@ class SegNet(nn.Module):
         f32 = self.lat[2](p32)
         f16 = self.fuse[1](self.lat[1](p16) + F.interpolate(f32, scale_factor=2.0, mode="nearest"))
         f8 = self.fuse[0](self.lat[0](p8) + F.interpolate(f16, scale_factor=2.0, mode="nearest"))
-        levels = (f8, f16, f32)
+        levels = [stem(f) for stem, f in zip(self.stem, (f8, f16, f32))]
 
         def flat(branches: nn.ModuleList) -> torch.Tensor:
             return torch.cat([b(f).flatten(2) for b, f in zip(branches, levels)], 2).transpose(1, 2)  # (B, N, C)
 
         dist = F.softplus(flat(self.box)) * self.strides  # (B, N, 4)
-        protos = self.proto(torch.cat([F.interpolate(f8, scale_factor=2.0, mode="nearest"), p4], 1))
+        protos = self.proto(torch.cat([F.interpolate(f8, scale_factor=2.0, mode="nearest"), p4], 1))  # (B, 32, H/4, W/4)
         return RawOutput(dist, flat(self.cls_o2m), flat(self.cls_o2o), flat(self.coef), protos)
 
     def forward(self, x: torch.Tensor):  # -> RawOutput, or (output0, output1) when exporting

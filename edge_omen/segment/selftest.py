@@ -120,8 +120,8 @@ def selftest_model(seed: int, imgsz: tuple[int, int] = IMGSZ, names: tuple[str, 
         raw = model.raw(torch.from_numpy(batch))
         for branches, logits, prior in ((model.cls_o2m, raw.cls_o2m, -4.0), (model.cls_o2o, raw.cls_o2o, -6.0)):
             for b in branches:
-                b[-1].weight.mul_(2.0 / float(logits.std(1).mean()))
-                b[-1].bias.copy_(torch.randn(len(names)) + prior)
+                b.weight.mul_(2.0 / float(logits.std(1).mean()))
+                b.bias.copy_(torch.randn(len(names)) + prior)
         # prototypes with zero mean and unit spread over the image, coefficients of unit spread:
         # masks with real shapes instead of all-negative logits
         last = model.proto[-1]
@@ -129,8 +129,8 @@ def selftest_model(seed: int, imgsz: tuple[int, int] = IMGSZ, names: tuple[str, 
         last.weight.div_(std[:, None, None, None])
         last.bias.sub_(mean).div_(std)
         for b in model.coef:
-            b[-1].weight.mul_(1.0 / float(raw.coef.std()))
-            b[-1].bias.zero_()
+            b.weight.mul_(1.0 / float(raw.coef.std()))
+            b.bias.zero_()
     return model
 
 
