@@ -52,6 +52,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--markdown", action="store_true", help="print the tables as Markdown")
     add_json_flag(m)
     m.set_defaults(func=cmd_mix)
+    gal = s.add_parser("gallery", help="PNG of every class in front of the camera, moving and parked")
+    gal.add_argument("--out", type=Path, required=True, metavar="PNG")
+    gal.add_argument("--seed", type=int, default=0)
+    add_json_flag(gal)
+    gal.set_defaults(func=cmd_gallery)
     r = s.add_parser("presets", help="the camera rigs and their sizes")
     add_json_flag(r)
     r.set_defaults(func=cmd_presets)
@@ -76,11 +81,13 @@ def cmd_generate(args: argparse.Namespace) -> int:
     )
     start = time.perf_counter()
     done = []
+    work = generate_dataset(spec, jobs=args.jobs, overwrite=args.overwrite)
     columns = (TextColumn("sim generate"), BarColumn(), MofNCompleteColumn(), TextColumn("sequences"),
                TimeRemainingColumn())
-    with Progress(*columns, console=Console(stderr=True), transient=True) as bar:
+    console = Console(stderr=True)
+    with Progress(*columns, console=console, transient=True, disable=not console.is_terminal) as bar:
         task = bar.add_task("generate", total=args.sequences)
-        for summary in generate_dataset(spec, jobs=args.jobs, overwrite=args.overwrite):
+        for summary in work:
             done.append(summary)
             bar.advance(task)
     elapsed = time.perf_counter() - start
@@ -111,6 +118,15 @@ def cmd_preview(args: argparse.Namespace) -> int:
     out = write_preview(args.file, args.out, args.keyframe, scale=args.scale)
     emit(args, {"file": str(args.file), "keyframe": args.keyframe, "png": str(out)},
          lambda r: f"wrote {r['png']} (keyframe {r['keyframe']} of {r['file']})")
+    return 0
+
+
+def cmd_gallery(args: argparse.Namespace) -> int:
+    from ..sim.gallery import class_gallery
+    from ..viz.png import write_png
+
+    out = write_png(args.out, class_gallery(args.seed))
+    emit(args, {"png": str(out)}, lambda r: f"wrote {r['png']}")
     return 0
 
 

@@ -63,7 +63,7 @@ def sample_look(rng: np.random.Generator, time_of_day: TimeOfDay | None = None, 
     azimuth = float(rng.uniform(-math.pi, math.pi))
     elevation = {"day": float(rng.uniform(0.4, 1.1)), "dusk": float(rng.uniform(0.05, 0.2)), "night": 0.6}[tod]
     sun = (math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation))
-    ambient = {"day": 1.0, "dusk": 0.62, "night": 0.2}[tod] * float(rng.uniform(0.9, 1.1))
+    ambient = {"day": 1.0, "dusk": 0.62, "night": 0.28}[tod] * float(rng.uniform(0.9, 1.1))
     sun_strength = {"clear": 0.45, "overcast": 0.12, "rain": 0.06, "fog": 0.05}[wx] * (0.2 if tod == "night" else 1.0)
     if tod == "day":
         top, horizon = (205, 150, 95), (235, 210, 185)

@@ -27,7 +27,7 @@ from .world import Scene, WorldState
 
 NEAR_M = 0.15
 OBJECT_RANGE_M = 130.0
-PROP_RANGE_M = 260.0
+PROP_RANGE_M = {"building": 220.0, "tree": 90.0, "lamp": 70.0, "signal": 90.0}  # beyond: a pixel or less
 GROUND_MAX_M = 600.0
 SHIFT = 4  # fixed-point bits: polygons are drawn with 1/16 px precision
 SCALE = float(1 << SHIFT)
@@ -144,6 +144,7 @@ class Renderer:
         self._prop_yaw = np.array([p.yaw for p in props])
         self._prop_r = np.array([p.model.radius for p in props])
         self._prop_half = np.array([(p.model.size[0] / 2, p.model.size[1] / 2) for p in props]).reshape(-1, 2)
+        self._prop_reach = np.array([PROP_RANGE_M.get(p.kind, OBJECT_RANGE_M) for p in props])
         sx, sy, sz = scene.look.sun
         self._sun = np.array([sx, sy, sz])
 
@@ -171,7 +172,7 @@ class Renderer:
         yaw = np.concatenate([obj_yaw, self._prop_yaw])
         radius = np.concatenate([obj_r, self._prop_r])
         half = np.concatenate([obj_half, self._prop_half])
-        reach = np.concatenate([np.full(n, OBJECT_RANGE_M), np.full(len(self.scene.props), PROP_RANGE_M)])
+        reach = np.concatenate([np.full(n, OBJECT_RANGE_M), self._prop_reach])
         ego_xy = (xyz[:, :2] - (ego.x, ego.y)) @ geometry.rot_z(ego.yaw)[:2, :2]  # (M, 2) in ego axes
         boost = self._headlight_boost(ego_xy)
         images, masks = {}, {}
@@ -250,7 +251,8 @@ class Renderer:
                      tid: int, xyz: np.ndarray, yaw: float, rot: np.ndarray, tr: np.ndarray, boost: float,
                      state: WorldState) -> list[np.ndarray]:
         prep = self.prepared(model)
-        rz = geometry.rot_z(float(yaw))
+        c, s = math.cos(yaw), math.sin(yaw)
+        rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         r_obj = rot @ rz
         t_obj = rot @ np.array([xyz[0], xyz[1], 0.0]) + tr
         pts = prep.corners @ r_obj.T + t_obj  # (P, 8, 3)
@@ -261,7 +263,7 @@ class Renderer:
         facing = np.einsum("pfk,fk->pf", centres, normals) < 0.0
         light = self._light(FACE_NORMALS @ rz.T) * boost  # (6,)
         colours = np.minimum(model.colours[:, None, :] * light[None, :, None], 255.0).tolist()  # (P, 6, 3)
-        order = np.lexsort((-pts[..., 2].mean(axis=1), prep.layers))
+        order = np.lexsort((-np.add.reduce(pts[..., 2], axis=1), prep.layers))
         polys: list[np.ndarray] = []
         depths = centres[..., 2].tolist()
         facing_l = facing.tolist()
@@ -300,15 +302,18 @@ class Renderer:
         lights = (self._light(model.normals[show] @ rz.T) * boost).tolist()
         out = []
         kinds = model.panel_kinds[show].tolist()
-        windows = [j for j, kind in enumerate(kinds) if kind == WINDOW]
-        if len(windows) > 1:
-            # Window bands of one object never overlap each other: one call per lit / unlit set.
-            for lit_set in (True, False):
-                js = [j for j in windows if bool(model.lit[show[j]]) == lit_set]
-                if not js:
-                    continue
-                polys = [uv[j] for j in js]
-                if look.dark and lit_set:
+        window = model.panel_kinds[show] == WINDOW
+        batched = int(np.count_nonzero(window)) > 1
+        if batched:
+            # Windows of one object never overlap each other: one call per facade, and one for the lit ones.
+            n = model.normals[show]
+            axis = np.abs(n).argmax(axis=1)
+            facade = 2 * axis + (n[np.arange(len(n)), axis] < 0)
+            key = np.where(model.lit[show] & look.dark, 6, facade)
+            for k in np.unique(key[window]).tolist():
+                js = np.flatnonzero(window & (key == k))
+                polys = list(uv[js])
+                if k == 6:
                     colour = list(map(float, LIT_WINDOW))
                 else:
                     colour = [min(float(v), 255.0) for v in model.panel_colours[show[js[0]]] * lights[js[0]]]
@@ -317,11 +322,8 @@ class Renderer:
                 if depth is not None:
                     cv2.fillPoly(depth, polys, float(centres[show[js[0]], 2]), cv2.LINE_8, SHIFT)
                 out += polys
-            skip = set(windows)
-        else:
-            skip = set()
         for j, q in enumerate(show.tolist()):
-            if j in skip:
+            if batched and kinds[j] == WINDOW:
                 continue
             kind = kinds[j]
             base = model.panel_colours[q]

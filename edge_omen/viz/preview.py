@@ -14,12 +14,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..durable import atomic_write
-from ..errors import BadInput, OutputError, UsageError
+from ..errors import UsageError
 from ..sequence.reader import SequenceReader
 from ..sequence.records import Box3D
 from .bev import draw_bev
 from .cameras import contact_sheet
+from .png import write_png
 
 FUTURE_KEYFRAMES = 12  # 6 s at 2 Hz
 PAST_KEYFRAMES = 4
@@ -79,14 +79,6 @@ def render_preview(path: str | os.PathLike[str], keyframe: int = 0, *, scale: fl
 
 
 def write_preview(path: str | os.PathLike[str], out: str | os.PathLike[str], keyframe: int = 0, **kw: float) -> Path:
-    out = Path(out)
-    if out.suffix.lower() != ".png":
+    if Path(out).suffix.lower() != ".png":
         raise UsageError(f"--out must name a .png file, got {out}")
-    img = render_preview(path, keyframe, **kw)
-    ok, png = cv2.imencode(".png", img)
-    if not ok:
-        raise BadInput("could not encode the preview as PNG")
-    if not out.parent.is_dir():
-        raise OutputError(f"cannot write {out}: {out.parent} is not a directory")
-    atomic_write(out, png.tobytes())
-    return out
+    return write_png(out, render_preview(path, keyframe, **kw))

@@ -54,6 +54,14 @@ def test_overlays_and_contact_sheet_and_preview_have_the_expected_layout(sim_fil
     assert preview.shape[0] == sheet.shape[0] + 26 and preview.shape[1] == sheet.shape[1] + sheet.shape[0]
 
 
+def test_the_gallery_shows_every_class_moving_and_parked():
+    from edge_omen.sim.classes import CLASSES
+    from edge_omen.sim.gallery import POSES, TILE, class_gallery
+
+    img = class_gallery(0)
+    assert img.shape == (len(CLASSES) * TILE.height, len(POSES) * TILE.width, 3)
+
+
 def test_mix_counts_every_box_in_range_and_classifies_parked_objects_static(sim_files):
     paths = [sim_files[n] for n in ("tiny", "night_fog_junction", "parked")]
     mix = dataset_mix(paths)
