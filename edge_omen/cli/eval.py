@@ -6,10 +6,12 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ..durable import atomic_write
 from ..model.checkpoint import load_checkpoint
 from ..model.inference import DEFAULT_MIN_SCORE
-from ..train.data import find_sequences
+from ..train.data import build_index, find_sequences, frame_targets
 from ..train.evaluation import evaluate_model, predict_sequences
 from .output import add_json_flag, emit, table
 
@@ -40,7 +42,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else list(model.classes)
     preds = predict_sequences(model, paths, args.min_score)
     report = evaluate_model(model, paths, classes, predictions=preds)
-    pictures = _pictures(args.pictures, paths, preds) if args.pictures else []
+    pictures = _pictures(args.pictures, paths, preds, classes) if args.pictures else []
     result: dict[str, Any] = {"model": str(args.model), "sequences": len(paths), "classes": classes,
                               "model_sim_version": meta.sim_version, **report.to_dict(), "pictures": pictures}
     if args.out:
@@ -57,10 +59,26 @@ def _text(summary: dict[str, dict[str, float]]) -> str:
     return table(rows, ["class"] + cols)
 
 
-def _pictures(out: Path, paths: list[Path], preds: dict[str, Any], per_sequence: int = 1, limit: int = 4) -> list[str]:
-    """BEV PNGs of a few keyframes via edge_omen.viz (skipped, with a note, if it is not installed)."""
-    try:
-        from ..viz import bev  # noqa: F401
-    except ImportError:
-        return []
-    return []
+def _pictures(out: Path, paths: list[Path], preds: dict[str, Any], classes: list[str], limit: int = 4,
+              min_score: float = 0.3) -> list[str]:
+    """Bird's-eye views (edge_omen.viz) of the middle keyframe of the first `limit` sequences: ground truth
+    with its future, predictions above `min_score` with their top-3 modes."""
+    import cv2
+
+    from ..viz.bev import draw_bev
+
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    for path in paths[:limit]:
+        index = build_index(path, classes)
+        i = len(index) // 2
+        t = frame_targets(index, i, classes, 12, 1e9)
+        boxes = [lab.box for lab in index.labels[i]]
+        futures = {int(t.track_id[m]): (t.future[m][t.future_valid[m]].numpy() + np.asarray(boxes[m].center[:2]))
+                   for m in range(len(boxes))}
+        shown = [p for p in preds.get(index.meta.sequence_id, {}).get(index.timestamps_ns[i], []) if p.score >= min_score]
+        img = draw_bev(boxes, shown, futures, title=f"{index.meta.sequence_id} keyframe {i}: score >= {min_score:g}")
+        target = out / f"{index.meta.sequence_id}_kf{i:03d}.png"
+        cv2.imwrite(str(target), img)
+        files.append(str(target))
+    return files

@@ -37,8 +37,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--clip-length", type=int, default=DEFAULTS.clip_length, help="consecutive keyframes per clip")
     p.add_argument("--max-minutes", type=float, default=0.0,
                    help="stop after this much training; the cosine schedule then follows time (0: epochs only)")
+    p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                   help="what --max-minutes and --snapshot-every count: wall time, or process CPU time / threads")
     p.add_argument("--snapshot-every", type=float, default=0.0, metavar="MINUTES",
-                   help="also write CKPT.snapshots/tMMM.MMmin.pt this often (learning curves)")
+                   help="also write CKPT.snapshots/tMMM.MMmin-stageS-stepN.pt this often (learning curves)")
     p.add_argument("--model-preset", choices=sorted(PRESETS), default="default", help="model size (fresh models)")
     p.add_argument("--model-config", type=Path, metavar="JSON", help="model config fields overriding the preset")
     p.add_argument("--image-size", metavar="HxW", help="model input size, e.g. 128x352")
@@ -85,7 +87,7 @@ def model_config_from_args(args: argparse.Namespace) -> ModelConfig:
 def command_line(args: argparse.Namespace) -> list[str]:
     """The run as a complete command (every option spelled out), for the checkpoint's provenance."""
     cmd = ["edge-omen", "train", "--data", *map(str, args.data), "--classes", args.classes, "--out", str(args.out)]
-    for flag in ("init", "stage", "epochs", "lr", "batch_size", "clip_length", "max_minutes", "snapshot_every",
+    for flag in ("init", "stage", "epochs", "lr", "batch_size", "clip_length", "max_minutes", "clock", "snapshot_every",
                  "model_preset", "model_config", "image_size", "seed", "threads", "cache_mb"):
         value = getattr(args, flag)
         if value is not None:
@@ -105,7 +107,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     stages = {"1": [1], "2": [2], "both": [1, 2]}[args.stage]
     cfg = TrainConfig(epochs_stage1=e1, epochs_stage2=e2, lr_stage1=lr1, lr_stage2=lr2, batch_size=args.batch_size,
                       clip_length=args.clip_length, seed=args.seed, max_minutes=args.max_minutes,
-                      snapshot_every_min=args.snapshot_every)
+                      snapshot_every_min=args.snapshot_every, clock=args.clock)
     log_file = open(args.log, "a") if args.log else None
 
     def log(record: dict[str, Any]) -> None:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import os
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, NamedTuple, Sequence
 
@@ -36,6 +36,7 @@ from ..sequence.records import Box3D, SequenceMeta
 
 KEYFRAME_PERIOD_S = 0.5  # the future steps are 0.5 s apart (2 Hz, as nuScenes)
 TIME_TOLERANCE_S = 0.1  # a keyframe further than this from where a future step should be counts as missing
+DEFAULT_MIN_VISIBILITY = 0.01  # below: weight 0 (the simulator annotates fully occluded objects too)
 ANNOTATION, LABEL_SET = "a", "p"  # label sources: their track ids live in separate name spaces
 
 
@@ -96,6 +97,7 @@ class SequenceIndex:
     path: Path
     meta: SequenceMeta
     keyframe_index: list[int]  # the file's keyframe numbers, in order
+    timestamps_ns: list[int]
     timestamps_s: np.ndarray  # (n,) float64
     poses: np.ndarray  # (n, 4, 4) base_link in map
     labels: list[list[_Label]]  # per keyframe, already merged and restricted to the classes
@@ -106,23 +108,25 @@ class SequenceIndex:
 
 def build_index(path: Path, classes: Sequence[str], label_source: LabelSource | None = None,
                 min_visibility: float = 0.0) -> SequenceIndex:
+    """One pass without images. Labels less visible than `min_visibility` (e.g. fully occluded) get weight 0:
+    they still claim a prediction in the matching, so the tracker is not punished for carrying them."""
     reader = SequenceReader(path)
     extra = label_source(path, reader.meta) if label_source else None
     wanted = set(classes)
     kf_index, times, poses, labels = [], [], [], []
     for kf in reader.keyframes(with_images=False, with_gt=False):
         kf_index.append(kf.index)
-        times.append(kf.timestamp_ns / 1e9)
+        times.append(kf.timestamp_ns)
         poses.append(kf.ego_pose.matrix())
         frame = [_Label(ANNOTATION, b, None, None) for b in (kf.boxes or ())
                  if not (extra and b.label in extra.replace_classes)]
         for item in (extra.keyframes.get(kf.timestamp_ns) or ()) if extra else ():
             frame.append(_as_label(item, f"{path} keyframe {kf.index}"))
-        labels.append([lab for lab in frame if lab.box.label in wanted and lab.box.visibility >= min_visibility
-                       and not lab.box.problems()])
+        labels.append([lab if lab.box.visibility >= min_visibility else lab._replace(box=replace(lab.box, weight=0.0))
+                       for lab in frame if lab.box.label in wanted and not lab.box.problems()])
     if not times:
         raise BadInput(f"{path} has no keyframes")
-    return SequenceIndex(path, reader.meta, kf_index, np.asarray(times), np.stack(poses), labels)
+    return SequenceIndex(path, reader.meta, kf_index, times, np.asarray(times, np.float64) / 1e9, np.stack(poses), labels)
 
 
 def _as_label(item: Any, where: str) -> _Label:
@@ -227,7 +231,7 @@ class ClipDataset:
 
     def __init__(self, sources: str | os.PathLike[str] | Iterable[str | os.PathLike[str]], classes: Sequence[str],
                  image_hw: tuple[int, int], clip_length: int = 8, future_steps: int = 12, max_range: float = 60.0,
-                 label_source: LabelSource | None = None, min_visibility: float = 0.0,
+                 label_source: LabelSource | None = None, min_visibility: float = DEFAULT_MIN_VISIBILITY,
                  cache_bytes: int = 256 * 1024 ** 2, index_cache: int = 64) -> None:
         if clip_length < 1:
             raise ValueError("clip_length must be at least 1")

@@ -56,6 +56,7 @@ class TrainConfig:
     max_minutes: float = 0.0  # 0: run the planned epochs; else stop at this wall time (schedule follows time)
     stage1_time_share: float = 0.75  # of max_minutes, when both stages run
     snapshot_every_min: float = 0.0  # 0: no snapshots
+    clock: Literal["wall", "cpu"] = "wall"  # what max_minutes and snapshots count (cpu: CPU seconds / threads)
 
     def epochs(self, stage: Stage) -> int:
         return self.epochs_stage1 if stage == 1 else self.epochs_stage2
@@ -92,23 +93,33 @@ def peak_rss_mb() -> float:
 
 
 class _Clock:
-    """Training wall time that leaves out pauses (snapshots, evaluation)."""
+    """Training time that leaves out pauses (snapshots): wall seconds, or process CPU seconds / threads
+    ("cpu": what an idle machine with that many cores would need at least; stable on a shared machine)."""
 
-    def __init__(self) -> None:
-        self.start = time.monotonic()
-        self.paused = 0.0
+    def __init__(self, kind: str = "wall") -> None:
+        self.kind = kind
+        self.threads = max(1, torch.get_num_threads())
+        self.start_wall, self.start_cpu = time.monotonic(), time.process_time()
+        self.paused_wall = self.paused_cpu = 0.0
+
+    def wall(self) -> float:
+        return time.monotonic() - self.start_wall - self.paused_wall
+
+    def cpu(self) -> float:
+        return (time.process_time() - self.start_cpu - self.paused_cpu) / self.threads
 
     def seconds(self) -> float:
-        return time.monotonic() - self.start - self.paused
+        return self.cpu() if self.kind == "cpu" else self.wall()
 
     def pause(self, fn: Callable[[], None]) -> None:
-        t = time.monotonic()
+        w, c = time.monotonic(), time.process_time()
         fn()
-        self.paused += time.monotonic() - t
+        self.paused_wall += time.monotonic() - w
+        self.paused_cpu += time.process_time() - c
 
 
 Log = Callable[[dict[str, Any]], None]
-Snapshot = Callable[[SparseDrive, float, list[dict[str, Any]]], None]  # (model, training minutes, history)
+Snapshot = Callable[[SparseDrive, dict[str, float], list[dict[str, Any]]], None]  # (model, {minutes, wall, cpu}, history)
 
 
 def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: list[Stage], log: Log,
@@ -130,7 +141,7 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
     if cfg.max_minutes > 0:
         share = {1: cfg.stage1_time_share, 2: 1 - cfg.stage1_time_share} if len(stages) == 2 else {stages[0]: 1.0}
         budget_s = {s: cfg.max_minutes * 60 * share[s] for s in stages}
-    clock = _Clock()
+    clock = _Clock(cfg.clock)
     history: list[dict[str, Any]] = []
     last_snapshot = 0.0
     bar = _progress(progress, sum(steps_planned.values()))
@@ -196,23 +207,27 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
                             log({"event": "step", "stage": stage, "epoch": epoch, "step": step, "steps": total,
                                  **{k: round(v, 5) for k, v in parts.items()}, "lr": lr, "grad_norm": round(grad_norm, 3),
                                  "step_s": round(time.monotonic() - t_step, 3),
-                                 "minutes": round(clock.seconds() / 60, 3)})
+                                 "minutes": round(clock.seconds() / 60, 3), "wall_minutes": round(clock.wall() / 60, 3),
+                                 "cpu_minutes": round(clock.cpu() / 60, 3)})
                         if snapshot and cfg.snapshot_every_min and clock.seconds() - last_snapshot >= cfg.snapshot_every_min * 60:
                             last_snapshot = clock.seconds()
-                            minutes = last_snapshot / 60
-                            clock.pause(lambda: snapshot(model, minutes, history))
+                            when = {"minutes": last_snapshot / 60, "wall_minutes": clock.wall() / 60,
+                                    "cpu_minutes": clock.cpu() / 60, "step": step, "stage": stage}
+                            clock.pause(lambda: snapshot(model, when, history))
                             model.train()
                     del clips
                     if done:
                         break
                 record = {"event": "epoch", "stage": stage, "epoch": epoch, "steps": n_steps,
-                          "minutes": round(clock.seconds() / 60, 3),
+                          "minutes": round(clock.seconds() / 60, 3), "wall_minutes": round(clock.wall() / 60, 3),
+                          "cpu_minutes": round(clock.cpu() / 60, 3),
                           **{k: round(v / max(n_steps, 1), 5) for k, v in sums.items()}}
                 history.append(record)
                 log(record)
                 if done:
                     break
-    log({"event": "end", "minutes": round(clock.seconds() / 60, 3), "peak_rss_mb": round(peak_rss_mb(), 1)})
+    log({"event": "end", "minutes": round(clock.seconds() / 60, 3), "wall_minutes": round(clock.wall() / 60, 3),
+         "cpu_minutes": round(clock.cpu() / 60, 3), "peak_rss_mb": round(peak_rss_mb(), 1)})
     model.eval()
     return history
 

@@ -72,12 +72,14 @@ def run_training(req: TrainRequest, log: Log, progress: bool = True) -> dict[str
                                                 f"the data is sim {sim_version}"})
     prep_s = time.monotonic() - t0
 
-    def snapshot(m: SparseDrive, minutes: float, history: list[dict[str, Any]]) -> None:
+    def snapshot(m: SparseDrive, when: dict[str, float], history: list[dict[str, Any]]) -> None:
         assert req.snapshot_dir is not None
         req.snapshot_dir.mkdir(parents=True, exist_ok=True)
-        meta = CheckpointMeta([], {}, sim_version, list(req.stages), list(history), {}, {"minutes": round(minutes, 3)})
-        save_checkpoint(req.snapshot_dir / f"t{minutes:06.2f}min.pt", m, meta, half=True)
-        log({"event": "snapshot", "minutes": round(minutes, 3)})
+        when = {k: round(v, 3) for k, v in when.items()}
+        meta = CheckpointMeta([], {}, sim_version, list(req.stages), list(history), {}, when)
+        name = f"t{when['minutes']:06.2f}min-stage{int(when['stage'])}-step{int(when['step']):06d}.pt"
+        save_checkpoint(req.snapshot_dir / name, m, meta, half=True)
+        log({"event": "snapshot", **when})
 
     history = train(model, dataset, req.train, req.stages, log, snapshot if req.snapshot_dir else None, progress)
     minutes = history[-1]["minutes"] if history else 0.0
@@ -85,7 +87,9 @@ def run_training(req: TrainRequest, log: Log, progress: bool = True) -> dict[str
         "command": req.command, "classes": list(model.classes), "stages": list(req.stages),
         "data": [str(p) for p in req.data], "sequences": len(dataset.sequences), "clips": len(dataset.clips),
         "sim_version": sim_version, "init": str(req.init) if req.init else None,
-        "train_minutes": minutes, "prepare_s": round(prep_s, 1), "peak_rss_mb": round(peak_rss_mb(), 1),
+        "train_minutes": minutes, "clock": req.train.clock,
+        "wall_minutes": history[-1]["wall_minutes"] if history else 0.0,
+        "cpu_minutes": history[-1]["cpu_minutes"] if history else 0.0, "prepare_s": round(prep_s, 1), "peak_rss_mb": round(peak_rss_mb(), 1),
         "steps": sum(h["steps"] for h in history), "config": req.train.__dict__,
     }
     prev_stages = init_meta.stages if init_meta else []

@@ -115,3 +115,11 @@ def test_sampler_is_deterministic_streams_sequences_and_shards():
     assert len(r0) == len(r1) and not set(sum(r0, [])) & set(sum(r1, []))
     one = ClipSampler([(0, 0), (0, 4), (0, 8)], batch_size=2).batches(0)  # fewer sequences than slots
     assert len(one) == 1 and len(one[0]) == 2
+
+
+def test_invisible_labels_are_matched_with_weight_zero(sample_dir):
+    hidden = Box3D(9, "car", (-20.0, 8.0, 0.8), (4.5, 1.9, 1.6), 0.0, visibility=0.0)
+    ds = ClipDataset(sample_dir, ["car"], HW, clip_length=4,
+                     label_source=lambda p, m: ExtraLabels({1_700_000_000_000_000_000: [hidden]}))
+    t = ds.targets(0, 0)
+    assert t.weights.tolist() == [1.0, 1.0, 0.0]
