@@ -52,8 +52,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--markdown", action="store_true", help="print the tables as Markdown")
     add_json_flag(m)
     m.set_defaults(func=cmd_mix)
-    gal = s.add_parser("gallery", help="PNG of every class in front of the camera, moving and parked")
-    gal.add_argument("--out", type=Path, required=True, metavar="PNG")
+    gal = s.add_parser("gallery", help="picture of every class in front of the camera, moving and parked")
+    gal.add_argument("--out", type=Path, required=True, metavar="PNG|JPG")
     gal.add_argument("--seed", type=int, default=0)
     add_json_flag(gal)
     gal.set_defaults(func=cmd_gallery)
@@ -123,9 +123,9 @@ def cmd_preview(args: argparse.Namespace) -> int:
 
 def cmd_gallery(args: argparse.Namespace) -> int:
     from ..sim.gallery import class_gallery
-    from ..viz.png import write_png
+    from ..viz.picture import write_picture
 
-    out = write_png(args.out, class_gallery(args.seed))
+    out = write_picture(args.out, class_gallery(args.seed), (".png", ".jpg"))
     emit(args, {"png": str(out)}, lambda r: f"wrote {r['png']}")
     return 0
 

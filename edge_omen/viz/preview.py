@@ -19,7 +19,7 @@ from ..sequence.reader import SequenceReader
 from ..sequence.records import Box3D
 from .bev import draw_bev
 from .cameras import contact_sheet
-from .png import write_png
+from .picture import write_picture
 
 FUTURE_KEYFRAMES = 12  # 6 s at 2 Hz
 PAST_KEYFRAMES = 4
@@ -81,4 +81,4 @@ def render_preview(path: str | os.PathLike[str], keyframe: int = 0, *, scale: fl
 def write_preview(path: str | os.PathLike[str], out: str | os.PathLike[str], keyframe: int = 0, **kw: float) -> Path:
     if Path(out).suffix.lower() != ".png":
         raise UsageError(f"--out must name a .png file, got {out}")
-    return write_png(out, render_preview(path, keyframe, **kw))
+    return write_picture(out, render_preview(path, keyframe, **kw))
