@@ -42,12 +42,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     help="simulated sequences (.mcap files or directories of them)")
     tr.add_argument("--out", type=Path, required=True, metavar="M.onnx")
     tr.add_argument("--layout", choices=("v8", "end2end"), default="v8", help="output layout (default: v8)")
-    tr.add_argument("--minutes", type=float, default=30.0, help="training time budget (default: 30)")
+    tr.add_argument("--minutes", type=float, default=30.0,
+                    help="compute budget: minutes of the process's CPU time per thread (default: 30)")
     tr.add_argument("--imgsz", default="128,352", metavar="H,W", help="model input size (default: 128,352)")
     tr.add_argument("--width", type=int, default=16, help="network width (channels at stride 2; default: 16)")
     tr.add_argument("--batch", type=int, default=16)
     tr.add_argument("--every", type=int, default=1, metavar="N", help="use every N-th keyframe (default: 1)")
     tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--threads", type=int, default=2, help="torch CPU threads (default: 2; on a busy shared "
+                                                          "machine 1 is often faster)")
     tr.add_argument("--export-both", action="store_true",
                     help="also write the other layout beside --out (M.end2end.onnx or M.v8.onnx), same weights")
     add_json_flag(tr)
@@ -197,11 +200,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     command = "edge-omen segment train " + " ".join(shlex.quote(a) for a in sys.argv[3:] if a != "--json") \
         if sys.argv[1:3] == ["segment", "train"] else "edge-omen segment train (called from Python)"
     cfg = TrainConfig(tuple(args.data), args.out, CLASS_NAMES, args.layout, args.minutes, (h, w), args.width,
-                      args.batch, every=args.every, seed=args.seed,
+                      args.batch, every=args.every, seed=args.seed, threads=args.threads,
                       extra_metadata={"sim_version": version, "train_command": command}, export_both=args.export_both)
     report = train(cfg, log=(lambda m: sys.stderr.write(m + "\n")))
     emit(args, asdict(report) | {"sim_version": version, "train_command": command},
-         lambda r: f"trained {r['out']}: {r['steps']} steps, {r['images']} images in {r['seconds'] / 60:.1f} min, "
+         lambda r: f"trained {r['out']}: {r['steps']} steps, {r['images']} images in {r['compute_seconds'] / 60:.1f} "
+                   f"compute min ({r['seconds'] / 60:.1f} wall), "
                    f"{r['parameters']} parameters, {r['bytes'] / 1e6:.2f} MB ({r['layout']} layout, sim {version})")
     return 0
 

@@ -116,7 +116,8 @@ class SegNet(nn.Module):
             return torch.cat([b(f).flatten(2) for b, f in zip(branches, levels)], 2).transpose(1, 2)  # (B, N, C)
 
         dist = F.softplus(flat(self.box)) * self.strides  # (B, N, 4)
-        protos = self.proto(torch.cat([F.interpolate(f8, scale_factor=2.0, mode="nearest"), p4], 1))  # (B, 32, H/4, W/4)
+        up = F.interpolate(f8, scale_factor=2.0, mode="nearest")  # (B, f, H/4, W/4)
+        protos = self.proto(torch.cat([up, p4], 1))  # (B, 32, H/4, W/4)
         return RawOutput(dist, flat(self.cls_o2m), flat(self.cls_o2o), flat(self.coef), protos)
 
     def forward(self, x: torch.Tensor):  # -> RawOutput, or (output0, output1) when exporting

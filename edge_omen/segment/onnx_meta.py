@@ -195,7 +195,8 @@ def _text(buf: memoryview, span: tuple[int, int]) -> str:
         raise _Malformed(span[0], "a string field is not UTF-8") from None
 
 
-def _graph_signature(buf: memoryview, span: tuple[int, int]) -> tuple[tuple[TensorInfo, ...], tuple[TensorInfo, ...], set[str]]:
+def _graph_signature(buf: memoryview, span: tuple[int, int]
+                     ) -> tuple[tuple[TensorInfo, ...], tuple[TensorInfo, ...], set[str]]:
     inputs: list[TensorInfo] = []
     outputs: list[TensorInfo] = []
     initializers: set[str] = set()

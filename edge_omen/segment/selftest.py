@@ -158,7 +158,8 @@ def _try_seed(layout: Layout, seed: int) -> bytes | None:
         return None
     if any(r["area"] < 20 for r in rows):
         return None
-    data = export_onnx(model, layout, {METADATA_KEY: repr({"seed": seed, "conf": CONF, "iou": IOU, "detections": rows})},
+    expected = {"seed": seed, "conf": CONF, "iou": IOU, "detections": rows}
+    data = export_onnx(model, layout, {METADATA_KEY: repr(expected)},
                        description=f"edge-omen segmenter self-test graph ({layout} layout)")
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "g.onnx"

@@ -3,9 +3,12 @@
 One visible loop: sample a batch, letterbox and augment it, forward, loss, step; an exponential
 moving average of the weights (as Ultralytics keeps) is what gets exported. The learning rate
 follows a cosine over the time budget (`minutes`), not over a step count, so a run fits the minutes
-it is given on whatever CPU it gets. The export carries Ultralytics' metadata (names = the classes
-trained, in the world's order) plus `sim_version` and `train_command`, so the vehicle code loads it
-like any YOLO-seg export and a test can tell when the world has moved on.
+it is given. Minutes are compute minutes: the process's CPU time divided by its threads, so on a
+shared machine other work stretches the wall time, not the training (a 30-minute run on 2 threads
+trains as much as 30 minutes of 2 free cores, however long that takes). The export carries
+Ultralytics' metadata (names = the classes trained, in the world's order) plus `sim_version` and
+`train_command`, so the vehicle code loads it like any YOLO-seg export and a test can tell when the
+world has moved on.
 """
 
 from __future__ import annotations
@@ -69,7 +72,8 @@ class TrainReport:
     steps: int
     images: int
     samples: int
-    seconds: float
+    seconds: float  # wall
+    compute_seconds: float  # CPU time / threads: what --minutes budgets
     parameters: int
     final_loss: float
     bytes: int
@@ -94,11 +98,12 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> TrainReport:
                              {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.999))
     budget = cfg.minutes * 60.0
     start = last_log = time.monotonic()
+    cpu0 = time.process_time()
     step = 0
     loss_avg = float("nan")
     order = rng.permutation(len(samples))
     cursor = 0
-    while (elapsed := time.monotonic() - start) < budget:
+    while (elapsed := (time.process_time() - cpu0) / cfg.threads) < budget:
         lr = cfg.lr * _schedule(elapsed / budget, step)
         for group in opt.param_groups:
             group["lr"] = lr
@@ -119,21 +124,24 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> TrainReport:
         loss_avg = parts_total(parts) if math.isnan(loss_avg) else 0.98 * loss_avg + 0.02 * parts_total(parts)
         if time.monotonic() - last_log > LOG_EVERY_S:
             last_log = time.monotonic()
-            log(f"{elapsed / 60:5.1f} min  step {step}  lr {lr:.2e}  loss {loss_avg:.3f}  (box {parts.box:.3f} "
-                f"cls {parts.cls_o2m:.3f}/{parts.cls_o2o:.3f} mask {parts.mask:.3f}, {parts.positives} positives)")
+            log(f"{elapsed / 60:5.1f} compute min ({(last_log - start) / 60:.1f} wall)  step {step}  lr {lr:.2e}  "
+                f"loss {loss_avg:.3f}  (box {parts.box:.3f} cls {parts.cls_o2m:.3f}/{parts.cls_o2o:.3f} "
+                f"mask {parts.mask:.3f}, {parts.positives} positives)")
     seconds = time.monotonic() - start
+    compute = (time.process_time() - cpu0) / cfg.threads
     meta = dict(cfg.extra_metadata) | {"train_steps": str(step), "train_images": str(step * cfg.batch),
-                                        "train_seconds": str(round(seconds))}
+                                        "train_compute_minutes": f"{compute / 60:.1f}"}
     data = export_onnx(ema, cfg.layout, meta)
     atomic_write(cfg.out, data)
-    log(f"wrote {cfg.out} ({len(data) / 1e6:.2f} MB, {cfg.layout} layout) after {step} steps in {seconds / 60:.1f} min")
+    log(f"wrote {cfg.out} ({len(data) / 1e6:.2f} MB, {cfg.layout} layout) after {step} steps, "
+        f"{compute / 60:.1f} compute min ({seconds / 60:.1f} wall)")
     if cfg.export_both:
         other: Layout = "end2end" if cfg.layout == "v8" else "v8"
         path = other_layout_path(cfg.out, other)
         atomic_write(path, export_onnx(ema, other, meta))
         log(f"wrote {path} ({other} layout, the same weights)")
     return TrainReport(str(cfg.out), cfg.layout, step, step * cfg.batch, len(samples), round(seconds, 1),
-                       parameter_count(model), round(loss_avg, 4), len(data))
+                       round(compute, 1), parameter_count(model), round(loss_avg, 4), len(data))
 
 
 def other_layout_path(out: Path, layout: Layout) -> Path:

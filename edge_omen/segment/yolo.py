@@ -89,7 +89,8 @@ def yolo_seg_info(model: OnnxModel, path: Path) -> YoloSegInfo:
     out0, out1 = model.outputs
     if out1.shape is not None:
         if len(out1.shape) != 4:
-            raise BadInput(f"{where}: output1 has shape {list(out1.shape)}, expected mask prototypes (batch, 32, h/4, w/4)")
+            raise BadInput(f"{where}: output1 has shape {list(out1.shape)}, "
+                           "expected mask prototypes (batch, 32, h/4, w/4)")
         nm = out1.shape[1]
     else:
         nm = NUM_MASKS
@@ -112,7 +113,8 @@ def check_output0(shape: tuple[int | str, ...] | None, layout: Layout, nc: int, 
                            f"coefficients a v8-layout export has 4 + {nc} + {nm} = {4 + nc + nm}",
                            "do 'names' match the model? is it a -seg export?")
     elif isinstance(shape[2], int) and shape[2] != 6 + nm:
-        raise BadInput(f"{where}: output0 rows have {shape[2]} values; an end2end-layout export has 6 + {nm} = {6 + nm}")
+        raise BadInput(f"{where}: output0 rows have {shape[2]} values; "
+                       f"an end2end-layout export has 6 + {nm} = {6 + nm}")
 
 
 def _layout(meta: dict[str, str], out0: TensorInfo, nm: int, where: str) -> tuple[Layout, str]:

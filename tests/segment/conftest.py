@@ -12,7 +12,7 @@ from edge_omen.segment.export import export_onnx
 from edge_omen.segment.runtime import RUNTIMES, support
 from edge_omen.segment.selftest import selftest_model
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # tiny models: a second thread only waits on a busy shared machine
 
 IMGSZ = (96, 160)
 NAMES = ("car", "pedestrian", "truck")

@@ -55,7 +55,8 @@ def test_selftest_catches_wrong_rows(monkeypatch, backend):
     monkeypatch.setattr(backend, "run", broken)
     selftest._check.cache_clear()
     try:
-        with pytest.raises(Unavailable, match=r"segmenter self-test failed on .* \(end2end layout\): (detection \d+|\d+ detections)"):
+        failed = r"segmenter self-test failed on .* \(end2end layout\): (detection \d+|\d+ detections)"
+        with pytest.raises(Unavailable, match=failed):
             selftest.check(backend.name, "end2end")
         assert selftest._check(backend.name, "v8", 1) is None  # the v8 graph does not go through that path
     finally:
@@ -70,6 +71,7 @@ def test_shipped_selftest_graphs_expect_what_a_rebuild_expects():
 
     for layout in ("v8", "end2end"):
         shipped = ast.literal_eval(read_yolo_seg(selftest.selftest_path(layout)).onnx.metadata[selftest.METADATA_KEY])
-        rebuilt = ast.literal_eval(parse_onnx(selftest._try_seed(layout, shipped["seed"])).metadata[selftest.METADATA_KEY])
+        graph = selftest._try_seed(layout, shipped["seed"])
+        rebuilt = ast.literal_eval(parse_onnx(graph).metadata[selftest.METADATA_KEY])
         assert selftest.compare(rebuilt["detections"], shipped["detections"]) is None
         assert len(shipped["detections"]) >= 3

@@ -124,8 +124,8 @@ def test_a_short_training_run_exports_a_loadable_model(tmp_path, capsys):
     data = tmp_path / "sim"
     list(generate_dataset(DatasetSpec(data, 1, 5, preset("tiny"), keyframes=2)))
     out = tmp_path / "m.onnx"
-    code = main(["segment", "train", "--data", str(data), "--out", str(out), "--minutes", "0.05", "--imgsz", "64,160",
-                 "--width", "4", "--batch", "4", "--layout", "end2end", "--json"])
+    code = main(["segment", "train", "--data", str(data), "--out", str(out), "--minutes", "0.02", "--imgsz", "64,160",
+                 "--threads", "1", "--width", "4", "--batch", "4", "--layout", "end2end", "--json"])
     captured = capsys.readouterr()
     report = json.loads(captured.out)
     assert code == 0 and report["steps"] >= 1 and report["sim_version"] == SIM_VERSION
