@@ -10,7 +10,7 @@ from typing import Any
 
 from ..config import load_config
 from ..durable import atomic_write
-from ..errors import OutputError, UsageError
+from ..errors import BadInput, OutputError, UsageError
 from .output import add_json_flag, emit, table
 
 NAME = "segment"
@@ -143,7 +143,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     for kf in reader.keyframes(with_gt=False):
         if args.keyframes is not None and len(frames) >= args.keyframes:
             break
-        images = {cam: kf.image(cam) for cam in kf.images}
+        images = _images(kf, args.sequence)
         t0 = time.perf_counter()
         result = seg.segment(images, classes).require_known()
         seconds += time.perf_counter() - t0
@@ -163,6 +163,13 @@ def cmd_run(args: argparse.Namespace) -> int:
            "overlays": overlays}
     emit(args, out, _run_text)
     return 0
+
+
+def _images(kf: Any, where: Path) -> dict[str, Any]:
+    try:
+        return {cam: kf.image(cam) for cam in kf.images}
+    except ValueError as e:  # an undecodable JPEG in the file
+        raise BadInput(f"{where}: {e}") from None
 
 
 def _run_text(r: dict[str, Any]) -> str:

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import BadInput
 from .instance import Instance
 from .segmenter import Segmenter
 
@@ -63,11 +64,12 @@ def evaluate(seg: Segmenter, paths: list[Path], classes: tuple[str, ...] | None 
             if kf.index % every:
                 continue
             if not kf.gt_masks or kf.gt_boxes is None:
-                from ..errors import BadInput
-
                 raise BadInput(f"{path}: keyframe {kf.index} has no ground-truth masks to evaluate against")
             label = {b.track_id: b.label for b in kf.gt_boxes}
-            cams = {cam: kf.image(cam) for cam in kf.images}
+            try:
+                cams = {cam: kf.image(cam) for cam in kf.images}
+            except ValueError as e:  # an undecodable JPEG
+                raise BadInput(f"{path}: {e}") from None
             t0 = time.perf_counter()
             result = seg.segment(cams, classes)
             seconds += time.perf_counter() - t0

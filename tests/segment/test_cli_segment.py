@@ -54,3 +54,20 @@ def test_run_with_an_unknown_class_fails_with_the_vocabulary(tmp_path, capsys, t
                        "--classes", "car,bicycle")
     assert code == EXIT_BAD_INPUT and err.count("\n") == 1
     assert "does not know class(es) bicycle; its vocabulary: car, pedestrian, truck" in err
+
+
+def test_run_on_a_sequence_with_an_undecodable_image_fails_with_one_line(tmp_path, capsys, tiny):
+    from edge_omen.sequence.records import Pose, SequenceMeta
+    from edge_omen.sequence.sample import sample_cameras
+    from edge_omen.sequence.writer import SequenceWriter
+
+    cams = sample_cameras()
+    path = tmp_path / "bad.mcap"
+    meta = SequenceMeta(sequence_id="bad", source="sim", cameras=tuple(c.name for c in cams), start_ns=10**18)
+    with SequenceWriter(path, meta, cams) as w:
+        for c in cams:
+            w.write_image(c.name, 10**18, b"\xff\xd8 this is not a JPEG")
+        w.write_pose(10**18, Pose.identity())
+        w.write_keyframe(10**18, {c.name: 10**18 for c in cams})
+    code, _, err = run(capsys, "segment", "run", "--model", str(tiny["v8"].path), "--sequence", str(path))
+    assert code == EXIT_BAD_INPUT and err.count("\n") == 1 and "is not a decodable JPEG" in err
