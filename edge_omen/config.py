@@ -123,6 +123,17 @@ class CanConfig:
 
 
 @dataclass(frozen=True)
+class SimVehicleConfig:
+    """The simulated vehicle as a live source for the recorder and the daemon (record.source = "sim")."""
+
+    preset: str = "surround"  # camera rig (edge_omen/sim/rig.py)
+    seed: int = _bounded(0, 0, None, "worlds are sampled from (seed, segment index)")
+    speed: float = _bounded(1.0, 0.01, 1000.0, "simulated seconds per wall-clock second")
+    segment_s: float = _bounded(60.0, 5.0, 3600.0, "length of one simulated drive before a new world")
+    plan: Literal["sampled", "drive", "parked", "park_then_drive", "drive_then_park"] = "sampled"
+
+
+@dataclass(frozen=True)
 class PoseConfig:
     """Where the ego pose comes from."""
 
@@ -154,6 +165,7 @@ class Config:
     record: RecordConfig = RecordConfig()
     can: CanConfig = CanConfig()
     pose: PoseConfig = PoseConfig()
+    sim: SimVehicleConfig = SimVehicleConfig()
     log: LogConfig = LogConfig()
     segment: SegmentConfig = SegmentConfig()
 

@@ -9,6 +9,7 @@ their documented exit code; anything else is a bug and keeps its traceback.
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from types import ModuleType
 
@@ -17,9 +18,9 @@ from ..errors import EXIT_INTERNAL, EXIT_USAGE, EdgeOmenError
 from . import config as config_cmd
 from . import eval as eval_cmd
 from . import predict, train
-from . import demo, metrics, segment, seq, sim, store
+from . import demo, metrics, record, segment, seq, sim, store
 
-COMMANDS: tuple[ModuleType, ...] = (demo, seq, store, sim, segment, metrics, train, predict, eval_cmd,
+COMMANDS: tuple[ModuleType, ...] = (demo, record, seq, store, sim, segment, metrics, train, predict, eval_cmd,
                                     config_cmd)
 
 AUDIENCES = (
@@ -64,9 +65,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s %(message)s"  # messages are "event=... key=value ..."
+
+
+def _setup_logging(args: argparse.Namespace) -> None:
+    """Log to stderr (journald on the vehicle) at the configured level; a bad config is the command's to report."""
+    level = "info"
+    try:
+        from ..config import load_config
+
+        level = load_config(args.config, overrides=args.overrides).log.level
+    except EdgeOmenError:
+        pass
+    logging.basicConfig(level=level.upper(), format=LOG_FORMAT, stream=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _setup_logging(args)
     try:
         return int(args.func(args) or 0)
     except EdgeOmenError as e:

@@ -1,0 +1,56 @@
+"""`edge-omen record`: run the drive recorder alone (the daemon embeds the same recorder)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import signal
+import threading
+from typing import Any
+
+from ..config import load_config
+from ..errors import EXIT_OK
+from ..record.run import open_session, run_session
+from .output import add_json_flag, emit, human_bytes
+
+NAME = "record"
+AUDIENCE = "vehicle"
+HELP = "record drives (cameras, CAN, pose) into the bounded store"
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(NAME, description=HELP + "; SIGTERM or Ctrl-C finishes the open sequence and exits")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until stopped)")
+    add_json_flag(p)
+    p.set_defaults(func=cmd_record)
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config, overrides=args.overrides)
+    session = open_session(cfg)
+    stop = threading.Event()
+    errors: list[str] = []
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        run_session(session, stop, args.duration, on_source_error=lambda n, e: errors.append(f"{n}: {e}"))
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        session.store.close()
+    stats = dataclasses.asdict(session.recorder.stats)
+    result: dict[str, Any] = {"startup": dataclasses.asdict(session.startup), "stats": stats, "source_errors": errors}
+    emit(args, result, _text)
+    return EXIT_OK
+
+
+def _text(r: dict[str, Any]) -> str:
+    s = r["stats"]
+    lines = [f"recorded {s['sequences_finished']} sequences ({human_bytes(s['bytes_finished'])}), "
+             f"{s['keyframes']} keyframes, {s['frames_written']} frames, {s['can_written']} CAN frames",
+             f"dropped {s['frames_dropped']} camera frames and {s['can_dropped']} CAN frames; "
+             f"{s['disk_errors']} disk errors"]
+    if r["startup"]["recovered"]:
+        lines.append("recovered at start-up: " + ", ".join(f"{x['id']} ({x['keyframes']} keyframes)"
+                                                         for x in r["startup"]["recovered"]))
+    lines += [f"source failed: {e}" for e in r["source_errors"]]
+    return "\n".join(lines)

@@ -1,0 +1,57 @@
+"""The real thing: `edge-omen record` on the simulated vehicle, stopped cleanly and killed with SIGKILL."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from edge_omen.sequence.reader import SequenceReader
+from edge_omen.store.reconcile import reconcile
+from edge_omen.store.store import Store
+from store_helpers import assert_consistent
+
+
+def _cmd(root, *extra, speed=8):
+    return [sys.executable, "-m", "edge_omen", "--set", f"store.root={root}", "--set", "sim.preset=tiny",
+            "--set", f"sim.speed={speed}", "--set", "sequence.duration_s=4", "--set", "sim.segment_s=60", *extra]
+
+
+def test_record_for_a_while_then_stop_cleanly(tmp_path):
+    proc = subprocess.run(_cmd(tmp_path / "st", "record", "--duration", "2.5", "--json"), capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    stats = json.loads(proc.stdout)["stats"]
+    assert stats["sequences_finished"] >= 2 and stats["frames_dropped"] == 0 and stats["disk_errors"] == 0
+    store = Store(tmp_path / "st", quota_bytes=10**9)
+    rows = store.catalog.sequences()
+    assert [r.state for r in rows] == ["complete"] * len(rows) and rows[0].keyframes == 8  # 4 s at 2 Hz
+    assert rows[0].source == "sim" and rows[0].sim_version is not None
+    kf = next(iter(SequenceReader(store.path_of(rows[0])).keyframes()))
+    assert set(kf.images) == {"CAM_FRONT", "CAM_BACK"}
+    assert_consistent(store)
+
+
+def test_sigkill_mid_recording_is_recovered_at_next_start(tmp_path):
+    root = tmp_path / "st"
+    # at 2x a sequence takes 2 s of wall time: the kill lands well inside the second one
+    proc = subprocess.Popen(_cmd(root, "record", speed=2), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # wait until a sequence has finished and the next is under way
+        line = proc.stderr.readline()
+        if "event=sequence_finished" in line:
+            break
+        assert line or proc.poll() is None, "the recorder exited early"
+    time.sleep(0.9)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    parts = list((root / "sequences").glob("*.mcap.part"))
+    assert len(parts) == 1  # the sequence being written when the power went
+    store = Store(root, quota_bytes=10**9)
+    report = reconcile(store)
+    assert [r["id"] for r in report.recovered] == [parts[0].name[: -len(".mcap.part")]]
+    assert_consistent(store)
+    rows = store.catalog.sequences()
+    assert rows[0].integrity == "ok" and rows[-1].id == report.recovered[0]["id"]
+    assert len(list(SequenceReader(store.path_of(rows[-1])).keyframes())) == rows[-1].keyframes
