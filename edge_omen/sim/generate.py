@@ -25,7 +25,7 @@ from ..sequence.records import Box3D, Pose, SequenceMeta
 from ..sequence.writer import SequenceWriter
 from . import SIM_VERSION
 from .classes import CLASS_NAMES
-from .ego import CENTRE_AHEAD_M
+from .ego import CENTRE_AHEAD_M, EgoState
 from .render import Frame, Renderer
 from .rig import Preset
 from .scene import SceneOptions, sample_world
@@ -159,8 +159,8 @@ def generate_sequence(path: str | os.PathLike[str], spec: DatasetSpec, index: in
                            look.time_of_day, look.weather, ego_plan, len(tracks), annotated)
 
 
-def _pose(s: object) -> Pose:
-    return Pose.from_xy_yaw(s.x, s.y, s.yaw)  # type: ignore[attr-defined]
+def _pose(s: EgoState) -> Pose:
+    return Pose.from_xy_yaw(s.x, s.y, s.yaw)
 
 
 def _in_range(state: WorldState) -> set[int]:

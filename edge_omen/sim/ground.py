@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -38,9 +39,9 @@ class GroundTexture:
         return ((x - self.x0) / self.res).astype(np.float32), ((self.y1 - y) / self.res).astype(np.float32)
 
 
-def surface_light(look: Look, normal_z: float, sun_dot: float) -> float:
-    """Brightness multiplier of a surface: ambient, more from above, plus direct sun."""
-    return look.ambient * (0.62 + 0.38 * normal_z * TOP_LIGHT + look.sun_strength * max(sun_dot, 0.0))
+def surface_light(look: Look, normal_z: Any, sun_dot: Any) -> Any:
+    """Brightness multiplier of surfaces (floats or arrays): ambient, more from above, plus direct sun."""
+    return look.ambient * (0.62 + 0.38 * normal_z * TOP_LIGHT + look.sun_strength * np.maximum(sun_dot, 0.0))
 
 
 def paint_ground(scene: Scene, rng: np.random.Generator) -> GroundTexture:
@@ -60,8 +61,7 @@ def paint_ground(scene: Scene, rng: np.random.Generator) -> GroundTexture:
         tex.band(road.axis, -road.half_width, road.half_width, look.asphalt)
     tex.noise(rng, 6.0, 3)
     _markings(tex, roadmap, look)
-    light = surface_light(look, 1.0, look.sun[2])
-    img = tex.img * light
+    img = tex.img * float(surface_light(look, 1.0, look.sun[2]))
     if look.dark:
         _lamp_pools(img, tex, scene)
     return GroundTexture(np.clip(img, 0, 255).astype(np.uint8), x0, y1, RES_M)

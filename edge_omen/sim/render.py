@@ -58,14 +58,12 @@ class Frame:
 @dataclass(frozen=True)
 class _Prepared:
     corners: np.ndarray  # (P, 8, 3)
-    order: np.ndarray  # (P,) part indices sorted by layer (stable)
     layers: np.ndarray  # (P,)
 
 
 def _prepare(model: Model) -> _Prepared:
     lo, hi = model.boxes[:, 0], model.boxes[:, 1]
-    corners = np.where(_BITS[None], hi[:, None, :], lo[:, None, :])
-    return _Prepared(corners, np.argsort(model.layers, kind="stable"), model.layers)
+    return _Prepared(np.where(_BITS[None], hi[:, None, :], lo[:, None, :]), model.layers)
 
 
 class _View:
@@ -342,9 +340,8 @@ class Renderer:
         return out
 
     def _light(self, normals: np.ndarray) -> np.ndarray:
-        """surface_light for many map-frame normals (N, 3) at once."""
-        look = self.look
-        return look.ambient * (0.62 + 0.38 * normals[:, 2] + look.sun_strength * np.maximum(normals @ self._sun, 0.0))
+        """surface_light of map-frame normals (N, 3)."""
+        return surface_light(self.look, normals[:, 2], normals @ self._sun)
 
     @staticmethod
     def _fill(img: np.ndarray, mask: np.ndarray, depth: np.ndarray | None, poly: np.ndarray,

@@ -24,7 +24,7 @@ def test_same_seed_gives_identical_files_and_another_seed_does_not(tmp_path):
         assert _sha(tmp_path / f"{x.sequence_id}.mcap") == _sha(tmp_path / "again" / f"{y.sequence_id}.mcap")
     other = generate_sequence(tmp_path / "other.mcap", DatasetSpec(tmp_path, 1, 22, preset("tiny"), keyframes=3), 0)
     assert _sha(tmp_path / "other.mcap") != _sha(tmp_path / f"{a[0].sequence_id}.mcap")
-    alone = generate_sequence(tmp_path / "alone.mcap", spec, 1)
+    generate_sequence(tmp_path / "alone.mcap", spec, 1)
     assert _sha(tmp_path / "alone.mcap") == _sha(tmp_path / f"{a[1].sequence_id}.mcap"), \
         "sequence i must not depend on how many sequences are generated"
     assert other.sequence_id == "sim-22-00000"
