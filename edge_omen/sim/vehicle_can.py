@@ -90,7 +90,7 @@ def _clip(msg: Any, values: dict[str, Any]) -> dict[str, Any]:
     for sig in msg.signals:
         if sig.name in values:
             v = values[sig.name]
-            out[sig.name] = float(np.clip(v, sig.minimum, sig.maximum)) if isinstance(v, float) else v
+            out[sig.name] = min(max(float(v), sig.minimum), sig.maximum) if isinstance(v, float) else v
     return out
 
 
