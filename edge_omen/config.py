@@ -142,6 +142,20 @@ class PoseConfig:
 
 
 @dataclass(frozen=True)
+class PacksConfig:
+    """Label packs: where they arrive, whom to trust, and how big they may be (edge_omen/packs)."""
+
+    inbox: Path = Path("~/.local/state/edge-omen/inbox")  # the fleet's transport drops packs here
+    trust_dir: Path = Path("~/.local/state/edge-omen/trust")  # public keys (*.pub) packs may be signed by
+    quarantine_dir: Path = Path("~/.local/state/edge-omen/quarantine")  # rejected packs, with a reason file
+    outbox: Path = Path("~/.local/state/edge-omen/outbox")  # one JSON report per pack, for the fleet
+    max_pack_bytes: int = _bounded(8 * GiB, 1, None, "a larger pack file is refused unread")
+    max_member_bytes: int = _bounded(4 * GiB, 1, None, "largest single payload file")
+    max_unpacked_bytes: int = _bounded(16 * GiB, 1, None, "decompressed size cap (stops decompression bombs)")
+    max_members: int = _bounded(20_000, 1, None, "payload files per pack")
+
+
+@dataclass(frozen=True)
 class LogConfig:
     level: Literal["debug", "info", "warning", "error"] = "info"
 
@@ -166,6 +180,7 @@ class Config:
     can: CanConfig = CanConfig()
     pose: PoseConfig = PoseConfig()
     sim: SimVehicleConfig = SimVehicleConfig()
+    packs: PacksConfig = PacksConfig()
     log: LogConfig = LogConfig()
     segment: SegmentConfig = SegmentConfig()
 

@@ -18,10 +18,10 @@ from ..errors import EXIT_INTERNAL, EXIT_USAGE, EdgeOmenError
 from . import config as config_cmd
 from . import eval as eval_cmd
 from . import predict, train
-from . import demo, metrics, record, segment, seq, sim, store
+from . import demo, keygen, metrics, pack, record, segment, seq, sim, store
 
-COMMANDS: tuple[ModuleType, ...] = (demo, record, seq, store, sim, segment, metrics, train, predict, eval_cmd,
-                                    config_cmd)
+COMMANDS: tuple[ModuleType, ...] = (demo, record, keygen, pack, seq, store, sim, segment, metrics, train, predict,
+                                    eval_cmd, config_cmd)
 
 AUDIENCES = (
     ("start", "Start here"),

@@ -1,0 +1,98 @@
+"""Ed25519 keys for signing packs (cryptography), and the vehicle's trust store.
+
+A key id is the first 16 hex digits of the SHA-256 of the raw public key; manifests name their issuer
+by it. Private keys are PKCS#8 PEM files with mode 0600; public keys, and the trust store's entries,
+are SubjectPublicKeyInfo PEM files named `<key id>.pub`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives import serialization
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+
+from .. import durable
+from ..errors import BadInput, InputMissing, OutputError
+
+
+def key_id(public: Ed25519PublicKey) -> str:
+    raw = public.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+    return hashlib.sha256(raw).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class KeyPair:
+    key_id: str
+    private_path: Path
+    public_path: Path
+
+
+def generate(out_dir: str | os.PathLike[str]) -> KeyPair:
+    """Write a new key pair into `out_dir` (the private key readable by its owner only)."""
+    out = durable.make_dirs(out_dir)
+    private = Ed25519PrivateKey.generate()
+    kid = key_id(private.public_key())
+    priv_path, pub_path = out / f"{kid}.key", out / f"{kid}.pub"
+    if priv_path.exists():
+        raise OutputError(f"{priv_path} already exists")
+    durable.atomic_write(priv_path, private.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                                          serialization.NoEncryption()), mode=0o600)
+    os.chmod(priv_path, 0o600)  # atomic_write's mode is filtered by the umask; be sure
+    durable.atomic_write(pub_path, private.public_key().public_bytes(serialization.Encoding.PEM,
+                                                                     serialization.PublicFormat.SubjectPublicKeyInfo))
+    return KeyPair(kid, priv_path, pub_path)
+
+
+def load_private(path: str | os.PathLike[str]) -> Ed25519PrivateKey:
+    path = Path(path)
+    try:
+        key = serialization.load_pem_private_key(path.read_bytes(), password=None)
+    except FileNotFoundError:
+        raise InputMissing(path, "signing key") from None
+    except (ValueError, TypeError) as e:
+        raise BadInput(f"{path} is not an unencrypted PEM private key: {e}") from None
+    if not isinstance(key, Ed25519PrivateKey):
+        raise BadInput(f"{path} is not an Ed25519 key", "make one with `edge-omen keygen`")
+    if path.stat().st_mode & 0o077:
+        raise BadInput(f"signing key {path} is readable by others", f"chmod 600 {path}")
+    return key
+
+
+def load_public(path: str | os.PathLike[str]) -> Ed25519PublicKey:
+    path = Path(path)
+    try:
+        key = serialization.load_pem_public_key(path.read_bytes())
+    except (ValueError, TypeError) as e:
+        raise BadInput(f"{path} is not a PEM public key: {e}") from None
+    if not isinstance(key, Ed25519PublicKey):
+        raise BadInput(f"{path} is not an Ed25519 public key")
+    return key
+
+
+class TrustStore:
+    """The public keys a vehicle accepts packs from: every `*.pub` in a directory."""
+
+    def __init__(self, directory: str | os.PathLike[str]) -> None:
+        self.dir = Path(directory)
+        if not self.dir.is_dir():
+            raise InputMissing(self.dir, "trust store", "create it and add the fleet's public keys (*.pub)")
+        self.keys: dict[str, Ed25519PublicKey] = {}
+        for p in sorted(self.dir.glob("*.pub")):
+            key = load_public(p)
+            self.keys[key_id(key)] = key
+
+    def verify(self, issuer: str, data: bytes, signature: bytes) -> bool | None:
+        """True: valid; False: invalid signature; None: the issuer is not trusted."""
+        key = self.keys.get(issuer)
+        if key is None:
+            return None
+        try:
+            key.verify(signature, data)
+        except InvalidSignature:
+            return False
+        return True

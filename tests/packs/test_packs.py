@@ -1,0 +1,339 @@
+"""Every attack and fault a vehicle must refuse, each with its exact reason and nothing changed."""
+
+import io
+import json
+import tarfile
+import time
+
+import numpy as np
+import pytest
+import zstandard
+
+from edge_omen import durable
+from edge_omen.packs.build import PayloadFile, build_pack, push
+from edge_omen.packs.ingest import expected_classes, process, recover_interrupted
+from edge_omen.packs.keys import TrustStore, load_private
+from edge_omen.packs.manifest import NewClass, PackRejected
+from edge_omen.packs.verify import Limits
+from edge_omen.sequence.records import Box3D
+from edge_omen.sequence.writer import SequenceWriter
+from edge_omen.sequence.reader import SequenceReader
+from edge_omen.store.labels import Label, LabelSet, to_json
+from edge_omen.store.store import Store
+
+SCOOTER = (NewClass("scooter", "WHEELED_RIDER", ("vehicle.scooter",)),)
+
+
+def base_pack(world, out, version=1, **kw):
+    files = [PayloadFile(world["model"], "model"), PayloadFile(world["base"][0], "replay"),
+             PayloadFile(world["base"][1], "validation")]
+    build_pack(out, kind="base", pack_id=kw.pop("pack_id", f"base-v{version}"), version=version,
+               key=kw.pop("key", world["key"]), classes=("car",), files=files, **kw)
+    return out
+
+
+def class_pack(world, out, version=2, files=None, **kw):
+    files = files or [PayloadFile(world["scooter"][0], "train"), PayloadFile(world["scooter"][1], "train"),
+                      PayloadFile(world["scooter"][2], "validation")]
+    build_pack(out, kind="class", pack_id=kw.pop("pack_id", f"scooter-v{version}"), version=version,
+               key=world["key"], classes=kw.pop("classes", ("car",)), new_classes=kw.pop("new", SCOOTER),
+               files=files, training={"epochs_stage1": 2}, **kw)
+    return out
+
+
+@pytest.fixture
+def vehicle(tmp_path, world):
+    store = Store(tmp_path / "store", quota_bytes=10**10)
+    yield {"store": store, "trust": TrustStore(world["trust"]), "quarantine": tmp_path / "quarantine",
+           "inbox": tmp_path / "inbox"}
+    store.close()
+
+
+def snapshot(store):
+    rows = sorted((r.id, r.content_sha256) for r in store.catalog.sequences())
+    pins = sorted((p.sequence_id, p.reason, p.ref) for p in store.catalog.pins())
+    packs = [tuple(r) for r in store.catalog.db.execute("SELECT pack_id, state FROM packs ORDER BY pack_id")]
+    files = sorted(str(p.relative_to(store.root)) for p in store.root.rglob("*") if p.is_file()
+                   and "catalog" not in p.name)
+    return rows, pins, packs, files
+
+
+def ingest(vehicle, pack, **kw):
+    dst = push(pack, vehicle["inbox"])
+    return process(dst, vehicle["store"], vehicle["trust"], vehicle["quarantine"], **kw)
+
+
+def refused(vehicle, pack, code, **kw):
+    before = snapshot(vehicle["store"])
+    with pytest.raises(PackRejected) as e:
+        ingest(vehicle, pack, **kw)
+    assert e.value.code == code, e.value
+    assert snapshot(vehicle["store"]) == before  # nothing changed in the store
+    reason = json.loads((vehicle["quarantine"] / (pack.name + ".reason.json")).read_text())
+    assert reason["code"] == code and (vehicle["quarantine"] / pack.name).exists()
+    assert not (vehicle["inbox"] / pack.name).exists()
+    return e.value
+
+
+def provision(vehicle, world, tmp_path):
+    return ingest(vehicle, base_pack(world, tmp_path / "base.pack"))
+
+
+# --- the valid path --------------------------------------------------------------------------------
+
+
+def test_a_base_and_a_scooter_pack_verify_and_ingest(vehicle, world, tmp_path):
+    a = provision(vehicle, world, tmp_path)
+    store = vehicle["store"]
+    assert a.kind == "base" and a.classes == ("car",) and len(a.sequences) == 2
+    assert {(p.reason, p.ref) for p in store.catalog.pins()} == {("replay", "base-v1"), ("validation", "base-v1")}
+    assert (store.root / "packs" / "base-v1" / "base_car.pt").exists()
+    b = ingest(vehicle, class_pack(world, tmp_path / "scooter.pack"))
+    assert b.classes == ("car", "scooter") and expected_classes(store) == ("car", "scooter")
+    assert sorted(r.source for r in store.catalog.sequences()) == ["pack"] * 5
+    queue = [tuple(r) for r in store.catalog.db.execute("SELECT pack_id FROM packs WHERE state = 'queued' "
+                                                         "ORDER BY queued_ns")]
+    assert queue == [("base-v1",), ("scooter-v2",)]
+
+
+def test_uncompressed_packs_are_fine_too(vehicle, world, tmp_path):
+    assert ingest(vehicle, base_pack(world, tmp_path / "b.pack", compress=False)).kind == "base"
+
+
+def test_labels_pack_labels_sequences_the_vehicle_has(vehicle, world, tmp_path):
+    provision(vehicle, world, tmp_path)
+    store = vehicle["store"]
+    row = store.get(SequenceReader(world["base"][0]).meta.sequence_id)
+    t = row.start_ns
+    ls = LabelSet("fleet-id", "scooter-labels", ("scooter",), {"labeller": "fleet"},
+                  {t: (Label(Box3D(5, "scooter", (8.0, 1.0, 0.7), (1.2, 0.5, 1.4), 0.0)),)})
+    lf = tmp_path / "labels.json"
+    lf.write_text(json.dumps(to_json(ls)))
+    pack = tmp_path / "labels.pack"
+    build_pack(pack, kind="labels", pack_id="labels-1", version=2, key=world["key"], classes=("car",),
+               new_classes=SCOOTER, files=[PayloadFile(lf, "labels", sequence_sha256=row.content_sha256)])
+    acc = ingest(vehicle, pack)
+    assert acc.label_sets == [f"labels/{row.id}/pack-labels-1.v1.json"]
+    assert store.read_label_set(store.label_sets(row.id)[0]).keyframes == ls.keyframes
+
+
+# --- signatures and keys ---------------------------------------------------------------------------
+
+
+def _rewrite(pack, out, edit_members=None, extra=(), manifest_edit=None, sign_with=None, drop_sig=False):
+    """Re-pack `pack` with changes, optionally re-signing the (edited) manifest."""
+    raw = zstandard.ZstdDecompressor().stream_reader(open(pack, "rb")).read() if open(pack, "rb").read(4) == \
+        b"\x28\xb5\x2f\xfd" else open(pack, "rb").read()
+    src = tarfile.open(fileobj=io.BytesIO(raw), mode="r:")
+    members = [(m, src.extractfile(m).read() if m.isreg() else b"") for m in src.getmembers()]
+    if manifest_edit is not None:
+        d = json.loads(members[0][1])
+        manifest_edit(d)
+        members[0] = (members[0][0], json.dumps(d).encode())
+        if sign_with is not None:
+            members[1] = (members[1][0], load_private(sign_with).sign(members[0][1]))
+    if drop_sig:
+        members.pop(1)
+    if edit_members:
+        members = edit_members(members)
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:") as tar:
+        for m, data in list(members) + list(extra):
+            m = tarfile.TarInfo(m.name) if isinstance(m, tarfile.TarInfo) is False else m
+            m.size = len(data) if m.isreg() else 0
+            tar.addfile(m, io.BytesIO(data) if m.isreg() else None)
+    out.write_bytes(buf.getvalue())
+    return out
+
+
+def test_unsigned(vehicle, world, tmp_path):
+    refused(vehicle, _rewrite(base_pack(world, tmp_path / "b"), tmp_path / "x.pack", drop_sig=True), "unsigned")
+
+
+def test_unknown_key(vehicle, world, tmp_path):
+    refused(vehicle, base_pack(world, tmp_path / "x.pack", key=world["other_key"]), "unknown_key")
+
+
+def test_tampered_manifest(vehicle, world, tmp_path):
+    def more_epochs(d):
+        d["version"] = 99
+    refused(vehicle, _rewrite(base_pack(world, tmp_path / "b"), tmp_path / "x.pack", manifest_edit=more_epochs),
+            "bad_signature")
+
+
+def test_tampered_payload_byte(vehicle, world, tmp_path):
+    def flip(members):
+        m, data = members[3]
+        members[3] = (m, data[:100] + bytes([data[100] ^ 1]) + data[101:])
+        return members
+    refused(vehicle, _rewrite(base_pack(world, tmp_path / "b"), tmp_path / "x.pack", edit_members=flip), "tampered")
+
+
+def test_extra_member(vehicle, world, tmp_path):
+    refused(vehicle, _rewrite(base_pack(world, tmp_path / "b"), tmp_path / "x.pack",
+                              extra=[(tarfile.TarInfo("payload/replay/evil.mcap"), b"x" * 10)]), "extra_member")
+
+
+def test_missing_member(vehicle, world, tmp_path):
+    refused(vehicle, _rewrite(base_pack(world, tmp_path / "b"), tmp_path / "x.pack",
+                              edit_members=lambda ms: ms[:-1]), "missing_member")
+
+
+def test_path_traversal(vehicle, world, tmp_path):
+    refused(vehicle, _rewrite(base_pack(world, tmp_path / "b"), tmp_path / "x.pack",
+                              extra=[(tarfile.TarInfo("payload/../../etc/cron.d/x"), b"x")]), "unsafe_path")
+
+
+def test_absolute_path(vehicle, world, tmp_path):
+    refused(vehicle, _rewrite(base_pack(world, tmp_path / "b"), tmp_path / "x.pack",
+                              extra=[(tarfile.TarInfo("/etc/passwd"), b"x")]), "unsafe_path")
+
+
+def test_symlink(vehicle, world, tmp_path):
+    link = tarfile.TarInfo("payload/replay/link.mcap")
+    link.type, link.linkname = tarfile.SYMTYPE, "/etc/shadow"
+    refused(vehicle, _rewrite(base_pack(world, tmp_path / "b"), tmp_path / "x.pack", extra=[(link, b"")]),
+            "link_member")
+
+
+def test_oversize_member(vehicle, world, tmp_path):
+    refused(vehicle, base_pack(world, tmp_path / "x.pack"), "oversize", limits=Limits(max_member_bytes=10_000))
+
+
+def test_decompression_bomb(vehicle, world, tmp_path):
+    pack = base_pack(world, tmp_path / "x.pack")
+    assert pack.stat().st_size < 2_000_000
+    refused(vehicle, pack, "bomb", limits=Limits(max_unpacked_bytes=50_000))
+
+
+def test_replayed_pack_same_version(vehicle, world, tmp_path):
+    provision(vehicle, world, tmp_path)
+    refused(vehicle, base_pack(world, tmp_path / "again.pack", pack_id="base-again"), "replayed")
+
+
+def test_rollback_older_version(vehicle, world, tmp_path):
+    ingest(vehicle, base_pack(world, tmp_path / "b5.pack", version=5))
+    refused(vehicle, class_pack(world, tmp_path / "old.pack", version=3), "rollback")
+
+
+def test_expired(vehicle, world, tmp_path):
+    refused(vehicle, base_pack(world, tmp_path / "x.pack", valid_days=1, created_ns=time.time_ns() - 2 * 86400 * 10**9),
+            "expired")
+
+
+def test_expiry_uses_the_latest_trusted_time_not_a_clock_set_back(vehicle, world, tmp_path):
+    now = time.time_ns()
+    ingest(vehicle, base_pack(world, tmp_path / "b.pack", created_ns=now))
+    stale = class_pack(world, tmp_path / "c.pack", valid_days=1, created_ns=now - 10 * 86400 * 10**9)
+    refused(vehicle, stale, "expired", now_ns=now - 20 * 86400 * 10**9)  # the vehicle's clock went back
+
+
+def test_wrong_taxonomy(vehicle, world, tmp_path):
+    provision(vehicle, world, tmp_path)
+    refused(vehicle, class_pack(world, tmp_path / "x.pack", classes=("car", "pedestrian")), "wrong_taxonomy")
+
+
+def test_unknown_class(vehicle, world, tmp_path):
+    provision(vehicle, world, tmp_path)
+    bus = (NewClass("bus", "BUS"),)  # declares bus, but the sequences are annotated for scooter
+    refused(vehicle, class_pack(world, tmp_path / "x.pack", new=bus), "unknown_class")
+
+
+def test_nan_box(vehicle, world, tmp_path):
+    provision(vehicle, world, tmp_path)
+    src = SequenceReader(world["scooter"][0])
+    bad = tmp_path / "nan" / "sim-nan.mcap"
+    bad.parent.mkdir()
+    meta = src.meta
+    kfs = list(src.keyframes())
+    with SequenceWriter(bad, meta, list(kfs[0].cameras.values())) as w:
+        for kf in kfs:
+            for c, data in kf.images.items():
+                w.write_image(c, kf.timestamp_ns, data)
+            w.write_pose(kf.timestamp_ns, kf.ego_pose)
+            # the writer refuses NaN, so an attacker's file is crafted below the writer's checks
+            nan_box = ('{"timestamp_ns":%d,"frame_id":"base_link","boxes":[{"track_id":1,"label":"scooter",'
+                       '"center":[NaN,2.0,0.5],"size":[1.0,0.5,1.2],"yaw":0.0,"velocity":[0.0,0.0],'
+                       '"visibility":1.0,"weight":1.0}]}') % kf.timestamp_ns
+            w._add("/annotations", kf.timestamp_ns, nan_box.encode())
+            w.write_keyframe(kf.timestamp_ns, kf.image_times_ns)
+    err = refused(vehicle, class_pack(world, tmp_path / "x.pack", files=[PayloadFile(bad, "train")]), "bad_annotation")
+    assert "sim-nan" in str(err) and "non-finite" in str(err)
+
+
+def test_truncated_mcap_inside(vehicle, world, tmp_path):
+    provision(vehicle, world, tmp_path)
+    cut = tmp_path / "cut" / world["scooter"][0].name
+    cut.parent.mkdir()
+    cut.write_bytes(world["scooter"][0].read_bytes()[:-500])
+    refused(vehicle, class_pack(world, tmp_path / "x.pack", files=[PayloadFile(cut, "train")]), "unreadable_sequence")
+
+
+def test_truncated_pack_file(vehicle, world, tmp_path):
+    pack = base_pack(world, tmp_path / "x.pack")
+    pack.write_bytes(pack.read_bytes()[: pack.stat().st_size // 2])
+    refused(vehicle, pack, "truncated_pack")
+
+
+def test_labels_pack_referencing_a_missing_sequence(vehicle, world, tmp_path):
+    provision(vehicle, world, tmp_path)
+    lf = tmp_path / "labels.json"
+    lf.write_text(json.dumps(to_json(LabelSet("x", "s", ("scooter",), {}, {}))))
+    pack = tmp_path / "x.pack"
+    build_pack(pack, kind="labels", pack_id="labels-x", version=2, key=world["key"], classes=("car",),
+               new_classes=SCOOTER, files=[PayloadFile(lf, "labels", sequence_sha256="ab" * 32)])
+    refused(vehicle, pack, "missing_sequence")
+
+
+def test_class_pack_before_provisioning(vehicle, world, tmp_path):
+    refused(vehicle, class_pack(world, tmp_path / "x.pack"), "not_provisioned")
+
+
+def test_crash_in_the_middle_of_ingest_leaves_nothing_half_ingested(vehicle, world, tmp_path):
+    provision(vehicle, world, tmp_path)
+    pack = class_pack(world, tmp_path / "scooter.pack")
+    store = vehicle["store"]
+    before = snapshot(store)
+    dst = push(pack, vehicle["inbox"])
+    with durable.simulate(durable.Faults()) as probe:
+        process(dst, store, vehicle["trust"], vehicle["quarantine"])
+    total = probe.ops
+    # undo that ingest the hard way (a fresh vehicle each time), then cut power at every point of it
+    for cut in range(1, total + 1, max(1, total // 25)):
+        v = Store(tmp_path / f"s{cut}", quota_bytes=10**10)
+        inbox = tmp_path / f"inbox{cut}"
+        process(push(base_pack(world, tmp_path / f"b{cut}.pack"), inbox), v, vehicle["trust"], tmp_path / "q")
+        clean = snapshot(v)
+        dst = push(pack, inbox)
+        faults = durable.Faults(cut_at_op=cut)
+        with pytest.raises(durable.PowerCut), durable.simulate(faults):
+            process(dst, v, vehicle["trust"], tmp_path / "q")
+            raise durable.PowerCut("after the end")
+        faults.cut()
+        v.close()
+        v = Store(tmp_path / f"s{cut}", quota_bytes=10**10)
+        from edge_omen.store.reconcile import reconcile
+
+        reconcile(v)
+        recover_interrupted(v)
+        state = snapshot(v)
+        queued = [p for p, s in state[2] if s == "queued"]
+        if "scooter-v2" in queued:  # it got through: complete
+            assert len([r for r in state[0]]) == 5
+        else:  # rolled back: exactly as before, and the pack is still in the inbox to try again
+            assert state == clean, cut
+            assert (inbox / pack.name).exists()
+            process(inbox / pack.name, v, vehicle["trust"], tmp_path / "q")
+            assert expected_classes(v) == ("car", "scooter")
+        v.close()
+    assert snapshot(store) != before
+
+
+def test_manifest_schema_matches_the_code():
+    import dataclasses
+    from pathlib import Path
+
+    from edge_omen.packs.manifest import FileEntry, Manifest
+    schema = json.loads((Path(__file__).parents[2] / "storage" / "pack-manifest.schema.json").read_text())
+    assert set(schema["properties"]) == {f.name for f in dataclasses.fields(Manifest)}
+    assert set(schema["properties"]["files"]["items"]["properties"]) == {f.name for f in dataclasses.fields(FileEntry)}
