@@ -29,6 +29,7 @@ class Sample:
     mask_png: bytes
     classes: dict[int, int]  # instance id -> class index
     where: str  # sequence:keyframe:camera, for messages
+    present: tuple[int, ...] = ()  # class index of each instance visible in this image (>= MIN_TARGET_PIXELS)
 
 
 @dataclass
@@ -54,8 +55,21 @@ def load_samples(paths: list[Path], names: tuple[str, ...], every: int = 1) -> l
                 raise BadInput(f"{path}: classes {', '.join(unknown)} are not among {', '.join(names)}")
             classes = {b.track_id: index[b.label] for b in kf.gt_boxes}
             for cam, jpeg in kf.images.items():
-                out.append(Sample(jpeg, kf.gt_masks[cam], classes, f"{path.name}:{kf.index}:{cam}"))
+                ids, counts = np.unique(kf.mask(cam), return_counts=True)
+                present = tuple(classes[int(i)] for i, n in zip(ids, counts)
+                                if i and int(i) in classes and n >= MIN_TARGET_PIXELS)
+                out.append(Sample(jpeg, kf.gt_masks[cam], classes, f"{path.name}:{kf.index}:{cam}", present))
     return out
+
+
+def sampling_weights(samples: list[Sample], nc: int) -> np.ndarray:
+    """Per image, how often to draw it: the mean over its instances of sqrt(f_max / f_class), with f the
+    instance frequency of each class over the data (1 for an image without instances). Rare classes
+    (trailers, buses: a few % of objects) are then seen several times as often, common ones as before."""
+    freq = np.bincount([c for s in samples for c in s.present], minlength=nc).astype(np.float64)
+    boost = np.sqrt(freq.max() / np.maximum(freq, 1.0))
+    w = np.array([boost[list(s.present)].mean() if s.present else 1.0 for s in samples])
+    return w / w.sum()
 
 
 def decode(sample: Sample) -> tuple[np.ndarray, np.ndarray]:

@@ -12,8 +12,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -24,7 +23,10 @@ from .letterbox import Letterbox, to_input
 from .runtime import GraphRunner, Runtime, require_support
 from .yolo import YoloSegInfo, read_yolo_seg
 
-__all__ = ["Instance", "OnnxSegmenter", "Segmentation", "Segmenter", "UnknownClasses", "open_segmenter"]
+if TYPE_CHECKING:
+    from ..config import SegmentConfig
+
+__all__ = ["Instance", "OnnxSegmenter", "Segmentation", "Segmenter", "UnknownClasses"]
 
 
 class UnknownClasses(BadInput):
@@ -85,9 +87,9 @@ class OnnxSegmenter:
         self.nms_iou = nms_iou
 
     @classmethod
-    def from_config(cls, cfg: object) -> OnnxSegmenter:
-        """From a config.SegmentConfig."""
-        return cls(cfg.model, cfg.runtime, cfg.score_threshold, cfg.nms_iou, cfg.threads)  # type: ignore[attr-defined]
+    def from_config(cls, cfg: SegmentConfig) -> OnnxSegmenter:
+        """The segmenter `[segment]` of the configuration names."""
+        return cls(cfg.model, cfg.runtime, cfg.score_threshold, cfg.nms_iou, cfg.threads)
 
     @property
     def vocabulary(self) -> tuple[str, ...]:
@@ -123,13 +125,3 @@ class OnnxSegmenter:
                 result[cam] = decode.instances(det, out1[i], boxes[i], names)
         return Segmentation(result, requested, unknown, names)
 
-
-def open_segmenter(cfg: object) -> OnnxSegmenter:
-    """The segmenter a config.Config (or its SegmentConfig) names."""
-    section = getattr(cfg, "segment", cfg)
-    path = Path(section.model)  # type: ignore[attr-defined]
-    if not path.exists():
-        from ..errors import InputMissing
-
-        raise InputMissing(path, "segmenter model (segment.model)")
-    return OnnxSegmenter.from_config(section)

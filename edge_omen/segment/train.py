@@ -1,6 +1,6 @@
 """Train the simulated-world segmenter and export it as a YOLO-seg ONNX file.
 
-One visible loop: sample a batch, letterbox and augment it, forward, loss, step; an exponential
+One visible loop: draw a batch (rare classes' images more often, data.sampling_weights), letterbox and augment it, forward, loss, step; an exponential
 moving average of the weights (as Ultralytics keeps) is what gets exported. The learning rate
 follows a cosine over the time budget (`minutes`), not over a step count, so a run fits the minutes
 it is given. Minutes are compute minutes: the process's CPU time divided by its threads, so on a
@@ -26,7 +26,7 @@ import torch
 from ..durable import atomic_write
 from ..errors import UsageError
 from ..train.data import find_sequences
-from .data import Sample, load_samples, make_batch
+from .data import Sample, load_samples, make_batch, sampling_weights
 from .export import export_onnx
 from .loss import seg_loss
 from .net import NetConfig, SegNet, parameter_count
@@ -53,6 +53,7 @@ class TrainConfig:
     ema_decay: float = 0.999
     extra_metadata: dict[str, str] = field(default_factory=dict)
     export_both: bool = False  # also write the other layout beside `out` (both heads are always trained)
+    checkpoint_minutes: float = 5.0  # compute minutes between exports of the EMA weights to `out` (0: only at the end)
 
     def check(self) -> None:
         if self.layout not in LAYOUTS:
@@ -99,18 +100,15 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> TrainReport:
     budget = cfg.minutes * 60.0
     start = last_log = time.monotonic()
     cpu0 = time.process_time()
+    next_checkpoint = cfg.checkpoint_minutes * 60.0
     step = 0
     loss_avg = float("nan")
-    order = rng.permutation(len(samples))
-    cursor = 0
+    weights = sampling_weights(samples, len(cfg.names))
     while (elapsed := (time.process_time() - cpu0) / cfg.threads) < budget:
         lr = cfg.lr * _schedule(elapsed / budget, step)
         for group in opt.param_groups:
             group["lr"] = lr
-        if cursor + cfg.batch > len(order):
-            order, cursor = rng.permutation(len(samples)), 0
-        batch_samples: list[Sample] = [samples[j] for j in order[cursor:cursor + cfg.batch]]
-        cursor += cfg.batch
+        batch_samples: list[Sample] = [samples[j] for j in rng.choice(len(samples), cfg.batch, p=weights)]
         images, targets = make_batch(batch_samples, cfg.imgsz, rng)
         out = model.raw(torch.from_numpy(images))
         loss, parts = seg_loss(out, targets, model.anchors, model.strides)
@@ -122,6 +120,12 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> TrainReport:
         del out, loss  # free the graph before the next batch is built
         step += 1
         loss_avg = parts_total(parts) if math.isnan(loss_avg) else 0.98 * loss_avg + 0.02 * parts_total(parts)
+        if cfg.checkpoint_minutes and elapsed >= next_checkpoint:
+            next_checkpoint += cfg.checkpoint_minutes * 60.0
+            atomic_write(cfg.out, export_onnx(ema, cfg.layout, dict(cfg.extra_metadata) | {
+                "train_steps": str(step), "train_images": str(step * cfg.batch),
+                "train_compute_minutes": f"{elapsed / 60:.1f}", "train_state": "checkpoint"}))
+            log(f"checkpoint {cfg.out} at step {step}")
         if time.monotonic() - last_log > LOG_EVERY_S:
             last_log = time.monotonic()
             log(f"{elapsed / 60:5.1f} compute min ({(last_log - start) / 60:.1f} wall)  step {step}  lr {lr:.2e}  "
@@ -130,7 +134,7 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> TrainReport:
     seconds = time.monotonic() - start
     compute = (time.process_time() - cpu0) / cfg.threads
     meta = dict(cfg.extra_metadata) | {"train_steps": str(step), "train_images": str(step * cfg.batch),
-                                        "train_compute_minutes": f"{compute / 60:.1f}"}
+                                        "train_compute_minutes": f"{compute / 60:.1f}", "train_state": "final"}
     data = export_onnx(ema, cfg.layout, meta)
     atomic_write(cfg.out, data)
     log(f"wrote {cfg.out} ({len(data) / 1e6:.2f} MB, {cfg.layout} layout) after {step} steps, "

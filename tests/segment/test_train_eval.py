@@ -136,3 +136,13 @@ def test_a_short_training_run_exports_a_loadable_model(tmp_path, capsys):
     assert main(["segment", "eval", "--model", str(out), "--data", str(data), "--json"]) == 0
     ev = json.loads(capsys.readouterr().out)
     assert ev["keyframes"] == 2 and set(ev["classes"]) == set(CLASS_NAMES)
+
+
+def test_rare_classes_are_drawn_more_often():
+    from edge_omen.segment.data import Sample, sampling_weights
+
+    samples = [Sample(b"", b"", {}, "a", (0, 0, 0)), Sample(b"", b"", {}, "b", (0,)), Sample(b"", b"", {}, "c", (1,)),
+               Sample(b"", b"", {}, "d", ())]
+    w = sampling_weights(samples, 2)  # class 0: 4 instances, class 1: 1 -> boost 1 and 2
+    assert w.sum() == pytest.approx(1.0)
+    assert w[2] == pytest.approx(2 * w[0]) and w[0] == pytest.approx(w[1]) == pytest.approx(w[3])
