@@ -12,6 +12,7 @@ import contextlib
 import errno
 import json
 import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Iterator
@@ -49,13 +50,13 @@ class Faults:
             raise PowerCut(f"power cut at operation {self.ops} ({what})")
 
     def _key(self, path: str | os.PathLike[str]) -> tuple[int, int]:
-        st = os.stat(path)
+        st = os.lstat(path)
         return (st.st_dev, st.st_ino)
 
     def _backup(self, path: str) -> str:
         self._backups += 1
         backup = f"{path}.powercut-backup-{self._backups}"
-        os.link(path, backup)
+        os.link(path, backup, follow_symlinks=False)
         return backup
 
     def after_create(self, path: str) -> None:
@@ -69,7 +70,7 @@ class Faults:
         self._synced_len[(st.st_dev, st.st_ino)] = st.st_size
 
     def before_replace(self, src: str, dst: str) -> tuple[Any, ...]:
-        return ("replace", src, dst, self._backup(dst) if os.path.exists(dst) else None)
+        return ("replace", src, dst, self._backup(dst) if os.path.lexists(dst) else None)
 
     def after_replace(self, entry: tuple[Any, ...]) -> None:
         _, src, dst, _ = entry
@@ -114,7 +115,10 @@ class Faults:
                     shutil.rmtree(entry[1], ignore_errors=True)
         for key, length in self._synced_len.items():
             path = self._paths.get(key)
-            if path and os.path.exists(path) and self._key(path) == key and os.path.getsize(path) > length:
+            if not path or not os.path.lexists(path):
+                continue
+            st = os.lstat(path)
+            if stat.S_ISREG(st.st_mode) and (st.st_dev, st.st_ino) == key and st.st_size > length:
                 os.truncate(path, length)
 
 
@@ -215,6 +219,20 @@ def durable_replace(src: str | os.PathLike[str], dst: str | os.PathLike[str]) ->
     if _faults is not None and entry is not None:
         _faults.after_replace(entry)
     fsync_dir(os.path.dirname(dst))
+
+
+def durable_symlink(target: str | os.PathLike[str], link: str | os.PathLike[str]) -> None:
+    """Point `link` at `target` atomically (a new symlink renamed over the old one)."""
+    link = os.path.abspath(link)
+    tmp = os.path.join(os.path.dirname(link), f".{os.path.basename(link)}.{os.getpid()}{TEMP_SUFFIX}")
+    if _faults is not None:
+        _faults.op("symlink")
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(tmp)
+    os.symlink(target, tmp)
+    if _faults is not None:
+        _faults._pending.setdefault(os.path.dirname(tmp), []).append(("create", tmp))
+    durable_replace(tmp, link)
 
 
 def durable_unlink(path: str | os.PathLike[str]) -> bool:

@@ -1,0 +1,223 @@
+"""The model registry: versioned model slots, STAGED -> TRIAL -> COMMITTED, or rejected / rolled back.
+
+Layout under the registry root:
+    v0001/model.pt, v0001/meta.json    one slot per version (meta.json: state, history, scores, reason)
+    active -> v0001                    the model in use (a symlink, switched by an atomic rename)
+    active.json                        what the driving stack reads: version, path, classes, sha256
+
+A version is staged by building its directory under a temporary name and renaming it, so it appears
+whole or not at all; the active pointer is replaced by renaming a new symlink over it, then
+active.json is rewritten atomically. A crash at any moment leaves `active` pointing at a complete,
+loadable model; `reconcile()` at start-up repairs active.json and drops half-staged directories.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from .. import durable
+from ..errors import BadInput, InputMissing
+
+log = logging.getLogger("edge_omen.registry")
+
+State = Literal["STAGED", "TRIAL", "COMMITTED", "SUPERSEDED", "REJECTED", "ROLLED_BACK"]
+MODEL_FILE = "model.pt"
+META_FILE = "meta.json"
+ACTIVE = "active"
+ACTIVE_JSON = "active.json"
+
+
+@dataclass(frozen=True)
+class Slot:
+    version: str
+    state: State
+    classes: tuple[str, ...]
+    source: dict[str, Any]  # where it came from: {"pack": ...} or {"job": ..., "pack": ...}
+    parent: str | None  # the version it was trained from
+    created_ns: int
+    sha256: str
+    scores: dict[str, Any] = field(default_factory=dict)  # gate and trial results
+    reason: str | None = None  # why it was rejected or rolled back
+    history: tuple[tuple[str, int], ...] = ()  # (state, time) oldest first
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while b := f.read(1 << 20):
+            h.update(b)
+    return h.hexdigest()
+
+
+class Registry:
+    def __init__(self, root: str | os.PathLike[str], clock: Callable[[], int] = time.time_ns,
+                 notify_command: str = "") -> None:
+        self.root = durable.make_dirs(root)
+        self.clock = clock
+        self.notify_command = notify_command  # run after a switch, e.g. to tell the driving stack
+
+    # --- reading ---------------------------------------------------------------------------------
+
+    def slots(self) -> list[Slot]:
+        return [self.slot(p.name) for p in sorted(self.root.glob("v[0-9]*")) if (p / META_FILE).exists()
+                and not p.name.endswith(durable.TEMP_SUFFIX)]
+
+    def slot(self, version: str) -> Slot:
+        path = self.root / version / META_FILE
+        try:
+            d = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise InputMissing(version, "model version") from None
+        except ValueError as e:
+            raise BadInput(f"{path} is not valid JSON: {e}") from None
+        d["classes"] = tuple(d["classes"])
+        d["history"] = tuple(tuple(h) for h in d.get("history", ()))
+        return Slot(**d)
+
+    def model_path(self, version: str) -> Path:
+        return self.root / version / MODEL_FILE
+
+    def active_version(self) -> str | None:
+        link = self.root / ACTIVE
+        if not link.is_symlink():
+            return None
+        return os.readlink(link).rstrip("/").split("/")[-1]
+
+    def active(self) -> Slot | None:
+        v = self.active_version()
+        return None if v is None else self.slot(v)
+
+    # --- changing --------------------------------------------------------------------------------
+
+    def stage(self, checkpoint: str | os.PathLike[str], *, source: dict[str, Any], parent: str | None = None) -> Slot:
+        """Copy a checkpoint into a new version slot (whole or not at all) in state STAGED."""
+        from ..model.checkpoint import read_meta
+
+        checkpoint = Path(checkpoint)
+        meta = read_meta(checkpoint)  # refuses anything that does not load safely
+        numbers = [int(p.name[1:]) for p in self.root.glob("v[0-9]*") if p.name[1:].isdigit()]
+        version = f"v{max(numbers, default=0) + 1:04d}"
+        tmp = self.root / f".{version}{durable.TEMP_SUFFIX}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        durable.make_dirs(tmp)
+        with open(checkpoint, "rb") as src, durable.create_file(tmp / MODEL_FILE) as out:
+            shutil.copyfileobj(src, out, 1 << 20)
+            durable.fsync_file(out)
+        now = self.clock()
+        slot = Slot(version=version, state="STAGED", classes=tuple(meta.classes), source=source, parent=parent,
+                    created_ns=now, sha256=_sha256(tmp / MODEL_FILE), history=(("STAGED", now),))
+        durable.atomic_write_json(tmp / META_FILE, _to_json(slot))
+        durable.durable_replace(tmp, self.root / version)
+        log.info("event=model_staged version=%s classes=%s", version, ",".join(slot.classes))
+        return slot
+
+    def mark(self, version: str, state: State, *, scores: dict[str, Any] | None = None,
+             reason: str | None = None) -> Slot:
+        old = self.slot(version)
+        slot = Slot(**{**old.__dict__, "state": state, "scores": {**old.scores, **(scores or {})},
+                       "reason": reason if reason is not None else old.reason,
+                       "history": old.history + ((state, self.clock()),)})
+        durable.atomic_write_json(self.root / version / META_FILE, _to_json(slot))
+        log.info("event=model_%s version=%s%s", state.lower(), version, f" reason={reason!r}" if reason else "")
+        return slot
+
+    def commit(self, version: str) -> Slot:
+        """Make `version` the active model: switch the pointer, then the version file, then tell the stack."""
+        slot = self.slot(version)
+        if slot.state not in ("TRIAL", "STAGED", "SUPERSEDED", "ROLLED_BACK"):
+            raise BadInput(f"model {version} is {slot.state} and cannot be made active")
+        previous = self.active_version()
+        self._switch(version)
+        if previous and previous != version:
+            self.mark(previous, "SUPERSEDED")
+        return self.mark(version, "COMMITTED")
+
+    def rollback(self, reason: str, version: str | None = None) -> Slot | None:
+        """Turn the active model (or `version`) back to the one it replaced. Returns the new active."""
+        target = version or self.active_version()
+        if target is None:
+            raise BadInput("there is no active model to roll back")
+        slot = self.slot(target)
+        if self.active_version() == target:
+            back = self._previous_good(target)
+            if back is None:
+                raise BadInput(f"model {target} has no earlier committed model to roll back to")
+            self._switch(back)
+            self.mark(back, "COMMITTED")
+        self.mark(target, "ROLLED_BACK" if slot.state in ("COMMITTED", "TRIAL", "SUPERSEDED") else "REJECTED",
+                  reason=reason)
+        return self.active()
+
+    def _previous_good(self, version: str) -> str | None:
+        """The newest older version that was in use once (its parent first)."""
+        slot = self.slot(version)
+        candidates = [slot.parent] if slot.parent else []
+        candidates += [s.version for s in reversed(self.slots()) if s.version < version
+                       and any(h[0] == "COMMITTED" for h in s.history)]
+        for v in candidates:
+            if v and self.model_path(v).exists():
+                return v
+        return None
+
+    def _switch(self, version: str) -> None:
+        slot = self.slot(version)
+        durable.durable_symlink(version, self.root / ACTIVE)
+        durable.atomic_write_json(self.root / ACTIVE_JSON, {
+            "version": version, "path": str(self.model_path(version)), "classes": list(slot.classes),
+            "sha256": slot.sha256, "switched_ns": self.clock()})
+        log.info("event=model_switched version=%s", version)
+        if self.notify_command:
+            try:
+                subprocess.run([*self.notify_command.split(), version, str(self.model_path(version))],
+                               timeout=30, check=False)
+            except (OSError, subprocess.TimeoutExpired) as e:
+                log.error("event=model_notify_failed command=%r error=%s", self.notify_command, e)
+
+    # --- start-up ----------------------------------------------------------------------------------
+
+    def reconcile(self) -> list[str]:
+        """Repair what a crash can leave: half-staged slots, a version file behind the pointer."""
+        notes = []
+        for tmp in self.root.glob(f".v*{durable.TEMP_SUFFIX}"):
+            shutil.rmtree(tmp, ignore_errors=True)
+            notes.append(f"removed half-staged {tmp.name}")
+        v = self.active_version()
+        if v is not None and not self.model_path(v).exists():
+            back = self._previous_good(v)
+            notes.append(f"active {v} has no model; back to {back}")
+            if back is None:
+                (self.root / ACTIVE).unlink()
+                v = None
+            else:
+                self._switch(back)
+                v = back
+        if v is not None:
+            try:
+                current = json.loads((self.root / ACTIVE_JSON).read_text()).get("version")
+            except (FileNotFoundError, ValueError):
+                current = None
+            if current != v:
+                self._switch(v)
+                notes.append(f"active.json said {current}, the pointer {v}: rewrote it")
+            if self.slot(v).state != "COMMITTED":
+                self.mark(v, "COMMITTED")
+        return notes
+
+
+def _to_json(slot: Slot) -> dict[str, Any]:
+    d = dict(slot.__dict__)
+    d["classes"] = list(slot.classes)
+    d["history"] = [list(h) for h in slot.history]
+    return d
+
+

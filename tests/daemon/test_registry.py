@@ -1,0 +1,86 @@
+import json
+import os
+
+import pytest
+
+from edge_omen import durable
+from edge_omen.daemon.registry import Registry
+from edge_omen.errors import BadInput
+from edge_omen.model.checkpoint import read_meta
+from tiny_models import tiny_checkpoint
+
+
+@pytest.fixture
+def ckpts(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ckpt")
+    return tiny_checkpoint(d / "car.pt"), tiny_checkpoint(d / "car_ped.pt", ("car", "pedestrian"), seed=1)
+
+
+def test_stage_trial_commit_and_rollback(tmp_path, ckpts):
+    reg = Registry(tmp_path / "models")
+    a = reg.stage(ckpts[0], source={"pack": "base-1"})
+    reg.commit(a.version)
+    b = reg.stage(ckpts[1], source={"job": 1}, parent=a.version)
+    assert (b.version, b.state, b.classes) == ("v0002", "STAGED", ("car", "pedestrian"))
+    reg.mark(b.version, "TRIAL", scores={"gate": {"car_map_f": 0.4}})
+    reg.commit(b.version)
+    assert reg.active_version() == "v0002" and reg.slot("v0001").state == "SUPERSEDED"
+    active = json.loads((tmp_path / "models" / "active.json").read_text())
+    assert active["version"] == "v0002" and active["classes"] == ["car", "pedestrian"]
+    assert read_meta(active["path"]).classes == ["car", "pedestrian"]
+    back = reg.rollback("operator asked")
+    assert back.version == "v0001" and reg.slot("v0002").state == "ROLLED_BACK"
+    assert reg.slot("v0002").reason == "operator asked" and reg.slot("v0002").scores["gate"]["car_map_f"] == 0.4
+    assert [h[0] for h in reg.slot("v0001").history] == ["STAGED", "COMMITTED", "SUPERSEDED", "COMMITTED"]
+
+
+def test_a_staged_model_that_fails_is_rejected_and_never_active(tmp_path, ckpts):
+    reg = Registry(tmp_path / "models")
+    reg.commit(reg.stage(ckpts[0], source={}).version)
+    b = reg.stage(ckpts[1], source={}, parent="v0001")
+    reg.rollback("gate: car mAP_f fell 12 points", b.version)
+    assert reg.slot(b.version).state == "REJECTED" and reg.active_version() == "v0001"
+    with pytest.raises(BadInput, match="cannot be made active"):
+        reg.commit(b.version)
+
+
+def test_a_pickle_is_refused_at_staging(tmp_path):
+    import pickle
+
+    bad = tmp_path / "evil.pt"
+    bad.write_bytes(pickle.dumps({"x": object}))
+    with pytest.raises(BadInput):
+        Registry(tmp_path / "models").stage(bad, source={})
+    assert not list((tmp_path / "models").iterdir())
+
+
+def test_power_cut_anywhere_between_staging_and_commit_leaves_a_loadable_active_model(tmp_path, ckpts):
+    def setup(root):
+        reg = Registry(root)
+        reg.commit(reg.stage(ckpts[0], source={}).version)
+        return reg
+
+    def step(reg):
+        b = reg.stage(ckpts[1], source={}, parent="v0001")
+        reg.mark(b.version, "TRIAL")
+        reg.commit(b.version)
+
+    with durable.simulate(durable.Faults()) as probe:
+        step(setup(tmp_path / "probe"))
+    for cut in range(1, probe.ops + 1):
+        root = tmp_path / f"r{cut}"
+        reg = setup(root)
+        faults = durable.Faults(cut_at_op=cut)
+        with pytest.raises(durable.PowerCut), durable.simulate(faults):
+            step(reg)
+            raise durable.PowerCut("after the end")
+        faults.cut()
+        reg = Registry(root)
+        reg.reconcile()
+        v = reg.active_version()
+        assert v in ("v0001", "v0002"), cut
+        meta = read_meta(reg.model_path(v))  # loadable
+        on_disk = json.loads((root / "active.json").read_text())
+        assert on_disk["version"] == v and on_disk["classes"] == meta.classes
+        assert not [p for p in root.iterdir() if p.name.endswith(durable.TEMP_SUFFIX)]
+        assert reg.slot(v).state == "COMMITTED"
