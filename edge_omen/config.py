@@ -156,6 +156,31 @@ class PacksConfig:
 
 
 @dataclass(frozen=True)
+class DaemonConfig:
+    """The vehicle service (edge_omen/daemon): when it may train, how it gates, where it talks."""
+
+    require_park_gear: bool = True
+    max_speed_mps: float = _bounded(0.1, 0.0, 5.0, "standing still")
+    require_ignition_off: bool = False
+    power: Literal["charging", "charging_or_soc", "any"] = "charging_or_soc"
+    min_soc: float = _bounded(0.5, 0.0, 1.0, "battery state of charge that allows training without charging")
+    hold_s: float = _bounded(30.0, 0.0, 3600.0, "parked this long before a step starts")
+    preempt_timeout_s: float = _bounded(60.0, 1.0, 3600.0, "the trainer must checkpoint and stop within this")
+    tick_s: float = _bounded(1.0, 0.05, 60.0, "main loop period")
+    trainer_nice: int = _bounded(19, 0, 19, "CPU niceness of the trainer process")
+    memory_budget_mb: int = _bounded(4096, 64, 1_000_000, "the trainer's peak resident memory")
+    gate_max_fpp: float = _bounded(5.0, 0.0, 100.0, "old classes' mAP_f may drop by at most this (points)")
+    gate_min_new_map_f: float = _bounded(0.05, 0.0, 1.0, "each new class must reach this mAP_f")
+    trial_min_agreement: float = _bounded(0.7, 0.0, 1.0, "old-class detections the new model must agree on")
+    trial_max_latency_ratio: float = _bounded(1.5, 1.0, 10.0, "new model's inference time over the active one's")
+    trial_sequences: int = _bounded(3, 1, 100, "recent drives the trial runs both models on")
+    replay_size: int = _bounded(30, 1, 1000, "sequences in the replay buffer")
+    notify_command: str = ""  # run after a model switch with (version, path), e.g. to tell the driving stack
+    socket_group: str = ""  # group allowed on the control socket (default: the service's own)
+    metrics_file: Path = Path("~/.local/state/edge-omen/edge_omen.prom")  # node_exporter textfile
+
+
+@dataclass(frozen=True)
 class LogConfig:
     level: Literal["debug", "info", "warning", "error"] = "info"
 
@@ -181,6 +206,7 @@ class Config:
     pose: PoseConfig = PoseConfig()
     sim: SimVehicleConfig = SimVehicleConfig()
     packs: PacksConfig = PacksConfig()
+    daemon: DaemonConfig = DaemonConfig()
     log: LogConfig = LogConfig()
     segment: SegmentConfig = SegmentConfig()
 
