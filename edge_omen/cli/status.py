@@ -1,0 +1,80 @@
+"""`edge-omen status`: what the vehicle is doing (from the daemon, or from the store when it is not running)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from typing import Any
+
+from ..config import load_config
+from ..daemon.control import request
+from ..errors import Unavailable
+from .output import add_json_flag, emit, human_bytes
+
+NAME = "status"
+AUDIENCE = "engineer"
+HELP = "what the vehicle is doing: recording, parked rule, store, buffer, model, job"
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(NAME, description=HELP)
+    add_json_flag(p)
+    p.set_defaults(func=cmd_status)
+
+
+def offline_status(cfg: Any) -> dict[str, Any]:
+    """The same shape as the daemon's, from files: no live recording or vehicle state."""
+    from ..daemon.trainer import jobs_for, registry_for
+    from ..store.store import Store
+
+    with Store.from_config(cfg) as store:
+        active = registry_for(cfg).active()
+        jobs = jobs_for(cfg, store)
+        running = jobs.running()
+        return {"daemon": "not running", "recording": None, "vehicle": None, "parked": None,
+                "store": dataclasses.asdict(store.usage()),
+                "buffer": {"size": len({p.sequence_id for p in store.catalog.pins(reason="replay")}),
+                           "target": cfg.daemon.replay_size},
+                "model": None if active is None else {"version": active.version, "classes": list(active.classes)},
+                "job": None if running is None else {"id": running.id, "pack": running.pack_id,
+                                                     "phase": running.phase, "progress": running.progress},
+                "queue": [dataclasses.asdict(j) for j in jobs.all() if j.state in ("queued", "preempted")],
+                "last_rejection": None, "events": []}
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config, overrides=args.overrides)
+    try:
+        result = {"daemon": "running", **request(cfg.paths.state_dir.expanduser() / "control.sock", "status")}
+    except Unavailable:
+        result = offline_status(cfg)
+    emit(args, result, _text)
+    return 0
+
+
+def _text(s: dict[str, Any]) -> str:
+    lines = [f"daemon: {s['daemon']}"]
+    if s["recording"]:
+        r = s["recording"]
+        lines.append(f"recording: {r['open_sequence'] or 'idle'}; {r['sequences_finished']} sequences, "
+                     f"{r['keyframes']} keyframes; dropped {r['frames_dropped']} frames, {r['can_dropped']} CAN")
+    if s["parked"]:
+        p = s["parked"]
+        lines.append("parked: " + ("yes, ready to train" if p["ready"] else ("yes" if p["parked"] else "no"))
+                     + (f" ({', '.join(p['why_not'])})" if p["why_not"] else ""))
+    st = s["store"]
+    lines.append(f"store: {st['sequences']} sequences, {human_bytes(st['bytes'])} of {human_bytes(st['quota_bytes'])}"
+                 f" ({human_bytes(st['pinned_bytes'])} pinned), {human_bytes(st['free_bytes'])} free"
+                 + "".join(f"; ALARM {k}: {v}" for k, v in st["alarms"].items()))
+    lines.append(f"buffer: {s['buffer']['size']}/{s['buffer']['target']}")
+    m = s["model"]
+    lines.append(f"model: {m['version']} ({', '.join(m['classes'])})" if m else "model: none (not provisioned)")
+    j = s["job"]
+    lines.append(f"job: {j['id']} for {j['pack']}, {j['phase'] or 'starting'} {j['progress']:.0%}" if j else "job: none")
+    if s["queue"]:
+        lines.append("queued: " + ", ".join(f"{q['id']} ({q['pack_id']}, {q['state']})" for q in s["queue"]))
+    if s["last_rejection"]:
+        r = s["last_rejection"]
+        lines.append(f"last rejected pack: {r['pack']} ({r['code']}): {r['reason']}")
+    lines += [f"  {e}" for e in s["events"][-5:]]
+    return "\n".join(lines)

@@ -1,0 +1,200 @@
+"""The trainer process: runs one job (an incremental step) from start, or from where it stopped.
+
+Runs apart from the daemon (a child process, or the edge-omen-trainer systemd unit with its own memory
+cap and idle priority), so an out-of-memory kill or a crash here never touches recording. Phases, in
+order, each recorded in the job's row so a restart skips what is done:
+
+    step (pseudo-labels, filter, replay selection, stage 1, stage 2)  -> label sets into the store
+    stage (registry slot) -> gate (validation sets) -> trial (shadow on recent drives)
+    -> commit and pin the new replay buffer, or reject with the reason
+
+SIGTERM (the vehicle is about to drive): the step checkpoints and the process exits 75 (resumable).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import threading
+from pathlib import Path
+from typing import Any
+
+from ..config import Config
+from ..errors import EXIT_INTERRUPTED, EXIT_OK, EdgeOmenError, Interrupted
+from ..packs.ingest import pack_dir
+from ..store import views
+from ..store.labels import LabelSet
+from ..store.store import Store
+from .gate import gate
+from .jobs import Job, Jobs
+from .outbox import report
+from .registry import Registry
+from .trial import trial
+
+log = logging.getLogger("edge_omen.trainer")
+
+EXIT_FAILED = 1  # the job failed for good (recorded in its row); the daemon does not retry it
+STEP_PHASES = ("pseudo_label", "filter", "replay_selection", "stage1", "stage2")
+
+
+def registry_for(cfg: Config) -> Registry:
+    return Registry(cfg.paths.state_dir.expanduser() / "models", notify_command=cfg.daemon.notify_command)
+
+
+def jobs_for(cfg: Config, store: Store) -> Jobs:
+    return Jobs(store.catalog, cfg.paths.state_dir.expanduser() / "jobs")
+
+
+def _manifest(store: Store, pack_id: str) -> dict[str, Any]:
+    row = store.catalog.db.execute("SELECT manifest FROM packs WHERE pack_id = ?", (pack_id,)).fetchone()
+    return json.loads(row[0])
+
+
+def _segmenter(store: Store) -> Path | None:
+    """The newest segmenter any accepted pack delivered."""
+    for (pack_id, manifest) in store.catalog.db.execute(
+            "SELECT pack_id, manifest FROM packs WHERE state != 'ingesting' ORDER BY queued_ns DESC"):
+        for f in json.loads(manifest)["files"]:
+            if f["role"] == "segmenter":
+                path = pack_dir(store, pack_id) / Path(f["path"]).name
+                if path.exists():
+                    return path
+    return None
+
+
+def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
+    from ..continual.step import StepSpec, run_step
+
+    store = Store.from_config(cfg)
+    registry = registry_for(cfg)
+    jobs = jobs_for(cfg, store)
+    job = jobs.get(job_id)
+    if job.state != "running":
+        job = jobs.start(job_id, os.getpid())
+    else:
+        job = jobs.update(job_id, pid=os.getpid())
+    manifest = _manifest(store, job.pack_id)
+    active = registry.active()
+    if active is None:
+        return _fail(cfg, jobs, job, "no active model: provision the vehicle with a base pack first")
+    new_classes = tuple(c["name"] for c in manifest["new_classes"])
+    work = Path(job.workdir)
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        if job.phase in (None, *STEP_PHASES):
+            train = views.select(store, pinned="pack", pin_ref=job.pack_id)
+            labelled = views.select(store, label_set=f"pack-{job.pack_id}", require_label_set=True)
+            replay = views.select(store, pinned="replay", label_set="pseudo")
+            t = manifest.get("training", {})
+            spec = StepSpec(model=registry.model_path(active.version), new=[i.path for i in train + labelled],
+                            new_classes=new_classes, replay=[i.path for i in replay],
+                            replay_labels=views.label_source(store, replay), workdir=work / "step",
+                            segmenter=_segmenter(store), replay_size=cfg.daemon.replay_size,
+                            epochs_stage1=t.get("epochs_stage1"), epochs_stage2=t.get("epochs_stage2"),
+                            lr_scale=0.5 * t.get("lr_scale", 1.0), memory_budget_mb=cfg.daemon.memory_budget_mb)
+            progress = _Progress(jobs, job.id)
+            result = run_step(spec, progress=progress, stop=stop)
+            for ls in result.label_sets:
+                seq = store.get(ls.sequence_id)
+                if not any(r.producer.get("job") == job.id for r in store.label_sets(seq.id, "pseudo")):
+                    store.write_label_set(LabelSet(ls.sequence_id, "pseudo", ls.classes,
+                                                   {**ls.producer, "job": job.id}, ls.keyframes))
+            slot = registry.stage(result.checkpoint, source={"job": job.id, "pack": job.pack_id}, parent=active.version)
+            step_summary = {"filter": result.filter_stats, "phase_seconds": result.phase_seconds,
+                            "buffer": [b.__dict__ for b in result.buffer]}
+            job = jobs.update(job.id, phase="gate", progress=0.0, model=slot.version,
+                              result={"step": step_summary})
+        version = job.model
+        assert version is not None
+        summary = dict(job.result or {})
+        if job.phase == "gate":
+            validation = [i.path for i in views.select(store, pinned="validation")]
+            g = gate(registry.model_path(active.version), registry.model_path(version), validation, cfg.daemon)
+            summary["gate"] = g.to_dict()
+            if not g.passed:
+                registry.rollback("gate: " + "; ".join(g.reasons), version)
+                return _fail(cfg, jobs, job, "gate: " + "; ".join(g.reasons), summary, version)
+            registry.mark(version, "TRIAL", scores={"gate": g.to_dict()})
+            job = jobs.update(job.id, phase="trial", result=summary)
+        if job.phase == "trial":
+            recent = [i.path for i in views.select(store, source="drive")[-cfg.daemon.trial_sequences:]] or \
+                     [i.path for i in views.select(store, source="sim")[-cfg.daemon.trial_sequences:]]
+            tr = trial(registry.model_path(active.version), registry.model_path(version), recent, cfg.daemon)
+            summary["trial"] = tr.to_dict()
+            if not tr.passed:
+                registry.rollback("trial: " + "; ".join(tr.reasons), version)
+                return _fail(cfg, jobs, job, "trial: " + "; ".join(tr.reasons), summary, version)
+            registry.mark(version, "TRIAL", scores={"trial": tr.to_dict()})
+            job = jobs.update(job.id, phase="commit", result=summary)
+        if job.phase == "commit":
+            registry.commit(version)
+            _pin_buffer(store, summary["step"]["buffer"], version)
+            jobs.finish(job.id, "done", summary, model=version)
+            report(cfg.packs.outbox.expanduser(), job.pack_id, {"pack": job.pack_id, "state": "committed",
+                                                                 "model": version, **summary}, cfg.record.vehicle)
+            log.info("event=step_committed job=%d model=%s", job.id, version)
+        return EXIT_OK
+    except Interrupted:
+        jobs.update(job.id, state="preempted", pid=None)
+        log.info("event=step_preempted job=%d phase=%s", job.id, jobs.get(job.id).phase)
+        return EXIT_INTERRUPTED
+    except EdgeOmenError as e:
+        return _fail(cfg, jobs, jobs.get(job.id), str(e))
+    finally:
+        store.close()
+
+
+def _pin_buffer(store: Store, buffer: list[dict[str, Any]], version: str) -> None:
+    """The new buffer pinned under the model that chose it; sequences that left it are unpinned."""
+    keep = set()
+    for entry in buffer:
+        seq_id = Path(str(entry["sequence"])).stem if str(entry["sequence"]).endswith(".mcap") else str(entry["sequence"])
+        store.pin(seq_id, "replay", version)
+        keep.add(seq_id)
+    for pin in store.catalog.pins(reason="replay"):
+        if pin.ref != version:
+            store.unpin(pin.sequence_id, "replay", pin.ref)
+
+
+def _fail(cfg: Config, jobs: Jobs, job: Job, reason: str, summary: dict[str, Any] | None = None,
+          version: str | None = None) -> int:
+    body = {**(summary or {}), "reason": reason}
+    jobs.finish(job.id, "failed", body, model=version)
+    report(cfg.packs.outbox.expanduser(), job.pack_id, {"pack": job.pack_id, "state": "failed", **body},
+           cfg.record.vehicle)
+    log.error("event=step_failed job=%d reason=%s", job.id, reason)
+    return EXIT_FAILED
+
+
+class _Progress:
+    """Phase and progress into the job row, at most every few seconds (SQLite writes are not free)."""
+
+    def __init__(self, jobs: Jobs, job_id: int) -> None:
+        self.jobs, self.job_id = jobs, job_id
+        self.last: tuple[str, float] = ("", -1.0)
+        self.last_ns = 0
+
+    def __call__(self, phase: str, fraction: float) -> None:
+        now = self.jobs.clock()
+        if phase != self.last[0] or now - self.last_ns > 2e9 or fraction >= 1.0:
+            self.jobs.update(self.job_id, phase=phase, progress=float(fraction))
+            self.last, self.last_ns = (phase, fraction), now
+
+
+def main(cfg: Config, job_id: int | None) -> int:
+    """`edge-omen trainer`: run the given job, or the next runnable one."""
+    store = Store.from_config(cfg)
+    jobs = jobs_for(cfg, store)
+    job = jobs.get(job_id) if job_id is not None else (jobs.running() or jobs.next_runnable())
+    store.close()
+    if job is None:
+        log.info("event=trainer_idle reason=no runnable job")
+        return EXIT_OK
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        return run_job(cfg, job.id, stop)
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -1,0 +1,89 @@
+"""The trial: the new model rides along in shadow on recent drives before it is committed.
+
+No labels are needed: both models run over the same recorded keyframes; the new one must be about as
+fast (`trial_max_latency_ratio`) and must still see the old classes where the active model sees them
+(`trial_min_agreement`: the share of the active model's confident old-class detections the new model
+matches within 2 m with the same class) — a label-free check of forgetting on this vehicle's roads.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from ..config import DaemonConfig
+from ..model.checkpoint import load_checkpoint
+from ..model.inference import predict_sequence
+from ..prediction import Prediction
+
+MATCH_M = 2.0
+CONFIDENT = 0.3
+
+
+@dataclass
+class TrialResult:
+    passed: bool
+    reasons: list[str] = field(default_factory=list)
+    keyframes: int = 0
+    active_ms: float = 0.0  # mean inference time per keyframe
+    new_ms: float = 0.0
+    agreement: float = 1.0
+    compared: int = 0  # confident old-class detections of the active model
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def _run(model: Any, paths: list[Path]) -> tuple[list[list[Prediction]], float]:
+    frames: list[list[Prediction]] = []
+    t0 = time.perf_counter()
+    for p in paths:
+        frames.extend(preds for _, preds in predict_sequence(model, p))
+    return frames, (time.perf_counter() - t0) * 1000.0 / max(1, len(frames))
+
+
+def agreement(active: list[list[Prediction]], new: list[list[Prediction]], classes: tuple[str, ...]) -> tuple[float, int]:
+    """Share of the active model's confident detections of `classes` that the new model also makes
+    (one-to-one, Hungarian on centre distance, within MATCH_M, same class)."""
+    hits = total = 0
+    for a_frame, n_frame in zip(active, new):
+        for c in classes:
+            a = np.array([p.center[:2] for p in a_frame if p.label == c and p.score >= CONFIDENT]).reshape(-1, 2)
+            n = np.array([p.center[:2] for p in n_frame if p.label == c and p.score >= CONFIDENT / 2]).reshape(-1, 2)
+            total += len(a)
+            if len(a) and len(n):
+                d = np.linalg.norm(a[:, None] - n[None], axis=-1)  # (A, N)
+                rows, cols = linear_sum_assignment(d)
+                hits += int((d[rows, cols] <= MATCH_M).sum())
+    return (hits / total if total else 1.0), total
+
+
+def trial(active: Path, staged: Path, recent: list[Path], cfg: DaemonConfig) -> TrialResult:
+    old_model, old_meta, _ = load_checkpoint(active)
+    new_model, _, _ = load_checkpoint(staged)
+    res = TrialResult(passed=True)
+    if not recent:
+        res.reasons.append("no recent drives recorded: trial skipped")
+        return res
+    _run(old_model, recent[:1])  # warm both up, so the first keyframe's allocations are not timed
+    _run(new_model, recent[:1])
+    a_frames, res.active_ms = _run(old_model, recent)
+    n_frames, res.new_ms = _run(new_model, recent)
+    res.keyframes = len(a_frames)
+    res.agreement, res.compared = agreement(a_frames, n_frames, tuple(old_meta.classes))
+    if res.new_ms > cfg.trial_max_latency_ratio * res.active_ms:
+        res.passed = False
+        res.reasons.append(f"inference {res.new_ms:.0f} ms per keyframe against {res.active_ms:.0f} ms "
+                           f"(allowed x{cfg.trial_max_latency_ratio:g})")
+    if res.agreement < cfg.trial_min_agreement:
+        res.passed = False
+        res.reasons.append(f"the new model agrees on {res.agreement:.0%} of the active model's old-class "
+                           f"detections (needs {cfg.trial_min_agreement:.0%})")
+    if res.compared == 0:
+        res.reasons.append("the active model detected no old-class object on the recent drives: agreement not measured")
+    return res

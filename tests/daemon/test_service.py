@@ -1,0 +1,91 @@
+import json
+import shutil
+import time
+
+import pytest
+
+from edge_omen.daemon.control import request
+from edge_omen.daemon.notify import Notifier
+from edge_omen.daemon.service import Daemon
+from edge_omen.packs import keys
+from edge_omen.packs.build import PayloadFile, build_pack, push
+from edge_omen.sim.generate import DatasetSpec, generate_dataset
+from edge_omen.sim.rig import preset as sim_preset
+from edge_omen.store.store import Store
+from tiny_models import tiny_checkpoint
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fleet")
+    list(generate_dataset(DatasetSpec(root / "base", 2, 21, sim_preset("tiny"), classes=("car",), keyframes=4)))
+    kp = keys.generate(root / "keys")
+    seqs = sorted((root / "base").glob("*.mcap"))
+    build_pack(root / "base.pack", kind="base", pack_id="base-1", version=1, key=kp.private_path, classes=("car",),
+               files=[PayloadFile(tiny_checkpoint(root / "car.pt"), "model"), PayloadFile(seqs[0], "replay"),
+                      PayloadFile(seqs[1], "validation")])
+    return {"pack": root / "base.pack", "pub": kp.public_path}
+
+
+def wait_for(cond, timeout=30.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_start_provision_status_metrics_and_stop(daemon_config, notify_socket, fleet, tmp_path):
+    cfg, sets = daemon_config
+    path, sock = notify_socket
+    shutil.copy(fleet["pub"], cfg.packs.trust_dir / fleet["pub"].name)
+    d = Daemon(cfg, None, sets, notifier=Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "1000000"}))
+    d.start()
+    try:
+        assert sock.recv(4096).decode().startswith("READY=1\nSTATUS=recording")
+        push(fleet["pack"], cfg.packs.inbox)
+        d.tick()  # takes the pack in and provisions the vehicle with its model
+        assert d.registry.active_version() == "v0001" and d.registry.active().classes == ("car",)
+        assert json.loads((cfg.packs.outbox / "base-1.json").read_text())["state"] == "committed"
+        assert wait_for(lambda: d.session.vehicle_state is not None and d.session.vehicle_state.gear == "P")
+        d.tick()
+        status = request(cfg.paths.state_dir / "control.sock", "status")
+        assert status["model"] == {"version": "v0001", "classes": ["car"]}
+        assert status["buffer"] == {"size": 1, "target": 30} and status["parked"]["parked"]
+        assert any("provisioned pack=base-1" in e for e in status["events"])
+        metrics = cfg.daemon.metrics_file.read_text()
+        assert "edge_omen_model_version 1" in metrics and "edge_omen_buffer_sequences 1" in metrics
+        msgs = []
+        while True:
+            try:
+                msgs.append(sock.recv(4096).decode())
+            except TimeoutError:
+                break
+            if len(msgs) > 3:
+                break
+        assert "WATCHDOG=1" in msgs and any(m.startswith("STATUS=recording") and "model v0001" in m for m in msgs)
+        d.handle_exit(15, None)  # what SIGTERM calls
+        assert d.stop_event.is_set()
+    finally:
+        d.shutdown()
+    assert any(m.startswith("STOPPING=1") for m in [sock.recv(4096).decode()])
+    with Store.from_config(cfg) as store:
+        assert [r.state for r in store.catalog.sequences()] == ["complete"] * store.catalog.count()  # flushed
+        assert store.catalog.count() >= 3  # 2 from the pack + what was recorded
+
+
+def test_a_rejected_pack_shows_in_status_and_outbox(daemon_config, fleet, tmp_path):
+    cfg, sets = daemon_config
+    d = Daemon(cfg, None, sets, notifier=Notifier({}))
+    d.start()  # the trust store is empty: the pack's key is unknown
+    try:
+        push(fleet["pack"], cfg.packs.inbox)
+        d.tick()
+        assert d.registry.active_version() is None
+        st = d.status()
+        assert st["last_rejection"]["code"] == "unknown_key"
+        assert json.loads((cfg.packs.outbox / "rejected-base.pack.json").read_text())["code"] == "unknown_key"
+        assert (cfg.packs.quarantine_dir / "base.pack.reason.json").exists()
+    finally:
+        d.shutdown()
