@@ -134,5 +134,6 @@ def test_catalog_contract_matches_the_migrations(store):
             documented[cells[0].strip("`")] = [c.strip() for c in cells[1].split(",")]
     actual = {name: [r[1] for r in store.catalog.db.execute(f"PRAGMA table_info({name})")] for name in documented}
     assert documented == actual
-    tables = {r[0] for r in store.catalog.db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    tables = {r[0] for r in store.catalog.db.execute("SELECT name FROM sqlite_master WHERE type = 'table' "
+                                                     "AND name NOT LIKE 'sqlite_%'")}
     assert tables == set(documented) | {"meta"}
