@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 
-.PHONY: demo test test-slow bench clean
+.PHONY: demo test test-slow bench clean nuscenes-env
 
 $(STAMP): pyproject.toml
 	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
@@ -19,8 +19,20 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(VENV)/bin/pytest -m slow
 
+# The nuScenes devkit in its own environment (it pins numpy < 2): tests/datasets and `export nuscenes --check`.
+NUSCENES_VENV := .venv-nuscenes
+NUSCENES_REQ := edge_omen/datasets/nuscenes/devkit-requirements.txt
+NUSCENES_STAMP := $(NUSCENES_VENV)/.installed-$(shell cksum $(NUSCENES_REQ) | cut -d' ' -f1)
+
+nuscenes-env: $(NUSCENES_STAMP)
+
+$(NUSCENES_STAMP): $(NUSCENES_REQ)
+	@test -x $(NUSCENES_VENV)/bin/python || $(PYTHON) -m venv $(NUSCENES_VENV)
+	$(NUSCENES_VENV)/bin/pip install --quiet --disable-pip-version-check -r $(NUSCENES_REQ)
+	@rm -f $(NUSCENES_VENV)/.installed-* && touch $@
+
 bench: $(STAMP)
 	@for b in bench/*.py; do $(VENV)/bin/python $$b; done
 
 clean:
-	rm -rf $(VENV) demo-out .pytest_cache
+	rm -rf $(VENV) $(NUSCENES_VENV) demo-out .pytest_cache
