@@ -88,7 +88,7 @@ def child_train(steps: int, batch: int) -> dict:
     cfg = ModelConfig()
     torch.manual_seed(0)
     model = SparseDrive(cfg, ["car"]).train()
-    opt = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=1e-3)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=1e-3, fused=True)
     times, state = [], None
     for i in range(steps + 3):
         frame = _inputs(cfg, batch, 0.5 * i)

@@ -4,7 +4,7 @@ Per instance: keypoints (keypoints.py) -> project into every camera with its lid
 times depth) -> divide by depth (clamped at 1e-5) -> normalise to [-1, 1] -> `grid_sample` each FPN
 level (bilinear, zero padding, align_corners=False) -> weight with a softmax over cameras x levels x points
 (per channel group) predicted from `feature + anchor embedding + camera embedding` -> sum -> project ->
-add to the feature [DeformableFeatureAggregation, without its CUDA op]. Points behind a camera get weight 0.
+add to the feature [DeformableFeatureAggregation, without its CUDA op]. Points behind a camera get weight 0: the softmax runs over the visible samples only (in front and inside the image).
 The levels are sampled one at a time so the working memory stays at one level's samples.
 """
 
@@ -22,21 +22,22 @@ MIN_DEPTH = 1e-5
 
 def project_points(points: torch.Tensor, lidar2img: torch.Tensor, image_hw: tuple[int, int]
                    ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Ego points (B, N, P, 3), lidar2img (B, C, 4, 4) -> grid (B, C, N, P, 2) in [-1, 1], in_front (B, C, N, P).
+    """Ego points (B, N, P, 3), lidar2img (B, C, 4, 4) -> grid (B, C, N, P, 2) in [-1, 1], visible (B, C, N, P).
 
-    lidar2img maps to OpenCV pixel coordinates (pixel centres at integers); grid_sample with
-    align_corners=False puts pixel centres at (i + 0.5) / size, hence the half-pixel shift.
+    visible: in front of the camera and inside its image. lidar2img maps to OpenCV pixel coordinates
+    (pixel centres at integers); grid_sample with align_corners=False puts pixel centres at
+    (i + 0.5) / size, hence the half-pixel shift.
     """
     h, w = image_hw
     ones = torch.ones_like(points[..., :1])
     homo = torch.cat([points, ones], dim=-1)  # (B, N, P, 4)
     cam = torch.einsum("bcij,bnpj->bcnpi", lidar2img.to(points.dtype), homo)  # (B, C, N, P, 4)
     depth = cam[..., 2]
-    in_front = depth > MIN_DEPTH
     uv = cam[..., :2] / depth.clamp(min=MIN_DEPTH)[..., None]  # (B, C, N, P, 2) pixels
     size = points.new_tensor([w, h])
     grid = (uv + 0.5) / size * 2.0 - 1.0
-    return grid, in_front
+    visible = (depth > MIN_DEPTH) & (grid.abs() <= 1.0).all(dim=-1)
+    return grid, visible
 
 
 def camera_features(lidar2img: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
@@ -69,15 +70,20 @@ class DeformableAggregation(nn.Module):
         b, n, _ = feature.shape
         n_cam = lidar2img.shape[1]
         points = self.keypoints(box, feature)  # (B, N, P, 3)
-        grid, in_front = project_points(points, lidar2img, image_hw)  # (B, C, N, P, 2), (B, C, N, P)
+        grid, visible = project_points(points, lidar2img, image_hw)  # (B, C, N, P, 2), (B, C, N, P)
 
         cam_embed = self.camera_encoder(camera_features(lidar2img, image_hw))  # (B, C, D)
         query = (feature + anchor_embed)[:, :, None, :] + cam_embed[:, None, :, :]  # (B, N, C, D)
         logits = self.weights_fc(query)  # (B, N, C, L*P*G)
+        logits = logits.reshape(b, n, n_cam, self.num_levels, self.num_points, self.num_groups)
+        # the softmax runs over the samples that can see something: a point behind a camera or outside its
+        # image gets weight 0 (an instance seen by one camera is not diluted by the five that cannot see it)
+        mask = visible.permute(0, 2, 1, 3)[:, :, :, None, :, None]  # (B, N, C, 1, P, 1)
+        seen = mask.flatten(2).any(dim=2).view(b, n, 1, 1, 1, 1)  # (B, N, 1, 1, 1, 1): any camera at all
+        logits = logits.masked_fill(~mask & seen, float("-inf"))  # (an instance nobody sees keeps finite logits)
         logits = logits.reshape(b, n, n_cam * self.num_levels * self.num_points, self.num_groups)
-        weights = logits.softmax(dim=2)  # over cameras x levels x points, per group
-        weights = weights.reshape(b, n, n_cam, self.num_levels, self.num_points, self.num_groups)
-        weights = weights * in_front.permute(0, 2, 1, 3)[:, :, :, None, :, None].to(weights.dtype)
+        weights = logits.softmax(dim=2).reshape(b, n, n_cam, self.num_levels, self.num_points, self.num_groups)
+        weights = weights * mask.to(weights.dtype)  # ... and then weight 0 everywhere
 
         flat_grid = grid.reshape(b * n_cam, n, self.num_points, 2)  # (B*C, N, P, 2)
         out = feature.new_zeros(b, n, self.num_groups, feature_maps[0].shape[1] // self.num_groups)

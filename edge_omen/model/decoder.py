@@ -82,15 +82,17 @@ class DecoderLayer(nn.Module):
     def forward(self, feature: torch.Tensor, anchor: torch.Tensor, anchor_embed: torch.Tensor,
                 temp_feature: torch.Tensor | None, temp_embed: torch.Tensor | None, temp_valid: torch.Tensor | None,
                 feature_maps: list[torch.Tensor], lidar2img: torch.Tensor, image_hw: tuple[int, int],
-                dt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One layer. temp_* are the carried instances (B, N_t, D) and which batch elements have them (B,)."""
+                dt: torch.Tensor, attn_mask: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One layer. temp_* are the carried instances (B, N_t, D) and which batch elements have them (B,);
+        attn_mask (N, N) bool, True = may not attend (denoising queries)."""
         if self.temporal:
             if temp_feature is not None:
                 q = feature + anchor_embed
                 attn, _ = self.temporal_attn(q, temp_feature + temp_embed, temp_feature, need_weights=False)
                 feature = feature + attn * temp_valid[:, None, None].to(attn.dtype)  # reset elements: no-op
             q = feature + anchor_embed
-            attn, _ = self.self_attn(q, q, feature, need_weights=False)
+            attn, _ = self.self_attn(q, q, feature, attn_mask=attn_mask, need_weights=False)
             feature = self.norm_attn(feature + attn)
         feature = self.aggregation(feature, anchor, anchor_embed, feature_maps, lidar2img, image_hw)
         feature = self.norm_ffn(self.ffn(feature))

@@ -16,6 +16,7 @@ normalise by the whole batch and their gradients add up to the full batch's exac
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
@@ -25,6 +26,9 @@ from .decoder import CNS, YNS
 from .matching import FOCAL_ALPHA, FOCAL_GAMMA, match_batch
 from .sparse_drive import FrameOutput
 
+if TYPE_CHECKING:
+    from .denoising import Denoising
+
 W_CLS = 2.0
 W_BOX = 0.25
 BOX_DIMS = (2.0, 2.0, 2.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0)  # vz never weighted
@@ -32,6 +36,7 @@ W_CNS = 1.0
 W_YNS = 1.0
 W_MOTION_REG = 0.2
 W_MOTION_CLS = 0.2
+MAX_DN_LABELS = 32  # denoising uses at most this many labels per frame
 
 
 @dataclass
@@ -44,6 +49,7 @@ class Targets:
     future: torch.Tensor  # (M, T, 2) future xy relative to the box centre, in this frame's ego frame
     future_valid: torch.Tensor  # (M, T) bool
     track_id: torch.Tensor  # (M,) int64
+    from_annotation: torch.Tensor | None = None  # (M,) bool: annotated (not a label set); None = all are
 
     @classmethod
     def empty(cls, steps: int) -> Targets:
@@ -58,13 +64,17 @@ class LossNorm:
     detection: float  # sum of label weights
     motion_steps: float  # sum over labels of weight x number of valid future steps
     motion_agents: float  # sum of weights of labels with at least one valid future step
+    denoising: float = 0.0  # sum of weights of the positive denoising queries (groups x usable labels)
 
     @classmethod
-    def of(cls, targets: list[Targets]) -> LossNorm:
+    def of(cls, targets: list[Targets], dn_groups: int = 0, dn_max_labels: int = MAX_DN_LABELS) -> LossNorm:
+        from .denoising import usable_labels
+
         det = sum(float(t.weights.sum()) for t in targets)
         steps = sum(float((t.weights * t.future_valid.sum(1)).sum()) for t in targets)
         agents = sum(float((t.weights * t.future_valid.any(1)).sum()) for t in targets)
-        return cls(det, steps, agents)
+        dn = dn_groups * sum(float(t.weights[usable_labels(t, dn_max_labels)].sum()) for t in targets)
+        return cls(det, steps, agents, dn)
 
 
 def sigmoid_focal(logits: torch.Tensor, target: torch.Tensor, alpha: float = FOCAL_ALPHA,
@@ -156,12 +166,39 @@ def motion_loss(out: FrameOutput, targets: list[Targets], matches: list[tuple[to
             "motion_cls": (cls * w).sum() / max(norm.motion_agents, 1.0)}
 
 
-def total_loss(out: FrameOutput, targets: list[Targets], with_motion: bool, norm: LossNorm | None = None
-               ) -> tuple[torch.Tensor, dict[str, float]]:
+def denoising_loss(out: FrameOutput, targets: list[Targets], dn: Denoising, norm: LossNorm) -> dict[str, torch.Tensor]:
+    """Every layer: focal classification of the denoising queries (positives: their label's class, negatives:
+    background) and L1 box of the positives, both normalised by the positive queries' weight."""
+    denom = max(norm.denoising, 1.0)
+    dims = out.boxes[0].new_tensor(BOX_DIMS)
+    b, q = torch.nonzero(dn.valid, as_tuple=True)  # (K,) each
+    g = dn.target[b, q]
+    pos = g >= 0
+    g_safe = g.clamp(min=0)
+    w = torch.where(pos, _cat_targets(targets, b, g_safe, "weights"), torch.ones_like(g, dtype=torch.float32))
+    labels = _cat_targets(targets, b, g_safe, "labels")
+    gt = _cat_targets(targets, b, g_safe, "boxes")
+    total = {k: out.boxes[0].new_zeros(()) for k in ("dn_cls", "dn_box")}
+    for boxes, cls in zip(out.dn_boxes, out.dn_cls):
+        logits = cls[b, q]  # (K, C)
+        target = torch.zeros_like(logits)
+        target[torch.nonzero(pos).flatten(), labels[pos]] = 1.0
+        total["dn_cls"] = total["dn_cls"] + (sigmoid_focal(logits, target).sum(-1) * w).sum() / denom
+        err = ((boxes[b, q] - gt).abs() * dims).sum(-1)  # (K,)
+        total["dn_box"] = total["dn_box"] + (err * w * pos).sum() / denom
+    return total
+
+
+def total_loss(out: FrameOutput, targets: list[Targets], with_motion: bool, norm: LossNorm | None = None,
+               denoising: Denoising | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     """The weighted sum that is back-propagated, and every component (weighted) as floats for logging."""
-    norm = norm or LossNorm.of(targets)
+    norm = norm or LossNorm.of(targets, denoising.groups if denoising else 0, MAX_DN_LABELS)
     det, matches = detection_loss(out, targets, norm)
     parts = {"cls": W_CLS * det["cls"], "box": W_BOX * det["box"], "cns": W_CNS * det["cns"], "yns": W_YNS * det["yns"]}
+    if denoising is not None and out.dn_boxes:
+        dn = denoising_loss(out, targets, denoising, norm)
+        parts["dn_cls"] = W_CLS * dn["dn_cls"]
+        parts["dn_box"] = W_BOX * dn["dn_box"]
     if with_motion:
         mot = motion_loss(out, targets, matches, norm)
         parts["motion_reg"] = W_MOTION_REG * mot["motion_reg"]

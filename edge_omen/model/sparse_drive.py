@@ -15,6 +15,7 @@ with the returned (detached) state handed to the next frame, as SparseDrive does
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -26,6 +27,9 @@ from .decoder import CNS, PRIOR_LOGIT, DecoderLayer
 from .encoder import ImageEncoder
 from .instance_bank import BankState, InstanceBank
 from .motion import MotionHead
+
+if TYPE_CHECKING:
+    from .denoising import Denoising
 
 
 @dataclass
@@ -54,7 +58,8 @@ class FrameOutput:
     mode_logits: torch.Tensor | None = None  # (B, N, K)
     trajectories: torch.Tensor | None = None  # (B, N, K, T, 2) relative to the box centre, ego frame
     motion_query: torch.Tensor | None = None  # (B, N, D)
-    extras: dict[str, torch.Tensor] = field(default_factory=dict)
+    dn_boxes: list[torch.Tensor] = field(default_factory=list)  # per layer (B, Q, 11): denoising queries, if any
+    dn_cls: list[torch.Tensor] = field(default_factory=list)  # per layer (B, Q, C)
 
 
 class SparseDrive(nn.Module):
@@ -82,34 +87,48 @@ class SparseDrive(nn.Module):
     def image_hw(self) -> tuple[int, int]:
         return self.cfg.image_height, self.cfg.image_width
 
-    def forward(self, frame: FrameInput, state: BankState | None = None, with_motion: bool = True
-                ) -> tuple[FrameOutput, BankState]:
+    def forward(self, frame: FrameInput, state: BankState | None = None, with_motion: bool = True,
+                denoising: Denoising | None = None) -> tuple[FrameOutput, BankState]:
+        """One keyframe. `denoising` (training, stage 1) appends noisy label queries after the N normal ones;
+        their outputs come back in dn_boxes / dn_cls and take no part in anything else."""
         b = frame.images.shape[0]
+        n = self.cfg.num_anchors
         maps = self.encoder(frame.images)  # [(B*N_cam, F, H_l, W_l)] x levels
         lidar2img = frame.lidar2img.float()
         feature, anchor, carried, dt = self.bank.get(b, state, frame.timestamp, frame.ego_pose)
+        attn_mask = None
+        if denoising is not None:
+            anchor = torch.cat([anchor, denoising.anchors], dim=1)  # (B, N + Q, 11)
+            feature = torch.cat([feature, feature.new_zeros(b, denoising.num_queries, feature.shape[-1])], dim=1)
+            attn_mask = denoising.attention_mask(n)
         temp_feature = temp_embed = temp_valid = None
         if carried is not None:
             temp_feature, temp_embed, temp_valid = carried.feature, self.anchor_encoder(carried.anchor), carried.valid
         anchor_embed = self.anchor_encoder(anchor)
-        boxes, clss, quals = [], [], []
+        boxes, clss, quals, dn_boxes, dn_cls = [], [], [], [], []
         for i, layer in enumerate(self.layers):
             feature, box, cls, quality = layer(feature, anchor, anchor_embed, temp_feature, temp_embed, temp_valid,
-                                               maps, lidar2img, self.image_hw, dt)
-            boxes.append(box)
-            clss.append(cls)
-            quals.append(quality)
-            if i == 0:
-                feature, box = self.bank.update(feature, box, cls, carried)
+                                               maps, lidar2img, self.image_hw, dt, attn_mask if i else None)
+            boxes.append(box[:, :n])
+            clss.append(cls[:, :n])
+            quals.append(quality[:, :n])
+            if denoising is not None:
+                dn_boxes.append(box[:, n:])
+                dn_cls.append(cls[:, n:])
+            if i == 0:  # carried instances in front of the best fresh ones (normal queries only)
+                kept_feature, kept_box = self.bank.update(feature[:, :n], box[:, :n], cls[:, :n], carried)
+                feature = torch.cat([kept_feature, feature[:, n:]], dim=1)
+                box = torch.cat([kept_box, box[:, n:]], dim=1)
             anchor = box.detach()  # the next layer refines from here; gradients flow through the features
             anchor_embed = self.anchor_encoder(anchor)
+        feature, anchor_embed = feature[:, :n], anchor_embed[:, :n]
 
         final_box = boxes[-1]
         score = (clss[-1].detach().sigmoid().max(dim=-1).values * quals[-1][..., CNS].detach().sigmoid())  # (B, N)
         keypoints = self.layers[-1].aggregation.keypoints(final_box.detach(), feature)  # (B, N, P, 3)
         history = self.bank.history(state, carried, b)
         out = FrameOutput(boxes=boxes, cls=clss, quality=quals, feature=feature, score=score,
-                          track_id=torch.empty(0), keypoints=keypoints)
+                          track_id=torch.empty(0), keypoints=keypoints, dn_boxes=dn_boxes, dn_cls=dn_cls)
         if with_motion:
             hist_feature, hist_anchor, hist_valid = history
             hist_embed = self.anchor_encoder(hist_anchor)  # (B, N, H, D)

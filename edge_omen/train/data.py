@@ -186,6 +186,7 @@ def frame_targets(index: SequenceIndex, i: int, classes: Sequence[str], steps: i
         future=torch.from_numpy(future),
         future_valid=torch.from_numpy(valid),
         track_id=torch.tensor([b.track_id for b in boxes], dtype=torch.long),
+        from_annotation=torch.tensor([lab.source == ANNOTATION for lab in labels], dtype=torch.bool),
     )
 
 

@@ -25,6 +25,7 @@ import torch
 from ..errors import BadInput, EdgeOmenError
 from ..model.anchors import kmeans_anchors, kmeans_motion_anchors
 from ..model.config import ModelConfig
+from ..model.denoising import make_denoising
 from ..model.losses import LossNorm, total_loss
 from ..model.sparse_drive import SparseDrive
 from .data import ClipDataset, collate
@@ -56,6 +57,7 @@ class TrainConfig:
     max_minutes: float = 0.0  # 0: run the planned epochs; else stop at this wall time (schedule follows time)
     stage1_time_share: float = 0.75  # of max_minutes, when both stages run
     snapshot_every_min: float = 0.0  # 0: no snapshots
+    denoising_groups: int = 3  # stage 1 query denoising (annotated labels only); 0: off
     clock: Literal["wall", "cpu"] = "wall"  # what max_minutes and snapshots count (cpu: CPU seconds / threads)
 
     def epochs(self, stage: Stage) -> int:
@@ -152,7 +154,7 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
         for stage in stages:
             with_motion = stage == 2
             params = stage_parameters(model, stage)
-            opt = torch.optim.AdamW(params, lr=cfg.lr(stage), weight_decay=cfg.weight_decay)
+            opt = torch.optim.AdamW(params, lr=cfg.lr(stage), weight_decay=cfg.weight_decay, fused=True)  # ~3x faster on CPU
             model.train()
             step, bad, stage_t0, done = 0, 0, clock.seconds(), False
             total = steps_planned[stage]
@@ -173,12 +175,15 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
                             group["lr"] = lr
                         t_step = time.monotonic()
                         frame, targets = collate(clips, f)
-                        norm = LossNorm.of(targets)  # the whole batch's: micro-batches add up exactly
+                        dn_groups = cfg.denoising_groups if stage == 1 else 0
+                        norm = LossNorm.of(targets, dn_groups)  # the whole batch's: micro-batches add up exactly
                         parts: dict[str, float] = defaultdict(float)
                         finite = True
                         for m, rows in enumerate(micro_rows):
-                            out, states[m] = model(frame.select(rows), states[m], with_motion=with_motion)
-                            loss, p = total_loss(out, [targets[r] for r in rows], with_motion, norm)
+                            sub = [targets[r] for r in rows]
+                            dn = make_denoising(sub, dn_groups) if dn_groups else None
+                            out, states[m] = model(frame.select(rows), states[m], with_motion=with_motion, denoising=dn)
+                            loss, p = total_loss(out, sub, with_motion, norm, dn)
                             finite = finite and bool(torch.isfinite(loss))
                             if finite:
                                 loss.backward()

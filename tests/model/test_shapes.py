@@ -71,3 +71,28 @@ def test_default_model_size():
     model = SparseDrive(ModelConfig(), ["car"])
     n = sum(p.numel() for p in model.parameters())
     assert 1e6 < n < 4e6  # "a few MB" shipped as float16
+
+
+def test_aggregation_weights_cover_only_visible_samples(tiny_cfg, lidar2img):
+    import torch.nn as nn
+
+    from edge_omen.model.aggregation import DeformableAggregation
+
+    import dataclasses
+
+    tiny_cfg = dataclasses.replace(tiny_cfg, fpn_channels=tiny_cfg.embed_dim)
+    torch.manual_seed(0)
+    agg = DeformableAggregation(tiny_cfg)
+    agg.output_proj = nn.Identity()
+    d = tiny_cfg.embed_dim
+    box = torch.zeros(1, 2, 11)
+    box[0, 0, :3] = torch.tensor([10.0, 0.0, 1.0])  # in front of camera 0 only
+    box[0, 1, :3] = torch.tensor([0.0, 0.0, 60.0])  # above every camera: seen by none
+    box[..., 3:6] = 0.0
+    box[..., 7] = 1.0
+    maps = [torch.ones(2, tiny_cfg.fpn_channels, 8, 16) for _ in tiny_cfg.fpn_levels]  # features all 1
+    feature = torch.zeros(1, 2, d)
+    out = agg(feature, box, torch.zeros(1, 2, d), maps, lidar2img(tiny_cfg, 2)[None], (tiny_cfg.image_height, tiny_cfg.image_width))
+    # all-ones features: the output is the sum of weights per group = 1 where something is visible, 0 where not
+    assert torch.allclose(out[0, 0], torch.ones(tiny_cfg.fpn_channels), atol=1e-4)
+    assert torch.allclose(out[0, 1], torch.zeros(tiny_cfg.fpn_channels), atol=1e-6)

@@ -1,0 +1,97 @@
+"""Learning curves: score every snapshot of a training run, then draw metric against training minutes.
+
+Snapshots are the checkpoints `edge-omen train --snapshot-every M` writes beside its output; each records
+its training minutes (wall and CPU) in its metadata.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+
+from ..errors import BadInput
+from ..model.checkpoint import load_checkpoint, read_meta
+from .evaluation import evaluate_model
+
+METRICS = ("AP", "mAP_f")
+
+
+def snapshot_paths(directory: str | os.PathLike[str]) -> list[Path]:
+    paths = sorted(Path(directory).glob("t*min-stage*.pt"))
+    if not paths:
+        raise BadInput(f"no snapshots (t*min-stage*.pt) in {directory}", "train with --snapshot-every MINUTES")
+    return sorted(paths, key=lambda p: read_meta(p).train.get("minutes", 0.0))
+
+
+def score_snapshots(paths: Sequence[Path], data: list[Path], classes: list[str],
+                    on_done: Callable[[dict[str, float]], None] | None = None) -> list[dict[str, float]]:
+    """One row per checkpoint: its minutes (as trained, wall, CPU), stage, step, and per-class AP / mAP_f."""
+    rows = []
+    for path in paths:
+        model, meta, _ = load_checkpoint(path)
+        summary = evaluate_model(model, data, classes).summary()
+        row: dict[str, float] = {k: meta.train[k] for k in ("minutes", "wall_minutes", "cpu_minutes", "stage", "step")
+                                 if k in meta.train}
+        row["checkpoint"] = str(path)  # type: ignore[assignment]
+        for c in classes:
+            for m in METRICS:
+                row[f"{c}_{m}"] = summary[c][m]
+        rows.append(row)
+        if on_done:
+            on_done(row)
+    return rows
+
+
+def markdown_table(rows: list[dict[str, float]], classes: list[str]) -> str:
+    cols = [f"{c}_{m}" for c in classes for m in METRICS]
+    lines = ["| minutes | CPU minutes | stage | step | " + " | ".join(cols) + " |",
+             "|---:|---:|---:|---:|" + "---:|" * len(cols)]
+    for r in rows:
+        cells = [f"{r.get('minutes', float('nan')):.1f}", f"{r.get('cpu_minutes', float('nan')):.1f}",
+                 str(int(r.get("stage", 0))), str(int(r.get("step", 0)))]
+        cells += [f"{r[c]:.3f}" if not math.isnan(r[c]) else "-" for c in cols]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(rows: list[dict[str, float]], classes: list[str], path: str | os.PathLike[str], x: str = "minutes",
+         title: str = "learning curve", size: tuple[int, int] = (640, 400)) -> None:
+    """Metric (0..1) against `x` minutes, one line per class x metric, OpenCV only."""
+    w, h = size
+    left, right, top, bottom = 56, 150, 34, 44
+    img = np.full((h, w, 3), 255, np.uint8)
+    xs = [float(r[x]) for r in rows]
+    x_max = max(xs + [1.0])
+    def px(xv: float, yv: float) -> tuple[int, int]:
+        return (int(left + (w - left - right) * xv / x_max), int(h - bottom - (h - top - bottom) * yv))
+    grey, black = (200, 200, 200), (40, 40, 40)
+    for v in np.linspace(0, 1, 6):
+        cv2.line(img, px(0, v), px(x_max, v), grey, 1)
+        cv2.putText(img, f"{v:.1f}", (8, px(0, v)[1] + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, black, 1, cv2.LINE_AA)
+    step = 10 if x_max > 30 else 5 if x_max > 10 else 1
+    for t in np.arange(0, x_max + 1e-9, step):
+        cv2.putText(img, f"{t:g}", (px(t, 0)[0] - 6, h - bottom + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, black, 1, cv2.LINE_AA)
+    cv2.rectangle(img, px(0, 0), px(x_max, 1), black, 1)
+    cv2.putText(img, f"training {x.replace('_', ' ')}", (w // 2 - 90, h - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45, black, 1,
+                cv2.LINE_AA)
+    cv2.putText(img, title, (left, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, black, 1, cv2.LINE_AA)
+    colours = [(200, 90, 30), (40, 140, 240), (60, 170, 60), (150, 60, 160), (30, 30, 200), (120, 120, 0)]
+    k = 0
+    for c in classes:
+        for m in METRICS:
+            col = colours[k % len(colours)]
+            pts = [px(float(r[x]), float(r[f"{c}_{m}"])) for r in rows if not math.isnan(r[f"{c}_{m}"])]
+            for a, b in zip(pts, pts[1:]):
+                cv2.line(img, a, b, col, 2, cv2.LINE_AA)
+            for p in pts:
+                cv2.circle(img, p, 3, col, -1, cv2.LINE_AA)
+            y = top + 18 * k + 10
+            cv2.line(img, (w - right + 10, y), (w - right + 30, y), col, 2)
+            cv2.putText(img, f"{c} {m}", (w - right + 36, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.42, black, 1, cv2.LINE_AA)
+            k += 1
+    cv2.imwrite(str(path), img)
