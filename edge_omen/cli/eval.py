@@ -22,7 +22,11 @@ HELP = "score a trained model on sequences: mAP_f per profile and class, EPA, de
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(NAME, description=HELP)
-    p.add_argument("--model", type=Path, required=True, metavar="CKPT")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--model", type=Path, metavar="CKPT")
+    which.add_argument("--snapshots", type=Path, metavar="DIR",
+                       help="score every snapshot of a run (train --snapshot-every): a learning curve")
+    p.add_argument("--curve", type=Path, metavar="PNG", help="with --snapshots: draw AP and mAP_f against minutes")
     p.add_argument("--data", nargs="+", required=True, metavar="DIR_OR_FILE", help="sequence directories or files")
     p.add_argument("--classes", help="comma-separated classes to score (default: the model's)")
     p.add_argument("--out", type=Path, metavar="REPORT.md", help="write a Markdown report")
@@ -37,6 +41,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(max(1, args.threads))
+    if args.snapshots:
+        return _curve(args)
     model, meta, _ = load_checkpoint(args.model)
     paths = find_sequences(args.data)
     classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else list(model.classes)
@@ -50,6 +56,22 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 f"model trained on sim {meta.sim_version}.\n\n")
         atomic_write(args.out, head + report.markdown())
     emit(args, result, lambda r: _text(report.summary()))
+    return 0
+
+
+def _curve(args: argparse.Namespace) -> int:
+    from ..model.checkpoint import read_meta
+    from ..train import curve
+
+    paths = curve.snapshot_paths(args.snapshots)
+    classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else read_meta(paths[0]).classes
+    rows = curve.score_snapshots(paths, find_sequences(args.data), classes)
+    if args.out:
+        atomic_write(args.out, curve.markdown_table(rows, classes))
+    if args.curve:
+        curve.plot(rows, classes, args.curve, title=f"{args.snapshots.name}: held-out {', '.join(classes)}")
+    emit(args, {"snapshots": str(args.snapshots), "classes": classes, "rows": rows},
+         lambda r: curve.markdown_table(r["rows"], classes))
     return 0
 
 
