@@ -10,8 +10,8 @@ Request: {"dataroot": DIR, "version": "v1.0-...", "tasks": [TASK, ...]} with TAS
   {"task": "dump"}                              -> every scene as the devkit reads it (see `_dump`)
   {"task": "detection", "results": FILE, "split": NAME, "output_dir": DIR}
                                                 -> DetectionEval: AP per class and distance threshold
-  {"task": "tracking", "results": FILE, "split": NAME, "output_dir": DIR}
-                                                -> TrackingEval: AMOTA (and MOTAR curve) per class
+  {"task": "tracking", "results": FILE, "split": NAME, "output_dir": DIR[, "classes": [NAME, ...]]}
+                                                -> TrackingEval: AMOTA and identity switches per class
 Answer: {"ok": true, "results": [one per task]} or {"ok": false, "error": "...", "traceback": "..."}.
 """
 
@@ -110,6 +110,8 @@ def _tracking(task: dict[str, Any], dataroot: str, version: str) -> dict[str, An
 
     ev = TrackingEval(config_factory("tracking_nips_2019"), task["results"], task["split"], task["output_dir"],
                       version, dataroot, verbose=False)
+    if task.get("classes"):  # score only these (each class is scored on its own; the slow part is per class)
+        ev.cfg.class_names = [c for c in ev.cfg.class_names if c in task["classes"]]
     metrics, _ = ev.evaluate()
     amota = metrics.label_metrics["amota"]
     return {"amota": {c: (None if not math.isfinite(v) else float(v)) for c, v in amota.items()},

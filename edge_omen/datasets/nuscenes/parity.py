@@ -96,19 +96,28 @@ class ParityReport:
     per_class: dict[str, ClassParity]  # project class names
 
     def _mean(self, attr: str) -> float:
-        """Mean over the evaluated classes that have GT (the devkit's own mAP also averages absent ones, at 0)."""
-        vals = [getattr(c, attr) for c in self.per_class.values() if c.num_gt_project]
+        """Mean over the evaluated classes that have GT and a value (the devkit's own mAP also averages
+        absent classes, at 0)."""
+        vals = [getattr(c, attr) for c in self.per_class.values() if c.num_gt_project and
+                not math.isnan(getattr(c, attr))]
         return float(np.mean(vals)) if vals else float("nan")
+
+    def _max_difference(self, ours: str, theirs: str) -> float:
+        """Largest |ours - theirs| over classes with GT; nan on both sides is agreement, on one side inf."""
+        out = 0.0
+        for c in self.per_class.values():
+            a, b = getattr(c, ours), getattr(c, theirs)
+            if c.num_gt_project and not (math.isnan(a) and math.isnan(b)):
+                out = max(out, math.inf if math.isnan(a) or math.isnan(b) else abs(a - b))
+        return out
 
     @property
     def max_ap_difference(self) -> float:
-        d = [abs(c.project_ap - c.devkit_ap) for c in self.per_class.values() if c.num_gt_project]
-        return max(d, default=0.0)
+        return self._max_difference("project_ap", "devkit_ap")
 
     @property
     def max_amota_difference(self) -> float:
-        d = [abs(c.project_amota - c.devkit_amota) for c in self.per_class.values() if c.num_gt_project]
-        return max(d, default=0.0)
+        return self._max_difference("project_amota", "devkit_amota")
 
     def to_dict(self) -> dict[str, Any]:
         def j(v: float) -> float | None:
@@ -122,13 +131,19 @@ class ParityReport:
 
 
 def write_results(scenes: Sequence[Scene], predictions: Mapping[str, Mapping[int, Sequence[Prediction]]],
-                  workdir: Path) -> list[dict[str, Any]]:
-    """Write the result files into `workdir` -> the devkit tasks that score them (detection, tracking)."""
+                  workdir: Path, split: str, tracking_classes: Sequence[str] | None = None) -> list[dict[str, Any]]:
+    """Write the result files into `workdir` -> the devkit tasks that score them (detection, tracking).
+
+    tracking_classes: the classes TrackingEval scores (default: all seven); it takes seconds per class."""
     files = results(scenes, predictions)
     durable.atomic_write_json(workdir / "detection.json", files.detection)
     durable.atomic_write_json(workdir / "tracking.json", files.tracking)
-    return [{"task": kind, "results": str(workdir / f"{kind}.json"), "split": "", "output_dir": str(workdir / kind)}
-            for kind in ("detection", "tracking")]
+    tasks: list[dict[str, Any]] = [
+        {"task": kind, "results": str(workdir / f"{kind}.json"), "split": split, "output_dir": str(workdir / kind)}
+        for kind in ("detection", "tracking")]
+    if tracking_classes is not None:
+        tasks[1]["classes"] = [DEVKIT_NAME[c] for c in tracking_classes if c in DEVKIT_NAME]
+    return tasks
 
 
 def report(scenes: Sequence[Scene], predictions: Mapping[str, Mapping[int, Sequence[Prediction]]],
@@ -144,12 +159,13 @@ def report(scenes: Sequence[Scene], predictions: Mapping[str, Mapping[int, Seque
     out = {}
     for c in classes:
         cat, name = canonical(c), DEVKIT_NAME[c]
-        dk_amota = dk_tracking["amota"].get(name)
+        dk_amota = dk_tracking["amota"].get(name)  # None: not scored (or no GT)
         out[c] = ClassParity(
             project_ap=det.per_class[cat], devkit_ap=float(dk_detection["mean_dist_aps"][name]),
             project_ap_per_threshold={f"{th:g}": v for th, v in det.ap[cat].items()},
             devkit_ap_per_threshold=dict(dk_detection["label_aps"][name]),
-            project_amota=trk.per_class[cat].amota, devkit_amota=float("nan") if dk_amota is None else float(dk_amota),
+            project_amota=trk.per_class[cat].amota if name in dk_tracking["amota"] else float("nan"),
+            devkit_amota=float("nan") if dk_amota is None else float(dk_amota),
             num_gt_project=det.num_gt[cat], num_gt_devkit=int(dk_detection["num_gt"].get(name, 0)))
     return ParityReport(out)
 
@@ -157,13 +173,13 @@ def report(scenes: Sequence[Scene], predictions: Mapping[str, Mapping[int, Seque
 def compare(dataroot: Path, version: str, split: str, scenes: Sequence[Scene],
             predictions: Mapping[str, Mapping[int, Sequence[Prediction]]],
             classes: Sequence[str] = PAPER_CLASSES, workdir: Path | None = None,
-            extra_tasks: Sequence[dict[str, Any]] = ()) -> tuple[ParityReport, list[Any]]:
+            extra_tasks: Sequence[dict[str, Any]] = (), tracking_classes: Sequence[str] | None = None
+            ) -> tuple[ParityReport, list[Any]]:
     """Score `predictions` with the project's metrics on `scenes` and with the devkit on their export (one
-    devkit run, which also answers `extra_tasks`, e.g. a dump) -> (report, answers to extra_tasks)."""
+    devkit run, which also answers `extra_tasks`, e.g. a dump) -> (report, answers to extra_tasks).
+    AMOTA is compared for `tracking_classes` (default: every evaluated class)."""
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
-        tasks = write_results(scenes, predictions, Path(tmp))
-        for t in tasks:
-            t["split"] = split
+        tasks = write_results(scenes, predictions, Path(tmp), split, tracking_classes)
         answers = run_devkit(dataroot, version, [*extra_tasks, *tasks])
     *extra, dk_det, dk_trk = answers
     return report(scenes, predictions, dk_det, dk_trk, classes), extra
