@@ -13,7 +13,6 @@ loadable model; `reconcile()` at start-up repairs active.json and drops half-sta
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -27,6 +26,7 @@ from typing import Any, Literal
 
 from .. import durable
 from ..errors import BadInput, InputMissing
+from ..store.store import file_sha256
 
 log = logging.getLogger("edge_omen.registry")
 
@@ -49,14 +49,6 @@ class Slot:
     scores: dict[str, Any] = field(default_factory=dict)  # gate and trial results
     reason: str | None = None  # why it was rejected or rolled back
     history: tuple[tuple[str, int], ...] = ()  # (state, time) oldest first
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while b := f.read(1 << 20):
-            h.update(b)
-    return h.hexdigest()
 
 
 class Registry:
@@ -115,7 +107,7 @@ class Registry:
             durable.fsync_file(out)
         now = self.clock()
         slot = Slot(version=version, state="STAGED", classes=tuple(meta.classes), source=source, parent=parent,
-                    created_ns=now, sha256=_sha256(tmp / MODEL_FILE), history=(("STAGED", now),))
+                    created_ns=now, sha256=file_sha256(tmp / MODEL_FILE), history=(("STAGED", now),))
         durable.atomic_write_json(tmp / META_FILE, _to_json(slot))
         durable.durable_replace(tmp, self.root / version)
         log.info("event=model_staged version=%s classes=%s", version, ",".join(slot.classes))

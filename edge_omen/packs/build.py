@@ -7,7 +7,6 @@ tar is deterministic (sorted, no owners, fixed times), so the same inputs give t
 
 from __future__ import annotations
 
-import hashlib
 import io
 import os
 import shutil
@@ -20,6 +19,7 @@ import zstandard
 
 from .. import durable
 from ..errors import BadInput, InputMissing
+from ..store.store import file_sha256
 from .keys import key_id, load_private
 from .manifest import MANIFEST_NAME, SIGNATURE_NAME, FileEntry, Manifest, NewClass, parse
 
@@ -33,14 +33,6 @@ class PayloadFile:
     src: Path
     role: str
     sequence_sha256: str | None = None  # labels and masks: the sequence on the vehicle they belong to
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 20):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def build_pack(out: str | os.PathLike[str], *, kind: str, pack_id: str, version: int, key: str | os.PathLike[str],
@@ -58,7 +50,7 @@ def build_pack(out: str | os.PathLike[str], *, kind: str, pack_id: str, version:
         if name in names:
             raise BadInput(f"two {f.role} files are both named {f.src.name}")
         names.add(name)
-        entries.append(FileEntry(path=name, bytes=f.src.stat().st_size, sha256=sha256_file(f.src), role=f.role,
+        entries.append(FileEntry(path=name, bytes=f.src.stat().st_size, sha256=file_sha256(f.src), role=f.role,
                                  sequence_sha256=f.sequence_sha256))
     manifest = Manifest(kind=kind, pack_id=pack_id, issuer=key_id(private.public_key()), version=version,  # type: ignore[arg-type]
                         created_ns=created, expires_ns=created + int(valid_days * DAY_NS), classes=tuple(classes),
