@@ -173,6 +173,7 @@ def test_bad_input_is_one_line(bent: Path, tmp_path: Path, capsys: pytest.Captur
     (bent / sd[0]["filename"]).unlink()
     code, msg = run("--dataroot", str(bent))
     assert code == 66 and "camera image" in msg
+    assert not list((tmp_path / "o").glob("*.mcap*"))  # checked before any file was started
     (bent / VERSION / "sample.json").write_text("[{\"token\": 1")
     code, msg = run("--dataroot", str(bent))
     assert code == 65 and "sample.json" in msg
@@ -190,3 +191,11 @@ def test_cli_import_reports_json(exported: Path, tmp_path: Path, capsys: pytest.
     kf = read_keyframes(tmp_path / r["files"][0], with_gt=False)[0]
     assert kf.image(kf.cameras and next(iter(kf.cameras))).shape == (32, 64, 3)
     assert all((c.width, c.height) == (64, 32) for c in kf.cameras.values())
+
+
+def test_tables_without_annotations_import_unlabelled(bent: Path, tmp_path: Path) -> None:
+    write_table(bent, "sample_annotation", [])  # as v1.0-test
+    (r,) = _import(bent, tmp_path)
+    assert r.boxes == {c: 0 for c in PAPER_CLASSES}
+    assert SequenceReader(r.path).meta.annotated_classes == ()
+    assert all(k.boxes is None for k in read_keyframes(r.path, with_images=False))
