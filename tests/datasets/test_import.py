@@ -79,6 +79,8 @@ def test_boxes_without_points_and_other_categories_are_dropped(bent: Path, tmp_p
     (cars,) = _import(bent, tmp_path / "c", classes=("car",))
     boxes = [b for k in read_keyframes(cars.path, with_images=False) for b in k.boxes]
     assert boxes and {b.label for b in boxes} == {"car"}
+    ids = sorted({b.track_id for b in boxes})
+    assert ids == list(range(1, len(ids) + 1))  # the imported instances only, numbered 1..N
     assert SequenceReader(cars.path).meta.annotated_classes == ("car",)
 
 

@@ -141,3 +141,16 @@ def test_reexport_of_an_import_keeps_the_tokens(imported: Path, exported: Path, 
     assert sorted(s["token"] for s in read_table(tmp_path, "scene")) == \
         sorted(s["token"] for s in read_table(exported, "scene"))
     assert len(read_table(tmp_path, "sample_annotation")) == len(read_table(exported, "sample_annotation"))
+
+
+def test_cli_export(sim_files: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from edge_omen.cli import main
+
+    argv = ["export", "nuscenes", "--sequences", str(sim_files[0]), "--out", str(tmp_path), "--json"]
+    assert main(argv) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["scenes"] == 1 and r["tables"]["sample"] == 3 and r["images"] == 3 * 6 and r["check"] is None
+    assert r["split"] == SPLIT and (tmp_path / VERSION / "splits.json").is_file()
+    assert main(argv) == 2  # refuses to write over it
+    assert "--overwrite" in capsys.readouterr().err
+    assert main([*argv, "--overwrite"]) == 0

@@ -73,7 +73,7 @@ def test_group_split() -> None:
 
 
 def test_split_refuses_what_it_cannot_place() -> None:
-    sim = [SceneInfo("sim-1", Path("a"), {"car": 3}, (), None, ("car",))]
+    sim = [SceneInfo("sim-1", Path("a"), {"car": 3}, (), None, PAPER_CLASSES)]
     with pytest.raises(UsageError, match="--from-split"):
         make_split(sim, "per-class", 0)
     assert make_split(sim, "per-class", 0, from_split="all").steps[0].scenes == ("sim-1",)
@@ -81,6 +81,8 @@ def test_split_refuses_what_it_cannot_place() -> None:
         make_split(sim, "group", 0, from_split="val")
     with pytest.raises(UsageError, match="given twice"):
         make_split(sim + sim, "group", 0, from_split="all")
+    with pytest.raises(UsageError, match="no training sequence labels pedestrian, truck, trailer, motorcycle, bicycle "):
+        make_split([SceneInfo("s", Path("s"), {"car": 3}, (), None, ("car", "bus"))], "per-class", 0, from_split="all")
 
 
 def test_step_folders_hold_only_their_classes(exported: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]

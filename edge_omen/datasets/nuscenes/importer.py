@@ -6,8 +6,8 @@ devkit measures evaluation ranges from); every camera's key frame image, fitted 
 camera's own exposure folded in, frames.camera_extrinsic); the annotations of the chosen classes in the
 ego frame, with
 
-- track ids: the scene's instances numbered 1..N in instance-table order (stable across imports of the
-  same tables);
+- track ids: the scene's instances of the chosen classes numbered 1..N in instance-table order (stable
+  across imports of the same tables and classes);
 - velocities: the devkit's `box_velocity` (velocity.py) in ego axes, 0 where the devkit has none
   (counted as `velocity_unknown`);
 - visibility: the middle of the annotation's visibility bin (frames.py);
@@ -164,9 +164,11 @@ class Importer:
         samples = t.samples(scene)
         if not samples:
             raise BadInput(f"{where} has no samples")
-        instances = sorted({a["instance_token"] for s in samples for a in t.sample_annotations.get(s["token"], [])},
+        anns = [a for s in samples for a in t.sample_annotations.get(s["token"], [])]
+        labels = {a["instance_token"]: CATEGORY_TO_CLASS.get(t.category(a)) for a in anns}
+        instances = sorted((tok for tok, label in labels.items() if label in self.spec.classes),
                            key=lambda tok: self._instance_order.get(tok, math.inf))
-        track_ids = {tok: i + 1 for i, tok in enumerate(instances)}
+        track_ids = {tok: i + 1 for i, tok in enumerate(instances)}  # the imported instances, 1..N
         cameras: tuple[str, ...] | None = None
         counts = {c: 0 for c in self.spec.classes}
         dropped = {"class": 0, "no_points": 0}
@@ -205,7 +207,7 @@ class Importer:
             if self.labelled:
                 boxes = []
                 for ann in t.sample_annotations.get(s["token"], []):
-                    label = CATEGORY_TO_CLASS.get(t.category(ann))
+                    label = labels[ann["instance_token"]]
                     if label not in self.spec.classes:
                         dropped["class"] += 1
                         continue

@@ -160,4 +160,9 @@ def make_split(scenes: Sequence[SceneInfo], setting: Setting, seed: int, from_sp
         steps = group_split(train, seed, sizes)
     else:
         raise UsageError(f"unknown setting {setting!r}", "per-class or group")
+    labelled = {c for s in train for c in s.annotated_classes}
+    missing = [c for st in steps for c in st.classes if c not in labelled]
+    if missing:  # an empty step because of a rare class is fine; one because of the import is not
+        raise UsageError(f"no training sequence labels {', '.join(missing)}",
+                         "import with the paper's seven classes (the default --classes)")
     return IncrementalSplit(setting, seed, used, tuple(steps), tuple(sorted(s.name for s in validation)))
