@@ -18,10 +18,10 @@ from ..errors import EXIT_INTERNAL, EXIT_USAGE, EdgeOmenError
 from . import config as config_cmd
 from . import eval as eval_cmd
 from . import predict, train
-from . import buffer, daemon, demo, jobs, keygen, metrics, model, pack, record, segment, seq, sim, status, store
+from . import buffer, daemon, demo, jobs, keygen, metrics, model, pack, record, segment, seq, sim, status, step, store
 from . import export_cmd, import_cmd, splits_cmd
 
-COMMANDS: tuple[ModuleType, ...] = (demo, daemon, record, keygen, pack, status, model, jobs, buffer, seq, store, sim,
+COMMANDS: tuple[ModuleType, ...] = (demo, daemon, record, keygen, pack, status, model, jobs, buffer, step, seq, store, sim,
                                     segment, metrics, train, predict, eval_cmd, import_cmd, splits_cmd, export_cmd,
                                     config_cmd)
 

@@ -1,0 +1,224 @@
+"""`edge-omen step`: one incremental step offline (OMEN or a baseline), as the daemon would run it.
+
+Writes the new checkpoint (--out), the label set of every new sequence in `labels/<id>/pseudo.v1.json`
+beside it (the store's format), the new replay buffer's manifest (OUT.buffer.json, the next step's
+--replay), and a report with the filter's counts and each phase's time (OUT.step.json). Intermediate
+state lives in --workdir (default OUT.work/): run the same command again after an interruption
+(SIGINT/SIGTERM: exit 75) and it continues.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any, Callable
+
+from .. import durable
+from ..errors import OutputError, UsageError
+from .output import add_json_flag, emit, table
+
+NAME = "step"
+AUDIENCE = "engineer"
+HELP = "one incremental step offline: pseudo-label, filter, train stages 1 and 2, choose the replay buffer"
+
+PHASE_TITLES = {"pseudo_label": "pseudo-labelling", "filter": "filtering", "stage1": "stage 1 (detection)",
+                "stage2": "stage 2 (all + replay)", "replay_selection": "replay selection"}
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from ..continual.methods import METHODS
+    from ..continual.replay import STRATEGIES
+
+    p = sub.add_parser(NAME, description=HELP)
+    p.add_argument("--model", type=Path, required=True, metavar="PREV", help="the previous checkpoint")
+    p.add_argument("--new", nargs="+", type=Path, required=True, metavar="DATA",
+                   help="this step's sequences (folders or files), annotated for the new classes")
+    p.add_argument("--classes", required=True, metavar="NEW[,...]", help="the new classes, comma-separated")
+    p.add_argument("--replay", nargs="+", type=Path, metavar="BUFFER",
+                   help="the replay buffer: a manifest (OUT.buffer.json of the last step) or sequence folders/files")
+    p.add_argument("--out", type=Path, required=True, metavar="NEW_CKPT", help="the new checkpoint to write")
+    p.add_argument("--method", choices=sorted(METHODS), default="omen")
+    p.add_argument("--segmenter", type=Path, metavar="M.onnx", help="YOLO-seg ONNX (default: [segment] model)")
+    p.add_argument("--masks", type=Path, metavar="DIR", help="precomputed masks: <sha256 or id>.npz per sequence")
+    p.add_argument("--theta", type=float, default=0.3, help="proposal score threshold")
+    p.add_argument("--replay-size", type=int, default=30, help="sequences in the new buffer")
+    p.add_argument("--replay-strategy", choices=STRATEGIES, help="ablation: buffer selection (default: the method's)")
+    p.add_argument("--filter", action=argparse.BooleanOptionalAction, default=None,
+                   help="ablation: segmenter filter on or off (default: the method's)")
+    p.add_argument("--epochs", metavar="N[,N2]", help="epochs of stage 1 and 2 (default 10,2)")
+    p.add_argument("--lr-scale", type=float, default=0.5, help="learning rates against the base step's")
+    p.add_argument("--replay-fraction", type=float, default=0.25, help="share of stage-2 samples from the buffer")
+    p.add_argument("--batch-size", type=int, default=2)
+    p.add_argument("--clip-length", type=int, default=8, help="consecutive keyframes per clip")
+    p.add_argument("--memory-budget-mb", type=int, metavar="N", help="train with micro-batches and a smaller cache")
+    p.add_argument("--workdir", type=Path, metavar="DIR", help="intermediate state (default OUT.work/)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    add_json_flag(p)
+    p.set_defaults(func=cmd_step)
+
+
+def _epochs(text: str | None) -> tuple[int | None, int | None]:
+    if text is None:
+        return None, None
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise UsageError(f"--epochs {text!r}: expected N or N,N2") from None
+    if len(values) == 1:
+        return values[0], values[0]
+    if len(values) == 2:
+        return values[0], values[1]
+    raise UsageError(f"--epochs {text!r}: expected N or N,N2")
+
+
+class _Bars:
+    """One rich bar per phase on stderr (a terminal), else a line per phase every tenth of the way."""
+
+    def __init__(self) -> None:
+        self.rich = sys.stderr.isatty()
+        self.tasks: dict[str, Any] = {}
+        self.last: dict[str, int] = {}
+        if self.rich:
+            from rich.console import Console
+            from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
+
+            self.bar = Progress(TextColumn("{task.description:<24}"), BarColumn(), TaskProgressColumn(),
+                                TimeElapsedColumn(), console=Console(stderr=True))
+
+    def __enter__(self) -> _Bars:
+        if self.rich:
+            self.bar.__enter__()
+        return self
+
+    def __call__(self, phase: str, fraction: float) -> None:
+        if self.rich:
+            if phase not in self.tasks:
+                self.tasks[phase] = self.bar.add_task(PHASE_TITLES.get(phase, phase), total=1.0)
+            self.bar.update(self.tasks[phase], completed=fraction)
+            return
+        tenth = int(fraction * 10)
+        if self.last.get(phase, -1) != tenth:
+            self.last[phase] = tenth
+            sys.stderr.write(f"event=step_progress phase={phase} fraction={fraction:.2f}\n")
+
+    def __exit__(self, *exc: object) -> None:
+        if self.rich:
+            self.bar.__exit__(*exc)  # type: ignore[arg-type]
+
+
+def _on_signals(stop: threading.Event) -> Callable[[], None]:
+    """SIGINT / SIGTERM ask the step to stop after its current optimiser step; returns the undo."""
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def handler(signum: int, frame: object) -> None:
+        sys.stderr.write(f"edge-omen: {signal.Signals(signum).name}: stopping after the current step\n")
+        stop.set()
+
+    if threading.current_thread() is threading.main_thread():
+        for s in old:
+            signal.signal(s, handler)
+
+    def undo() -> None:
+        if threading.current_thread() is threading.main_thread():
+            for s, h in old.items():
+                signal.signal(s, h)
+
+    return undo
+
+
+def cmd_step(args: argparse.Namespace) -> int:
+    import torch
+
+    from ..config import load_config
+    from ..continual.buffer import BufferEntry, buffer_label_source, read_buffer, write_manifest
+    from ..continual.masks import masks_directory
+    from ..continual.step import StepSpec, run_step
+    from ..model.checkpoint import read_meta
+    from ..store.labels import LabelSet, to_json
+
+    torch.set_num_threads(max(1, args.threads))
+    new_classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
+    if not new_classes:
+        raise UsageError("--classes is empty")
+    out: Path = args.out
+    if not out.parent.is_dir():
+        raise OutputError(f"cannot write {out}: its directory does not exist", "create it first")
+    e1, e2 = _epochs(args.epochs)
+    old = read_meta(args.model).classes
+    entries = read_buffer(args.replay)
+    spec = StepSpec(
+        model=args.model, new=list(args.new), new_classes=new_classes, replay=[e.sequence for e in entries],
+        replay_labels=buffer_label_source(entries, [*old, *new_classes]) if entries else None,
+        workdir=args.workdir or out.with_name(out.name + ".work"), method=args.method, segmenter=args.segmenter,
+        masks=masks_directory(args.masks) if args.masks else None, theta=args.theta, replay_size=args.replay_size,
+        epochs_stage1=e1, epochs_stage2=e2, lr_scale=args.lr_scale, memory_budget_mb=args.memory_budget_mb,
+        seed=args.seed, filter=args.filter, replay_strategy=args.replay_strategy,
+        replay_fraction=args.replay_fraction, batch_size=args.batch_size, clip_length=args.clip_length,
+        segment=load_config(args.config, overrides=args.overrides).segment)
+    stop = threading.Event()
+    undo = _on_signals(stop)
+    try:
+        with _Bars() as bars:
+            result = run_step(spec, progress=bars, stop=stop)
+    finally:
+        undo()
+
+    durable.atomic_write(out, result.checkpoint.read_bytes())
+    written: dict[str, Path] = {}
+    for ls in result.label_sets:
+        folder = durable.make_dirs(out.parent / "labels" / ls.sequence_id)
+        path = folder / f"{ls.name}.v1.json"
+        durable.atomic_write_json(path, to_json(LabelSet(**{**ls.__dict__, "version": 1})))
+        written[ls.sequence_id] = path
+    before = {os.path.abspath(e.sequence): e for e in entries}
+    buffer = []
+    for e in result.buffer:
+        prior = before.get(os.path.abspath(e.sequence))
+        if e.origin == "new":
+            buffer.append(BufferEntry(e.sequence, e.sequence_id, e.cls, e.score, e.gt_classes,
+                                      written.get(e.sequence_id), "new"))
+        else:  # an older sequence keeps the labels it came with
+            buffer.append(BufferEntry(e.sequence, e.sequence_id, e.cls, e.score,
+                                      prior.gt_classes if prior else e.gt_classes, prior.labels if prior else None))
+    buffer_file = out.with_name(out.stem + ".buffer.json")
+    if buffer:
+        write_manifest(buffer_file, buffer, classes=result.classes, size=args.replay_size, model=str(out),
+                       strategy=args.replay_strategy or _method_replay(args.method))
+    report = {"checkpoint": str(out), "classes": result.classes, "method": result.method,
+              "label_sets": {k: str(v) for k, v in written.items()},
+              "buffer_manifest": str(buffer_file) if buffer else None,
+              "buffer": [b.to_json(out.parent) for b in buffer],
+              "filter_stats": result.filter_stats, "phase_seconds": result.phase_seconds,
+              "peak_rss_mb": result.peak_rss_mb, "workdir": str(spec.workdir)}
+    durable.atomic_write_json(out.with_name(out.stem + ".step.json"), report)
+    emit(args, report, _text)
+    return 0
+
+
+def _method_replay(name: str) -> str | None:
+    from ..continual.methods import METHODS
+
+    return METHODS[name].replay
+
+
+def _text(r: dict[str, Any]) -> str:
+    lines = [f"wrote {r['checkpoint']}: classes {','.join(r['classes'])} ({r['method']})"]
+    if r["filter_stats"]:
+        rows = [[c, *(s.get(k, 0) for k in ("proposals", "accepted", "zero_weighted", "skipped", "unfiltered"))]
+                for c, s in r["filter_stats"].items()]
+        lines += ["", table(rows, ["class", "proposals", "accepted", "zero-weighted", "skipped", "unfiltered"])]
+    lines += ["", table([[PHASE_TITLES[k], f"{v:.1f}"] for k, v in r["phase_seconds"].items()], ["phase", "seconds"])]
+    if r["buffer"]:
+        counts: dict[str, int] = {}
+        for b in r["buffer"]:
+            counts[b["class"]] = counts.get(b["class"], 0) + 1
+        lines += ["", f"replay buffer ({len(r['buffer'])} sequences, {r['buffer_manifest']}): "
+                  + ", ".join(f"{c} {n}" for c, n in counts.items())]
+    if r["label_sets"]:
+        lines.append(f"label sets: {len(r['label_sets'])} in {Path(r['checkpoint']).parent / 'labels'}")
+    return "\n".join(lines)

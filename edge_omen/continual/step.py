@@ -1,0 +1,484 @@
+"""One incremental step end to end: pseudo-label -> filter -> stage 1 -> stage 2 -> replay selection.
+
+`run_step(spec)` is what the daemon and `edge-omen step` call. Everything it makes lives in
+`spec.workdir`, written atomically, so calling it again with the same spec continues where it stopped:
+
+    step.json               the spec's fingerprint, phases done, seconds per phase (summed over runs)
+    proposals/<id>.npz      per new sequence: the old model's proposals (pseudo_label)
+    labels/<id>.json        per new sequence: its label set, in the store's format (filter)
+    stage1.resume.pt        during stage 1: weights, optimiser, position (trainer.py); stage1.pt after it
+    stage2.resume.pt        during stage 2; model.pt after it (the new model)
+    buffer.json             the new replay buffer (replay_selection)
+
+Done phases are never redone; the offline passes resume per sequence, training at its last resume
+file (written every `checkpoint_every` optimiser steps and on stop), exactly.
+
+Replay selection runs last (**ours**, for the vehicle): it needs the new model, which knows the new
+classes, to match their labels; the candidates are the previous buffer and this step's sequences.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+from .. import __version__, durable
+from ..config import SegmentConfig
+from ..errors import BadInput, InputMissing, Interrupted, UsageError
+from ..model.anchors import kmeans_motion_anchors
+from ..model.checkpoint import CheckpointMeta, load_checkpoint, read_meta, save_checkpoint
+from ..model.sparse_drive import SparseDrive
+from ..sequence.reader import SequenceReader
+from ..sequence.records import SequenceMeta
+from ..store.labels import LabelSet, read_label_set, to_json
+from ..store.store import file_sha256
+from ..train.data import DEFAULT_MIN_VISIBILITY, ClipDataset, ExtraLabels, LabelSource, build_index, find_sequences
+from ..train.loop import TrainConfig, build_model, peak_rss_mb
+from ..train.sampler import ClipSampler
+from . import proposals as props
+from .buffer import BufferEntry, entry_from_json
+from .labelsets import add_stats, pseudo_label_set
+from .masks import MaskSource, find_masks, segmenter_masks
+from .methods import Method, resolve
+from .mixing import REPLAY_FRACTION, ReplayMixSampler
+from .queries import sequence_queries
+from .replay import select
+from .trainer import StageConfig, Teacher, train_stage
+from .voting import filter_sequence
+
+PHASES = ("pseudo_label", "filter", "stage1", "stage2", "replay_selection")
+STATE_FILE = "step.json"
+Progress = Callable[[str, float], None]
+
+
+@dataclass(frozen=True)
+class StepSpec:
+    model: Path  # previous checkpoint (classes C^0..C^{i-1})
+    new: list[Path]  # sequences of this step, annotated for the new classes only
+    new_classes: tuple[str, ...]
+    replay: list[Path]  # the current replay buffer's sequences
+    replay_labels: LabelSource | None  # their labels (what they had in their own step); None = annotations
+    workdir: Path  # checkpoints and intermediate files; rerunning with the same workdir resumes
+    method: str = "omen"  # omen | forgetting | lwf | pl | pl-future | cldetr | joint
+    segmenter: Path | None = None  # YOLO-seg ONNX; None: `segment.model` (the shipped one) unless masks
+    masks: dict[str, Path] | None = None  # precomputed masks (masks.py layout), by sequence SHA-256 or id
+    theta: float = 0.3
+    replay_size: int = 30
+    epochs_stage1: int | None = None  # None: TrainConfig's (10)
+    epochs_stage2: int | None = None  # None: TrainConfig's (2)
+    lr_scale: float = 0.5  # learning rates against the base step's
+    memory_budget_mb: int | None = None
+    seed: int = 0
+    # --- ablation toggles and the shape of training (ours) -------------------------------------
+    filter: bool | None = None  # None: the method's own setting
+    replay_strategy: str | None = None  # None: the method's own (variance for OMEN)
+    replay_fraction: float = REPLAY_FRACTION
+    batch_size: int = 2
+    clip_length: int = 8
+    checkpoint_every: int = 200  # optimiser steps between resume files
+    denoising_groups: int = 3  # stage 1 query denoising from ground truth only; 0: off
+    segment: SegmentConfig = field(default_factory=SegmentConfig)  # runtime, thresholds, threads
+    new_labels: LabelSource | None = None  # new-class labels delivered beside the new sequences (a labels pack)
+
+
+@dataclass
+class StepResult:
+    checkpoint: Path  # the new model (classes old + new)
+    label_sets: list[LabelSet]  # one per new sequence: pseudo-labels of the old classes (+ provenance)
+    buffer: list[BufferEntry]  # the new replay buffer (empty for methods without replay)
+    filter_stats: dict[str, dict[str, int]]  # per class: proposals, accepted, zero_weighted, skipped, unfiltered
+    phase_seconds: dict[str, float]  # pseudo_label, filter, replay_selection, stage1, stage2 (Table XII)
+    classes: list[str] = field(default_factory=list)
+    method: str = ""
+    peak_rss_mb: float = 0.0
+
+
+# --- the work directory's state -----------------------------------------------------------------
+
+class _State:
+    """step.json: which phases are done and how long each took (summed over interrupted runs)."""
+
+    def __init__(self, work: Path, fingerprint: dict[str, Any]) -> None:
+        self.path = work / STATE_FILE
+        self.doc: dict[str, Any] = {"fingerprint": fingerprint, "done": [], "seconds": dict.fromkeys(PHASES, 0.0),
+                                    "info": {}}
+        if self.path.exists():
+            try:
+                old = json.loads(self.path.read_text())
+            except ValueError as e:
+                raise BadInput(f"{self.path} is not valid JSON: {e}", "remove the work directory to start over") from None
+            if old.get("fingerprint") != fingerprint:
+                changed = sorted(k for k in fingerprint if old.get("fingerprint", {}).get(k) != fingerprint[k])
+                raise BadInput(f"{work} holds another step (differs in {', '.join(changed) or 'its format'})",
+                               "use a new work directory, or the original settings to resume")
+            self.doc = old
+
+    def done(self, phase: str) -> bool:
+        return phase in self.doc["done"]
+
+    def finish(self, phase: str, **info: Any) -> None:
+        self.doc["done"].append(phase)
+        self.doc["info"][phase] = info
+        self.save()
+
+    @contextmanager
+    def timed(self, phase: str) -> Iterator[None]:
+        t0 = time.monotonic()
+        try:
+            yield
+        finally:
+            self.doc["seconds"][phase] = round(self.doc["seconds"][phase] + time.monotonic() - t0, 3)
+            self.save()
+
+    def save(self) -> None:
+        durable.atomic_write_json(self.path, self.doc)
+
+
+def _fingerprint(spec: StepSpec, method: Method, model_sha: str) -> dict[str, Any]:
+    """What the step's results depend on (not: the work directory, memory budget, resume interval)."""
+    return {"model_sha256": model_sha, "new": [str(p) for p in spec.new], "new_classes": list(spec.new_classes),
+            "replay": [str(p) for p in spec.replay], "method": method.name, "pseudo_labels": method.pseudo_labels,
+            "filter": method.filter, "replay_strategy": method.replay,
+            "segmenter": str(spec.segmenter) if spec.segmenter else None,
+            "segment": [spec.segment.runtime, spec.segment.score_threshold, spec.segment.nms_iou],
+            "masks": sorted(str(v) for v in (spec.masks or {}).values()), "theta": spec.theta,
+            "replay_size": spec.replay_size, "epochs": [spec.epochs_stage1, spec.epochs_stage2],
+            "lr_scale": spec.lr_scale, "seed": spec.seed, "replay_fraction": spec.replay_fraction,
+            "batch_size": spec.batch_size, "clip_length": spec.clip_length, "denoising_groups": spec.denoising_groups}
+
+
+def _file_id(sequence_id: str) -> str:
+    return sequence_id if re.fullmatch(r"[A-Za-z0-9._-]{1,128}", sequence_id) else \
+        hashlib.sha256(sequence_id.encode()).hexdigest()[:24]
+
+
+def _validate(spec: StepSpec) -> None:
+    if not spec.new:
+        raise UsageError("a step needs new sequences")
+    if not spec.new_classes or len(set(spec.new_classes)) != len(spec.new_classes):
+        raise UsageError(f"new classes must be distinct and not empty: {list(spec.new_classes)}")
+    if not 0.0 <= spec.theta < 1.0:
+        raise UsageError(f"theta {spec.theta} must be in [0, 1)")
+    if spec.replay_size < 0 or spec.batch_size < 1 or spec.clip_length < 1 or spec.checkpoint_every < 1:
+        raise UsageError("replay size, batch size, clip length and checkpoint interval must be positive")
+    if not 0.0 <= spec.replay_fraction < 1.0:
+        raise UsageError(f"replay fraction {spec.replay_fraction} must be in [0, 1)")
+    if spec.lr_scale <= 0:
+        raise UsageError(f"lr scale {spec.lr_scale} must be positive")
+    for e in (spec.epochs_stage1, spec.epochs_stage2):
+        if e is not None and e < 0:
+            raise UsageError(f"epochs must not be negative, got {e}")
+    if spec.memory_budget_mb is not None and spec.memory_budget_mb < 256:
+        raise UsageError(f"a memory budget of {spec.memory_budget_mb} MB is below the step's floor of 256 MB")
+
+
+def _base_lrs(meta: CheckpointMeta) -> tuple[float, float]:
+    """The base step's learning rates: recorded by an earlier step, or the base training's, or the spec's."""
+    t = meta.train or {}
+    if "base_lr" in t:
+        return float(t["base_lr"][0]), float(t["base_lr"][1])
+    cfg = t.get("config") or {}
+    d = TrainConfig()
+    return float(cfg.get("lr_stage1", d.lr_stage1)), float(cfg.get("lr_stage2", d.lr_stage2))
+
+
+# --- the step ---------------------------------------------------------------------------------------
+
+def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: Any = None) -> StepResult:
+    """Run (or resume) one incremental step; see the module docstring."""
+    _validate(spec)
+    method = resolve(spec.method, spec.filter, spec.replay_strategy)
+    if not Path(spec.model).is_file():
+        raise InputMissing(spec.model, "previous model checkpoint")
+    prev_meta = read_meta(spec.model)
+    old = tuple(prev_meta.classes)
+    clash = [c for c in spec.new_classes if c in old]
+    if clash:
+        raise UsageError(f"classes {clash} are already known to {spec.model}", "a step adds new classes only")
+    classes = [*old, *spec.new_classes]
+    new = find_sequences(spec.new)
+    replay = find_sequences(spec.replay) if spec.replay else []
+    both = {p.resolve() for p in new} & {p.resolve() for p in replay}
+    if both:
+        raise BadInput(f"sequences are both new and in the replay buffer: {sorted(map(str, both))[:3]}")
+    metas = {p: SequenceReader(p).meta for p in new}
+    ids = [m.sequence_id for m in metas.values()]
+    if len(set(ids)) != len(ids):
+        raise BadInput("two new sequences share a sequence id", "each sequence needs its own id")
+    work = durable.make_dirs(spec.workdir)
+    model_sha = file_sha256(Path(spec.model))
+    state = _State(work, _fingerprint(spec, method, model_sha))
+    report = progress or (lambda phase, fraction: None)
+
+    def check_stop(phase: str) -> None:
+        if stop is not None and stop.is_set():
+            raise Interrupted(f"stopped during {phase}; finished work is kept in {work}",
+                              "run the same step again to continue")
+
+    # 1. pseudo-labels: the old model over every new sequence -----------------------------------
+    label_files = {p: work / "labels" / f"{_file_id(metas[p].sequence_id)}.json" for p in new}
+    if method.pseudo_labels != "none":
+        prop_files = {p: work / "proposals" / f"{_file_id(metas[p].sequence_id)}.npz" for p in new}
+        if not state.done("pseudo_label"):
+            _pseudo_label(spec, new, prop_files, state, report, check_stop)
+        if not state.done("filter"):
+            _filter(spec, method, new, metas, prop_files, label_files, model_sha, state, report, check_stop)
+    label_sets = {p.resolve(): read_label_set(label_files[p]) for p in new} if method.pseudo_labels != "none" else {}
+    stats: dict[str, dict[str, int]] = {}
+    for ls in label_sets.values():
+        stats = add_stats(stats, ls.producer.get("filter_stats", {}))
+
+    # 2. training: stage 1 (new data), stage 2 (new + replay) -------------------------------------
+    new_abs = {p.resolve() for p in new}
+    drop_old = () if method.fresh else old
+
+    def labels_of(path: Path, meta: SequenceMeta) -> ExtraLabels | None:
+        if Path(path).resolve() in new_abs:
+            ls = label_sets.get(Path(path).resolve())
+            pseudo = ls.keyframes if ls else {}
+            given = spec.new_labels(path, meta) if spec.new_labels else None
+            if given is None:
+                return ExtraLabels(keyframes=pseudo, replace_classes=drop_old)
+            return ExtraLabels(keyframes=_merge(given.keyframes, pseudo),
+                               replace_classes=tuple(dict.fromkeys((*drop_old, *given.replace_classes))))
+        return spec.replay_labels(path, meta) if spec.replay_labels else None
+
+    defaults = TrainConfig()
+    e1 = defaults.epochs_stage1 if spec.epochs_stage1 is None else spec.epochs_stage1
+    e2 = defaults.epochs_stage2 if spec.epochs_stage2 is None else spec.epochs_stage2
+    base_lr = _base_lrs(prev_meta)
+    scale = 1.0 if method.fresh else spec.lr_scale
+    lr = (base_lr[0] * scale, base_lr[1] * scale)
+    cache_mb = 256 if spec.memory_budget_mb is None else int(min(256, max(32, spec.memory_budget_mb // 4)))
+    micro = 1 if spec.memory_budget_mb is not None else 0  # accumulation: same gradient, less memory
+
+    def dataset(paths: list[Path]) -> ClipDataset:
+        cfg = prev_meta.model_config
+        return ClipDataset(paths, classes, (cfg["image_height"], cfg["image_width"]), spec.clip_length,
+                           cfg["future_steps"], cfg["max_range_m"], labels_of, cache_bytes=cache_mb * 1024 ** 2)
+
+    def stage_cfg(stage: int, epochs: int) -> StageConfig:
+        return StageConfig(stage, epochs, lr[stage - 1], spec.batch_size, micro, spec.clip_length,  # type: ignore[arg-type]
+                           checkpoint_every=spec.checkpoint_every, denoising_groups=spec.denoising_groups,
+                           seed=spec.seed)
+
+    teacher = None
+    if method.distill:
+        teacher_model = load_checkpoint(spec.model)[0]
+        teacher_model.requires_grad_(False)
+        teacher = Teacher(teacher_model, spec.theta)
+    stage1_paths = new + replay if method.fresh else new
+    histories: list[dict[str, Any]] = []
+    if not state.done("stage1"):
+        with state.timed("stage1"):
+            data = dataset(stage1_paths)
+            model = _initial_model(spec, method, data, old)
+            report("stage1", 0.0)
+            sampler = ClipSampler(data.clips, spec.batch_size, spec.seed)
+            hist = train_stage(model, data, stage_cfg(1, e1), sampler.batches, work / "stage1.resume.pt",
+                               teacher=teacher, stop=stop, progress=lambda f: report("stage1", f)) if e1 else []
+            save_checkpoint(work / "stage1.pt", model, CheckpointMeta([], {}, data.sim_version, history=hist))
+        (work / "stage1.resume.pt").unlink(missing_ok=True)
+        state.finish("stage1", history=hist)
+    histories += state.doc["info"]["stage1"]["history"]
+    if not state.done("stage2"):
+        with state.timed("stage2"):
+            uses_replay = bool(method.replay or method.fresh) and bool(replay)
+            data = dataset(new + replay if uses_replay else new)
+            model = load_checkpoint(work / "stage1.pt")[0]
+            report("stage2", 0.0)
+            if uses_replay and not method.fresh:
+                is_new = [p.resolve() in new_abs for p in data.sequences]
+                plan = ReplayMixSampler([c for c in data.clips if is_new[c[0]]], [c for c in data.clips if not is_new[c[0]]],
+                                        spec.batch_size, spec.replay_fraction, spec.seed).batches
+            else:
+                plan = ClipSampler(data.clips, spec.batch_size, spec.seed).batches
+            hist = train_stage(model, data, stage_cfg(2, e2), plan, work / "stage2.resume.pt", teacher=teacher,
+                               stop=stop, progress=lambda f: report("stage2", f)) if e2 else []
+            train_info = {"kind": "step", "method": method.name, "init": str(spec.model), "init_sha256": model_sha,
+                          "new_classes": list(spec.new_classes), "classes": classes, "theta": spec.theta,
+                          "replay_size": spec.replay_size, "replay_strategy": method.replay,
+                          "replay_fraction": spec.replay_fraction, "filter": method.filter,
+                          "base_lr": list(base_lr), "lr": list(lr), "epochs": [e1, e2], "batch_size": spec.batch_size,
+                          "clip_length": spec.clip_length, "seed": spec.seed, "new": [str(p) for p in new],
+                          "replay": [str(p) for p in replay], "filter_stats": stats, "edge_omen": __version__,
+                          "phase_seconds": dict(state.doc["seconds"]), "peak_rss_mb": round(peak_rss_mb(), 1)}
+            meta = CheckpointMeta([], {}, data.sim_version, [] if method.fresh else list(prev_meta.stages) + [1, 2],
+                                  ([] if method.fresh else list(prev_meta.history)) + histories + hist, {}, train_info)
+            save_checkpoint(work / "model.pt", model, meta)
+        (work / "stage2.resume.pt").unlink(missing_ok=True)
+        state.finish("stage2", history=hist)
+
+    # 3. the next replay buffer: previous buffer + this step's sequences ---------------------------
+    buffer: list[BufferEntry] = []
+    if method.replay:
+        if not state.done("replay_selection"):
+            with state.timed("replay_selection"):
+                entries = _select_buffer(spec, method, classes, new, replay, labels_of, work / "model.pt", report,
+                                         check_stop)
+            durable.atomic_write_json(work / "buffer.json", [_entry_json(e) for e in entries])
+            state.finish("replay_selection", size=len(entries))
+        buffer = [_entry_from_json(d) for d in json.loads((work / "buffer.json").read_text())]
+    return StepResult(work / "model.pt", [label_sets[p.resolve()] for p in new if p.resolve() in label_sets], buffer, stats,
+                      {k: float(state.doc["seconds"][k]) for k in PHASES}, classes, method.name,
+                      round(peak_rss_mb(), 1))
+
+
+PSEUDO_TRACK_OFFSET = 10_000_000  # pseudo-label track ids beside delivered labels: two sources, one id space
+
+
+def _merge(given: Any, pseudo: Any) -> dict[int, tuple[Any, ...]]:
+    """Delivered labels and pseudo-labels of one sequence in one label source; the pseudo-labels' track ids
+    are moved out of the way, since the dataset joins a label-set track's keyframes by id."""
+    out = {t: tuple(v) for t, v in given.items()}
+    for t, labels in pseudo.items():
+        moved = tuple(replace(lab, box=replace(lab.box, track_id=lab.box.track_id + PSEUDO_TRACK_OFFSET))
+                      for lab in labels)
+        out[t] = out.get(t, ()) + moved
+    return out
+
+
+# --- the phases ---------------------------------------------------------------------------------
+
+def _pseudo_label(spec: StepSpec, new: list[Path], files: dict[Path, Path], state: _State, report: Progress,
+                  check_stop: Callable[[str], None]) -> None:
+    model = load_checkpoint(spec.model)[0]
+    with state.timed("pseudo_label"):
+        sizes = {p: _keyframes(p) for p in new}
+        done, total = 0, max(1, sum(sizes.values()))
+        for p in new:
+            if files[p].exists():
+                done += sizes[p]
+                continue
+
+            def tick() -> None:
+                nonlocal done
+                done += 1
+                report("pseudo_label", min(done / total, 1.0))
+                check_stop("pseudo-labelling")
+
+            sp = props.propose(model, p, spec.theta, tick)
+            durable.make_dirs(files[p].parent)
+            props.save(sp, files[p], model.cfg.num_points, model.cfg.future_steps)
+    state.finish("pseudo_label")
+
+
+def _keyframes(path: Path) -> int:
+    return sum(1 for _ in SequenceReader(path).keyframes(with_images=False, with_gt=False))
+
+
+def _mask_source(spec: StepSpec, path: Path, sequence_id: str, old: tuple[str, ...],
+                 cache: dict[str, Any]) -> tuple[MaskSource, bool, dict[str, Any]]:
+    """-> (source, needs images, provenance) for one sequence."""
+    if spec.masks is not None:
+        pm = find_masks(spec.masks, path, sequence_id, file_sha256)
+        missing = [c for c in old if c not in pm.classes]
+        if missing:
+            raise BadInput(f"{pm.path} has no masks of class(es) {missing}", "masks must cover every old class")
+        return pm, False, {"filter": "masks", "masks": str(pm.path), "segmenter": None}
+    if "segmenter" not in cache:
+        from ..segment.segmenter import OnnxSegmenter
+
+        model = Path(spec.segmenter or spec.segment.model)
+        if not model.is_file():
+            raise InputMissing(model, "segmenter model", "pass a segmenter ONNX file or precomputed masks")
+        seg = spec.segment
+        cache["segmenter"] = (OnnxSegmenter(model, seg.runtime, seg.score_threshold, seg.nms_iou, seg.threads),
+                              {"filter": "segmenter", "segmenter": str(model), "segmenter_sha256": file_sha256(model),
+                               "masks": None})
+    segmenter, info = cache["segmenter"]
+    return segmenter_masks(segmenter, old), True, info
+
+
+def _filter(spec: StepSpec, method: Method, new: list[Path], metas: dict[Path, SequenceMeta], prop_files: dict[Path, Path],
+            label_files: dict[Path, Path], model_sha: str, state: _State, report: Progress,
+            check_stop: Callable[[str], None]) -> None:
+    cache: dict[str, Any] = {}
+    with state.timed("filter"):
+        for n, p in enumerate(new):
+            if label_files[p].exists():
+                continue
+            sp = props.load(prop_files[p])
+            producer: dict[str, Any] = {
+                "kind": "pseudo", "method": method.name, "model": str(spec.model), "model_sha256": model_sha,
+                "model_classes": list(sp.classes), "theta": sp.theta,
+                "future": "forecasts" if method.pseudo_labels == "forecasts" else "detections",
+                "step_classes": list(spec.new_classes), "created_by": f"edge-omen {__version__} step",
+                "filter": "none", "segmenter": None, "masks": None}
+            votes = None
+            if method.filter:
+                source, images, info = _mask_source(spec, p, metas[p].sequence_id, sp.classes, cache)
+                producer.update(info)
+                frames = SequenceReader(p).keyframes(with_images=images, with_gt=False)
+
+                def stream() -> Iterator[tuple[Any, Any, Any]]:
+                    for k, (fp, kf) in enumerate(zip(sp.frames, frames)):
+                        if kf.timestamp_ns != fp.timestamp_ns:
+                            raise BadInput(f"{p}: keyframe {kf.index} is not the one pseudo-labelled", "rerun in a new work directory")
+                        yield fp.proposals, source(kf), kf.cameras
+                        report("filter", min((n + (k + 1) / len(sp.frames)) / len(new), 1.0))
+                        check_stop("filtering")
+
+                votes = list(filter_sequence(stream()))
+                if len(votes) != len(sp.frames):
+                    raise BadInput(f"{p} has {len(votes)} keyframes, {len(sp.frames)} were pseudo-labelled")
+            ls = pseudo_label_set(sp, votes, producer["future"], producer)
+            durable.make_dirs(label_files[p].parent)
+            durable.atomic_write_json(label_files[p], to_json(ls))
+            report("filter", (n + 1) / len(new))
+    state.finish("filter")
+
+
+def _initial_model(spec: StepSpec, method: Method, data: ClipDataset, old: tuple[str, ...]) -> SparseDrive:
+    """The model stage 1 starts from: the old one with the new classes appended, or a fresh one (joint)."""
+    prev = load_checkpoint(spec.model)[0]
+    if method.fresh:
+        return build_model(data, prev.cfg, spec.seed)
+    stats = data.statistics()  # new classes' motion anchors: k-means over their ground-truth futures
+    anchors = np.stack([kmeans_motion_anchors(stats[c]["futures"], prev.cfg.num_modes, prev.cfg.future_steps, spec.seed)
+                        for c in spec.new_classes])
+    prev.expand_classes(list(spec.new_classes), motion_anchors=anchors)
+    return prev
+
+
+def _select_buffer(spec: StepSpec, method: Method, classes: list[str], new: list[Path], replay: list[Path],
+                   labels_of: LabelSource, model_path: Path, report: Progress, check_stop: Callable[[str], None]
+                   ) -> list[BufferEntry]:
+    assert method.replay is not None
+    model = load_checkpoint(model_path)[0]
+    cands = replay + new
+    gt_new = tuple(spec.new_classes)
+    queries = []
+    for n, p in enumerate(cands):
+        index = build_index(p, classes, labels_of, DEFAULT_MIN_VISIBILITY)
+
+        def tick() -> None:
+            check_stop("replay selection")
+
+        queries.append(sequence_queries(model, index, with_features=method.replay == "diversity", on_keyframe=tick))
+        report("replay_selection", (n + 1) / (len(cands) + 1))
+    choices = select(queries, classes, spec.new_classes, spec.replay_size, method.replay, spec.seed)
+    new_set = {p.resolve() for p in new}
+    out = []
+    for c in choices:
+        is_new = Path(c.sequence).resolve() in new_set
+        out.append(BufferEntry(Path(c.sequence), c.sequence_id, c.cls, c.score, gt_new if is_new else (), None,
+                               "new" if is_new else "replay"))
+    report("replay_selection", 1.0)
+    return out
+
+
+def _entry_json(e: BufferEntry) -> dict[str, Any]:
+    return e.to_json()
+
+
+def _entry_from_json(d: dict[str, Any]) -> BufferEntry:
+    return entry_from_json(d, None)
