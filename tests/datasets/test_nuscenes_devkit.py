@@ -137,3 +137,22 @@ def test_check_without_the_devkit_is_one_line(monkeypatch: pytest.MonkeyPatch, s
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 69 and len(err) == 1 and "make nuscenes-env" in err[0]
     assert not (tmp_path / "x").exists()  # checked before writing anything
+
+
+def test_the_main_package_never_imports_the_devkit() -> None:
+    import ast
+    import importlib
+    import pkgutil
+    import sys
+
+    import edge_omen.datasets as pkg
+    from edge_omen.datasets.nuscenes import devkit
+
+    for mod in pkgutil.walk_packages(pkg.__path__, "edge_omen.datasets."):
+        if not mod.name.endswith("devkit_runner"):
+            importlib.import_module(mod.name)
+    assert "nuscenes" not in sys.modules
+    tree = ast.parse(devkit.RUNNER.read_text())  # the runner runs without edge_omen installed
+    imported = {n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)} | \
+        {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert not [m for m in imported if m.startswith(("edge_omen", "."))]
