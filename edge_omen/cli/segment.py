@@ -51,6 +51,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--threads", type=int, default=2, help="torch CPU threads (default: 2; on a busy shared "
                                                           "machine 1 is often faster)")
+    tr.add_argument("--init", type=Path, metavar="W.pt", help="start from the weights of an earlier run "
+                                                           "(written beside its --out as M.pt; any --imgsz)")
     tr.add_argument("--export-both", action="store_true",
                     help="also write the other layout beside --out (M.end2end.onnx or M.v8.onnx), same weights")
     add_json_flag(tr)
@@ -207,7 +209,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     command = "edge-omen segment train " + " ".join(shlex.quote(a) for a in sys.argv[3:] if a != "--json") \
         if sys.argv[1:3] == ["segment", "train"] else "edge-omen segment train (called from Python)"
     cfg = TrainConfig(tuple(args.data), args.out, CLASS_NAMES, args.layout, args.minutes, (h, w), args.width,
-                      args.batch, every=args.every, seed=args.seed, threads=args.threads,
+                      args.batch, every=args.every, seed=args.seed, threads=args.threads, init=args.init,
                       extra_metadata={"sim_version": version, "train_command": command}, export_both=args.export_both)
     report = train(cfg, log=(lambda m: sys.stderr.write(m + "\n")))
     emit(args, asdict(report) | {"sim_version": version, "train_command": command},

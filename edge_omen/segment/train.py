@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from ..durable import atomic_write
-from ..errors import UsageError
+from ..errors import BadInput, InputMissing, UsageError
 from ..train.data import find_sequences
 from .data import Sample, load_samples, make_batch, sampling_weights
 from .export import export_onnx
@@ -54,6 +54,7 @@ class TrainConfig:
     extra_metadata: dict[str, str] = field(default_factory=dict)
     export_both: bool = False  # also write the other layout beside `out` (both heads are always trained)
     checkpoint_minutes: float = 5.0  # compute minutes between exports of the EMA weights to `out` (0: only at the end)
+    init: Path | None = None  # start from these weights (a `.pt` this trainer wrote; any imgsz)
 
     def check(self) -> None:
         if self.layout not in LAYOUTS:
@@ -89,6 +90,9 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> TrainReport:
     samples = load_samples(files, cfg.names, cfg.every)
     log(f"{len(samples)} camera images from {len(files)} sequences")
     model = SegNet(NetConfig(cfg.names, cfg.imgsz, width=cfg.width)).train()
+    if cfg.init is not None:
+        load_weights(model, cfg.init)
+        log(f"starting from {cfg.init}")
     ema = copy.deepcopy(model).eval()
     for p in ema.parameters():
         p.requires_grad_(False)
@@ -125,6 +129,7 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> TrainReport:
             atomic_write(cfg.out, export_onnx(ema, cfg.layout, dict(cfg.extra_metadata) | {
                 "train_steps": str(step), "train_images": str(step * cfg.batch),
                 "train_compute_minutes": f"{elapsed / 60:.1f}", "train_state": "checkpoint"}))
+            save_weights(ema, weights_path(cfg.out))
             log(f"checkpoint {cfg.out} at step {step}")
         if time.monotonic() - last_log > LOG_EVERY_S:
             last_log = time.monotonic()
@@ -137,6 +142,7 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> TrainReport:
                                         "train_compute_minutes": f"{compute / 60:.1f}", "train_state": "final"}
     data = export_onnx(ema, cfg.layout, meta)
     atomic_write(cfg.out, data)
+    save_weights(ema, weights_path(cfg.out))
     log(f"wrote {cfg.out} ({len(data) / 1e6:.2f} MB, {cfg.layout} layout) after {step} steps, "
         f"{compute / 60:.1f} compute min ({seconds / 60:.1f} wall)")
     if cfg.export_both:
@@ -146,6 +152,35 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> TrainReport:
         log(f"wrote {path} ({other} layout, the same weights)")
     return TrainReport(str(cfg.out), cfg.layout, step, step * cfg.batch, len(samples), round(seconds, 1),
                        round(compute, 1), parameter_count(model), round(loss_avg, 4), len(data))
+
+
+def weights_path(out: Path) -> Path:
+    """M.onnx -> M.pt: the EMA weights, to start another run from (`--init`)."""
+    return out.with_suffix(".pt")
+
+
+def save_weights(model: SegNet, path: Path) -> None:
+    """Tensors and plain values only, so loading needs no unpickling of objects (weights_only=True)."""
+    import io
+
+    buf = io.BytesIO()
+    cfg = model.cfg
+    torch.save({"names": list(cfg.names), "width": cfg.width, "imgsz": list(cfg.imgsz),
+                "state": {k: v.detach().clone() for k, v in model.state_dict().items()}}, buf)
+    atomic_write(path, buf.getvalue())
+
+
+def load_weights(model: SegNet, path: Path) -> None:
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise InputMissing(path, "weights file (--init)") from None
+    except Exception as e:  # noqa: BLE001  (torch raises many kinds for a bad file)
+        raise BadInput(f"{path} is not a weights file this trainer wrote: {str(e).splitlines()[0][:200]}") from None
+    if blob.get("names") != list(model.cfg.names) or blob.get("width") != model.cfg.width:
+        raise BadInput(f"{path} holds a width-{blob.get('width')} net for classes {blob.get('names')}; this run "
+                       f"trains width {model.cfg.width} for {list(model.cfg.names)}")
+    model.load_state_dict(blob["state"])
 
 
 def other_layout_path(out: Path, layout: Layout) -> Path:

@@ -9,13 +9,14 @@ import pytest
 import torch
 
 from edge_omen.cli import main
-from edge_omen.errors import EXIT_USAGE
+from edge_omen.errors import EXIT_BAD_INPUT, EXIT_USAGE
 from edge_omen.segment.data import Target, load_samples, make_batch
 from edge_omen.segment.evaluate import evaluate
 from edge_omen.segment.instance import Instance
 from edge_omen.segment.loss import seg_loss
 from edge_omen.segment.net import NetConfig, SegNet
 from edge_omen.segment.segmenter import Segmentation
+from edge_omen.segment.yolo import read_yolo_seg
 from edge_omen.sequence.reader import SequenceReader
 from edge_omen.sequence.sample import write_sample_sequence
 
@@ -136,6 +137,15 @@ def test_a_short_training_run_exports_a_loadable_model(tmp_path, capsys):
     assert main(["segment", "eval", "--model", str(out), "--data", str(data), "--json"]) == 0
     ev = json.loads(capsys.readouterr().out)
     assert ev["keyframes"] == 2 and set(ev["classes"]) == set(CLASS_NAMES)
+    # the weights beside the export start another run, at another input size; a wrong net is refused
+    weights = out.with_suffix(".pt")
+    again = ["segment", "train", "--data", str(data), "--out", str(tmp_path / "m2.onnx"), "--minutes", "0.01",
+             "--threads", "1", "--batch", "2", "--init", str(weights)]
+    assert main(again + ["--width", "4", "--imgsz", "96,192"]) == 0
+    assert read_yolo_seg(tmp_path / "m2.onnx").imgsz == (96, 192)
+    capsys.readouterr()
+    assert main(again + ["--width", "8"]) == EXIT_BAD_INPUT
+    assert "holds a width-4 net" in capsys.readouterr().err
 
 
 def test_rare_classes_are_drawn_more_often():
