@@ -50,7 +50,7 @@ from .masks import MaskSource, find_masks, segmenter_masks
 from .methods import Method, resolve
 from .mixing import REPLAY_FRACTION, ReplayMixSampler
 from .queries import sequence_queries
-from .replay import select
+from .replay import Choice, select
 from .trainer import StageConfig, Teacher, train_stage
 from .voting import filter_sequence
 
@@ -192,8 +192,31 @@ def _base_lrs(meta: CheckpointMeta) -> tuple[float, float]:
 
 # --- the step ---------------------------------------------------------------------------------------
 
-def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: Any = None) -> StepResult:
-    """Run (or resume) one incremental step; see the module docstring."""
+@dataclass
+class _Step:
+    """A step being run: the spec resolved against the files, and the work directory's state."""
+
+    spec: StepSpec
+    method: Method
+    prev_meta: CheckpointMeta
+    old: tuple[str, ...]
+    classes: list[str]
+    new: list[Path]
+    replay: list[Path]
+    metas: dict[Path, SequenceMeta]
+    work: Path
+    model_sha: str
+    state: _State
+    report: Progress
+    stop: Any
+
+    def check_stop(self, phase: str) -> None:
+        if self.stop is not None and self.stop.is_set():
+            raise Interrupted(f"stopped during {phase}; finished work is kept in {self.work}",
+                              "run the same step again to continue")
+
+
+def _open(spec: StepSpec, progress: Progress | None, stop: Any) -> _Step:
     _validate(spec)
     method = resolve(spec.method, spec.filter, spec.replay_strategy)
     if not Path(spec.model).is_file():
@@ -203,7 +226,6 @@ def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: Any = No
     clash = [c for c in spec.new_classes if c in old]
     if clash:
         raise UsageError(f"classes {clash} are already known to {spec.model}", "a step adds new classes only")
-    classes = [*old, *spec.new_classes]
     new = find_sequences(spec.new)
     replay = find_sequences(spec.replay) if spec.replay else []
     both = {p.resolve() for p in new} & {p.resolve() for p in replay}
@@ -216,29 +238,53 @@ def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: Any = No
     work = durable.make_dirs(spec.workdir)
     model_sha = file_sha256(Path(spec.model))
     state = _State(work, _fingerprint(spec, method, model_sha))
-    report = progress or (lambda phase, fraction: None)
+    return _Step(spec, method, prev_meta, old, [*old, *spec.new_classes], new, replay, metas, work, model_sha, state,
+                 progress or (lambda phase, fraction: None), stop)
 
-    def check_stop(phase: str) -> None:
-        if stop is not None and stop.is_set():
-            raise Interrupted(f"stopped during {phase}; finished work is kept in {work}",
-                              "run the same step again to continue")
 
-    # 1. pseudo-labels: the old model over every new sequence -----------------------------------
-    label_files = {p: work / "labels" / f"{_file_id(metas[p].sequence_id)}.json" for p in new}
-    if method.pseudo_labels != "none":
-        prop_files = {p: work / "proposals" / f"{_file_id(metas[p].sequence_id)}.npz" for p in new}
-        if not state.done("pseudo_label"):
-            _pseudo_label(spec, new, prop_files, state, report, check_stop)
-        if not state.done("filter"):
-            _filter(spec, method, new, metas, prop_files, label_files, model_sha, state, report, check_stop)
-    label_sets = {p.resolve(): read_label_set(label_files[p]) for p in new} if method.pseudo_labels != "none" else {}
+def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: Any = None) -> StepResult:
+    """Run (or resume) one incremental step; see the module docstring."""
+    st = _open(spec, progress, stop)
+    label_sets, stats = _labels(st)
+    _train(st, label_sets, stats)
+    buffer = _buffer(st, label_sets)
+    return StepResult(st.work / "model.pt", [label_sets[p.resolve()] for p in st.new if p.resolve() in label_sets],
+                      buffer, stats, {k: float(st.state.doc["seconds"][k]) for k in PHASES}, st.classes, st.method.name,
+                      round(peak_rss_mb(), 1))
+
+
+def pseudo_label_sets(spec: StepSpec, *, progress: Progress | None = None, stop: Any = None
+                      ) -> tuple[list[LabelSet], dict[str, dict[str, int]]]:
+    """Only the first two phases (pseudo-labels, filter) of the step `spec`, in its work directory: the label
+    sets and the filter's counts (e.g. to measure the filter; run_step later reuses them)."""
+    st = _open(spec, progress, stop)
+    label_sets, stats = _labels(st)
+    return [label_sets[p.resolve()] for p in st.new if p.resolve() in label_sets], stats
+
+
+def _labels(st: _Step) -> tuple[dict[Path, LabelSet], dict[str, dict[str, int]]]:
+    """Phases 1 and 2: the old model over every new sequence, then the filter -> label set per sequence."""
+    if st.method.pseudo_labels == "none":
+        return {}, {}
+    label_files = {p: st.work / "labels" / f"{_file_id(st.metas[p].sequence_id)}.json" for p in st.new}
+    prop_files = {p: st.work / "proposals" / f"{_file_id(st.metas[p].sequence_id)}.npz" for p in st.new}
+    if not st.state.done("pseudo_label"):
+        _pseudo_label(st, prop_files)
+    if not st.state.done("filter"):
+        _filter(st, prop_files, label_files)
+    label_sets = {p.resolve(): read_label_set(label_files[p]) for p in st.new}
     stats: dict[str, dict[str, int]] = {}
     for ls in label_sets.values():
         stats = add_stats(stats, ls.producer.get("filter_stats", {}))
+    return label_sets, stats
 
-    # 2. training: stage 1 (new data), stage 2 (new + replay) -------------------------------------
-    new_abs = {p.resolve() for p in new}
-    drop_old = () if method.fresh else old
+
+def _label_source(st: _Step, label_sets: dict[Path, LabelSet]) -> LabelSource:
+    """What training sees: new sequences = their new-class labels + pseudo-labels (old-class annotations
+    dropped, except for joint training); buffer sequences = what `replay_labels` says."""
+    spec = st.spec
+    new_abs = {p.resolve() for p in st.new}
+    drop_old = () if st.method.fresh else st.old
 
     def labels_of(path: Path, meta: SequenceMeta) -> ExtraLabels | None:
         if Path(path).resolve() in new_abs:
@@ -251,18 +297,25 @@ def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: Any = No
                                replace_classes=tuple(dict.fromkeys((*drop_old, *given.replace_classes))))
         return spec.replay_labels(path, meta) if spec.replay_labels else None
 
+    return labels_of
+
+
+def _train(st: _Step, label_sets: dict[Path, LabelSet], stats: dict[str, dict[str, int]]) -> None:
+    """Phases 3 and 4: stage 1 on the new data, stage 2 on new + replay -> model.pt."""
+    spec, method, state, work, report = st.spec, st.method, st.state, st.work, st.report
+    labels_of = _label_source(st, label_sets)
     defaults = TrainConfig()
     e1 = defaults.epochs_stage1 if spec.epochs_stage1 is None else spec.epochs_stage1
     e2 = defaults.epochs_stage2 if spec.epochs_stage2 is None else spec.epochs_stage2
-    base_lr = _base_lrs(prev_meta)
+    base_lr = _base_lrs(st.prev_meta)
     scale = 1.0 if method.fresh else spec.lr_scale
     lr = (base_lr[0] * scale, base_lr[1] * scale)
     cache_mb = 256 if spec.memory_budget_mb is None else int(min(256, max(32, spec.memory_budget_mb // 4)))
     micro = 1 if spec.memory_budget_mb is not None else 0  # accumulation: same gradient, less memory
 
     def dataset(paths: list[Path]) -> ClipDataset:
-        cfg = prev_meta.model_config
-        return ClipDataset(paths, classes, (cfg["image_height"], cfg["image_width"]), spec.clip_length,
+        cfg = st.prev_meta.model_config
+        return ClipDataset(paths, st.classes, (cfg["image_height"], cfg["image_width"]), spec.clip_length,
                            cfg["future_steps"], cfg["max_range_m"], labels_of, cache_bytes=cache_mb * 1024 ** 2)
 
     def stage_cfg(stage: int, epochs: int) -> StageConfig:
@@ -275,61 +328,85 @@ def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: Any = No
         teacher_model = load_checkpoint(spec.model)[0]
         teacher_model.requires_grad_(False)
         teacher = Teacher(teacher_model, spec.theta)
-    stage1_paths = new + replay if method.fresh else new
-    histories: list[dict[str, Any]] = []
+    new_abs = {p.resolve() for p in st.new}
     if not state.done("stage1"):
         with state.timed("stage1"):
-            data = dataset(stage1_paths)
-            model = _initial_model(spec, method, data, old)
+            data = dataset(st.new + st.replay if method.fresh else st.new)
+            model = _initial_model(spec, method, data)
             report("stage1", 0.0)
             sampler = ClipSampler(data.clips, spec.batch_size, spec.seed)
             hist = train_stage(model, data, stage_cfg(1, e1), sampler.batches, work / "stage1.resume.pt",
-                               teacher=teacher, stop=stop, progress=lambda f: report("stage1", f)) if e1 else []
+                               teacher=teacher, stop=st.stop, progress=lambda f: report("stage1", f)) if e1 else []
             save_checkpoint(work / "stage1.pt", model, CheckpointMeta([], {}, data.sim_version, history=hist))
         (work / "stage1.resume.pt").unlink(missing_ok=True)
         state.finish("stage1", history=hist)
-    histories += state.doc["info"]["stage1"]["history"]
-    if not state.done("stage2"):
-        with state.timed("stage2"):
-            uses_replay = bool(method.replay or method.fresh) and bool(replay)
-            data = dataset(new + replay if uses_replay else new)
-            model = load_checkpoint(work / "stage1.pt")[0]
-            report("stage2", 0.0)
-            if uses_replay and not method.fresh:
-                is_new = [p.resolve() in new_abs for p in data.sequences]
-                plan = ReplayMixSampler([c for c in data.clips if is_new[c[0]]], [c for c in data.clips if not is_new[c[0]]],
-                                        spec.batch_size, spec.replay_fraction, spec.seed).batches
-            else:
-                plan = ClipSampler(data.clips, spec.batch_size, spec.seed).batches
-            hist = train_stage(model, data, stage_cfg(2, e2), plan, work / "stage2.resume.pt", teacher=teacher,
-                               stop=stop, progress=lambda f: report("stage2", f)) if e2 else []
-            train_info = {"kind": "step", "method": method.name, "init": str(spec.model), "init_sha256": model_sha,
-                          "new_classes": list(spec.new_classes), "classes": classes, "theta": spec.theta,
-                          "replay_size": spec.replay_size, "replay_strategy": method.replay,
-                          "replay_fraction": spec.replay_fraction, "filter": method.filter,
-                          "base_lr": list(base_lr), "lr": list(lr), "epochs": [e1, e2], "batch_size": spec.batch_size,
-                          "clip_length": spec.clip_length, "seed": spec.seed, "new": [str(p) for p in new],
-                          "replay": [str(p) for p in replay], "filter_stats": stats, "edge_omen": __version__,
-                          "phase_seconds": dict(state.doc["seconds"]), "peak_rss_mb": round(peak_rss_mb(), 1)}
-            meta = CheckpointMeta([], {}, data.sim_version, [] if method.fresh else list(prev_meta.stages) + [1, 2],
-                                  ([] if method.fresh else list(prev_meta.history)) + histories + hist, {}, train_info)
-            save_checkpoint(work / "model.pt", model, meta)
-        (work / "stage2.resume.pt").unlink(missing_ok=True)
-        state.finish("stage2", history=hist)
+    if state.done("stage2"):
+        return
+    with state.timed("stage2"):
+        uses_replay = bool(method.replay or method.fresh) and bool(st.replay)
+        data = dataset(st.new + st.replay if uses_replay else st.new)
+        model = load_checkpoint(work / "stage1.pt")[0]
+        report("stage2", 0.0)
+        if uses_replay and not method.fresh:
+            is_new = [p.resolve() in new_abs for p in data.sequences]
+            plan = ReplayMixSampler([c for c in data.clips if is_new[c[0]]], [c for c in data.clips if not is_new[c[0]]],
+                                    spec.batch_size, spec.replay_fraction, spec.seed).batches
+        else:
+            plan = ClipSampler(data.clips, spec.batch_size, spec.seed).batches
+        hist = train_stage(model, data, stage_cfg(2, e2), plan, work / "stage2.resume.pt", teacher=teacher,
+                           stop=st.stop, progress=lambda f: report("stage2", f)) if e2 else []
+        train_info = {"kind": "step", "method": method.name, "init": str(spec.model), "init_sha256": st.model_sha,
+                      "new_classes": list(spec.new_classes), "classes": st.classes, "theta": spec.theta,
+                      "replay_size": spec.replay_size, "replay_strategy": method.replay,
+                      "replay_fraction": spec.replay_fraction, "filter": method.filter,
+                      "base_lr": list(base_lr), "lr": list(lr), "epochs": [e1, e2], "batch_size": spec.batch_size,
+                      "clip_length": spec.clip_length, "seed": spec.seed, "new": [str(p) for p in st.new],
+                      "replay": [str(p) for p in st.replay], "filter_stats": stats, "edge_omen": __version__,
+                      "phase_seconds": dict(state.doc["seconds"]), "peak_rss_mb": round(peak_rss_mb(), 1)}
+        stages = [] if method.fresh else list(st.prev_meta.stages) + [1, 2]
+        history = ([] if method.fresh else list(st.prev_meta.history)) + state.doc["info"]["stage1"]["history"] + hist
+        save_checkpoint(work / "model.pt", model, CheckpointMeta([], {}, data.sim_version, stages, history, {}, train_info))
+    (work / "stage2.resume.pt").unlink(missing_ok=True)
+    state.finish("stage2", history=hist)
 
-    # 3. the next replay buffer: previous buffer + this step's sequences ---------------------------
-    buffer: list[BufferEntry] = []
-    if method.replay:
-        if not state.done("replay_selection"):
-            with state.timed("replay_selection"):
-                entries = _select_buffer(spec, method, classes, new, replay, labels_of, work / "model.pt", report,
-                                         check_stop)
-            durable.atomic_write_json(work / "buffer.json", [_entry_json(e) for e in entries])
-            state.finish("replay_selection", size=len(entries))
-        buffer = [_entry_from_json(d) for d in json.loads((work / "buffer.json").read_text())]
-    return StepResult(work / "model.pt", [label_sets[p.resolve()] for p in new if p.resolve() in label_sets], buffer, stats,
-                      {k: float(state.doc["seconds"][k]) for k in PHASES}, classes, method.name,
-                      round(peak_rss_mb(), 1))
+
+def _buffer(st: _Step, label_sets: dict[Path, LabelSet]) -> list[BufferEntry]:
+    """Phase 5: the next replay buffer, chosen with the new model from the previous buffer + the new data."""
+    if not st.method.replay:
+        return []
+    path = st.work / "buffer.json"
+    if not st.state.done("replay_selection"):
+        with st.state.timed("replay_selection"):
+            choices = choose_buffer(st.work / "model.pt", st.replay + st.new, _label_source(st, label_sets), st.classes,
+                                    st.spec.new_classes, st.spec.replay_size, st.method.replay, st.spec.seed,
+                                    lambda f: st.report("replay_selection", f), lambda: st.check_stop("replay selection"))
+            new_set = {p.resolve() for p in st.new}
+            entries = [BufferEntry(Path(c.sequence), c.sequence_id, c.cls, c.score,
+                                   tuple(st.spec.new_classes) if Path(c.sequence).resolve() in new_set else (), None,
+                                   "new" if Path(c.sequence).resolve() in new_set else "replay") for c in choices]
+        durable.atomic_write_json(path, [e.to_json() for e in entries])
+        st.state.finish("replay_selection", size=len(entries))
+    return [entry_from_json(d, None) for d in json.loads(path.read_text())]
+
+
+def choose_buffer(model_path: Path, candidates: list[Path], labels_of: LabelSource | None, classes: list[str],
+                  latest: tuple[str, ...] | list[str], size: int, strategy: str = "variance", seed: int = 0,
+                  progress: Callable[[float], None] | None = None, tick: Callable[[], None] | None = None) -> list[Choice]:
+    """A replay buffer from candidate sequences and their labels, with a model that knows `classes` (also
+    the fleet's first buffer from D^0 and the base model)."""
+    model = load_checkpoint(model_path)[0]
+    if list(model.classes) != list(classes):
+        raise BadInput(f"{model_path} knows {model.classes}, the buffer is for {classes}")
+    queries = []
+    for n, p in enumerate(candidates):
+        index = build_index(p, classes, labels_of, DEFAULT_MIN_VISIBILITY)
+        queries.append(sequence_queries(model, index, with_features=strategy == "diversity", on_keyframe=tick))
+        if progress:
+            progress((n + 1) / (len(candidates) + 1))
+    choices = select(queries, classes, latest, size, strategy, seed)
+    if progress:
+        progress(1.0)
+    return choices
 
 
 PSEUDO_TRACK_OFFSET = 10_000_000  # pseudo-label track ids beside delivered labels: two sources, one id space
@@ -348,13 +425,12 @@ def _merge(given: Any, pseudo: Any) -> dict[int, tuple[Any, ...]]:
 
 # --- the phases ---------------------------------------------------------------------------------
 
-def _pseudo_label(spec: StepSpec, new: list[Path], files: dict[Path, Path], state: _State, report: Progress,
-                  check_stop: Callable[[str], None]) -> None:
-    model = load_checkpoint(spec.model)[0]
-    with state.timed("pseudo_label"):
-        sizes = {p: _keyframes(p) for p in new}
+def _pseudo_label(st: _Step, files: dict[Path, Path]) -> None:
+    model = load_checkpoint(st.spec.model)[0]
+    with st.state.timed("pseudo_label"):
+        sizes = {p: _keyframes(p) for p in st.new}
         done, total = 0, max(1, sum(sizes.values()))
-        for p in new:
+        for p in st.new:
             if files[p].exists():
                 done += sizes[p]
                 continue
@@ -362,13 +438,13 @@ def _pseudo_label(spec: StepSpec, new: list[Path], files: dict[Path, Path], stat
             def tick() -> None:
                 nonlocal done
                 done += 1
-                report("pseudo_label", min(done / total, 1.0))
-                check_stop("pseudo-labelling")
+                st.report("pseudo_label", min(done / total, 1.0))
+                st.check_stop("pseudo-labelling")
 
-            sp = props.propose(model, p, spec.theta, tick)
+            sp = props.propose(model, p, st.spec.theta, tick)
             durable.make_dirs(files[p].parent)
             props.save(sp, files[p], model.cfg.num_points, model.cfg.future_steps)
-    state.finish("pseudo_label")
+    st.state.finish("pseudo_label")
 
 
 def _keyframes(path: Path) -> int:
@@ -398,34 +474,34 @@ def _mask_source(spec: StepSpec, path: Path, sequence_id: str, old: tuple[str, .
     return segmenter_masks(segmenter, old), True, info
 
 
-def _filter(spec: StepSpec, method: Method, new: list[Path], metas: dict[Path, SequenceMeta], prop_files: dict[Path, Path],
-            label_files: dict[Path, Path], model_sha: str, state: _State, report: Progress,
-            check_stop: Callable[[str], None]) -> None:
+def _filter(st: _Step, prop_files: dict[Path, Path], label_files: dict[Path, Path]) -> None:
+    spec, method = st.spec, st.method
     cache: dict[str, Any] = {}
-    with state.timed("filter"):
-        for n, p in enumerate(new):
+    with st.state.timed("filter"):
+        for n, p in enumerate(st.new):
             if label_files[p].exists():
                 continue
             sp = props.load(prop_files[p])
             producer: dict[str, Any] = {
-                "kind": "pseudo", "method": method.name, "model": str(spec.model), "model_sha256": model_sha,
+                "kind": "pseudo", "method": method.name, "model": str(spec.model), "model_sha256": st.model_sha,
                 "model_classes": list(sp.classes), "theta": sp.theta,
                 "future": "forecasts" if method.pseudo_labels == "forecasts" else "detections",
                 "step_classes": list(spec.new_classes), "created_by": f"edge-omen {__version__} step",
                 "filter": "none", "segmenter": None, "masks": None}
             votes = None
             if method.filter:
-                source, images, info = _mask_source(spec, p, metas[p].sequence_id, sp.classes, cache)
+                source, images, info = _mask_source(spec, p, st.metas[p].sequence_id, sp.classes, cache)
                 producer.update(info)
                 frames = SequenceReader(p).keyframes(with_images=images, with_gt=False)
 
                 def stream() -> Iterator[tuple[Any, Any, Any]]:
                     for k, (fp, kf) in enumerate(zip(sp.frames, frames)):
                         if kf.timestamp_ns != fp.timestamp_ns:
-                            raise BadInput(f"{p}: keyframe {kf.index} is not the one pseudo-labelled", "rerun in a new work directory")
+                            raise BadInput(f"{p}: keyframe {kf.index} is not the one pseudo-labelled",
+                                           "rerun in a new work directory")
                         yield fp.proposals, source(kf), kf.cameras
-                        report("filter", min((n + (k + 1) / len(sp.frames)) / len(new), 1.0))
-                        check_stop("filtering")
+                        st.report("filter", min((n + (k + 1) / len(sp.frames)) / len(st.new), 1.0))
+                        st.check_stop("filtering")
 
                 votes = list(filter_sequence(stream()))
                 if len(votes) != len(sp.frames):
@@ -433,11 +509,11 @@ def _filter(spec: StepSpec, method: Method, new: list[Path], metas: dict[Path, S
             ls = pseudo_label_set(sp, votes, producer["future"], producer)
             durable.make_dirs(label_files[p].parent)
             durable.atomic_write_json(label_files[p], to_json(ls))
-            report("filter", (n + 1) / len(new))
-    state.finish("filter")
+            st.report("filter", (n + 1) / len(st.new))
+    st.state.finish("filter")
 
 
-def _initial_model(spec: StepSpec, method: Method, data: ClipDataset, old: tuple[str, ...]) -> SparseDrive:
+def _initial_model(spec: StepSpec, method: Method, data: ClipDataset) -> SparseDrive:
     """The model stage 1 starts from: the old one with the new classes appended, or a fresh one (joint)."""
     prev = load_checkpoint(spec.model)[0]
     if method.fresh:
@@ -447,38 +523,3 @@ def _initial_model(spec: StepSpec, method: Method, data: ClipDataset, old: tuple
                         for c in spec.new_classes])
     prev.expand_classes(list(spec.new_classes), motion_anchors=anchors)
     return prev
-
-
-def _select_buffer(spec: StepSpec, method: Method, classes: list[str], new: list[Path], replay: list[Path],
-                   labels_of: LabelSource, model_path: Path, report: Progress, check_stop: Callable[[str], None]
-                   ) -> list[BufferEntry]:
-    assert method.replay is not None
-    model = load_checkpoint(model_path)[0]
-    cands = replay + new
-    gt_new = tuple(spec.new_classes)
-    queries = []
-    for n, p in enumerate(cands):
-        index = build_index(p, classes, labels_of, DEFAULT_MIN_VISIBILITY)
-
-        def tick() -> None:
-            check_stop("replay selection")
-
-        queries.append(sequence_queries(model, index, with_features=method.replay == "diversity", on_keyframe=tick))
-        report("replay_selection", (n + 1) / (len(cands) + 1))
-    choices = select(queries, classes, spec.new_classes, spec.replay_size, method.replay, spec.seed)
-    new_set = {p.resolve() for p in new}
-    out = []
-    for c in choices:
-        is_new = Path(c.sequence).resolve() in new_set
-        out.append(BufferEntry(Path(c.sequence), c.sequence_id, c.cls, c.score, gt_new if is_new else (), None,
-                               "new" if is_new else "replay"))
-    report("replay_selection", 1.0)
-    return out
-
-
-def _entry_json(e: BufferEntry) -> dict[str, Any]:
-    return e.to_json()
-
-
-def _entry_from_json(d: dict[str, Any]) -> BufferEntry:
-    return entry_from_json(d, None)

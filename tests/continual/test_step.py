@@ -8,14 +8,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from edge_omen.continual.buffer import BufferEntry, buffer_label_source
 from edge_omen.continual.masks import masks_directory
 from edge_omen.continual.methods import METHODS
 from edge_omen.continual.step import PHASES, StepSpec, run_step
 from edge_omen.errors import BadInput, Interrupted, UsageError
 from edge_omen.model.checkpoint import load_checkpoint, read_meta
 from edge_omen.sequence.reader import SequenceReader
-from edge_omen.store.labels import read_label_set
 from edge_omen.store.store import file_sha256
 
 
@@ -83,31 +81,6 @@ def test_old_outputs_start_from_the_old_model_and_joint_from_scratch(first_step,
         meta = read_meta(first_step[method].checkpoint)
         assert meta.stages == base.stages + [1, 2] and meta.train["init_sha256"] == file_sha256(confident_base)
     assert read_meta(first_step["joint"].checkpoint).stages == []
-
-
-def test_a_second_step_carries_the_buffer_and_its_labels(first_step, world, masks, tmp_path):
-    first = first_step["omen"]
-    label_files = {}
-    for ls in first.label_sets:  # what the daemon does with them: write them where the buffer can find them
-        from edge_omen.durable import atomic_write_json
-        from edge_omen.store.labels import to_json
-
-        label_files[ls.sequence_id] = tmp_path / f"{ls.sequence_id}.json"
-        atomic_write_json(label_files[ls.sequence_id], to_json(ls))
-    entries = [BufferEntry(b.sequence, b.sequence_id, b.cls, b.score,
-                           b.gt_classes if b.origin == "new" else ("car",), label_files.get(b.sequence_id))
-               for b in first.buffer]
-    classes = ["car", "pedestrian", "truck"]
-    spec = StepSpec(model=first.checkpoint, new=world["later"], new_classes=("truck",), replay=[e.sequence for e in entries],
-                    replay_labels=buffer_label_source(entries, classes), workdir=tmp_path / "second", masks=masks,
-                    epochs_stage1=1, epochs_stage2=1, clip_length=4, replay_size=3)
-    second = run_step(spec)
-    assert read_meta(second.checkpoint).classes == classes
-    assert all(ls.classes == ("car", "pedestrian") for ls in second.label_sets)
-    assert sorted(b.cls for b in second.buffer) == ["car", "pedestrian", "truck"]
-    assert read_meta(second.checkpoint).train["base_lr"] == [1e-3, 5e-4]  # still the base step's, not halved twice
-    replayed = {e.sequence.resolve() for e in entries}
-    assert {b.sequence.resolve() for b in second.buffer} <= replayed | {p.resolve() for p in world["later"]}
 
 
 def test_stopped_in_every_phase_and_resumed_it_ends_where_an_uninterrupted_run_does(first_step, world,

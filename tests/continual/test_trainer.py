@@ -31,11 +31,11 @@ def setup(confident_base, new_sequences):
 @pytest.mark.parametrize("stage", [1, 2])
 def test_stop_mid_clip_and_resume_gives_the_same_weights(setup, tmp_path, stage):
     teacher, student, data = setup
-    cfg = StageConfig(stage, epochs=2, lr=1e-3, batch_size=2, clip_length=4, checkpoint_every=3)
+    cfg = StageConfig(stage, epochs=1, lr=1e-3, batch_size=2, clip_length=4, checkpoint_every=3)
     plan = ClipSampler(data.clips, 2, seed=0).batches
     whole = copy.deepcopy(student)
     hist = train_stage(whole, data, cfg, plan, tmp_path / "a.pt", teacher=Teacher(teacher, 0.3))
-    assert [h["epoch"] for h in hist] == [0, 1] and hist[-1]["steps"] > 0 and "lwf_box" in hist[-1]
+    assert [h["epoch"] for h in hist] == [0] and hist[-1]["steps"] == 8 and "lwf_box" in hist[-1]
 
     stop = threading.Event()
     steps = []

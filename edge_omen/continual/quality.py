@@ -1,0 +1,81 @@
+"""How well the filter separates true from false proposals, against simulated ground truth.
+
+A proposal is a true positive when it takes a ground-truth object of its class (every object the
+simulator knows, labelled or not, occluded or not) within `match_m` metres of its centre, proposals
+visiting in descending score, each object taken at most once; otherwise (a phantom, or a second
+proposal for an object already taken) it is a false positive. With the label set's weights:
+    fp_zeroed = false positives the filter gave weight 0 / false positives
+    tp_kept   = true positives with weight 1 / true positives
+both over all proposals and over the *tested* ones only (a track's first keyframe as a proposal; later
+ones skip the test, method.md §2).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+from ..errors import BadInput
+from ..sequence.reader import SequenceReader
+from ..store.labels import LabelSet
+
+MATCH_M = 2.0  # the detection metrics' middle threshold (0.5 / 1 / 2 / 4 m)
+
+
+def _match(labels: list[Any], gt: list[Any], match_m: float) -> list[bool]:
+    """Greedy by score: each label takes the nearest free ground-truth box of its class within match_m."""
+    taken = [False] * len(gt)
+    out = [False] * len(labels)
+    for i in sorted(range(len(labels)), key=lambda i: -(labels[i].score or 0.0)):
+        box = labels[i].box
+        best, best_d = -1, match_m
+        for j, g in enumerate(gt):
+            if taken[j] or g.label != box.label:
+                continue
+            d = math.hypot(g.center[0] - box.center[0], g.center[1] - box.center[1])
+            if d < best_d:
+                best, best_d = j, d
+        if best >= 0:
+            taken[best] = True
+            out[i] = True
+    return out
+
+
+def filter_quality(sequences: dict[Path, LabelSet], match_m: float = MATCH_M) -> dict[str, Any]:
+    """Per class and over all: counts and the two shares, for label sets of simulated sequences."""
+    counts: dict[str, Counter[str]] = {}
+    for path, ls in sequences.items():
+        seen: set[int] = set()
+        for kf in SequenceReader(path).keyframes(with_images=False):
+            labels = list(ls.keyframes.get(kf.timestamp_ns, ()))
+            if kf.gt_boxes is None:
+                raise BadInput(f"{path} has no ground truth (simulated sequences only)")
+            tp = _match(labels, list(kf.gt_boxes), match_m)
+            for lab, is_tp in zip(labels, tp):
+                c = counts.setdefault(lab.box.label, Counter())
+                kept = lab.box.weight > 0
+                tested = lab.box.track_id not in seen
+                for scope in ("all", "tested") if tested else ("all",):
+                    c[f"{scope}_{'tp' if is_tp else 'fp'}"] += 1
+                    c[f"{scope}_{'tp_kept' if is_tp else 'fp_kept'}"] += kept
+            seen |= {lab.box.track_id for lab in labels}
+    total: Counter[str] = Counter()
+    for c in counts.values():
+        total.update(c)
+    return {"match_m": match_m, "classes": {k: _shares(v) for k, v in sorted(counts.items())}, "all": _shares(total)}
+
+
+def _shares(c: Counter[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for scope in ("all", "tested"):
+        tp, fp = c[f"{scope}_tp"], c[f"{scope}_fp"]
+        out[scope] = {"proposals": tp + fp, "tp": tp, "fp": fp, "tp_kept": c[f"{scope}_tp_kept"],
+                      "fp_zeroed": fp - c[f"{scope}_fp_kept"],
+                      "tp_kept_share": round(c[f"{scope}_tp_kept"] / tp, 4) if tp else None,
+                      "fp_zeroed_share": round((fp - c[f"{scope}_fp_kept"]) / fp, 4) if fp else None,
+                      "precision_before": round(tp / (tp + fp), 4) if tp + fp else None,
+                      "precision_after": round(c[f"{scope}_tp_kept"] / max(c[f"{scope}_tp_kept"] + c[f"{scope}_fp_kept"], 1), 4)
+                      if tp + fp else None}
+    return out
