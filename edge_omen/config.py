@@ -131,6 +131,31 @@ class SimVehicleConfig:
     speed: float = _bounded(1.0, 0.01, 1000.0, "simulated seconds per wall-clock second")
     segment_s: float = _bounded(60.0, 5.0, 3600.0, "length of one simulated drive before a new world")
     plan: Literal["sampled", "drive", "parked", "park_then_drive", "drive_then_park"] = "sampled"
+    # A scripted day instead: "drive:60,parked:900,drive:60" (plan:seconds, in order; the last repeats).
+    scenario: str = ""
+
+    def __post_init__(self) -> None:
+        scenario_items(self.scenario)
+
+
+
+SIM_PLANS = ("drive", "parked", "park_then_drive", "drive_then_park")
+
+
+def scenario_items(text: str) -> list[tuple[str, float]]:
+    """'drive:60,parked:900' -> [("drive", 60.0), ("parked", 900.0)], or ConfigError naming the bad item."""
+    items = []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        plan, _, secs = part.partition(":")
+        try:
+            seconds = float(secs)
+        except ValueError:
+            seconds = -1.0
+        if plan not in SIM_PLANS or not 1.0 <= seconds <= 86400.0:
+            raise ConfigError(f"sim.scenario item {part!r} is invalid",
+                              f"expected plan:seconds with plan one of {', '.join(SIM_PLANS)} and 1..86400 s")
+        items.append((plan, seconds))
+    return items
 
 
 @dataclass(frozen=True)

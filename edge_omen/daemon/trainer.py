@@ -65,6 +65,7 @@ def _segmenter(store: Store) -> Path | None:
 
 
 def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
+    from ..continual.masks import masks_directory
     from ..continual.step import StepSpec, run_step
 
     store = Store.from_config(cfg)
@@ -88,12 +89,16 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
             labelled = views.select(store, label_set=f"pack-{job.pack_id}", require_label_set=True)
             replay = views.select(store, pinned="replay", label_set="pseudo")
             t = manifest.get("training", {})
+            folder = pack_dir(store, job.pack_id) / "masks"
+            masks = masks_directory(folder) if folder.is_dir() else {}
             spec = StepSpec(model=registry.model_path(active.version), new=[i.path for i in train + labelled],
                             new_classes=new_classes, replay=[i.path for i in replay],
                             replay_labels=views.label_source(store, replay), workdir=work / "step",
-                            segmenter=_segmenter(store), replay_size=cfg.daemon.replay_size,
-                            epochs_stage1=t.get("epochs_stage1"), epochs_stage2=t.get("epochs_stage2"),
-                            lr_scale=0.5 * t.get("lr_scale", 1.0), memory_budget_mb=cfg.daemon.memory_budget_mb)
+                            segmenter=None if masks else _segmenter(store), masks=masks or None,
+                            replay_size=cfg.daemon.replay_size, epochs_stage1=t.get("epochs_stage1"),
+                            epochs_stage2=t.get("epochs_stage2"), lr_scale=0.5 * t.get("lr_scale", 1.0),
+                            memory_budget_mb=cfg.daemon.memory_budget_mb,
+                            new_labels=views.label_source(store, labelled) if labelled else None)
             progress = _Progress(jobs, job.id)
             result = run_step(spec, progress=progress, stop=stop)
             for ls in result.label_sets:
@@ -103,7 +108,7 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
                                                    {**ls.producer, "job": job.id}, ls.keyframes))
             slot = registry.stage(result.checkpoint, source={"job": job.id, "pack": job.pack_id}, parent=active.version)
             step_summary = {"filter": result.filter_stats, "phase_seconds": result.phase_seconds,
-                            "buffer": [b.__dict__ for b in result.buffer]}
+                            "peak_rss_mb": result.peak_rss_mb, "buffer": [b.to_json() for b in result.buffer]}
             job = jobs.update(job.id, phase="gate", progress=0.0, model=slot.version,
                               result={"step": step_summary})
         version = job.model
@@ -148,11 +153,8 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
 
 def _pin_buffer(store: Store, buffer: list[dict[str, Any]], version: str) -> None:
     """The new buffer pinned under the model that chose it; sequences that left it are unpinned."""
-    keep = set()
     for entry in buffer:
-        seq_id = Path(str(entry["sequence"])).stem if str(entry["sequence"]).endswith(".mcap") else str(entry["sequence"])
-        store.pin(seq_id, "replay", version)
-        keep.add(seq_id)
+        store.pin(entry["sequence_id"], "replay", version)
     for pin in store.catalog.pins(reason="replay"):
         if pin.ref != version:
             store.unpin(pin.sequence_id, "replay", pin.ref)

@@ -1,8 +1,9 @@
 """The simulated vehicle as a live source: its cameras, CAN bus and pose, in real time or faster.
 
 One thread steps a simulated world at the sim's tick, hands CAN frames and poses to the recorder as
-they happen, and renders the cameras at the recorder's frame rate. A drive lasts `segment_s`; then a
-new world is sampled after a pause longer than the recorder's gap, so each drive is its own sequence.
+they happen, and renders the cameras at the recorder's frame rate. A drive lasts `segment_s` (or what
+`sim.scenario` scripts: "drive:60,parked:900,drive:60"); then a new world is sampled after a pause
+longer than the recorder's gap, so each drive is its own sequence.
 Vehicle state reaches the daemon the way a real vehicle's does: decoded from the CAN frames.
 """
 
@@ -10,13 +11,13 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 
 import cv2
 import numpy as np
 
-from ..config import Config
+from ..config import Config, scenario_items
 from ..errors import OutputError
 from ..sequence.records import CanFrame, Pose
 from ..sim import SIM_VERSION
@@ -42,27 +43,48 @@ class SimulatedVehicle:
         self.clock = clock
         self.segments = 0
         self.frames = 0
+        self.plan = "sampled"  # what the current segment is doing
+        self._skip = threading.Event()
+
+    def next_segment(self) -> None:
+        """End the current drive (or parked spell) now and go on with the next: a scenario's cue."""
+        self._skip.set()
+
+    def _segments(self) -> Iterator[tuple[str | None, float]]:
+        sim = self.cfg.sim
+        items = scenario_items(sim.scenario)
+        if not items:
+            while True:
+                yield (None if sim.plan == "sampled" else sim.plan), sim.segment_s
+        yield from items
+        while True:
+            yield items[-1]
 
     def run(self, stop: threading.Event) -> None:
         sim = self.cfg.sim
         frame_ticks = max(1, round(1e9 / self.cfg.record.frame_hz / TICK_NS))
         t_ns = self.clock()
         wall0, sim0 = time.monotonic(), t_ns
-        index = 0
-        while not stop.is_set():
+        for index, (plan, seconds) in enumerate(self._segments()):
+            if stop.is_set():
+                return
+            self.plan = plan or "sampled"
+            self._skip.clear()
             rng = np.random.default_rng([SEED_DOMAIN, sim.seed, index])
             world_rng, render_rng, can_rng = (np.random.default_rng(rng.integers(2**63)) for _ in range(3))
-            options = SceneOptions(duration_s=sim.segment_s, ego_plan=None if sim.plan == "sampled" else sim.plan)
+            options = SceneOptions(duration_s=seconds, ego_plan=plan)  # type: ignore[arg-type]
             world = sample_world(world_rng, options)
             renderer = Renderer(world.scene, self.preset.calibrations(), render_rng)
             can = VehicleCan(can_rng)
             while world.t < options.warmup_s - 1e-9:
                 world.step(TICK_NS / 1e9)
             prev = world.ego.snapshot(world.t)
-            ticks = int(sim.segment_s * 1e9 // TICK_NS)
+            ticks = int(seconds * 1e9 // TICK_NS)
             for k in range(ticks):
                 if stop.is_set():
                     return
+                if self._skip.is_set():
+                    break
                 world.step(TICK_NS / 1e9)
                 cur = world.ego.snapshot(world.t)
                 for f in can.frames(t_ns, t_ns + TICK_NS, prev, cur):
@@ -77,8 +99,7 @@ class SimulatedVehicle:
                 if ahead > 0:
                     stop.wait(ahead)
             self.segments += 1
-            index += 1
-            t_ns += int((self.cfg.record.gap_s + 1.0) * 1e9)  # parked between drives: a new sequence
+            t_ns += int((self.cfg.record.gap_s + 1.0) * 1e9)  # a pause between worlds: a new sequence
 
     def _render(self, renderer: Renderer, state: object, t_ns: int) -> None:
         frame = renderer.render(state)  # type: ignore[arg-type]

@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import json
 import sqlite3
+import threading
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -98,19 +99,33 @@ class LabelSetRow:
 
 
 class Catalog:
+    """One SQLite connection per thread (the recorder's writer and the daemon's loop share a store):
+    WAL lets them read side by side, and BEGIN IMMEDIATE makes a writer wait its turn."""
+
     def __init__(self, path: Path) -> None:
         self.path = path
+        self._local = threading.local()
+        self._connections: list[sqlite3.Connection] = []
+        self._lock = threading.Lock()
         try:
-            # serialized SQLite (threadsafety 3): the recorder's writer thread may use a store opened elsewhere
-            self.db = sqlite3.connect(path, timeout=10.0, isolation_level=None, check_same_thread=False)
-            self.db.row_factory = sqlite3.Row
-            self.db.execute("PRAGMA journal_mode=WAL")
-            self.db.execute("PRAGMA synchronous=FULL")
-            self.db.execute("PRAGMA foreign_keys=ON")
             self._migrate()
         except sqlite3.DatabaseError as e:
             raise BadInput(f"store catalog {path} is unreadable: {e}",
                            "move it aside and run `edge-omen store recover` to rebuild it from the files") from None
+
+    @property
+    def db(self) -> sqlite3.Connection:
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
+            conn.row_factory = sqlite3.Row
+            conn.execute("PRAGMA journal_mode=WAL")
+            conn.execute("PRAGMA synchronous=FULL")
+            conn.execute("PRAGMA foreign_keys=ON")
+            self._local.conn = conn
+            with self._lock:
+                self._connections.append(conn)
+        return conn
 
     def _migrate(self) -> None:
         migrations = _migrations()
@@ -134,7 +149,11 @@ class Catalog:
         return _Tx(self.db)
 
     def close(self) -> None:
-        self.db.close()
+        with self._lock:
+            for conn in self._connections:
+                conn.close()
+            self._connections.clear()
+        self._local = threading.local()
 
     # --- sequences -------------------------------------------------------------------------------
 
