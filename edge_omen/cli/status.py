@@ -24,6 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def offline_status(cfg: Any) -> dict[str, Any]:
     """The same shape as the daemon's, from files: no live recording or vehicle state."""
+    from ..daemon.service import last_job
     from ..daemon.trainer import jobs_for, registry_for
     from ..store.store import Store
 
@@ -39,7 +40,7 @@ def offline_status(cfg: Any) -> dict[str, Any]:
                 "job": None if running is None else {"id": running.id, "pack": running.pack_id,
                                                      "phase": running.phase, "progress": running.progress},
                 "queue": [dataclasses.asdict(j) for j in jobs.all() if j.state in ("queued", "preempted")],
-                "last_rejection": None, "events": []}
+                "last_job": last_job(jobs), "last_rejection": None, "events": []}
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -73,6 +74,10 @@ def _text(s: dict[str, Any]) -> str:
     lines.append(f"job: {j['id']} for {j['pack']}, {j['phase'] or 'starting'} {j['progress']:.0%}" if j else "job: none")
     if s["queue"]:
         lines.append("queued: " + ", ".join(f"{q['id']} ({q['pack_id']}, {q['state']})" for q in s["queue"]))
+    lj = s.get("last_job")
+    if lj:
+        lines.append(f"last step: job {lj['id']} for {lj['pack']}: {lj['state']}"
+                     + (f" ({lj['model']})" if lj["model"] else "") + (f" — {lj['reason']}" if lj["reason"] else ""))
     if s["last_rejection"]:
         r = s["last_rejection"]
         lines.append(f"last rejected pack: {r['pack']} ({r['code']}): {r['reason']}")

@@ -320,6 +320,7 @@ class Daemon:
             "job": None if running is None else {"id": running.id, "pack": running.pack_id, "phase": running.phase,
                                                  "progress": running.progress},
             "queue": [dataclasses.asdict(j) for j in self.jobs.all() if j.state in ("queued", "preempted")],
+            "last_job": last_job(self.jobs),
             "last_rejection": self.last_rejection,
             "events": self.events[-20:],
         }
@@ -377,6 +378,16 @@ class Daemon:
 
     def _handlers(self) -> dict[str, Callable[[dict[str, Any]], Any]]:
         return {"status": lambda req: self.status()}
+
+
+def last_job(jobs: Jobs) -> dict[str, Any] | None:
+    """The most recent finished job: what happened to the last pack, and why."""
+    done = [j for j in jobs.all() if j.state in ("done", "failed", "cancelled")]
+    if not done:
+        return None
+    j = done[-1]
+    return {"id": j.id, "pack": j.pack_id, "state": j.state, "model": j.model,
+            "reason": (j.result or {}).get("reason")}
 
 
 def _alive(pid: int | None) -> bool:

@@ -1,0 +1,73 @@
+"""A step whose model fails its gate or its trial is rolled back: the old model stays active, and the
+reason is in the job, the registry, the status and the outbox. The step itself is not rerun: the job
+is set at the gate (or trial) with a staged model, as a trainer restarted at that phase finds it."""
+
+import json
+import threading
+
+import pytest
+
+from edge_omen.config import load_config
+from edge_omen.daemon.jobs import Jobs
+from edge_omen.daemon.registry import Registry
+from edge_omen.cli.status import offline_status as offline_snapshot
+from edge_omen.daemon.trainer import run_job
+from edge_omen.sim.generate import DatasetSpec, generate_dataset
+from edge_omen.sim.rig import preset as sim_preset
+from edge_omen.store.store import Store
+from tiny_models import tiny_checkpoint
+
+
+@pytest.fixture
+def vehicle(tmp_path):
+    state = tmp_path / "state"
+    sets = [f"paths.state_dir={state}", f"store.root={state}/store", f"packs.outbox={state}/outbox",
+            "daemon.trial_sequences=1"]
+    cfg = load_config(env={}, overrides=sets)
+    data = tmp_path / "data"
+    list(generate_dataset(DatasetSpec(data / "car", 1, 51, sim_preset("tiny"), classes=("car",), keyframes=6)))
+    list(generate_dataset(DatasetSpec(data / "ped", 1, 52, sim_preset("tiny"), classes=("pedestrian",), keyframes=6)))
+    store = Store.from_config(cfg)
+    for p in sorted(data.glob("*/*.mcap")):
+        row = store.add_file(p, source="pack" if "ped" in str(p) else "sim")
+        store.pin(row.id, "validation", "p")
+    store.catalog.db.execute("INSERT INTO packs (pack_id, issuer, version, kind, state, classes, manifest, "
+                             "file_sha256, received_ns, queued_ns) VALUES ('ped-1', 'k', 2, 'class', 'queued', "
+                             "'[]', ?, '', 0, 0)", (json.dumps({"new_classes": [{"name": "pedestrian"}],
+                                                                 "files": []}),))
+    reg = Registry(state / "models")
+    reg.commit(reg.stage(tiny_checkpoint(tmp_path / "car.pt"), source={"pack": "base"}).version)
+    staged = reg.stage(tiny_checkpoint(tmp_path / "new.pt", ("car", "pedestrian"), seed=3), source={}, parent="v0001")
+    jobs = Jobs(store.catalog, state / "jobs")
+    job = jobs.create("ped-1")
+    yield cfg, store, reg, jobs, job, staged
+    store.close()
+
+
+def test_gate_failure_rolls_back(vehicle):
+    cfg, store, reg, jobs, job, staged = vehicle
+    jobs.update(job.id, phase="gate", model=staged.version, result={"step": {"buffer": []}})
+    assert run_job(cfg, job.id, threading.Event()) == 1
+    job = jobs.get(job.id)
+    assert job.state == "failed" and "gate:" in job.result["reason"] and "new class pedestrian" in job.result["reason"]
+    assert reg.active_version() == "v0001" and reg.slot(staged.version).state == "REJECTED"
+    assert "gate" in reg.slot(staged.version).reason
+    out = json.loads((cfg.packs.outbox / "ped-1.json").read_text())
+    assert out["state"] == "failed" and out["gate"]["passed"] is False
+    snap = offline_snapshot(cfg)
+    assert snap["model"]["version"] == "v0001" and snap["last_job"]["state"] == "failed"
+    assert snap["last_job"]["reason"].startswith("gate:")
+
+
+def test_trial_failure_rolls_back(vehicle):
+    cfg, store, reg, jobs, job, staged = vehicle
+    strict = load_config(env={}, overrides=[f"paths.state_dir={cfg.paths.state_dir}", f"store.root={cfg.store.root}",
+                                            f"packs.outbox={cfg.packs.outbox}", "daemon.trial_sequences=1",
+                                            "daemon.trial_max_latency_ratio=1.0", "daemon.trial_min_agreement=1.0"])
+    reg.mark(staged.version, "TRIAL")
+    jobs.update(job.id, phase="trial", model=staged.version, result={"step": {"buffer": []}})
+    assert run_job(strict, job.id, threading.Event()) == 1
+    job = jobs.get(job.id)
+    assert job.state == "failed" and job.result["reason"].startswith("trial:")
+    assert reg.active_version() == "v0001" and reg.slot(staged.version).state == "ROLLED_BACK"
+    assert json.loads((cfg.packs.outbox / "ped-1.json").read_text())["trial"]["keyframes"] == 6
