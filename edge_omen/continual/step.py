@@ -499,7 +499,7 @@ def _filter(st: _Step, prop_files: dict[Path, Path], label_files: dict[Path, Pat
                         if kf.timestamp_ns != fp.timestamp_ns:
                             raise BadInput(f"{p}: keyframe {kf.index} is not the one pseudo-labelled",
                                            "rerun in a new work directory")
-                        yield fp.proposals, source(kf), kf.cameras
+                        yield fp.proposals, source(kf) if fp.proposals else {}, kf.cameras  # no proposal: no masks needed
                         st.report("filter", min((n + (k + 1) / len(sp.frames)) / len(st.new), 1.0))
                         st.check_stop("filtering")
 
