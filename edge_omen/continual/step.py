@@ -32,7 +32,7 @@ import numpy as np
 
 from .. import __version__, durable
 from ..config import SegmentConfig
-from ..errors import BadInput, InputMissing, Interrupted, UsageError
+from ..errors import BadInput, InputMissing, Interrupted, ResourceLimit, UsageError
 from ..model.anchors import kmeans_motion_anchors
 from ..model.checkpoint import CheckpointMeta, load_checkpoint, read_meta, save_checkpoint
 from ..model.sparse_drive import SparseDrive
@@ -54,6 +54,7 @@ from .replay import Choice, select
 from .trainer import StageConfig, Teacher, train_stage
 from .voting import filter_sequence
 
+MIN_BUDGET_MB = 512  # torch, the model and one micro-batch clip of the default model (peak RSS measured ~0.4-1 GB)
 PHASES = ("pseudo_label", "filter", "stage1", "stage2", "replay_selection")
 STATE_FILE = "step.json"
 Progress = Callable[[str, float], None]
@@ -176,8 +177,9 @@ def _validate(spec: StepSpec) -> None:
     for e in (spec.epochs_stage1, spec.epochs_stage2):
         if e is not None and e < 0:
             raise UsageError(f"epochs must not be negative, got {e}")
-    if spec.memory_budget_mb is not None and spec.memory_budget_mb < 256:
-        raise UsageError(f"a memory budget of {spec.memory_budget_mb} MB is below the step's floor of 256 MB")
+    if spec.memory_budget_mb is not None and spec.memory_budget_mb < MIN_BUDGET_MB:
+        raise ResourceLimit(f"a memory budget of {spec.memory_budget_mb} MB is below what a step needs "
+                            f"({MIN_BUDGET_MB} MB: the runtime and one clip)", "raise the budget")
 
 
 def _base_lrs(meta: CheckpointMeta) -> tuple[float, float]:

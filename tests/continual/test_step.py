@@ -11,7 +11,7 @@ import torch
 from edge_omen.continual.masks import masks_directory
 from edge_omen.continual.methods import METHODS
 from edge_omen.continual.step import PHASES, StepSpec, run_step
-from edge_omen.errors import BadInput, Interrupted, UsageError
+from edge_omen.errors import BadInput, Interrupted, ResourceLimit, UsageError
 from edge_omen.model.checkpoint import load_checkpoint, read_meta
 from edge_omen.sequence.reader import SequenceReader
 from edge_omen.store.store import file_sha256
@@ -121,3 +121,5 @@ def test_bad_specs_are_refused(world, confident_base, masks, tmp_path):
         run_step(StepSpec(confident_base, world["new"], ("pedestrian",), world["new"][:1], None, tmp_path / "c"))
     with pytest.raises(BadInput, match="no precomputed masks"):
         run_step(_spec(world, confident_base, {}, tmp_path / "d", "omen"))
+    with pytest.raises(ResourceLimit, match="below what a step needs"):
+        run_step(_spec(world, confident_base, masks, tmp_path / "e", "omen", memory_budget_mb=100))

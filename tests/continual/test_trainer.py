@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import threading
+from dataclasses import replace
 
 import pytest
 import torch
@@ -59,6 +60,21 @@ def test_stop_mid_clip_and_resume_gives_the_same_weights(setup, tmp_path, stage)
             assert torch.equal(a, b), f"stage 1 changed the motion head: {name}"
     with pytest.raises(BadInput, match="another training plan"):
         train_stage(copy.deepcopy(student), data, StageConfig(stage, 3, 1e-3, clip_length=4), plan, tmp_path / "b.pt")
+
+
+def test_micro_batches_of_one_clip_give_the_same_training(setup, tmp_path):
+    """What the memory budget switches on: one-clip micro-batches with the whole batch's normalisers (LwF's
+    too), so the same steps. AdamW turns float noise on parameters whose true gradient is zero (attention key
+    biases) into +-lr moves, so those may differ by up to lr per step; everything else agrees to 1e-5."""
+    teacher, student, data = setup
+    one_batch = lambda epoch: ClipSampler(data.clips, 2, seed=0).batches(0)[:1]  # noqa: E731
+    whole, split = copy.deepcopy(student), copy.deepcopy(student)
+    cfg = StageConfig(2, 1, 1e-3, clip_length=4, warmup_steps=1)
+    train_stage(whole, data, cfg, one_batch, tmp_path / "a.pt", teacher=Teacher(teacher, 0.3))
+    train_stage(split, data, replace(cfg, micro_batch_size=1), one_batch, tmp_path / "b.pt", teacher=Teacher(teacher, 0.3))
+    diffs = torch.cat([(a - b).abs().flatten() for a, b in zip(whole.state_dict().values(), split.state_dict().values())
+                       if a.is_floating_point()])
+    assert float(diffs.max()) <= 4 * 1e-3 and float((diffs > 1e-5).float().mean()) < 0.01
 
 
 def test_lwf_distils_only_on_predictions_matched_to_the_teacher(setup):
