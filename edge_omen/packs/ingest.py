@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .. import durable
-from ..errors import BadInput
+from ..errors import BadInput, DiskError, EdgeOmenError
 from ..metrics.classes import AV2_CATEGORIES
 from ..sequence.reader import SequenceReader
 from ..store.labels import from_json as label_set_from_json
@@ -71,7 +71,14 @@ def process(pack: Path, store: Store, trust: TrustStore, quarantine_dir: Path, *
         if store.catalog.db.execute("SELECT 1 FROM packs WHERE pack_id = ?", (vp.manifest.pack_id,)).fetchone():
             raise PackRejected("replayed", f"pack id {vp.manifest.pack_id} was already accepted")
         classes = check(vp, store)
-        accepted = _ingest(vp, store, classes, now)
+        try:
+            accepted = _ingest(vp, store, classes, now)
+        except DiskError:
+            _roll_back(store, vp.manifest.pack_id)
+            raise  # not the pack's fault: it stays in the inbox and is tried again
+        except EdgeOmenError as e:
+            _roll_back(store, vp.manifest.pack_id)
+            raise PackRejected("ingest_failed", str(e)) from None
     except PackRejected as e:
         _quarantine(pack, store, quarantine_dir, e, now)
         raise
@@ -112,6 +119,7 @@ def check(vp: VerifiedPack, store: Store) -> tuple[str, ...]:
     for f in m.files:
         if f.role in ("train", "replay", "validation"):
             _check_sequence(vp.staged[f.path], f.path, allowed if m.kind != "base" else set(m.classes))
+            _check_unique(vp.staged[f.path], f, store)
     if m.kind == "labels":
         for f in m.files_with("labels"):
             _check_labels(vp.staged[f.path], f, store, allowed)
@@ -159,6 +167,15 @@ def _check_sequence(path: Path, name: str, allowed: set[str]) -> None:
         raise PackRejected("unreadable_sequence", f"{name}: {e}") from None
     if state is None or not state.complete:
         raise PackRejected("unreadable_sequence", f"{name} is torn ({state.tail_problem if state else 'unread'})")
+
+
+def _check_unique(path: Path, entry: object, store: Store) -> None:
+    """A sequence id names one content on the vehicle: a pack may bring it again, never change it."""
+    seq_id = SequenceReader(path).meta.sequence_id
+    have = store.catalog.sequence(seq_id)
+    if have is not None and have.content_sha256 != getattr(entry, "sha256"):
+        raise PackRejected("conflict", f"{getattr(entry, 'path')} is sequence {seq_id}, which this vehicle already "
+                           f"holds with other content", "sequence ids must be unique across the fleet")
 
 
 def _check_labels(path: Path, entry: object, store: Store, allowed: set[str]) -> None:
@@ -222,24 +239,32 @@ def _ingest(vp: VerifiedPack, store: Store, classes: tuple[str, ...], now: int) 
 
 def recover_interrupted(store: Store) -> list[str]:
     """Roll back packs whose ingest a crash interrupted (their inbox copy is processed again)."""
-    cat = store.catalog
     rolled = []
-    for (pack_id,) in cat.db.execute("SELECT pack_id FROM packs WHERE state = 'ingesting'").fetchall():
-        for pin in [p for p in cat.pins() if p.ref == pack_id]:
-            store.unpin(pin.sequence_id, pin.reason, pack_id)
-            if not cat.pins(pin.sequence_id):
-                store.delete(pin.sequence_id)
-        for ls in cat.label_sets(name=f"pack-{pack_id}"):
-            durable.durable_unlink(store.root / ls.file)
-            with cat.transaction():
-                cat.db.execute("DELETE FROM label_sets WHERE file = ?", (ls.file,))
-        shutil.rmtree(pack_dir(store, pack_id), ignore_errors=True)
-        with cat.transaction():
-            cat.db.execute("DELETE FROM packs WHERE pack_id = ?", (pack_id,))
+    for (pack_id,) in store.catalog.db.execute("SELECT pack_id FROM packs WHERE state = 'ingesting'").fetchall():
+        _roll_back(store, pack_id)
         rolled.append(pack_id)
-        log.warning("event=pack_ingest_rolled_back id=%s", pack_id)
     shutil.rmtree(store.root / "staging", ignore_errors=True)
     return rolled
+
+
+def _roll_back(store: Store, pack_id: str) -> None:
+    """Undo a partial ingest: what the pack added (and nothing else holds) goes, then its row."""
+    cat = store.catalog
+    row = cat.db.execute("SELECT received_ns FROM packs WHERE pack_id = ?", (pack_id,)).fetchone()
+    since = row[0] if row else 0
+    for pin in [p for p in cat.pins() if p.ref == pack_id]:
+        store.unpin(pin.sequence_id, pin.reason, pack_id)
+        seq = cat.sequence(pin.sequence_id)
+        if seq is not None and not cat.pins(seq.id) and seq.source == "pack" and seq.added_ns >= since:
+            store.delete(seq.id)
+    for ls in cat.label_sets(name=f"pack-{pack_id}"):
+        durable.durable_unlink(store.root / ls.file)
+        with cat.transaction():
+            cat.db.execute("DELETE FROM label_sets WHERE file = ?", (ls.file,))
+    shutil.rmtree(pack_dir(store, pack_id), ignore_errors=True)
+    with cat.transaction():
+        cat.db.execute("DELETE FROM packs WHERE pack_id = ?", (pack_id,))
+    log.warning("event=pack_ingest_rolled_back id=%s", pack_id)
 
 
 def _quarantine(pack: Path, store: Store, quarantine_dir: Path, e: PackRejected, now: int) -> None:

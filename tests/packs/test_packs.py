@@ -4,6 +4,7 @@ import io
 import json
 import tarfile
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -337,3 +338,17 @@ def test_manifest_schema_matches_the_code():
     schema = json.loads((Path(__file__).parents[2] / "storage" / "pack-manifest.schema.json").read_text())
     assert set(schema["properties"]) == {f.name for f in dataclasses.fields(Manifest)}
     assert set(schema["properties"]["files"]["items"]["properties"]) == {f.name for f in dataclasses.fields(FileEntry)}
+
+
+def test_a_sequence_id_held_with_other_content_is_a_conflict(vehicle, world, tmp_path):
+    from edge_omen.sim.generate import DatasetSpec, generate_dataset
+    from edge_omen.sim.rig import preset
+
+    provision(vehicle, world, tmp_path)
+    held = SequenceReader(world["base"][0]).meta.sequence_id  # the base pack's replay sequence, on the vehicle
+    seed = int(held.split("-")[1])
+    # the same world, labelled for another class: the same sequence id, other content
+    twin = next(iter(generate_dataset(DatasetSpec(tmp_path / "twin", 1, seed, preset("tiny"), classes=("scooter",),
+                                                  keyframes=4))))
+    assert SequenceReader(twin.path).meta.sequence_id == held
+    refused(vehicle, class_pack(world, tmp_path / "x.pack", files=[PayloadFile(Path(twin.path), "train")]), "conflict")
