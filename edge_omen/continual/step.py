@@ -22,6 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -210,7 +211,7 @@ class _Step:
     model_sha: str
     state: _State
     report: Progress
-    stop: Any
+    stop: threading.Event | None
 
     def check_stop(self, phase: str) -> None:
         if self.stop is not None and self.stop.is_set():
@@ -218,7 +219,7 @@ class _Step:
                               "run the same step again to continue")
 
 
-def _open(spec: StepSpec, progress: Progress | None, stop: Any) -> _Step:
+def _open(spec: StepSpec, progress: Progress | None, stop: threading.Event | None) -> _Step:
     _validate(spec)
     method = resolve(spec.method, spec.filter, spec.replay_strategy)
     if not Path(spec.model).is_file():
@@ -244,7 +245,7 @@ def _open(spec: StepSpec, progress: Progress | None, stop: Any) -> _Step:
                  progress or (lambda phase, fraction: None), stop)
 
 
-def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: Any = None) -> StepResult:
+def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: threading.Event | None = None) -> StepResult:
     """Run (or resume) one incremental step; see the module docstring."""
     st = _open(spec, progress, stop)
     label_sets, stats = _labels(st)
@@ -255,7 +256,7 @@ def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: Any = No
                       round(peak_rss_mb(), 1))
 
 
-def pseudo_label_sets(spec: StepSpec, *, progress: Progress | None = None, stop: Any = None
+def pseudo_label_sets(spec: StepSpec, *, progress: Progress | None = None, stop: threading.Event | None = None
                       ) -> tuple[list[LabelSet], dict[str, dict[str, int]]]:
     """Only the first two phases (pseudo-labels, filter) of the step `spec`, in its work directory: the label
     sets and the filter's counts (e.g. to measure the filter; run_step later reuses them)."""

@@ -18,6 +18,7 @@ of the step count, and the images are decoded again the same way (a test checks 
 from __future__ import annotations
 
 import json
+import threading
 import time
 from collections import defaultdict
 from dataclasses import dataclass
@@ -79,7 +80,7 @@ def _check_divergence(bad: int, stage: int, step: int) -> None:
 
 
 def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan: Plan, resume: Path, *,
-                teacher: Teacher | None = None, stop: Any = None,
+                teacher: Teacher | None = None, stop: threading.Event | None = None,
                 progress: Callable[[float], None] | None = None) -> list[dict[str, Any]]:
     """Train `model` in place for one stage; returns its per-epoch history. Raises Interrupted when
     `stop` (a threading.Event) is set, after the current optimiser step and a resume file."""
