@@ -141,3 +141,19 @@ def test_cli_gives_one_line_and_the_documented_code(tmp_path, tiny, capsys):
         assert main(argv) == code
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and err.startswith("edge-omen: error: ") and "Traceback" not in err
+
+
+def test_a_static_export_is_checked_from_the_file_alone(tmp_path, tiny):
+    """Ultralytics exports have static shapes: layout and names are checked before any runtime runs."""
+    meta = parse_onnx(tiny["v8"].path.read_bytes()).metadata
+    graph = export_graph(_Export(tiny["v8"].model, "v8"), (1, 3, *IMGSZ), ("output0", "output1"), dynamic_batch=False)
+    good = tmp_path / "static.onnx"
+    good.write_bytes(with_metadata(graph, {k: v for k, v in meta.items() if k != "end2end"}))
+    info = read_yolo_seg(good)
+    anchors = sum((IMGSZ[0] // s) * (IMGSZ[1] // s) for s in (8, 16, 32))
+    assert info.onnx.outputs[0].shape == (1, 4 + 3 + 32, anchors) and info.batch == 1
+    assert (info.layout, info.layout_from) == ("v8", "output0 shape (batch, 4 + nc + 32, anchors)")
+    bad = tmp_path / "static4.onnx"
+    bad.write_bytes(with_metadata(graph, meta | {"names": "{0: 'a', 1: 'b', 2: 'c', 3: 'd'}"}))
+    with pytest.raises(BadInput, match="output0 has 39 rows per anchor; with 4 names"):
+        read_yolo_seg(bad)
