@@ -1,0 +1,322 @@
+"""The end-to-end demonstration on the simulated world, through the real parts, in order:
+
+1. the fleet simulates its data: the base data D^0 (cars labelled), held-out validation and test sets
+   (every class labelled), and sequences labelled for the new class only (pedestrian);
+2. the fleet chooses the first replay buffer from D^0 by motion-query variance with the base model,
+   signs a base pack (model, buffer, validation set, segmenter) and a pedestrian class pack;
+3. the vehicle's daemon records simulated drives into its bounded store, takes the base pack in
+   (provisioning), then the class pack while driving; when the vehicle parks, the trainer runs the
+   OMEN step, the gate and the trial, and the new model is committed with a new buffer;
+4. as the contrast, the same step with plain fine-tuning (same data, same epochs), offline;
+5. all three models are scored on the test set: mAP_f per class and overall, and FPP for the cars.
+
+Sizes: `tiny` (a pipeline check for tests: the tiny rig and an untrained tiny model, with the gate
+relaxed, so the numbers mean nothing), `quick` (about ten minutes here) and `full`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+
+from . import durable
+from .config import load_config
+from .errors import EdgeOmenError, Unavailable
+
+log = logging.getLogger("edge_omen.demo")
+
+NEW_CLASS = "pedestrian"
+SEEDS = {"base": 1000, "validation": 1001, "validation_new": 1004, "test": 1002, "new": 1003}
+
+
+@dataclass(frozen=True)
+class DemoSize:
+    name: str
+    sim_preset: str
+    keyframes: int  # per generated sequence
+    base_sequences: int  # D^0: the first buffer is chosen among these
+    buffer: int  # N_replay
+    validation: int  # the gate's held-out sets
+    test: int  # the report's
+    new_sequences: int  # the class pack's
+    epochs: tuple[int, int]  # stage 1, stage 2
+    drive_s: float  # simulated driving before the vehicle parks
+    parked_s: float
+    speed: float  # simulated seconds per wall-clock second
+    relaxed_gate: bool = False
+    fleet_masks: bool = False  # the fleet sends the old classes' masks with the pack, instead of the vehicle segmenting
+    timeout_s: float = 3600.0
+
+
+SIZES = {
+    "tiny": DemoSize("tiny", "tiny", 8, 3, 2, 2, 2, 2, (1, 1), 20.0, 7200.0, 20.0, relaxed_gate=True, fleet_masks=True,
+                     timeout_s=600),
+    "quick": DemoSize("quick", "surround", 24, 6, 4, 3, 3, 8, (2, 1), 40.0, 7200.0, 4.0, timeout_s=1500),
+    "full": DemoSize("full", "surround", 40, 30, 10, 8, 8, 30, (8, 2), 60.0, 36000.0, 2.0, timeout_s=3000),
+}
+
+
+def shipped_base_model() -> Path:
+    """The base car model the repository ships (docs/model.md)."""
+    from .model import shipped
+
+    return shipped.base_model_path()
+
+
+def _tiny_model(path: Path) -> Path:
+    import torch
+
+    from .model.checkpoint import CheckpointMeta, save_checkpoint
+    from .model.config import preset
+    from .model.sparse_drive import SparseDrive
+    from .sim import SIM_VERSION
+
+    torch.manual_seed(0)
+    save_checkpoint(path, SparseDrive(preset("tiny"), ["car"]), CheckpointMeta(["car"], {}, sim_version=SIM_VERSION))
+    return path
+
+
+def _generate(out: Path, n: int, seed: int, size: DemoSize, classes: tuple[str, ...]) -> list[Path]:
+    from .sim.generate import DatasetSpec, generate_dataset
+    from .sim.rig import preset
+
+    spec = DatasetSpec(out, n, seed, preset(size.sim_preset), classes=classes, keyframes=size.keyframes)
+    return sorted(Path(s.path) for s in generate_dataset(spec, overwrite=True))
+
+
+def vehicle_overrides(state: Path, trust: Path, size: DemoSize) -> list[str]:
+    """The simulated vehicle's configuration (also written to vehicle.toml for the inspect commands)."""
+    sets = [f"paths.state_dir={state}", f"store.root={state}/store", f"packs.inbox={state}/inbox",
+            f"packs.trust_dir={trust}", f"packs.quarantine_dir={state}/quarantine", f"packs.outbox={state}/outbox",
+            f"daemon.metrics_file={state}/edge_omen.prom", f"sim.preset={size.sim_preset}", f"sim.speed={size.speed}",
+            f"sim.scenario=drive:{size.drive_s:g},parked:{size.parked_s:g},drive:3600", "sequence.duration_s=10",
+            "daemon.hold_s=2", "daemon.power=any", "daemon.tick_s=0.2", f"daemon.replay_size={size.buffer}",
+            "daemon.trial_sequences=2"]
+    if size.relaxed_gate:
+        sets += ["daemon.gate_min_new_map_f=0", "daemon.gate_max_fpp=100", "daemon.trial_min_agreement=0",
+                 "daemon.trial_max_latency_ratio=10"]
+    return sets
+
+
+def _write_vehicle_toml(path: Path, sets: list[str]) -> None:
+    sections: dict[str, list[str]] = {}
+    for s in sets:
+        key, _, value = s.partition("=")
+        section, _, name = key.partition(".")
+        sections.setdefault(section, []).append(f"{name} = {json.dumps(_typed(value))}")
+    text = "# The demo's simulated vehicle: `edge-omen --config THIS status` and friends read it.\n"
+    text += "".join(f"\n[{sec}]\n" + "\n".join(lines) + "\n" for sec, lines in sections.items())
+    durable.atomic_write(path, text)
+
+
+def _typed(v: str) -> Any:
+    for cast in (int, float):
+        try:
+            return cast(v)
+        except ValueError:
+            pass
+    return v
+
+
+def _wait(what: str, cond: Callable[[], bool], timeout_s: float, tick: Callable[[], None] | None = None,
+          failed: Callable[[], str | None] | None = None) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return
+        why = failed() if failed else None
+        if why:
+            raise EdgeOmenError(f"the demo stopped waiting for {what}: {why}")
+        if tick:
+            tick()
+        time.sleep(0.2)
+    raise Unavailable(f"the demo timed out waiting for {what} after {timeout_s:.0f} s")
+
+
+def run_demo(workdir: Path, size: DemoSize, say: Callable[[str], None] = print,
+             base_model: Path | None = None, segmenter: Path | None = None) -> dict[str, Any]:
+    from .continual.step import StepSpec, choose_buffer, run_step
+    from .daemon.notify import Notifier
+    from .daemon.service import Daemon
+    from .packs import keys
+    from .packs.build import PayloadFile, build_pack, push
+    from .packs.manifest import NewClass
+
+    t0 = time.monotonic()
+    workdir = durable.make_dirs(workdir)
+    fleet, vehicle_dir = workdir / "fleet", workdir / "vehicle"
+    for d in (fleet, vehicle_dir, workdir / "contrast"):
+        shutil.rmtree(d, ignore_errors=True)
+    say(f"[1/5] the fleet simulates its data ({size.sim_preset} rig, {size.keyframes} keyframes per sequence)")
+    data = {
+        "base": _generate(fleet / "data" / "base", size.base_sequences, SEEDS["base"], size, ("car",)),
+        # the gate's held-out drives: the base pack's labelled for the cars, the class pack's for the pedestrians
+        "validation": _generate(fleet / "data" / "validation-car", size.validation, SEEDS["validation"], size,
+                                ("car",)),
+        "validation_new": _generate(fleet / "data" / f"validation-{NEW_CLASS}", size.validation,
+                                    SEEDS["validation_new"], size, (NEW_CLASS,)),
+        "test": _generate(fleet / "data" / "test", size.test, SEEDS["test"], size, ("car", NEW_CLASS)),
+        "new": _generate(fleet / "data" / NEW_CLASS, size.new_sequences, SEEDS["new"], size, (NEW_CLASS,)),
+    }
+    if size.name == "tiny":
+        base_model = base_model or _tiny_model(fleet / "base_car_tiny.pt")
+    base_model = base_model or shipped_base_model()
+    segmenter = segmenter or _shipped_segmenter()
+
+    say(f"[2/5] the fleet chooses the first replay buffer ({size.buffer} of {size.base_sequences} drives, by "
+        f"motion-query variance) and signs a base pack and a {NEW_CLASS} pack")
+    choices = choose_buffer(base_model, data["base"], None, ["car"], ["car"], size.buffer)
+    kp = keys.generate(fleet / "keys")
+    trust = durable.make_dirs(vehicle_dir / "trust")
+    shutil.copy(kp.public_path, trust / kp.public_path.name)
+    base_files = [PayloadFile(base_model, "model")] + [PayloadFile(c.sequence, "replay") for c in choices] + \
+                 [PayloadFile(p, "validation") for p in data["validation"]]
+    if segmenter is not None:
+        base_files.append(PayloadFile(segmenter, "segmenter"))
+    durable.make_dirs(fleet / "packs")
+    build_pack(fleet / "packs" / "base.pack", kind="base", pack_id="base-1", version=1, key=kp.private_path,
+               classes=("car",), files=base_files)
+    new_pack = fleet / "packs" / f"{NEW_CLASS}.pack"
+    new_files = [PayloadFile(p, "train") for p in data["new"]] + \
+                [PayloadFile(p, "validation") for p in data["validation_new"]]
+    if size.fleet_masks or segmenter is None:  # the fleet's "large segmenter" of the simulation: ground truth
+        new_files += [PayloadFile(m, "masks", sequence_sha256=m.stem) for m in _fleet_masks(fleet, data["new"])]
+    build_pack(new_pack, kind="class", pack_id=f"{NEW_CLASS}-1", version=2, key=kp.private_path, classes=("car",),
+               new_classes=(NewClass(NEW_CLASS, "PEDESTRIAN", ("human.pedestrian.adult",)),), files=new_files,
+               training={"epochs_stage1": size.epochs[0], "epochs_stage2": size.epochs[1]})
+
+    say("[3/5] the vehicle: the daemon records simulated drives, takes the packs in, and steps while parked")
+    state = vehicle_dir / "state"
+    sets = vehicle_overrides(state, trust, size)
+    _write_vehicle_toml(workdir / "vehicle.toml", sets)
+    cfg = load_config(env={}, overrides=sets)
+    daemon = Daemon(cfg, None, sets, notifier=Notifier({}))
+    daemon.start()
+    stop = threading.Event()
+
+    def loop() -> None:
+        while not stop.is_set():
+            try:
+                daemon.tick()
+            except EdgeOmenError as e:
+                log.error("event=demo_tick_failed error=%s", e)
+            stop.wait(cfg.daemon.tick_s)
+
+    thread = threading.Thread(target=loop, name="daemon-loop")
+    thread.start()
+    vehicle = daemon.session.sources["sim"]
+    try:
+        def rejected() -> str | None:
+            r = daemon.last_rejection
+            return None if r is None else f"the vehicle refused {r['pack']} ({r['code']}): {r['reason']}"
+
+        push(fleet / "packs" / "base.pack", cfg.packs.inbox)
+        _wait("provisioning", lambda: daemon.registry.active_version() is not None, 120, failed=rejected)
+        say(f"      provisioned: model {daemon.registry.active_version()}, buffer of {len(choices)} drives")
+        _wait("a recorded drive", lambda: daemon.session.recorder.stats.sequences_finished >= 1, 300)
+        push(new_pack, cfg.packs.inbox)
+        _wait("the pack", lambda: bool(daemon.jobs.all()), 120, failed=rejected)
+        say(f"      {NEW_CLASS} pack accepted while driving; the step waits for the vehicle to park")
+        last = [""]
+
+        def report_progress() -> None:
+            j = daemon.jobs.get(daemon.jobs.all()[0].id)
+            line = f"      step: {j.state} {j.phase or ''} {j.progress:.0%}"
+            if line != last[0] and j.state == "running":
+                say(line)
+                last[0] = line
+
+        _wait("the step", lambda: daemon.jobs.all()[0].state in ("done", "failed"), size.timeout_s, report_progress)
+        job = daemon.jobs.all()[0]
+        vehicle.next_segment()  # and the vehicle drives off again
+        _wait("the next drive", lambda: daemon.session.vehicle_state is not None
+              and daemon.session.vehicle_state.gear == "D", 120)
+        status = daemon.status()
+    finally:
+        stop.set()
+        thread.join()
+        daemon.shutdown()
+    if job.state != "done":
+        raise EdgeOmenError(f"the step did not commit: {(job.result or {}).get('reason')}",
+                            "see `edge-omen --config vehicle.toml jobs show 1`")
+    committed = daemon.registry.model_path(job.model)
+
+    say("[4/5] the contrast: the same step with plain fine-tuning (same data, same epochs)")
+    contrast = run_step(StepSpec(model=base_model, new=data["new"], new_classes=(NEW_CLASS,), replay=[],
+                                 replay_labels=None, workdir=workdir / "contrast", method="forgetting",
+                                 epochs_stage1=size.epochs[0], epochs_stage2=size.epochs[1]))
+
+    say(f"[5/5] scoring all three models on {len(data['test'])} held-out test drives")
+    rows, pictures = _score(workdir, {"before (base model)": base_model, "OMEN (committed on the vehicle)": committed,
+                                      "plain fine-tuning": contrast.checkpoint}, data["test"])
+    before_car = rows[0]["car"]
+    for r in rows:
+        r["FPP_car"] = (before_car - r["car"]) * 100.0 if r is not rows[0] else 0.0
+    result = {
+        "size": size.name, "workdir": str(workdir), "wall_s": round(time.monotonic() - t0, 1),
+        "model": {"version": job.model, "state": daemon.registry.slot(job.model).state,
+                  "classes": list(daemon.registry.slot(job.model).classes)},
+        "buffer": {"size": status["buffer"]["size"], "target": size.buffer},
+        "gate": (job.result or {}).get("gate"), "trial": (job.result or {}).get("trial"),
+        "step": (job.result or {}).get("step", {}).get("phase_seconds"),
+        "table": rows, "contrast": rows[2], "pictures": pictures,
+        "inspect": [f"edge-omen --config {workdir / 'vehicle.toml'} {c}" for c in
+                    ("status", "model ls", "buffer ls", "jobs ls", "store ls", "store du")],
+    }
+    durable.atomic_write_json(workdir / "result.json", result)
+    durable.atomic_write(workdir / "table.md", table_markdown(rows))
+    return result
+
+
+def _fleet_masks(fleet: Path, sequences: list[Path]) -> list[Path]:
+    from .continual.masks import ground_truth_masks
+    from .store.store import file_sha256
+
+    folder = durable.make_dirs(fleet / "masks")
+    return [ground_truth_masks(p, ["car"], folder / f"{file_sha256(p)}.npz") for p in sequences]
+
+
+def _shipped_segmenter() -> Path | None:
+    from .config import SegmentConfig
+
+    path = SegmentConfig().model
+    return Path(path) if path and Path(path).exists() else None
+
+
+def _score(workdir: Path, models: dict[str, Path], test: list[Path]) -> tuple[list[dict[str, Any]], list[str]]:
+    from .model.checkpoint import load_checkpoint
+    from .model.inference import predict_sequence
+    from .train.evaluation import evaluate_model
+    from .viz.bev import draw_bev
+
+    rows, pictures = [], []
+    for i, (name, path) in enumerate(models.items()):
+        model = load_checkpoint(path)[0]
+        s = evaluate_model(model, test, classes=["car", NEW_CLASS]).summary()
+        rows.append({"model": name, "car": s["car"]["mAP_f"], NEW_CLASS: s[NEW_CLASS]["mAP_f"],
+                     "All": s["All"]["mAP_f"], "car_AP": s["car"]["AP"], f"{NEW_CLASS}_AP": s[NEW_CLASS]["AP"]})
+        frames = list(predict_sequence(model, test[0]))
+        kf, preds = frames[len(frames) // 2]
+        img = draw_bev(kf.boxes or (), preds, title=f"{name}: {test[0].stem} keyframe {kf.index}")
+        out = workdir / f"bev-{i}.png"
+        cv2.imwrite(str(out), img)
+        pictures.append(str(out))
+    return rows, pictures
+
+
+def table_markdown(rows: list[dict[str, Any]]) -> str:
+    pct = lambda v: "—" if v != v else f"{v * 100:.1f}"  # noqa: E731
+    lines = ["| model | car mAP_f | pedestrian mAP_f | All mAP_f | FPP (car, points) |", "|---|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['model']} | {pct(r['car'])} | {pct(r[NEW_CLASS])} | {pct(r['All'])} | {r['FPP_car']:.1f} |")
+    return "\n".join(lines) + "\n"
+
