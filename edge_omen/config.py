@@ -192,6 +192,9 @@ class DaemonConfig:
     hold_s: float = _bounded(30.0, 0.0, 3600.0, "parked this long before a step starts")
     preempt_timeout_s: float = _bounded(60.0, 1.0, 3600.0, "the trainer must checkpoint and stop within this")
     tick_s: float = _bounded(1.0, 0.05, 60.0, "main loop period")
+    # process: the daemon runs the trainer as its child; systemd: it writes <state_dir>/jobs/request and
+    # edge-omen-trainer.path starts edge-omen-trainer.service (its own memory cap and idle scheduling)
+    trainer_launch: Literal["process", "systemd"] = "process"
     trainer_nice: int = _bounded(19, 0, 19, "CPU niceness of the trainer process")
     memory_budget_mb: int = _bounded(4096, 64, 1_000_000, "the trainer's peak resident memory")
     gate_max_fpp: float = _bounded(5.0, 0.0, 100.0, "old classes' mAP_f may drop by at most this (points)")

@@ -48,7 +48,7 @@ from .notify import Notifier
 from .outbox import report
 from .parked import ParkedRule, Verdict
 from .registry import Registry
-from .trainer import EXIT_FAILED, jobs_for, registry_for
+from .trainer import EXIT_FAILED, REQUEST_FILE, STOP_FILE, control_dir, jobs_for, registry_for
 
 log = logging.getLogger("edge_omen.daemon")
 
@@ -219,7 +219,7 @@ class Daemon:
     def _manage_trainer(self, verdict: Verdict) -> None:
         t = self.trainer
         if t is not None:
-            code = t.proc.poll() if t.proc is not None else (None if _alive(self.jobs.get(t.job_id).pid) else 0)
+            code = t.proc.poll() if t.proc is not None else self._unit_exit(t)
             if code is not None:
                 self._trainer_exited(t, code)
             elif not verdict.parked and t.preempt_deadline is None:
@@ -233,6 +233,13 @@ class Daemon:
                 self._launch(job.id)
 
     def _launch(self, job_id: int) -> None:
+        if self.cfg.daemon.trainer_launch == "systemd":
+            ctl = durable.make_dirs(control_dir(self.cfg))
+            durable.durable_unlink(ctl / STOP_FILE)
+            durable.atomic_write(ctl / REQUEST_FILE, f"{job_id}\n")  # edge-omen-trainer.path starts the unit
+            self.trainer = Trainer(job_id, None, time.monotonic())
+            self._event(f"trainer_requested job={job_id}")
+            return
         cmd = self.trainer_command or [sys.executable, "-m", "edge_omen"]
         if self.config_path:
             cmd = [*cmd, "--config", self.config_path]
@@ -247,9 +254,19 @@ class Daemon:
         self.trainer = Trainer(job_id, proc, time.monotonic())
         self._event(f"trainer_started job={job_id} pid={proc.pid}")
 
+    def _unit_exit(self, t: Trainer) -> int | None:
+        """The trainer unit's outcome, read from its job row (None while it is starting or running)."""
+        job = self.jobs.get(t.job_id)
+        if (control_dir(self.cfg) / REQUEST_FILE).exists() or (job.state == "running" and _alive(job.pid)):
+            return None  # not started yet, or still at it
+        if job.state == "running":
+            return -1  # it died without saying why
+        return {"preempted": EXIT_INTERRUPTED, "failed": EXIT_FAILED}.get(job.state, EXIT_OK)
+
     def _preempt(self, why: str) -> None:
         t = self.trainer
         assert t is not None
+        durable.atomic_write(durable.make_dirs(control_dir(self.cfg)) / STOP_FILE, f"{t.job_id}\n")
         pid = t.proc.pid if t.proc is not None else self.jobs.get(t.job_id).pid
         if pid:
             try:

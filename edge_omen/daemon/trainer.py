@@ -21,6 +21,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from .. import durable
 from ..config import Config
 from ..errors import EXIT_INTERRUPTED, EXIT_OK, EdgeOmenError, Interrupted
 from ..packs.ingest import pack_dir
@@ -185,18 +186,41 @@ class _Progress:
             self.last, self.last_ns = (phase, fraction), now
 
 
+REQUEST_FILE = "request"  # in <state_dir>/jobs: the daemon asks edge-omen-trainer.path for a trainer
+STOP_FILE = "stop"  # ... and asks a running trainer to checkpoint and stop
+STOP_POLL_S = 1.0
+
+
+def control_dir(cfg: Config) -> Path:
+    return cfg.paths.state_dir.expanduser() / "jobs"
+
+
+def _watch_stop_file(path: Path, stop: threading.Event) -> None:
+    """SIGTERM may not cross the units' boundaries: the daemon's stop file always does."""
+    while not stop.wait(STOP_POLL_S):
+        if path.exists():
+            stop.set()
+
+
 def main(cfg: Config, job_id: int | None) -> int:
-    """`edge-omen trainer`: run the given job, or the next runnable one."""
+    """`edge-omen trainer`: run the given job, or the running or next runnable one."""
+    ctl = control_dir(cfg)
     store = Store.from_config(cfg)
     jobs = jobs_for(cfg, store)
     job = jobs.get(job_id) if job_id is not None else (jobs.running() or jobs.next_runnable())
+    if job is not None and job.state != "running":
+        jobs.start(job.id, os.getpid())  # before the request goes, so the daemon never sees neither
     store.close()
+    durable.durable_unlink(ctl / REQUEST_FILE)  # taken: the .path unit must not start another
     if job is None:
         log.info("event=trainer_idle reason=no runnable job")
         return EXIT_OK
+    durable.durable_unlink(ctl / STOP_FILE)
     stop = threading.Event()
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    threading.Thread(target=_watch_stop_file, args=(ctl / STOP_FILE, stop), daemon=True).start()
     try:
         return run_job(cfg, job.id, stop)
     finally:
+        stop.set()
         signal.signal(signal.SIGTERM, previous)

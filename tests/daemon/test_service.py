@@ -1,5 +1,6 @@
 import json
 import shutil
+import subprocess
 import time
 
 import pytest
@@ -88,4 +89,35 @@ def test_a_rejected_pack_shows_in_status_and_outbox(daemon_config, fleet, tmp_pa
         assert json.loads((cfg.packs.outbox / "rejected-base.pack.json").read_text())["code"] == "unknown_key"
         assert (cfg.packs.quarantine_dir / "base.pack.reason.json").exists()
     finally:
+        d.shutdown()
+
+
+def test_systemd_launch_writes_a_request_and_a_stop_file(daemon_config, tmp_path):
+    import dataclasses
+
+    from edge_omen.daemon.trainer import REQUEST_FILE, STOP_FILE, control_dir
+
+    cfg, sets = daemon_config
+    cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, trainer_launch="systemd"))
+    d = Daemon(cfg, None, sets, notifier=Notifier({}))
+    d.start()
+    try:
+        d.store.catalog.db.execute("INSERT INTO packs (pack_id, issuer, version, kind, state, classes, manifest, "
+                                   "file_sha256, received_ns) VALUES ('p', 'k', 2, 'class', 'queued', '[]', '{}', '', 0)")
+        job = d.jobs.create("p")
+        d._launch(job.id)
+        ctl = control_dir(cfg)
+        assert (ctl / REQUEST_FILE).read_text() == f"{job.id}\n"
+        assert d._unit_exit(d.trainer) is None  # requested, not started yet
+        (ctl / REQUEST_FILE).unlink()  # as the unit's trainer does once it has marked the job running
+        stand_in = subprocess.Popen(["sleep", "60"])  # the unit's trainer process
+        d.jobs.start(job.id, stand_in.pid)
+        assert d._unit_exit(d.trainer) is None  # running
+        d._preempt("test")
+        assert stand_in.wait(timeout=10) == -15  # SIGTERM reached it
+        assert (ctl / STOP_FILE).read_text() == f"{job.id}\n"
+        d.jobs.update(job.id, state="preempted", pid=None)
+        assert d._unit_exit(d.trainer) == 75
+    finally:
+        d.trainer = None
         d.shutdown()
