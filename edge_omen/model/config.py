@@ -46,6 +46,8 @@ class ModelConfig:
     future_steps: int = 12  # T, at 2 Hz: 6 s
     motion_layers: int = 2  # blocks of (history attention, agent-agent attention, FFN)
     motion_interaction_agents: int = 32  # every agent attends to the top-M agents by score
+    # --- training-only ---------------------------------------------------------------------------------
+    dense_aux: bool = True  # the dense heatmap + depth head on the image features (auxiliary.py)
     # --- misc --------------------------------------------------------------------------------------------
     max_range_m: float = 60.0  # scale of positions in the anchor embedding; anchors are clamped to it
 

@@ -195,6 +195,14 @@ def total_loss(out: FrameOutput, targets: list[Targets], with_motion: bool, norm
     norm = norm or LossNorm.of(targets, denoising.groups if denoising else 0, MAX_DN_LABELS)
     det, matches = detection_loss(out, targets, norm)
     parts = {"cls": W_CLS * det["cls"], "box": W_BOX * det["box"], "cns": W_CNS * det["cns"], "yns": W_YNS * det["yns"]}
+    if out.dense:
+        from .auxiliary import W_DEPTH, W_HEAT, dense_loss
+
+        assert out.lidar2img is not None
+        dense = dense_loss(out.dense, [t.boxes for t in targets], [t.weights for t in targets], out.lidar2img,
+                           out.image_hw, norm.detection)
+        parts["dense_heat"] = W_HEAT * dense["dense_heat"]
+        parts["dense_depth"] = W_DEPTH * dense["dense_depth"]
     if denoising is not None and out.dn_boxes:
         dn = denoising_loss(out, targets, denoising, norm)
         parts["dn_cls"] = W_CLS * dn["dn_cls"]

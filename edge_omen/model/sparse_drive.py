@@ -22,6 +22,7 @@ import torch
 import torch.nn as nn
 
 from .anchors import AnchorEncoder, default_motion_anchors, ring_anchors
+from .auxiliary import DenseHead
 from .config import ModelConfig
 from .decoder import CNS, PRIOR_LOGIT, DecoderLayer
 from .encoder import ImageEncoder
@@ -60,6 +61,9 @@ class FrameOutput:
     motion_query: torch.Tensor | None = None  # (B, N, D)
     dn_boxes: list[torch.Tensor] = field(default_factory=list)  # per layer (B, Q, 11): denoising queries, if any
     dn_cls: list[torch.Tensor] = field(default_factory=list)  # per layer (B, Q, C)
+    dense: list[torch.Tensor] = field(default_factory=list)  # auxiliary maps per level (B*N_cam, 2, H_l, W_l)
+    lidar2img: torch.Tensor | None = None  # (B, N_cam, 4, 4) the projections the dense maps were made with
+    image_hw: tuple[int, int] = (0, 0)
 
 
 class SparseDrive(nn.Module):
@@ -82,15 +86,17 @@ class SparseDrive(nn.Module):
         self.anchor_encoder = AnchorEncoder(cfg)
         self.layers = nn.ModuleList(DecoderLayer(cfg, c, temporal=i > 0) for i in range(cfg.num_decoder_layers))
         self.motion = MotionHead(cfg, torch.as_tensor(motion_anchors))
+        self.dense = DenseHead(cfg) if cfg.dense_aux else None  # training only
 
     @property
     def image_hw(self) -> tuple[int, int]:
         return self.cfg.image_height, self.cfg.image_width
 
     def forward(self, frame: FrameInput, state: BankState | None = None, with_motion: bool = True,
-                denoising: Denoising | None = None) -> tuple[FrameOutput, BankState]:
-        """One keyframe. `denoising` (training, stage 1) appends noisy label queries after the N normal ones;
-        their outputs come back in dn_boxes / dn_cls and take no part in anything else."""
+                denoising: Denoising | None = None, dense: bool = False) -> tuple[FrameOutput, BankState]:
+        """One keyframe. Training extras (stage 1): `denoising` appends noisy label queries after the N normal
+        ones, their outputs come back in dn_boxes / dn_cls and take no part in anything else; `dense` runs
+        the auxiliary dense head on the image features."""
         b = frame.images.shape[0]
         n = self.cfg.num_anchors
         maps = self.encoder(frame.images)  # [(B*N_cam, F, H_l, W_l)] x levels
@@ -129,6 +135,8 @@ class SparseDrive(nn.Module):
         history = self.bank.history(state, carried, b)
         out = FrameOutput(boxes=boxes, cls=clss, quality=quals, feature=feature, score=score,
                           track_id=torch.empty(0), keypoints=keypoints, dn_boxes=dn_boxes, dn_cls=dn_cls)
+        if dense and self.dense is not None:
+            out.dense, out.lidar2img, out.image_hw = self.dense(maps), lidar2img, self.image_hw
         if with_motion:
             hist_feature, hist_anchor, hist_valid = history
             hist_embed = self.anchor_encoder(hist_anchor)  # (B, N, H, D)

@@ -58,6 +58,7 @@ class TrainConfig:
     stage1_time_share: float = 0.75  # of max_minutes, when both stages run
     snapshot_every_min: float = 0.0  # 0: no snapshots
     denoising_groups: int = 3  # stage 1 query denoising (annotated labels only); 0: off
+    dense_aux: bool = True  # stage 1 dense heatmap + depth supervision of the image features (if the model has it)
     clock: Literal["wall", "cpu"] = "wall"  # what max_minutes and snapshots count (cpu: CPU seconds / threads)
 
     def epochs(self, stage: Stage) -> int:
@@ -182,7 +183,8 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
                         for m, rows in enumerate(micro_rows):
                             sub = [targets[r] for r in rows]
                             dn = make_denoising(sub, dn_groups) if dn_groups else None
-                            out, states[m] = model(frame.select(rows), states[m], with_motion=with_motion, denoising=dn)
+                            out, states[m] = model(frame.select(rows), states[m], with_motion=with_motion, denoising=dn,
+                                                   dense=cfg.dense_aux and stage == 1)
                             loss, p = total_loss(out, sub, with_motion, norm, dn)
                             finite = finite and bool(torch.isfinite(loss))
                             if finite:
