@@ -4,8 +4,8 @@ Stage 1 (detection and tracking, the motion head frozen) runs on the step's own 
 (everything) on those plus the replay buffer, mixed by `mixing.ReplayMixSampler`. The optimiser step is
 the training loop's (edge_omen.train.loop): one step per keyframe, B clips per batch, the bank state of
 frame f-1 (detached) feeding frame f and reset at each clip, the model's losses with per-label weights,
-AdamW with weight decay, linear warm-up then cosine decay, gradient clipping, query denoising in stage 1
-from annotated labels only (model/denoising.py: never from pseudo-labels or label sets). What this adds:
+AdamW with weight decay, linear warm-up then cosine decay, gradient clipping, and in stage 1 query denoising from annotated labels only (model/denoising.py: never
+from pseudo-labels or label sets) and the dense auxiliary head (model/auxiliary.py). What this adds:
 any batch plan (a sampler's `batches(epoch)`), a teacher for LwF, and a resume file.
 
 Resume file (`save_checkpoint` format, written atomically every `checkpoint_every` steps and when
@@ -54,6 +54,7 @@ class StageConfig:
     warmup_steps: int = 200  # capped at a tenth of the stage
     checkpoint_every: int = 200  # optimiser steps between resume files
     denoising_groups: int = 3  # stage 1 query denoising from annotated labels only (never pseudo-labels); 0: off
+    dense_aux: bool = True  # stage 1 dense heatmap + depth supervision of the image features (if the model has it)
     seed: int = 0  # of the denoising noise
 
 
@@ -156,7 +157,8 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
                 for m, mrows in enumerate(micro_rows):
                     sub = [targets[r] for r in mrows]
                     dn = make_denoising(sub, dn_groups, generator=noise) if dn_groups else None
-                    out, states[m] = model(frame.select(mrows), states[m], with_motion=with_motion, denoising=dn)
+                    out, states[m] = model(frame.select(mrows), states[m], with_motion=with_motion, denoising=dn,
+                                           dense=cfg.dense_aux and stage == 1)
                     loss, p = total_loss(out, sub, with_motion, norm, dn)
                     if t_out is not None and rows is not None:
                         d, dp = distill_loss(out, t_out, sub, [rows[r] for r in mrows], mrows, with_motion, pairs)
