@@ -59,15 +59,38 @@ def test_gate_failure_rolls_back(vehicle):
     assert snap["last_job"]["reason"].startswith("gate:")
 
 
-def test_trial_failure_rolls_back(vehicle):
-    cfg, store, reg, jobs, job, staged = vehicle
+def _biased(path, classes, bias):
+    """A tiny model whose every anchor is (bias > 0) or is not (bias < 0) a confident detection."""
+    import torch
+
+    from edge_omen.model.checkpoint import CheckpointMeta, save_checkpoint
+    from edge_omen.model.config import preset
+    from edge_omen.model.decoder import CNS
+    from edge_omen.model.sparse_drive import SparseDrive
+
+    torch.manual_seed(0)
+    model = SparseDrive(preset("tiny"), list(classes))
+    with torch.no_grad():
+        for layer in model.layers:
+            layer.refine.cls[-1].bias.fill_(bias)
+            layer.refine.quality[-1].bias[CNS] = bias
+    save_checkpoint(path, model, CheckpointMeta(list(classes), {}))
+    return path
+
+
+def test_trial_failure_rolls_back(vehicle, tmp_path):
+    cfg, store, reg, jobs, job, _ = vehicle
+    # the active model sees cars everywhere; the new one sees nothing: it cannot agree
+    seeing = reg.stage(_biased(tmp_path / "seeing.pt", ("car",), 3.0), source={}, parent="v0001")
+    reg.commit(seeing.version)
+    staged = reg.stage(_biased(tmp_path / "blind.pt", ("car", "pedestrian"), -8.0), source={}, parent=seeing.version)
     strict = load_config(env={}, overrides=[f"paths.state_dir={cfg.paths.state_dir}", f"store.root={cfg.store.root}",
                                             f"packs.outbox={cfg.packs.outbox}", "daemon.trial_sequences=1",
-                                            "daemon.trial_max_latency_ratio=1.0", "daemon.trial_min_agreement=1.0"])
+                                            "daemon.trial_min_agreement=0.5", "daemon.trial_max_latency_ratio=10"])
     reg.mark(staged.version, "TRIAL")
     jobs.update(job.id, phase="trial", model=staged.version, result={"step": {"buffer": []}})
     assert run_job(strict, job.id, threading.Event()) == 1
     job = jobs.get(job.id)
-    assert job.state == "failed" and job.result["reason"].startswith("trial:")
-    assert reg.active_version() == "v0001" and reg.slot(staged.version).state == "ROLLED_BACK"
+    assert job.state == "failed" and job.result["reason"].startswith("trial: the new model agrees on 0%")
+    assert reg.active_version() == seeing.version and reg.slot(staged.version).state == "ROLLED_BACK"
     assert json.loads((cfg.packs.outbox / "ped-1.json").read_text())["trial"]["keyframes"] == 6
