@@ -34,7 +34,7 @@ from ..model.instance_bank import BankState
 from ..model.losses import LossNorm, total_loss
 from ..model.sparse_drive import SparseDrive
 from ..train.data import ClipDataset, collate
-from ..train.loop import MAX_BAD_STEPS, Stage, TrainingDiverged, lr_factor, stage_parameters
+from ..train.loop import MAX_BAD_STEPS, Stage, TrainingDiverged, keep_tracks, lr_factor, stage_parameters
 from ..train.sampler import ClipId
 from .distill import distill_loss, with_teacher_labels
 
@@ -157,9 +157,11 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
                 for m, mrows in enumerate(micro_rows):
                     sub = [targets[r] for r in mrows]
                     dn = make_denoising(sub, dn_groups, generator=noise) if dn_groups else None
-                    out, states[m] = model(frame.select(mrows), states[m], with_motion=with_motion, denoising=dn,
+                    prev = states[m]
+                    out, states[m] = model(frame.select(mrows), prev, with_motion=with_motion, denoising=dn,
                                            dense=cfg.dense_aux and stage == 1)
-                    loss, p = total_loss(out, sub, with_motion, norm, dn)
+                    loss, p = total_loss(out, sub, with_motion, norm, dn, None if prev is None else prev.gt_track)
+                    keep_tracks(states[m], out, sub)
                     if t_out is not None and rows is not None:
                         d, dp = distill_loss(out, t_out, sub, [rows[r] for r in mrows], mrows, with_motion, pairs)
                         loss = loss + d

@@ -100,7 +100,9 @@ def load_checkpoint(path: str | os.PathLike[str]) -> tuple[SparseDrive, Checkpoi
     """-> (model in eval mode, metadata, extra state)."""
     obj = _read(path)
     meta = CheckpointMeta.from_dict(json.loads(obj["meta"]), path)
-    cfg = ModelConfig.from_dict(meta.model_config)
+    fields = dict(meta.model_config)
+    fields.setdefault("dense_aux", False)  # written before the training-only dense head existed
+    cfg = ModelConfig.from_dict(fields)
     state = {k: (v.float() if v.is_floating_point() else v) for k, v in obj["state_dict"].items()}
     anchors = state.get("bank.anchor")
     motion = state.get("motion.anchors")

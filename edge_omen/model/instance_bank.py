@@ -37,6 +37,8 @@ class BankState:
     timestamp: torch.Tensor  # (B,) float64 seconds
     ego_pose: torch.Tensor  # (B, 4, 4) float64, base_link in map
     next_track_id: torch.Tensor  # (B,) int64
+    source_slot: torch.Tensor  # (B, N_t) int64: the slot of the caching frame each carried instance came from
+    gt_track: torch.Tensor  # (B, N_t) int64: training only, the label track each one was matched to (-1: none)
 
     def select(self, rows: torch.Tensor) -> BankState:
         """The state of some batch elements only (e.g. one micro-batch)."""
@@ -146,5 +148,7 @@ class InstanceBank(nn.Module):
             timestamp=timestamp.double().clone(),
             ego_pose=ego_pose.double().clone(),
             next_track_id=next_id,
+            source_slot=idx,
+            gt_track=torch.full((b, nt), -1, dtype=torch.long),
         )
         return new_state, track_id

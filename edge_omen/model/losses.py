@@ -23,7 +23,7 @@ import torch.nn.functional as F
 
 from .box import COS_YAW, SIN_YAW, X, Z
 from .decoder import CNS, YNS
-from .matching import FOCAL_ALPHA, FOCAL_GAMMA, match_batch
+from .matching import FOCAL_ALPHA, FOCAL_GAMMA, forced_pairs, match_batch, track_keys
 from .sparse_drive import FrameOutput
 
 if TYPE_CHECKING:
@@ -103,17 +103,19 @@ def _cat_targets(targets: list[Targets], b: torch.Tensor, g: torch.Tensor, field
     return flat[offsets[b] + g]
 
 
-def detection_loss(out: FrameOutput, targets: list[Targets], norm: LossNorm
+def detection_loss(out: FrameOutput, targets: list[Targets], norm: LossNorm,
+                   forced: list[tuple[torch.Tensor, torch.Tensor]] | None = None
                    ) -> tuple[dict[str, torch.Tensor], list[tuple[torch.Tensor, torch.Tensor]]]:
-    """Summed over decoder layers -> ({cls, box, cns, yns}, the last layer's matches)."""
+    """Summed over decoder layers -> ({cls, box, cns, yns}, the last layer's matches). `forced` pairs
+    (carried slot, label) apply from the second layer on, where slots 0..N_t-1 are the carried ones."""
     denom = max(norm.detection, 1.0)
     dims = out.boxes[0].new_tensor(BOX_DIMS)
     labels = [t.labels for t in targets]
     gt_boxes = [t.boxes for t in targets]
     total = {k: out.boxes[0].new_zeros(()) for k in ("cls", "box", "cns", "yns")}
     matches: list[tuple[torch.Tensor, torch.Tensor]] = []
-    for boxes, cls, quality in zip(out.boxes, out.cls, out.quality):
-        matches = match_batch(cls, boxes, labels, gt_boxes)
+    for layer, (boxes, cls, quality) in enumerate(zip(out.boxes, out.cls, out.quality)):
+        matches = match_batch(cls, boxes, labels, gt_boxes, forced if layer else None)
         b, p, g = _gather_matches(matches)
         w = _cat_targets(targets, b, g, "weights")  # (K,)
         target = torch.zeros_like(cls)  # (B, N, C)
@@ -190,10 +192,18 @@ def denoising_loss(out: FrameOutput, targets: list[Targets], dn: Denoising, norm
 
 
 def total_loss(out: FrameOutput, targets: list[Targets], with_motion: bool, norm: LossNorm | None = None,
-               denoising: Denoising | None = None) -> tuple[torch.Tensor, dict[str, float]]:
-    """The weighted sum that is back-propagated, and every component (weighted) as floats for logging."""
+               denoising: Denoising | None = None, carried_tracks: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, dict[str, float]]:
+    """The weighted sum that is back-propagated, and every component (weighted) as floats for logging.
+
+    carried_tracks (B, N_t): the track key each carried slot was matched to in the previous frame (from
+    BankState.gt_track); with it, those slots keep their tracks (matching.py). Sets out.matches."""
     norm = norm or LossNorm.of(targets, denoising.groups if denoising else 0, MAX_DN_LABELS)
-    det, matches = detection_loss(out, targets, norm)
+    forced = None
+    if carried_tracks is not None and out.carried is not None:
+        forced = forced_pairs(carried_tracks, out.carried, [track_keys(t.track_id, t.from_annotation) for t in targets])
+    det, matches = detection_loss(out, targets, norm, forced)
+    out.matches = matches
     parts = {"cls": W_CLS * det["cls"], "box": W_BOX * det["box"], "cns": W_CNS * det["cns"], "yns": W_YNS * det["yns"]}
     if out.dense:
         from .auxiliary import W_DEPTH, W_HEAT, dense_loss

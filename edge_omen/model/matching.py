@@ -37,19 +37,64 @@ def cost_matrix(logits: torch.Tensor, boxes: torch.Tensor, labels: torch.Tensor,
     return torch.nan_to_num(cost, nan=1e6, posinf=1e6, neginf=-1e6)
 
 
+FORCED = -1e6  # cost of a forced pair: the assignment always takes it
+
+
 @torch.no_grad()
-def hungarian(logits: torch.Tensor, boxes: torch.Tensor, labels: torch.Tensor, gt_boxes: torch.Tensor
-              ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One batch element -> (prediction indices, label indices), both (min(N, M),) int64."""
+def hungarian(logits: torch.Tensor, boxes: torch.Tensor, labels: torch.Tensor, gt_boxes: torch.Tensor,
+              forced: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """One batch element -> (prediction indices, label indices), both (min(N, M),) int64.
+
+    forced: (prediction idx, label idx) pairs that must be assigned (disjoint), e.g. carried instances
+    and the tracks they were matched to in the previous frame."""
     if len(labels) == 0:
         empty = torch.empty(0, dtype=torch.long)
         return empty, empty
-    cost = cost_matrix(logits.float(), boxes.float(), labels, gt_boxes.float()).numpy()
-    rows, cols = linear_sum_assignment(cost)
+    cost = cost_matrix(logits.float(), boxes.float(), labels, gt_boxes.float())
+    if forced is not None and len(forced[0]):
+        cost[forced[0], forced[1]] = FORCED
+    rows, cols = linear_sum_assignment(cost.numpy())
     return torch.as_tensor(rows, dtype=torch.long), torch.as_tensor(cols, dtype=torch.long)
 
 
 def match_batch(logits: torch.Tensor, boxes: torch.Tensor, labels: list[torch.Tensor],
-                gt_boxes: list[torch.Tensor]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+                gt_boxes: list[torch.Tensor], forced: list[tuple[torch.Tensor, torch.Tensor]] | None = None
+                ) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """(B, N, C), (B, N, 11) and per-element labels/boxes -> per element (pred idx, gt idx)."""
-    return [hungarian(logits[b].detach(), boxes[b].detach(), labels[b], gt_boxes[b]) for b in range(len(labels))]
+    return [hungarian(logits[b].detach(), boxes[b].detach(), labels[b], gt_boxes[b], forced[b] if forced else None)
+            for b in range(len(labels))]
+
+
+# --- track-consistent assignment (training) ------------------------------------------------------------
+# A carried instance that was matched to a label track in the previous frame is assigned to the same track
+# again when that track is still labelled [MOTR's track queries]. Without this the Hungarian assignment is
+# free to hand the object to a fresh query and push its carried instance to background, and the model
+# learns to re-detect every object from scratch each frame: track ids (and the motion head's history, which
+# rides with the carried slots) change at every keyframe.
+
+
+def track_keys(track_id: torch.Tensor, from_annotation: torch.Tensor | None) -> torch.Tensor:
+    """Label track ids made unique across label sources: annotations 2k, label sets 2k + 1."""
+    src = torch.zeros_like(track_id) if from_annotation is None else (~from_annotation).long()
+    return track_id * 2 + src
+
+
+def forced_pairs(carried_tracks: torch.Tensor, carried_valid: torch.Tensor, keys: list[torch.Tensor]
+                 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """carried_tracks (B, N_t): the previous frame's matched track key of each carried slot (-1: none);
+    keys: per element (M,) track keys of this frame's labels -> per element (slot idx, label idx)."""
+    out = []
+    for b, k in enumerate(keys):
+        tracks = carried_tracks[b] if bool(carried_valid[b]) else torch.full_like(carried_tracks[b], -1)
+        hit = (tracks[:, None] == k[None, :]) & (tracks[:, None] >= 0)  # (N_t, M)
+        slot, label = torch.nonzero(hit, as_tuple=True)
+        out.append((slot, label))
+    return out
+
+
+def matched_keys(matches: list[tuple[torch.Tensor, torch.Tensor]], keys: list[torch.Tensor], n: int) -> torch.Tensor:
+    """Per element, the track key each of the N slots was matched to (-1: none) -> (B, N)."""
+    out = torch.full((len(matches), n), -1, dtype=torch.long)
+    for b, (p, g) in enumerate(matches):
+        out[b, p] = keys[b][g]
+    return out

@@ -64,6 +64,8 @@ class FrameOutput:
     dense: list[torch.Tensor] = field(default_factory=list)  # auxiliary maps per level (B*N_cam, 2, H_l, W_l)
     lidar2img: torch.Tensor | None = None  # (B, N_cam, 4, 4) the projections the dense maps were made with
     image_hw: tuple[int, int] = (0, 0)
+    carried: torch.Tensor | None = None  # (B,) bool: slots 0..N_t-1 hold carried instances (None: first frame)
+    matches: list[tuple[torch.Tensor, torch.Tensor]] | None = None  # set by losses.total_loss: last layer's pairs
 
 
 class SparseDrive(nn.Module):
@@ -135,6 +137,7 @@ class SparseDrive(nn.Module):
         history = self.bank.history(state, carried, b)
         out = FrameOutput(boxes=boxes, cls=clss, quality=quals, feature=feature, score=score,
                           track_id=torch.empty(0), keypoints=keypoints, dn_boxes=dn_boxes, dn_cls=dn_cls)
+        out.carried = None if carried is None else carried.valid
         if dense and self.dense is not None:
             out.dense, out.lidar2img, out.image_hw = self.dense(maps), lidar2img, self.image_hw
         if with_motion:

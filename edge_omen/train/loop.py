@@ -26,8 +26,10 @@ from ..errors import BadInput, EdgeOmenError
 from ..model.anchors import kmeans_anchors, kmeans_motion_anchors
 from ..model.config import ModelConfig
 from ..model.denoising import make_denoising
-from ..model.losses import LossNorm, total_loss
-from ..model.sparse_drive import SparseDrive
+from ..model.instance_bank import BankState
+from ..model.losses import LossNorm, Targets, total_loss
+from ..model.matching import matched_keys, track_keys
+from ..model.sparse_drive import FrameOutput, SparseDrive
 from .data import ClipDataset, collate
 from .sampler import ClipSampler
 
@@ -89,6 +91,14 @@ def lr_factor(progress: float, step: int, warmup_steps: int) -> float:
     warm = min(1.0, (step + 1) / max(warmup_steps, 1))
     cos = MIN_LR_RATIO + (1 - MIN_LR_RATIO) * 0.5 * (1 + math.cos(math.pi * min(max(progress, 0.0), 1.0)))
     return warm * cos
+
+
+def keep_tracks(state: BankState, out: FrameOutput, targets: list[Targets]) -> None:
+    """Record in the next frame's state which label track each carried instance was matched to."""
+    assert out.matches is not None
+    keys = [track_keys(t.track_id, t.from_annotation) for t in targets]
+    slot_keys = matched_keys(out.matches, keys, out.score.shape[1])  # (B, N)
+    state.gt_track = slot_keys.gather(1, state.source_slot)
 
 
 def peak_rss_mb() -> float:
@@ -183,9 +193,11 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
                         for m, rows in enumerate(micro_rows):
                             sub = [targets[r] for r in rows]
                             dn = make_denoising(sub, dn_groups) if dn_groups else None
-                            out, states[m] = model(frame.select(rows), states[m], with_motion=with_motion, denoising=dn,
+                            prev = states[m]
+                            out, states[m] = model(frame.select(rows), prev, with_motion=with_motion, denoising=dn,
                                                    dense=cfg.dense_aux and stage == 1)
-                            loss, p = total_loss(out, sub, with_motion, norm, dn)
+                            loss, p = total_loss(out, sub, with_motion, norm, dn, None if prev is None else prev.gt_track)
+                            keep_tracks(states[m], out, sub)
                             finite = finite and bool(torch.isfinite(loss))
                             if finite:
                                 loss.backward()

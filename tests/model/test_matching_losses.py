@@ -119,3 +119,27 @@ def test_empty_frame_is_all_background():
     out = _output([[0, 0, 0], [5, 0, 0]])
     loss, parts = total_loss(out, [Targets.empty(4)], with_motion=True)
     assert parts["box"] == 0.0 and parts["cls"] > 0 and torch.isfinite(loss)
+
+
+def test_a_carried_slot_keeps_its_track_over_a_nearer_fresh_query():
+    from edge_omen.model.matching import forced_pairs, matched_keys, track_keys
+
+    # slot 0 is a carried instance that was matched to label track 7 last frame; slot 2 is a fresh query
+    # sitting right on this frame's box of track 7: free matching gives the object to slot 2
+    preds = [[3, 0, 0], [30, 0, 0], [0, 0, 0]]
+    gts = [[0, 0, 0], [30.2, 0, 0]]
+    logits, labels = torch.zeros(3, 1), torch.zeros(2, dtype=torch.long)
+    rows, cols = hungarian(logits, _boxes(preds), labels, _boxes(gts))
+    assert dict(zip(cols.tolist(), rows.tolist()))[0] == 2
+    keys = track_keys(torch.tensor([7, 9]), torch.tensor([True, True]))
+    assert keys.tolist() == [14, 18]
+    carried = torch.tensor([[14, -1]])  # (B=1, N_t=2): the previous frame's matched key per carried slot
+    forced = forced_pairs(carried, torch.tensor([True]), [keys])
+    assert [t.tolist() for t in forced[0]] == [[0], [0]]
+    rows, cols = hungarian(logits, _boxes(preds), labels, _boxes(gts), forced[0])
+    assert dict(zip(cols.tolist(), rows.tolist())) == {0: 0, 1: 1}
+    # a reset bank (carried invalid) forces nothing; matched_keys writes back what each slot took
+    assert forced_pairs(carried, torch.tensor([False]), [keys])[0][0].numel() == 0
+    assert matched_keys([(rows, cols)], [keys], 3).tolist() == [[14, 18, -1]]
+    # a label set's track 7 is not the annotation's track 7
+    assert track_keys(torch.tensor([7]), torch.tensor([False])).tolist() == [15]
