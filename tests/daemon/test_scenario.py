@@ -95,7 +95,7 @@ def test_drive_park_pack_step_commit_drive(tmp_path, fleet):
         wait_for("training", lambda: d.jobs.get(1).phase in ("stage1", "stage2"))
         vehicle.next_segment()  # the driver drives off mid-step
         wait_for("preemption", lambda: d.jobs.get(1).state == "preempted")
-        assert d.status()["parked"]["parked"] is False
+        assert any("trainer_preempted" in e and "no longer parked" in e for e in d.events)
         frames = d.session.recorder.stats.frames_written
         wait_for("the step to resume", lambda: d.jobs.get(1).state == "running" and d.jobs.get(1).attempts == 2)
         pid = d.jobs.get(1).pid
