@@ -31,8 +31,9 @@ $(NUSCENES_STAMP): $(NUSCENES_REQ)
 	$(NUSCENES_VENV)/bin/pip install --quiet --disable-pip-version-check -r $(NUSCENES_REQ)
 	@rm -f $(NUSCENES_VENV)/.installed-* && touch $@
 
+# every bench/ script, one after the other, into docs/performance.md (+ .json)
 bench: $(STAMP)
-	@for b in bench/*.py; do $(VENV)/bin/python $$b; done
+	$(VENV)/bin/python bench/report.py
 
 clean:
 	rm -rf $(VENV) $(NUSCENES_VENV) demo-out .pytest_cache
