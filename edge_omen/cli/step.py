@@ -11,15 +11,15 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
 import threading
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from .. import durable
 from ..errors import OutputError, UsageError
 from .output import add_json_flag, emit, table
+from .signals import stop_on_signals
 
 NAME = "step"
 AUDIENCE = "engineer"
@@ -111,26 +111,6 @@ class _Bars:
             self.bar.__exit__(*exc)  # type: ignore[arg-type]
 
 
-def _on_signals(stop: threading.Event) -> Callable[[], None]:
-    """SIGINT / SIGTERM ask the step to stop after its current optimiser step; returns the undo."""
-    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def handler(signum: int, frame: object) -> None:
-        sys.stderr.write(f"edge-omen: {signal.Signals(signum).name}: stopping after the current step\n")
-        stop.set()
-
-    if threading.current_thread() is threading.main_thread():
-        for s in old:
-            signal.signal(s, handler)
-
-    def undo() -> None:
-        if threading.current_thread() is threading.main_thread():
-            for s, h in old.items():
-                signal.signal(s, h)
-
-    return undo
-
-
 def cmd_step(args: argparse.Namespace) -> int:
     import torch
 
@@ -161,7 +141,7 @@ def cmd_step(args: argparse.Namespace) -> int:
         replay_fraction=args.replay_fraction, batch_size=args.batch_size, clip_length=args.clip_length,
         segment=load_config(args.config, overrides=args.overrides).segment)
     stop = threading.Event()
-    undo = _on_signals(stop)
+    undo = stop_on_signals(stop)
     try:
         with _Bars() as bars:
             result = run_step(spec, progress=bars, stop=stop)

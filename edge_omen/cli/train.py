@@ -1,18 +1,27 @@
-"""`edge-omen train`: train the forecasting model on sequences (stage 1 detection/tracking, stage 2 all)."""
+"""`edge-omen train`: train the forecasting model on sequences (stage 1 detection/tracking, stage 2 all).
+
+Stoppable and resumable: SIGINT / SIGTERM stop after the current optimiser step, write OUT.resume.pt and
+exit 75; running the same command again continues exactly where it stopped (OUT.resume.pt is removed
+once OUT is written). `--memory-budget-mb` keeps the peak RSS under a budget (exit 79 if it cannot). Under
+`torchrun --nproc_per_node=N -m edge_omen.cli train ...` it trains data-parallel; rank 0 writes and prints.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
 from ..errors import UsageError
 from ..model.config import PRESETS, ModelConfig, preset
+from ..train.distributed import Dist
 from ..train.loop import TrainConfig
 from ..train.session import TrainRequest, run_training
 from .output import add_json_flag, emit
+from .signals import stop_on_signals
 
 NAME = "train"
 AUDIENCE = "researcher"
@@ -47,8 +56,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--half", action="store_true", help="store float16 weights (half the size, for shipping)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="torch threads")
-    p.add_argument("--cache-mb", type=int, default=256, help="decoded-image cache")
+    p.add_argument("--cache-mb", type=int, default=256, help="decoded-image cache (a memory budget may lower it)")
+    p.add_argument("--micro-batch-size", type=int, default=0, metavar="N",
+                   help="gradient accumulation: forward N clips at a time (same result; 0: the whole batch)")
+    p.add_argument("--memory-budget-mb", type=int, default=0, metavar="N",
+                   help="keep peak RSS under N MB: micro-batch and cache chosen from a measured floor (exit 79 if "
+                        "it cannot fit); per process under torchrun")
+    p.add_argument("--checkpoint-every", type=int, default=200, metavar="STEPS",
+                   help="write OUT.resume.pt every this many optimiser steps (and on SIGINT/SIGTERM; 0: only then)")
     p.add_argument("--log", type=Path, metavar="FILE", help="also append the JSON-line records to FILE")
+    p.add_argument("--log-every", type=int, default=DEFAULTS.log_every, metavar="STEPS", help="steps between step records")
     add_json_flag(p)
     p.set_defaults(func=cmd_train)
 
@@ -88,7 +105,8 @@ def command_line(args: argparse.Namespace) -> list[str]:
     """The run as a complete command (every option spelled out), for the checkpoint's provenance."""
     cmd = ["edge-omen", "train", "--data", *map(str, args.data), "--classes", args.classes, "--out", str(args.out)]
     for flag in ("init", "stage", "epochs", "lr", "batch_size", "clip_length", "max_minutes", "clock", "snapshot_every",
-                 "model_preset", "model_config", "image_size", "seed", "threads", "cache_mb"):
+                 "model_preset", "model_config", "image_size", "seed", "threads", "cache_mb", "micro_batch_size",
+                 "memory_budget_mb", "checkpoint_every"):
         value = getattr(args, flag)
         if value is not None:
             cmd += [f"--{flag.replace('_', '-')}", str(value)]
@@ -98,7 +116,12 @@ def command_line(args: argparse.Namespace) -> list[str]:
 def cmd_train(args: argparse.Namespace) -> int:
     import torch
 
+    from ..train.distributed import init_from_env, shutdown
+
     torch.set_num_threads(max(1, args.threads))
+    if args.batch_size < 1 or args.micro_batch_size < 0 or args.memory_budget_mb < 0 or args.checkpoint_every < 0:
+        raise UsageError("--batch-size must be positive; --micro-batch-size, --memory-budget-mb and "
+                         "--checkpoint-every must not be negative")
     classes = [c.strip() for c in args.classes.split(",") if c.strip()]
     if not classes:
         raise UsageError("--classes is empty")
@@ -107,10 +130,25 @@ def cmd_train(args: argparse.Namespace) -> int:
     stages = {"1": [1], "2": [2], "both": [1, 2]}[args.stage]
     cfg = TrainConfig(epochs_stage1=e1, epochs_stage2=e2, lr_stage1=lr1, lr_stage2=lr2, batch_size=args.batch_size,
                       clip_length=args.clip_length, seed=args.seed, max_minutes=args.max_minutes,
-                      snapshot_every_min=args.snapshot_every, clock=args.clock)
-    log_file = open(args.log, "a") if args.log else None
+                      snapshot_every_min=args.snapshot_every, clock=args.clock, micro_batch_size=args.micro_batch_size,
+                      memory_budget_mb=args.memory_budget_mb, checkpoint_every=args.checkpoint_every,
+                      log_every=max(1, args.log_every))
+    dist = init_from_env()
+    try:
+        code = _train(args, classes, stages, cfg, dist)
+    except BaseException:
+        shutdown(dist, wait=False)  # another rank may never reach a barrier now
+        raise
+    shutdown(dist)
+    return code
+
+
+def _train(args: argparse.Namespace, classes: list[str], stages: list[int], cfg: TrainConfig, dist: Dist) -> int:
+    log_file = open(args.log, "a") if args.log and dist.is_main else None
 
     def log(record: dict[str, Any]) -> None:
+        if not dist.is_main:
+            return
         line = json.dumps(record)
         if args.json:
             sys.stdout.write(line + "\n")
@@ -123,12 +161,17 @@ def cmd_train(args: argparse.Namespace) -> int:
                        model=model_config_from_args(args), init=args.init, cache_mb=args.cache_mb,
                        snapshot_dir=args.out.with_name(args.out.name + ".snapshots") if args.snapshot_every else None,
                        half=args.half, command=command_line(args))
+    stop = threading.Event()
+    undo = stop_on_signals(stop)
     try:
-        summary = run_training(req, log, progress=sys.stderr.isatty())
+        summary = run_training(req, log, progress=sys.stderr.isatty() and dist.is_main, stop=stop, dist=dist)
     finally:
+        undo()
         if log_file:
             log_file.close()
             log_file = None
+    if not dist.is_main:
+        return 0
     if args.json:
         log({"event": "done", **summary, "out": str(args.out)})
     else:

@@ -42,7 +42,8 @@ from ..sequence.records import SequenceMeta
 from ..store.labels import LabelSet, read_label_set, to_json
 from ..store.store import file_sha256
 from ..train.data import DEFAULT_MIN_VISIBILITY, ClipDataset, ExtraLabels, LabelSource, build_index, find_sequences
-from ..train.loop import TrainConfig, build_model, peak_rss_mb
+from ..train.loop import TrainConfig, build_model
+from ..train.memory import peak_rss_mb
 from ..train.sampler import ClipSampler
 from . import proposals as props
 from .buffer import BufferEntry, entry_from_json

@@ -29,13 +29,14 @@ import torch
 
 from ..errors import BadInput, Interrupted
 from ..model.checkpoint import CheckpointMeta, load_checkpoint, save_checkpoint
-from ..model.denoising import make_denoising
 from ..model.instance_bank import BankState
-from ..model.losses import LossNorm, total_loss
-from ..model.sparse_drive import SparseDrive
+from ..model.losses import LossNorm, Targets
+from ..model.sparse_drive import FrameOutput, SparseDrive
 from ..train.data import ClipDataset, collate
-from ..train.loop import MAX_BAD_STEPS, Stage, TrainingDiverged, keep_tracks, lr_factor, stage_parameters
+from ..train.loop import (MAX_BAD_STEPS, Stage, TrainingDiverged, forward_backward, lr_factor, micro_batches,
+                          stage_parameters)
 from ..train.sampler import ClipId
+from ..train.state import bank_from_dict, bank_to_dict
 from .distill import distill_loss, with_teacher_labels
 
 Plan = Callable[[int], list[list[ClipId]]]  # epoch -> batches of clips
@@ -64,14 +65,6 @@ class Teacher:
 
     model: SparseDrive
     theta: float
-
-
-def _state_dict(s: BankState | None) -> dict[str, torch.Tensor]:
-    return {} if s is None else {k: v.clone() for k, v in s.__dict__.items()}
-
-
-def _state(d: dict[str, torch.Tensor]) -> BankState | None:
-    return BankState(**d) if d else None
 
 
 def _check_divergence(bad: int, stage: int, step: int) -> None:
@@ -110,21 +103,21 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
         saved, _, extra = load_checkpoint(resume)
         if extra.get("fingerprint") != fingerprint:
             raise BadInput(f"{resume} was written by another training plan", "remove it or use the original step settings")
-        model.load_state_dict(saved.state_dict())
-        opt.load_state_dict(extra["optimizer"])
+        model.loadbank_to_dict(saved.state_dict())
+        opt.loadbank_to_dict(extra["optimizer"])
         pos = extra["position"]
         epoch, bi, f0, step, bad, n_steps = (int(pos[k]) for k in ("epoch", "batch", "frame", "step", "bad", "n_steps"))
         history = json.loads(extra["history"])
         sums = defaultdict(float, json.loads(extra["sums"]))
         torch.set_rng_state(extra["rng"])
         noise.set_state(extra["noise_rng"])
-        resumed_states = ([_state(d) for d in extra["bank"]], _state(extra["teacher_bank"]))
+        resumed_states = ([bank_from_dict(d) for d in extra["bank"]], bank_from_dict(extra["teacher_bank"]))
     model.train()
 
     def save(states: list[BankState | None], t_state: BankState | None, e: int, b: int, f: int) -> None:
         pos = {"epoch": e, "batch": b, "frame": f, "step": step, "bad": bad, "n_steps": n_steps}
         extra = {"fingerprint": fingerprint, "optimizer": opt.state_dict(), "position": pos,
-                 "bank": [_state_dict(s) for s in states], "teacher_bank": _state_dict(t_state),
+                 "bank": [bank_to_dict(s) for s in states], "teacher_bank": bank_to_dict(t_state),
                  "history": json.dumps(history), "sums": json.dumps(dict(sums)), "rng": torch.get_rng_state(),
                  "noise_rng": noise.get_state()}
         save_checkpoint(resume, model, CheckpointMeta([], {}, stages=[stage]), extra=extra)
@@ -133,7 +126,7 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
         while bi < len(batches[epoch]):
             batch = batches[epoch][bi]
             clips = [dataset.load_clip(*c) for c in batch]
-            micro_rows = [list(range(i, min(i + micro, len(batch)))) for i in range(0, len(batch), micro)]
+            micro_rows = micro_batches(len(batch), micro)
             states: list[BankState | None] = [None] * len(micro_rows)
             t_state: BankState | None = None
             if resumed_states is not None:
@@ -152,26 +145,14 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
                     targets, rows = with_teacher_labels(targets, t_out, teacher.theta)
                 norm = LossNorm.of(targets, dn_groups)  # the whole batch's: micro-batches add up exactly
                 pairs = float(sum(len(r.teacher_index) for r in rows)) if rows else 0.0
-                parts: dict[str, float] = defaultdict(float)
-                finite = True
-                for m, mrows in enumerate(micro_rows):
-                    sub = [targets[r] for r in mrows]
-                    dn = make_denoising(sub, dn_groups, generator=noise) if dn_groups else None
-                    prev = states[m]
-                    out, states[m] = model(frame.select(mrows), prev, with_motion=with_motion, denoising=dn,
-                                           dense=cfg.dense_aux and stage == 1)
-                    loss, p = total_loss(out, sub, with_motion, norm, dn, None if prev is None else prev.gt_track)
-                    keep_tracks(states[m], out, sub)
-                    if t_out is not None and rows is not None:
-                        d, dp = distill_loss(out, t_out, sub, [rows[r] for r in mrows], mrows, with_motion, pairs)
-                        loss = loss + d
-                        p.update(dp)
-                    if torch.isfinite(loss):
-                        loss.backward()
-                    else:  # the whole optimiser step is skipped below
-                        finite = False
-                    parts.update({k: parts[k] + v for k, v in p.items()})
-                    del out, loss
+
+                def lwf(out: FrameOutput, mrows: list[int], sub: list[Targets]) -> tuple[torch.Tensor, dict[str, float]]:
+                    assert t_out is not None and rows is not None
+                    return distill_loss(out, t_out, sub, [rows[r] for r in mrows], mrows, with_motion, pairs)
+
+                finite, parts = forward_backward(model, frame, targets, micro_rows, states, norm, with_motion=with_motion,
+                                                 dn_groups=dn_groups, dense=cfg.dense_aux and stage == 1, noise=noise,
+                                                 extra=lwf if t_out is not None else None)
                 if not finite:
                     opt.zero_grad(set_to_none=True)
                     bad += 1

@@ -12,6 +12,7 @@ detector of this family learn in minutes rather than hours on a CPU.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import torch
 
@@ -53,12 +54,19 @@ def usable_labels(t: Targets, max_labels: int = MAX_DN_LABELS) -> torch.Tensor:
 
 
 def make_denoising(targets: list[Targets], groups: int, max_labels: int = MAX_DN_LABELS,
-                   generator: torch.Generator | None = None) -> Denoising | None:
-    """Denoising queries for a batch, or None when no element has a usable label."""
+                   generator: torch.Generator | Sequence[torch.Generator] | None = None,
+                   pad_to: int = 0) -> Denoising | None:
+    """Denoising queries for a batch, or None when no element has a usable label.
+
+    `generator`: one for the whole batch, or one per element (then an element's noise does not depend on
+    which micro-batch or rank it lands in). `pad_to`: pad every element to at least this many labels, the
+    whole batch's maximum, so a micro-batch lays out (and attends over) the same queries the batch would.
+    """
     picks = [usable_labels(t, max_labels) for t in targets]
     m = max((len(p) for p in picks), default=0)
     if groups < 1 or m == 0:
         return None
+    m = max(m, pad_to)
     b = len(targets)
     scale = torch.tensor(NOISE_SCALE)
     q = groups * 2 * m
@@ -69,13 +77,14 @@ def make_denoising(targets: list[Targets], groups: int, max_labels: int = MAX_DN
         k = len(idx)
         if k == 0:
             continue
+        gen = generator if generator is None or isinstance(generator, torch.Generator) else generator[i]
         gt = t.boxes[idx]  # (k, 11)
         for g in range(groups):
             base = g * 2 * m
-            u = torch.rand(k, BOX_DIM, generator=generator) * 2 - 1  # (k, 11) in [-1, 1]
+            u = torch.rand(k, BOX_DIM, generator=gen) * 2 - 1  # (k, 11) in [-1, 1]
             pos = gt + u * scale
-            r = torch.rand(k, BOX_DIM, generator=generator) + 1  # [1, 2]
-            sign = torch.where(torch.rand(k, BOX_DIM, generator=generator) > 0.5, 1.0, -1.0)
+            r = torch.rand(k, BOX_DIM, generator=gen) + 1  # [1, 2]
+            sign = torch.where(torch.rand(k, BOX_DIM, generator=gen) > 0.5, 1.0, -1.0)
             neg = gt + r * sign * scale
             anchors[i, base:base + k] = pos
             anchors[i, base + m:base + m + k] = neg

@@ -222,6 +222,10 @@ class _LRU:
             self.size -= self.items.pop(key)[1]
         self.items[key] = (value, size)
         self.size += size
+        self.resize(self.capacity)
+
+    def resize(self, capacity: int) -> None:
+        self.capacity = capacity
         while self.size > self.capacity and len(self.items) > 1:
             _, (_, s) = self.items.popitem(last=False)
             self.size -= s
@@ -267,6 +271,14 @@ class ClipDataset:
             raise BadInput(f"the sequences come from different simulator versions: {sorted(map(str, self.sim_versions))}",
                            "regenerate them with one version")
         return next(iter(self.sim_versions), None)
+
+    @property
+    def cache_bytes(self) -> int:
+        return self._images.capacity
+
+    def set_cache_bytes(self, n: int) -> None:
+        """Resize the image cache (a memory budget's choice), dropping the oldest images beyond it."""
+        self._images.resize(n)
 
     def index(self, k: int) -> SequenceIndex:
         cached = self._indexes.get(k)

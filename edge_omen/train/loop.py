@@ -4,34 +4,44 @@ One optimiser step per keyframe: a batch is B clips of consecutive keyframes; fr
 through the model with the instance-bank state the clip's frame f-1 left (detached), so the temporal
 parts train as SparseDrive's do. The bank starts empty at each clip.
 
-Written for what comes next (training issue): the batch is already split into micro-batches (default:
-one) that each keep their own bank state and normalise their losses by the *whole* batch's label
-weights, so accumulation gives the full batch's gradient; the schedule is a pure function of (step, total)
-or of elapsed time; the sampler is deterministic per (seed, epoch) and shardable by rank.
+The batch is split into micro-batches (`forward_backward`, shared with continual/trainer.py) that each
+keep their own bank state, normalise their losses by the *whole* batch's label weights and pad denoising
+queries to the batch's label count, so accumulation gives the full batch's gradient; a memory budget
+(memory.py) chooses and adapts the split. The schedule is a pure function of (step, total) or of elapsed
+time; the sampler is deterministic per (seed, epoch) and sharded by rank under torchrun (distributed.py);
+denoising noise is a pure function of (seed, position, global row). So a run stopped between two
+keyframes resumes exactly from its resume file, and ranks or micro-batches do not change the result.
 """
 
 from __future__ import annotations
 
+import copy
+import json
 import math
-import resource
+import threading
 import time
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable, Literal
 
 import numpy as np
 import torch
 
-from ..errors import BadInput, EdgeOmenError
+from ..errors import BadInput, EdgeOmenError, Interrupted
 from ..model.anchors import kmeans_anchors, kmeans_motion_anchors
+from ..model.checkpoint import CheckpointMeta, load_checkpoint, save_checkpoint
 from ..model.config import ModelConfig
-from ..model.denoising import make_denoising
+from ..model.denoising import make_denoising, usable_labels
 from ..model.instance_bank import BankState
 from ..model.losses import LossNorm, Targets, total_loss
 from ..model.matching import matched_keys, track_keys
-from ..model.sparse_drive import FrameOutput, SparseDrive
+from ..model.sparse_drive import FrameInput, FrameOutput, SparseDrive
 from .data import ClipDataset, collate
+from .distributed import Dist
+from .memory import MB, PLAN_FRACTION, MemoryGuard, MemoryPlan, measure_sample, peak_rss_mb, plan_memory, too_small
 from .sampler import ClipSampler
+from .state import bank_from_dict, bank_to_dict, merge_banks, rng_state, set_rng_state, split_bank
 
 Stage = Literal[1, 2]
 MIN_LR_RATIO = 1e-3
@@ -62,6 +72,8 @@ class TrainConfig:
     denoising_groups: int = 3  # stage 1 query denoising (annotated labels only); 0: off
     dense_aux: bool = True  # stage 1 dense heatmap + depth supervision of the image features (if the model has it)
     clock: Literal["wall", "cpu"] = "wall"  # what max_minutes and snapshots count (cpu: CPU seconds / threads)
+    checkpoint_every: int = 0  # optimiser steps between resume files (0: only when stopped)
+    memory_budget_mb: int = 0  # 0: none; else peak RSS (VmHWM) stays under it (fit_memory_budget)
 
     def epochs(self, stage: Stage) -> int:
         return self.epochs_stage1 if stage == 1 else self.epochs_stage2
@@ -71,14 +83,17 @@ class TrainConfig:
 
 
 def build_model(dataset: ClipDataset, model_cfg: ModelConfig, seed: int = 0) -> SparseDrive:
-    """A fresh model whose detection anchors and motion anchors come from k-means over the training labels."""
+    """A fresh model whose detection anchors and motion anchors come from k-means over the training labels,
+    its weights initialised from `seed` (torch seeds each process differently: the same run, another model)."""
     stats = dataset.statistics()
     centres = np.concatenate([s["centres"].reshape(-1, 3) for s in stats.values()])
     sizes = np.concatenate([s["sizes"].reshape(-1, 3) for s in stats.values()])
     anchors = kmeans_anchors(centres, sizes, model_cfg.num_anchors, model_cfg.max_range_m, seed)
     motion = np.stack([kmeans_motion_anchors(stats[c]["futures"], model_cfg.num_modes, model_cfg.future_steps, seed)
                        for c in dataset.classes])
-    return SparseDrive(model_cfg, dataset.classes, anchors=anchors, motion_anchors=motion)
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        return SparseDrive(model_cfg, dataset.classes, anchors=anchors, motion_anchors=motion)
 
 
 def stage_parameters(model: SparseDrive, stage: Stage) -> list[torch.nn.Parameter]:
@@ -101,18 +116,15 @@ def keep_tracks(state: BankState, out: FrameOutput, targets: list[Targets]) -> N
     state.gt_track = slot_keys.gather(1, state.source_slot)
 
 
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
-
-
 class _Clock:
     """Training time that leaves out pauses (snapshots): wall seconds, or process CPU seconds / threads
     ("cpu": what an idle machine with that many cores would need at least; stable on a shared machine)."""
 
-    def __init__(self, kind: str = "wall") -> None:
+    def __init__(self, kind: str = "wall", wall_s: float = 0.0, cpu_s: float = 0.0) -> None:
+        """`wall_s`, `cpu_s`: what an earlier run of the same training already counted (resume)."""
         self.kind = kind
         self.threads = max(1, torch.get_num_threads())
-        self.start_wall, self.start_cpu = time.monotonic(), time.process_time()
+        self.start_wall, self.start_cpu = time.monotonic() - wall_s, time.process_time() - cpu_s * self.threads
         self.paused_wall = self.paused_cpu = 0.0
 
     def wall(self) -> float:
@@ -133,130 +145,345 @@ class _Clock:
 
 Log = Callable[[dict[str, Any]], None]
 Snapshot = Callable[[SparseDrive, dict[str, float], list[dict[str, Any]]], None]  # (model, {minutes, wall, cpu}, history)
+Extra = Callable[[FrameOutput, list[int], list[Targets]], tuple[torch.Tensor, dict[str, float]]]
+Noise = torch.Generator | list[torch.Generator] | None  # one for the batch, or one per batch row
+
+
+def micro_batches(batch: int, micro: int) -> list[list[int]]:
+    """Rows of each micro-batch of a batch (micro 0: the whole batch)."""
+    micro = micro or batch
+    return [list(range(i, min(i + micro, batch))) for i in range(0, batch, micro)]
+
+
+def forward_backward(model: SparseDrive, frame: FrameInput, targets: list[Targets], micro_rows: list[list[int]],
+                     states: list[BankState | None], norm: LossNorm, *, with_motion: bool, dn_groups: int,
+                     dense: bool, noise: Noise = None, dn_pad: int | None = None,
+                     extra: Extra | None = None) -> tuple[bool, dict[str, float]]:
+    """One keyframe of a batch, forward and backward micro-batch by micro-batch into the parameters' .grad.
+
+    Each micro-batch carries its own bank state (`states[m]`, replaced in place) and every loss is
+    normalised by `norm`, the whole (global) batch's, and denoising queries are padded to the batch's
+    label count (`dn_pad`, default this batch's), so the gradients add up to the batch's whatever the split.
+    `extra(out, rows, targets)` adds a loss term per micro-batch (LwF). -> (all finite, summed loss parts).
+    """
+    if dn_pad is None:
+        dn_pad = max((len(usable_labels(t)) for t in targets), default=0) if dn_groups else 0
+    parts: dict[str, float] = defaultdict(float)
+    finite = True
+    for m, rows in enumerate(micro_rows):
+        sub = [targets[r] for r in rows]
+        gen = [noise[r] for r in rows] if isinstance(noise, list) else noise
+        dn = make_denoising(sub, dn_groups, generator=gen, pad_to=dn_pad) if dn_groups else None
+        prev = states[m]
+        out, states[m] = model(frame.select(rows), prev, with_motion=with_motion, denoising=dn, dense=dense)
+        loss, p = total_loss(out, sub, with_motion, norm, dn, None if prev is None else prev.gt_track)
+        keep_tracks(states[m], out, sub)  # type: ignore[arg-type]
+        if extra is not None:
+            d, dp = extra(out, rows, sub)
+            loss = loss + d
+            p.update(dp)
+        if torch.isfinite(loss):
+            loss.backward()
+        else:  # the whole optimiser step is skipped by the caller
+            finite = False
+        for k, v in p.items():
+            parts[k] += v
+        del out, loss
+    return finite, parts
+
+
+def row_noise(seed: int, where: tuple[int, ...], first_row: int, rows: int) -> list[torch.Generator]:
+    """Denoising noise per global batch row, a pure function of (seed, position, row): the same whatever
+    micro-batch or rank the row is in, and after a resume."""
+    return [torch.Generator().manual_seed(int(np.random.SeedSequence([seed, *where, first_row + r]).generate_state(1)[0]))
+            for r in range(rows)]
+
+
+@dataclass
+class _Position:
+    """Where a run is (the next keyframe to train) and what it has accumulated: a resume file's content."""
+
+    stage_index: int = 0
+    epoch: int = 0
+    batch: int = 0
+    frame: int = 0
+    step: int = 0  # optimiser steps of this stage
+    bad: int = 0  # consecutive non-finite steps
+    n_steps: int = 0  # of this epoch
+    sums: dict[str, float] = field(default_factory=lambda: defaultdict(float))
+    history: list[dict[str, Any]] = field(default_factory=list)
+    stage_seconds: float = 0.0  # training time of this stage so far
+    wall_s: float = 0.0  # the clock's readings so far (--max-minutes and snapshots count across runs)
+    cpu_s: float = 0.0
+    last_snapshot: float = 0.0
+
+    def to_json(self) -> str:
+        return json.dumps({**self.__dict__, "sums": dict(self.sums)})
+
+    @classmethod
+    def from_json(cls, text: str) -> _Position:
+        d = json.loads(text)
+        return cls(**{**d, "sums": defaultdict(float, d["sums"])})
+
+
+def _fingerprint(cfg: TrainConfig, stages: list[Stage], dataset: ClipDataset, world_size: int,
+                 steps_planned: dict[Stage, int]) -> str:
+    """What the run's result depends on; a resume file written under anything else is refused."""
+    keep = {k: v for k, v in cfg.__dict__.items()
+            if k not in ("micro_batch_size", "log_every", "snapshot_every_min", "checkpoint_every", "memory_budget_mb")}
+    return json.dumps({"config": keep, "stages": list(stages), "world_size": world_size, "classes": dataset.classes,
+                       "sequences": [str(p) for p in dataset.sequences], "steps": {str(k): v for k, v in steps_planned.items()}},
+                      sort_keys=True)
+
+
+def fit_memory_budget(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: list[Stage],
+                      world_size: int = 1) -> MemoryPlan:
+    """Measure the floor with a one-sample probe and plan micro-batch and cache (memory.py); raises
+    ResourceLimit, before any training, when micro-batch 1 with a one-clip cache does not fit."""
+    budget = float(cfg.memory_budget_mb)
+    n_cams = len(dataset.cameras or ())
+    h, w = dataset.image_hw
+    clip_mb = cfg.clip_length * n_cams * (3 * h * w + 16 * 4) / MB
+    params = sum(p.numel() for p in model.parameters())
+    state_mb = params * 4 * (3 if world_size > 1 else 2) / MB  # AdamW moments (+ the all-reduce buffer)
+    now = peak_rss_mb()
+    if now + 2 * clip_mb + state_mb > budget * PLAN_FRACTION:
+        raise too_small(budget, now + 2 * clip_mb + state_mb,
+                        f"{now:.0f} MB used before training, without a sample's activations")
+    requested = dataset.cache_bytes / MB
+    dataset.set_cache_bytes(_cache_bytes(clip_mb))  # the probe reads one clip, not a cache full
+    clip = dataset.load_clip(*dataset.clips[0])
+    with_motion, dense = 2 in stages, cfg.dense_aux and 1 in stages
+    dn_groups = cfg.denoising_groups if 1 in stages else 0
+    probe_model = copy.deepcopy(model)  # the probe trains a copy: the model, its RNG and buffers stay as they are
+    probe_model.train()
+    opt = torch.optim.AdamW(stage_parameters(probe_model, max(stages)), lr=0.0, fused=True)
+
+    def warm_up() -> None:
+        with torch.no_grad():
+            frame, _ = collate([clip], 0)
+            probe_model(frame, None, with_motion=with_motion, dense=dense)
+
+    def one_sample() -> None:  # as training does it: forward, backward, clipping and AdamW step
+        states: list[BankState | None] = [None]
+        for f in range(min(2, cfg.clip_length)):
+            frame, targets = collate([clip], f)
+            forward_backward(probe_model, frame, targets, [[0]], states, LossNorm.of(targets, dn_groups),
+                             with_motion=with_motion, dn_groups=dn_groups, dense=dense,
+                             noise=row_noise(cfg.seed, (0, f), 0, 1))  # stage 0: no training step's noise
+            torch.nn.utils.clip_grad_norm_(probe_model.parameters(), cfg.grad_clip)
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+
+    with torch.random.fork_rng():
+        probe, per_sample = measure_sample(warm_up, one_sample)
+    del clip, probe_model, opt
+    plan = plan_memory(budget, cfg.batch_size, requested, probe, per_sample, clip_mb, state_mb)
+    dataset.set_cache_bytes(_cache_bytes(plan.cache_mb))
+    return plan
+
+
+def _cache_bytes(mb: float) -> int:
+    return math.ceil(mb * MB) + 4096  # never a byte short of the clip it must hold
 
 
 def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: list[Stage], log: Log,
-          snapshot: Snapshot | None = None, progress: bool = True) -> list[dict[str, Any]]:
-    """Train in place; returns the per-epoch history. Every `log` record is one JSON-able dict."""
+          snapshot: Snapshot | None = None, progress: bool = True, *, resume: Path | None = None,
+          stop: threading.Event | None = None, dist: Dist | None = None) -> list[dict[str, Any]]:
+    """Train in place; returns the per-epoch history. Every `log` record is one JSON-able dict.
+
+    `resume`: a resume file; when it exists the run continues exactly where it stopped (weights, optimiser,
+    schedule position, RNG states, data position down to the keyframe and the bank states in flight, the
+    clock); it is written every `cfg.checkpoint_every` optimiser steps and when `stop` is set, after which
+    Interrupted is raised. `dist`: this process's rank under torchrun (distributed.py); rank 0 alone logs,
+    shows progress and writes the resume file. `cfg.memory_budget_mb`: see fit_memory_budget and memory.py.
+    """
     if list(model.classes) != list(dataset.classes):
         raise BadInput(f"model classes {model.classes} differ from the data's {dataset.classes}")
     if dataset.clip_length != cfg.clip_length:
         raise ValueError(f"dataset clips have {dataset.clip_length} keyframes, the config says {cfg.clip_length}")
     if not dataset.clips:
         raise BadInput(f"no clip of {cfg.clip_length} keyframes in the data", "use shorter clips or longer sequences")
+    dist = dist or Dist()
+    if not dist.is_main:
+        log, progress = (lambda record: None), False
     torch.manual_seed(cfg.seed)
-    sampler = ClipSampler(dataset.clips, cfg.batch_size, cfg.seed)
-    micro = cfg.micro_batch_size or cfg.batch_size
-    micro_rows = [list(range(i, min(i + micro, cfg.batch_size))) for i in range(0, cfg.batch_size, micro)]
+    dist.broadcast_module(model)
+    sampler = ClipSampler(dataset.clips, cfg.batch_size, cfg.seed, dist.rank, dist.world_size)
     plans = {s: [sampler.batches(e) for e in range(cfg.epochs(s))] for s in stages}
     steps_planned = {s: sum(len(b) for b in plans[s]) * cfg.clip_length for s in stages}
     budget_s = {s: 0.0 for s in stages}
     if cfg.max_minutes > 0:
         share = {1: cfg.stage1_time_share, 2: 1 - cfg.stage1_time_share} if len(stages) == 2 else {stages[0]: 1.0}
         budget_s = {s: cfg.max_minutes * 60 * share[s] for s in stages}
-    clock = _Clock(cfg.clock)
-    history: list[dict[str, Any]] = []
-    last_snapshot = 0.0
-    bar = _progress(progress, sum(steps_planned.values()))
+    micro = cfg.micro_batch_size or cfg.batch_size
+    guard = None
+    if cfg.memory_budget_mb:
+        mem = fit_memory_budget(model, dataset, cfg, stages, dist.world_size)
+        micro = min(micro, mem.micro_batch_size)
+        guard = MemoryGuard(mem, lambda mb: dataset.set_cache_bytes(_cache_bytes(mb)), log)
+        log({"event": "memory_plan", **mem.to_json()})
+    fingerprint = _fingerprint(cfg, stages, dataset, dist.world_size, steps_planned)
+    pos, saved_opt, saved_bank = _Position(), None, None
+    if resume is not None and resume.exists():
+        pos, saved_opt, saved_bank = _load_resume(resume, fingerprint, model, dist.rank)
+        log({"event": "resume", "from": str(resume), "stage": stages[pos.stage_index], "epoch": pos.epoch,
+             "batch": pos.batch, "frame": pos.frame, "step": pos.step})
+    clock = _Clock(cfg.clock, pos.wall_s, pos.cpu_s)
+    bar = _progress(progress, sum(steps_planned.values()),
+                    sum(steps_planned[s] for s in stages[:pos.stage_index]) + pos.step)
     log({"event": "start", "stages": stages, "steps_planned": {str(k): v for k, v in steps_planned.items()},
          "clips": len(dataset.clips), "sequences": len(dataset.sequences), "batch_size": cfg.batch_size,
-         "micro_batch_size": micro, "parameters": sum(p.numel() for p in model.parameters())})
+         "micro_batch_size": micro, "world_size": dist.world_size, "parameters": sum(p.numel() for p in model.parameters())})
+
+    def save(states: list[BankState | None], at: tuple[int, int, int], opt: torch.optim.Optimizer, stage_t0: float) -> None:
+        """The resume file (rank 0 writes it; every rank's bank states and RNG go in)."""
+        e, b, f = at
+        snap = _Position(**{**pos.__dict__, "epoch": e, "batch": b, "frame": f,
+                            "stage_seconds": clock.seconds() - stage_t0, "wall_s": clock.wall(), "cpu_s": clock.cpu()})
+        ranks = dist.gather({"bank": bank_to_dict(merge_banks(states) if f else None), "rng": rng_state()})
+        if dist.is_main and resume is not None:
+            extra = {"fingerprint": fingerprint, "position": snap.to_json(), "optimizer": opt.state_dict(), "ranks": ranks}
+            save_checkpoint(resume, model, CheckpointMeta([], {}, stages=list(stages)), extra=extra)
+        dist.barrier()
+
     with bar:
-        for stage in stages:
+        for si in range(pos.stage_index, len(stages)):
+            stage = stages[si]
+            pos.stage_index = si
             with_motion = stage == 2
+            dn_groups = cfg.denoising_groups if stage == 1 else 0
             params = stage_parameters(model, stage)
             opt = torch.optim.AdamW(params, lr=cfg.lr(stage), weight_decay=cfg.weight_decay, fused=True)  # ~3x faster on CPU
+            if saved_opt is not None:
+                opt.load_state_dict(saved_opt)
+                saved_opt = None
             model.train()
-            step, bad, stage_t0, done = 0, 0, clock.seconds(), False
-            total = steps_planned[stage]
-            for epoch, batches in enumerate(plans[stage]):
-                sums: dict[str, float] = defaultdict(float)
-                n_steps = 0
-                for batch in batches:
-                    clips = [dataset.load_clip(*c) for c in batch]
-                    states: list[Any] = [None] * len(micro_rows)
-                    for f in range(cfg.clip_length):
+            stage_t0 = clock.seconds() - pos.stage_seconds
+            total, done = steps_planned[stage], False
+            for epoch in range(pos.epoch, len(plans[stage])):
+                batches = plans[stage][epoch]
+                for bi in range(pos.batch, len(batches)):
+                    clips = [dataset.load_clip(*c) for c in batches[bi]]
+                    rows = micro_batches(len(clips), micro)
+                    states = split_bank(saved_bank, rows)
+                    saved_bank = None
+                    for f in range(pos.frame, cfg.clip_length):
                         elapsed = clock.seconds() - stage_t0
-                        prog = step / total if not budget_s[stage] else max(step / total, elapsed / budget_s[stage])
+                        if budget_s[stage]:  # every rank follows the slowest clock
+                            elapsed = float(dist.max_(torch.tensor([elapsed], dtype=torch.float64))[0])
+                        prog = pos.step / total if not budget_s[stage] else max(pos.step / total, elapsed / budget_s[stage])
                         if prog >= 1.0:
                             done = True
                             break
-                        lr = cfg.lr(stage) * lr_factor(prog, step, cfg.warmup_steps)
+                        lr = cfg.lr(stage) * lr_factor(prog, pos.step, cfg.warmup_steps)
                         for group in opt.param_groups:
                             group["lr"] = lr
                         t_step = time.monotonic()
                         frame, targets = collate(clips, f)
-                        dn_groups = cfg.denoising_groups if stage == 1 else 0
-                        norm = LossNorm.of(targets, dn_groups)  # the whole batch's: micro-batches add up exactly
-                        parts: dict[str, float] = defaultdict(float)
-                        finite = True
-                        for m, rows in enumerate(micro_rows):
-                            sub = [targets[r] for r in rows]
-                            dn = make_denoising(sub, dn_groups) if dn_groups else None
-                            prev = states[m]
-                            out, states[m] = model(frame.select(rows), prev, with_motion=with_motion, denoising=dn,
-                                                   dense=cfg.dense_aux and stage == 1)
-                            loss, p = total_loss(out, sub, with_motion, norm, dn, None if prev is None else prev.gt_track)
-                            keep_tracks(states[m], out, sub)
-                            finite = finite and bool(torch.isfinite(loss))
-                            if finite:
-                                loss.backward()
-                            for k, v in p.items():
-                                parts[k] += v
-                            del out, loss
-                        if not finite:
+                        norm, dn_pad = _global_norm(targets, dn_groups, dist)
+                        noise = row_noise(cfg.seed, (stage, epoch, bi, f), dist.rank * cfg.batch_size, len(targets)) \
+                            if dn_groups else None
+                        finite, parts = forward_backward(model, frame, targets, rows, states, norm, with_motion=with_motion,
+                                                         dn_groups=dn_groups, dense=cfg.dense_aux and stage == 1,
+                                                         noise=noise, dn_pad=dn_pad)
+                        nonfinite, stops = dist.sync_gradients(params, [float(not finite),
+                                                                        float(stop is not None and stop.is_set())])
+                        if nonfinite:
                             opt.zero_grad(set_to_none=True)
-                            bad += 1
-                            log({"event": "non_finite_loss", "stage": stage, "step": step})
-                            if bad > MAX_BAD_STEPS:
-                                raise TrainingDiverged(f"{bad} consecutive non-finite losses at stage {stage} step {step}",
-                                                       "lower the learning rate")
-                            continue
-                        bad = 0
-                        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
-                        opt.step()
-                        opt.zero_grad(set_to_none=True)
-                        step += 1
-                        n_steps += 1
-                        parts["loss"] = sum(v for k, v in parts.items() if k != "loss")
-                        for k, v in parts.items():
-                            sums[k] += v
-                        bar.advance(parts["loss"])
-                        if step % cfg.log_every == 0:
-                            log({"event": "step", "stage": stage, "epoch": epoch, "step": step, "steps": total,
-                                 **{k: round(v, 5) for k, v in parts.items()}, "lr": lr, "grad_norm": round(grad_norm, 3),
-                                 "step_s": round(time.monotonic() - t_step, 3),
-                                 "minutes": round(clock.seconds() / 60, 3), "wall_minutes": round(clock.wall() / 60, 3),
-                                 "cpu_minutes": round(clock.cpu() / 60, 3)})
-                        if snapshot and cfg.snapshot_every_min and clock.seconds() - last_snapshot >= cfg.snapshot_every_min * 60:
-                            last_snapshot = clock.seconds()
-                            when = {"minutes": last_snapshot / 60, "wall_minutes": clock.wall() / 60,
-                                    "cpu_minutes": clock.cpu() / 60, "step": step, "stage": stage}
-                            clock.pause(lambda: snapshot(model, when, history))
+                            pos.bad += 1
+                            log({"event": "non_finite_loss", "stage": stage, "step": pos.step})
+                            if pos.bad > MAX_BAD_STEPS:
+                                raise TrainingDiverged(f"{pos.bad} consecutive non-finite losses at stage {stage} step "
+                                                       f"{pos.step}", "lower the learning rate")
+                        else:
+                            pos.bad = 0
+                            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
+                            opt.step()
+                            opt.zero_grad(set_to_none=True)
+                            pos.step += 1
+                            pos.n_steps += 1
+                            parts["loss"] = sum(v for k, v in parts.items() if k != "loss")
+                            for k, v in parts.items():
+                                pos.sums[k] += v
+                            bar.advance(parts["loss"])
+                            if pos.step % cfg.log_every == 0:
+                                log({"event": "step", "stage": stage, "epoch": epoch, "step": pos.step, "steps": total,
+                                     **{k: round(v, 5) for k, v in parts.items()}, "lr": lr,
+                                     "grad_norm": round(grad_norm, 3), "step_s": round(time.monotonic() - t_step, 3),
+                                     "micro_batch_size": len(rows[0]), "minutes": round(clock.seconds() / 60, 3),
+                                     "wall_minutes": round(clock.wall() / 60, 3), "cpu_minutes": round(clock.cpu() / 60, 3)})
+                        if guard is not None:
+                            new = guard.check(micro)
+                            if new != micro:
+                                micro = new
+                                old_rows, rows = rows, micro_batches(len(clips), micro)
+                                states = split_bank(merge_banks(states), rows) if old_rows != rows else states
+                        stopping = bool(stops)
+                        if stopping or (cfg.checkpoint_every and not nonfinite and pos.step % cfg.checkpoint_every == 0):
+                            save(states, (epoch, bi, f + 1) if f + 1 < cfg.clip_length else (epoch, bi + 1, 0), opt, stage_t0)
+                        if stopping:
+                            raise Interrupted(f"stopped after optimiser step {pos.step} of {total} in stage {stage}"
+                                              + (f"; resume state in {resume}" if resume else ""),
+                                              "run the same command again to continue")
+                        if snapshot and dist.is_main and cfg.snapshot_every_min and \
+                                clock.seconds() - pos.last_snapshot >= cfg.snapshot_every_min * 60:
+                            pos.last_snapshot = clock.seconds()
+                            when = {"minutes": pos.last_snapshot / 60, "wall_minutes": clock.wall() / 60,
+                                    "cpu_minutes": clock.cpu() / 60, "step": pos.step, "stage": stage}
+                            clock.pause(lambda: snapshot(model, when, pos.history))
                             model.train()
+                    pos.frame = 0
                     del clips
                     if done:
                         break
-                record = {"event": "epoch", "stage": stage, "epoch": epoch, "steps": n_steps,
+                pos.batch = 0
+                record = {"event": "epoch", "stage": stage, "epoch": epoch, "steps": pos.n_steps,
                           "minutes": round(clock.seconds() / 60, 3), "wall_minutes": round(clock.wall() / 60, 3),
                           "cpu_minutes": round(clock.cpu() / 60, 3),
-                          **{k: round(v / max(n_steps, 1), 5) for k, v in sums.items()}}
-                history.append(record)
+                          **{k: round(v / max(pos.n_steps, 1), 5) for k, v in pos.sums.items()}}
+                pos.history.append(record)
                 log(record)
+                pos.sums, pos.n_steps = defaultdict(float), 0
                 if done:
                     break
+            pos.epoch, pos.step, pos.bad, pos.stage_seconds = 0, 0, 0, 0.0
     log({"event": "end", "minutes": round(clock.seconds() / 60, 3), "wall_minutes": round(clock.wall() / 60, 3),
          "cpu_minutes": round(clock.cpu() / 60, 3), "peak_rss_mb": round(peak_rss_mb(), 1)})
     model.eval()
-    return history
+    return pos.history
+
+
+def _global_norm(targets: list[Targets], dn_groups: int, dist: Dist) -> tuple[LossNorm, int]:
+    """The global batch's loss normalisers (summed over ranks) and denoising label count (max over ranks)."""
+    norm = LossNorm.of(targets, dn_groups)
+    pad = max((len(usable_labels(t)) for t in targets), default=0) if dn_groups else 0
+    if not dist.enabled:
+        return norm, pad
+    sums = dist.sum_(torch.tensor([norm.detection, norm.motion_steps, norm.motion_agents, norm.denoising],
+                                  dtype=torch.float64)).tolist()
+    return LossNorm(*sums), int(dist.max_(torch.tensor([pad]))[0])
+
+
+def _load_resume(path: Path, fingerprint: str, model: SparseDrive, rank: int
+                 ) -> tuple[_Position, dict[str, Any], BankState | None]:
+    saved, _, extra = load_checkpoint(path)
+    if extra.get("fingerprint") != fingerprint:
+        raise BadInput(f"{path} was written by another training run (data, stages, epochs, batch or seed differ)",
+                       "remove it to start over, or use the original settings to continue")
+    model.load_state_dict(saved.state_dict())
+    mine = extra["ranks"][rank]
+    set_rng_state(mine["rng"])
+    return _Position.from_json(extra["position"]), extra["optimizer"], bank_from_dict(mine["bank"])
 
 
 class _progress:
     """A rich progress bar on stderr with ETA (or nothing, for tests and pipes that asked for none)."""
 
-    def __init__(self, enabled: bool, total: int) -> None:
+    def __init__(self, enabled: bool, total: int, completed: int = 0) -> None:
         self.enabled = enabled
         self.total = total
+        self.completed = completed
         self.loss: float | None = None
 
     def __enter__(self) -> _progress:
@@ -269,7 +496,7 @@ class _progress:
                                 TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
                                 console=Console(stderr=True), transient=False)
             self.bar.__enter__()
-            self.task = self.bar.add_task("train", total=self.total, loss="-")
+            self.task = self.bar.add_task("train", total=self.total, completed=self.completed, loss="-")
         return self
 
     def advance(self, loss: float) -> None:

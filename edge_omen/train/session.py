@@ -1,23 +1,32 @@
 """One training run end to end, as `edge-omen train` does it: data -> model (fresh or from a checkpoint,
 with new classes appended) -> stages -> checkpoint with its provenance.
+
+The run's resume file is OUT.resume.pt (`resume_path`): written every `train.checkpoint_every` steps and
+when stopped, read when it exists (the same command continues the run), removed once OUT is written.
+Under torchrun every rank runs this; rank 0 alone writes files.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from .. import durable
 from ..errors import BadInput, OutputError
 from ..model.anchors import kmeans_motion_anchors
 from ..model.checkpoint import CheckpointMeta, load_checkpoint, save_checkpoint
 from ..model.config import ModelConfig
 from ..model.sparse_drive import SparseDrive
 from .data import ClipDataset, LabelSource
-from .loop import Log, Stage, TrainConfig, build_model, peak_rss_mb, train
+from .distributed import Dist
+from .loop import Log, Stage, TrainConfig, build_model, train
+from .memory import peak_rss_mb
 
 
 @dataclass
@@ -48,11 +57,19 @@ def _load_init(req: TrainRequest) -> tuple[SparseDrive | None, CheckpointMeta | 
     return model, meta
 
 
-def run_training(req: TrainRequest, log: Log, progress: bool = True) -> dict[str, Any]:
-    """Train and write the checkpoint; returns a summary (also the checkpoint's `train` record)."""
+def resume_path(out: Path) -> Path:
+    return out.with_name(out.name + ".resume.pt")
+
+
+def run_training(req: TrainRequest, log: Log, progress: bool = True, stop: threading.Event | None = None,
+                 dist: Dist | None = None) -> dict[str, Any]:
+    """Train and write the checkpoint; returns a summary (also the checkpoint's `train` record).
+    Raises Interrupted when `stop` is set (the resume file is written first)."""
+    dist = dist or Dist()
     if not req.out.parent.is_dir():
         raise OutputError(f"cannot write {req.out}: its directory does not exist", "create it first")
     t0 = time.monotonic()
+    torch.manual_seed(req.train.seed)  # new heads of appended classes: the same run, the same weights
     model, init_meta = _load_init(req)
     cfg = model.cfg if model is not None else req.model
     dataset = ClipDataset(req.data, req.classes, (cfg.image_height, cfg.image_width), req.train.clip_length,
@@ -81,7 +98,8 @@ def run_training(req: TrainRequest, log: Log, progress: bool = True) -> dict[str
         save_checkpoint(req.snapshot_dir / name, m, meta, half=True)
         log({"event": "snapshot", **when})
 
-    history = train(model, dataset, req.train, req.stages, log, snapshot if req.snapshot_dir else None, progress)
+    history = train(model, dataset, req.train, req.stages, log, snapshot if req.snapshot_dir else None, progress,
+                    resume=resume_path(req.out), stop=stop, dist=dist)
     minutes = history[-1]["minutes"] if history else 0.0
     summary = {
         "command": req.command, "classes": list(model.classes), "stages": list(req.stages),
@@ -95,5 +113,8 @@ def run_training(req: TrainRequest, log: Log, progress: bool = True) -> dict[str
     prev_stages = init_meta.stages if init_meta else []
     prev_history = init_meta.history if init_meta else []
     meta = CheckpointMeta([], {}, sim_version, prev_stages + list(req.stages), prev_history + history, {}, summary)
-    save_checkpoint(req.out, model, meta, half=req.half)
+    if dist.is_main:
+        save_checkpoint(req.out, model, meta, half=req.half)
+        durable.durable_unlink(resume_path(req.out))
+    dist.barrier()
     return summary
