@@ -103,8 +103,8 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
         saved, _, extra = load_checkpoint(resume)
         if extra.get("fingerprint") != fingerprint:
             raise BadInput(f"{resume} was written by another training plan", "remove it or use the original step settings")
-        model.loadbank_to_dict(saved.state_dict())
-        opt.loadbank_to_dict(extra["optimizer"])
+        model.load_state_dict(saved.state_dict())
+        opt.load_state_dict(extra["optimizer"])
         pos = extra["position"]
         epoch, bi, f0, step, bad, n_steps = (int(pos[k]) for k in ("epoch", "batch", "frame", "step", "bad", "n_steps"))
         history = json.loads(extra["history"])
