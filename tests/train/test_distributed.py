@@ -51,8 +51,13 @@ def test_two_ranks_stay_identical_and_equal_one_process_with_their_global_batch(
     ds = _dataset(files)
     model = build_model(ds, TINY)
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    train(model, ds, CFG.__class__(**{**CFG.__dict__, "batch_size": 2, "micro_batch_size": 1}), [1, 2], lambda r: None,
-          progress=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the ranks: another thread count sums in another order, and AdamW magnifies that
+    try:
+        train(model, ds, CFG.__class__(**{**CFG.__dict__, "batch_size": 2, "micro_batch_size": 1}), [1, 2],
+              lambda r: None, progress=False)
+    finally:
+        torch.set_num_threads(threads)
     one = model.state_dict()
     assert _close(before, one, 1e-3)  # it trained
     assert not _close(r0, one, 1e-6)
