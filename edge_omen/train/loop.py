@@ -39,7 +39,8 @@ from ..model.matching import matched_keys, track_keys
 from ..model.sparse_drive import FrameInput, FrameOutput, SparseDrive
 from .data import ClipDataset, collate
 from .distributed import Dist
-from .memory import MB, PLAN_FRACTION, MemoryGuard, MemoryPlan, measure_sample, peak_rss_mb, plan_memory, too_small
+from .memory import (FIRST_STEP_MB, MB, PLAN_FRACTION, MemoryGuard, MemoryPlan, measure_sample, peak_rss_mb,
+                     plan_memory, too_small)
 from .sampler import ClipSampler
 from .state import bank_from_dict, bank_to_dict, merge_banks, rng_state, set_rng_state, split_bank
 
@@ -247,9 +248,10 @@ def fit_memory_budget(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig
     params = sum(p.numel() for p in model.parameters())
     state_mb = params * 4 * (3 if world_size > 1 else 2) / MB  # AdamW moments (+ the all-reduce buffer)
     now = peak_rss_mb()
-    if now + 2 * clip_mb + state_mb > budget * PLAN_FRACTION:
-        raise too_small(budget, now + 2 * clip_mb + state_mb,
-                        f"{now:.0f} MB used before training, without a sample's activations")
+    if now + FIRST_STEP_MB + 2 * clip_mb + state_mb > budget * PLAN_FRACTION:  # refuse before the probe can pass it
+        raise too_small(budget, now + FIRST_STEP_MB + 2 * clip_mb + state_mb,
+                        f"{now:.0f} MB used before training + at least {FIRST_STEP_MB} MB for torch's first step, "
+                        "without a sample's activations")
     requested = dataset.cache_bytes / MB
     dataset.set_cache_bytes(_cache_bytes(clip_mb))  # the probe reads one clip, not a cache full
     clip = dataset.load_clip(*dataset.clips[0])

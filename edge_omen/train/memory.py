@@ -24,6 +24,8 @@ from ..errors import ResourceLimit
 
 MB = 1024 ** 2
 PLAN_FRACTION = 0.95  # plan for this share of the budget; the rest absorbs allocator noise
+FIRST_STEP_MB = 80  # at least what torch's CPU kernels take on a first training step (measured on torch 2.13:
+                    # 94 MB with the tiny preset, 135 MB with the default one), counted before the probe
 
 
 def _status_mb(key: str) -> float | None:
