@@ -48,7 +48,7 @@ BENCHES = (
     Bench("model_speed", "forecasting model: inference per keyframe, training step, peak RSS",
           quick=("--frames", "5", "--steps", "5")),
     Bench("train_memory", "training with and without a memory budget: peak RSS and step time",
-          quick=("--steps", "4")),
+          quick=("--repeats", "1", "--keyframes", "8")),
     Bench("segment_speed", "segmenter latency per six-camera keyframe, OpenCV DNN against onnxruntime",
           quick=("--frames", "4")),
     Bench("filter_quality", "pseudo-labelling and the keypoint-voting filter against the simulated truth",
