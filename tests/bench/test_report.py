@@ -36,8 +36,8 @@ def test_missing_failed_and_model_less_benches_are_reported_not_raised(tmp_path)
     needs = report.Bench("filter_quality", "x", needs_model=True)
     assert report.run_bench(needs, False, None) == {"bench": "filter_quality", "status": "skipped",
                                                     "reason": "needs a trained model: pass --model"}
-    bad = report.run_bench(needs, False, tmp_path / "absent.pt")
-    assert bad["status"] == "failed" and bad["reason"].startswith("exit ")
+    bad = report.run_bench(report.Bench("metrics", "x", args=("--logs", "many")), False, None)
+    assert bad["status"] == "failed" and bad["reason"].startswith("exit 2: ") and "invalid int value" in bad["reason"]
 
 
 def test_flatten_and_last_json_line():
