@@ -10,8 +10,9 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/pip install --quiet --disable-pip-version-check -e '.[test,onnxruntime]'
 	@rm -f $(VENV)/.installed-* && touch $@
 
+# the tiny size until the trained base car model ships (docs/model.md); then plain `edge-omen demo`
 demo: $(STAMP)
-	$(VENV)/bin/edge-omen demo
+	$(VENV)/bin/edge-omen demo --tiny
 
 test: $(STAMP)
 	$(VENV)/bin/pytest

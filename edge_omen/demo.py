@@ -55,13 +55,16 @@ class DemoSize:
     relaxed_gate: bool = False
     fleet_masks: bool = False  # the fleet sends the old classes' masks with the pack, instead of the vehicle segmenting
     timeout_s: float = 3600.0
+    expected_minutes: int = 0  # what a person is told to expect here (measured)
 
 
 SIZES = {
     "tiny": DemoSize("tiny", "tiny", 8, 3, 2, 2, 2, 2, (1, 1), 20.0, 7200.0, 20.0, relaxed_gate=True, fleet_masks=True,
-                     timeout_s=600),
-    "quick": DemoSize("quick", "surround", 24, 6, 4, 3, 3, 8, (2, 1), 40.0, 7200.0, 4.0, timeout_s=1500),
-    "full": DemoSize("full", "surround", 40, 30, 10, 8, 8, 30, (8, 2), 60.0, 36000.0, 2.0, timeout_s=3000),
+                     timeout_s=600, expected_minutes=5),
+    "quick": DemoSize("quick", "surround", 24, 6, 4, 3, 3, 8, (2, 1), 40.0, 7200.0, 4.0, timeout_s=1500,
+                      expected_minutes=10),
+    "full": DemoSize("full", "surround", 40, 30, 10, 8, 8, 30, (8, 2), 60.0, 36000.0, 2.0, timeout_s=3000,
+                     expected_minutes=45),
 }
 
 
@@ -152,6 +155,8 @@ def run_demo(workdir: Path, size: DemoSize, say: Callable[[str], None] = print,
     from .packs.manifest import NewClass
 
     t0 = time.monotonic()
+    if size.name != "tiny":
+        base_model = base_model or shipped_base_model()  # before any work: it names what is missing
     workdir = durable.make_dirs(workdir)
     fleet, vehicle_dir = workdir / "fleet", workdir / "vehicle"
     for d in (fleet, vehicle_dir, workdir / "contrast"):

@@ -1,55 +1,64 @@
-"""`edge-omen demo`: the README's main command (grows with the project).
-
-Today: a small simulated dataset (surround cameras) and a preview picture of it, then what the first
-sequence holds.
-"""
+"""`edge-omen demo`: the README's main command, the whole story on the simulated world (edge_omen/demo.py)."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
-from ..sequence.info import sequence_info
 from .output import add_json_flag, emit
-from .seq import _info_text
 
 NAME = "demo"
 AUDIENCE = "start"
 HELP = "run the end-to-end demonstration on the simulated world"
 
-DEMO_SEED = 7
-DEMO_SEQUENCES = 2
-DEMO_KEYFRAMES = 12
-PREVIEW_KEYFRAME = 6
-
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(NAME, description=HELP)
+    from ..demo import SIZES
+
+    p = sub.add_parser(NAME, description=HELP + ": a fleet provisions a simulated vehicle, pushes a pedestrian "
+                       "pack, and the vehicle learns it while parked without forgetting its cars")
     p.add_argument("--workdir", type=Path, default=Path("demo-out"), help="where the demo writes (default: demo-out)")
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--quick", dest="size", action="store_const", const="quick",
+                      help=f"a smaller run (about {SIZES['quick'].expected_minutes} minutes here)")
+    size.add_argument("--tiny", dest="size", action="store_const", const="tiny",
+                      help="a pipeline check with an untrained tiny model (the numbers mean nothing)")
+    p.set_defaults(size="full")
     add_json_flag(p)
     p.set_defaults(func=cmd_demo)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from ..sim.generate import DatasetSpec, generate_dataset
-    from ..sim.rig import preset
-    from ..viz.preview import write_preview
+    from ..demo import SIZES, run_demo
 
-    data = args.workdir / "sim"
-    spec = DatasetSpec(out=data, sequences=DEMO_SEQUENCES, seed=DEMO_SEED, preset=preset("surround"),
-                       keyframes=DEMO_KEYFRAMES)
-    done = list(generate_dataset(spec, overwrite=True))
-    png = write_preview(done[0].path, args.workdir / "preview.png", PREVIEW_KEYFRAME)
-    result = {"dataset": str(data), "sequences": [s.path for s in done], "preview": str(png),
-              "first_sequence": sequence_info(done[0].path)}
+    size = SIZES[args.size]
+    say = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
+    say(f"edge-omen demo ({size.name}, about {size.expected_minutes} minutes here); writing to {args.workdir}")
+    result = run_demo(args.workdir, size, say=say)
     emit(args, result, _text)
     return 0
 
 
 def _text(r: dict[str, Any]) -> str:
-    return "\n".join([
-        f"simulated {len(r['sequences'])} sequences into {r['dataset']}; preview of one keyframe: {r['preview']}",
-        _info_text(r["first_sequence"]),
-        "open a .mcap in Foxglove Studio or Lichtblick to see the cameras and the 3D boxes",
-    ])
+    from ..demo import table_markdown
+
+    gate = r.get("gate") or {}
+    lines = [
+        "",
+        f"committed model {r['model']['version']} ({', '.join(r['model']['classes'])}), "
+        f"replay buffer {r['buffer']['size']} of {r['buffer']['target']} drives, in {r['wall_s'] / 60:.1f} min",
+        f"gate: {'passed' if gate.get('passed') else 'failed'}; trial: "
+        f"{'passed' if (r.get('trial') or {}).get('passed') else 'failed'}",
+        "",
+        "mAP_f on the held-out test drives (percent; FPP: car points lost against the base model):",
+        table_markdown(r["table"]),
+        "bird's-eye views (ground truth filled, predictions outlined with their forecast modes):",
+        *[f"  {p}" for p in r["pictures"]],
+        f"the table: {Path(r['workdir']) / 'table.md'}; everything: {Path(r['workdir']) / 'result.json'}",
+        "",
+        "what happened on the vehicle:",
+        *[f"  {c}" for c in r["inspect"]],
+    ]
+    return "\n".join(lines)

@@ -1,14 +1,18 @@
-"""The demo's tiny size, end to end through the real parts (daemon, trainer, packs, registry)."""
+"""The demo's tiny size, end to end through the real parts (daemon, trainer, packs, registry), as a user runs it."""
 
 import json
 from pathlib import Path
 
-from edge_omen.demo import SIZES, run_demo, table_markdown
+from edge_omen.cli import main
+from edge_omen.demo import SIZES, table_markdown
 
 
-def test_tiny_demo_commits_a_two_class_model_and_reports_the_contrast(tmp_path):
-    said = []
-    r = run_demo(tmp_path / "demo", SIZES["tiny"], say=said.append)
+def test_tiny_demo_commits_a_two_class_model_and_reports_the_contrast(tmp_path, capsys):
+    workdir = tmp_path / "demo"
+    assert main(["demo", "--tiny", "--json", "--workdir", str(workdir)]) == 0
+    out = capsys.readouterr()
+    r = json.loads(out.out)  # stdout is the JSON document alone; the story goes to stderr
+    assert r["size"] == "tiny"
     assert r["model"] == {"version": "v0002", "state": "COMMITTED", "classes": ["car", "pedestrian"]}
     assert r["buffer"] == {"size": SIZES["tiny"].buffer, "target": SIZES["tiny"].buffer}
     assert r["gate"]["passed"] and set(r["gate"]["old"]) == {"car"} and set(r["gate"]["new"]) == {"pedestrian"}
@@ -16,8 +20,24 @@ def test_tiny_demo_commits_a_two_class_model_and_reports_the_contrast(tmp_path):
     assert [row["model"] for row in r["table"]] == ["before (base model)", "OMEN (committed on the vehicle)",
                                                   "plain fine-tuning"]
     assert r["contrast"]["model"] == "plain fine-tuning" and "FPP_car" in r["contrast"]
-    assert all(Path(p).exists() for p in r["pictures"])
-    assert json.loads((tmp_path / "demo" / "result.json").read_text())["model"]["version"] == "v0002"
-    assert (tmp_path / "demo" / "table.md").read_text() == table_markdown(r["table"])
-    assert any("[5/5]" in s for s in said)
+    assert r["table"][0]["FPP_car"] == 0.0
+    assert all(Path(p).exists() and Path(p).stat().st_size > 1000 for p in r["pictures"])
+    assert json.loads((workdir / "result.json").read_text())["model"]["version"] == "v0002"
+    assert (workdir / "table.md").read_text() == table_markdown(r["table"])
+    assert "[5/5]" in out.err and "[1/5]" in out.err
     assert r["inspect"][0].endswith("vehicle.toml status")
+    # the vehicle's own record agrees: its config file opens the registry the demo committed into
+    assert main(["--config", str(workdir / "vehicle.toml"), "model", "ls", "--json"]) == 0
+    models = {m["version"]: m for m in json.loads(capsys.readouterr().out)}
+    assert models["v0002"]["state"] == "COMMITTED" and models["v0002"]["active"]
+
+
+def test_the_real_sizes_stop_before_any_work_when_the_base_model_is_missing(tmp_path, monkeypatch, capsys):
+    from edge_omen.model import shipped
+
+    monkeypatch.setattr(shipped, "BASE_MODEL", tmp_path / "weights" / "base_car.pt")
+    for flags in (["--quick"], []):
+        assert main(["demo", *flags, "--workdir", str(tmp_path / "demo")]) == 66
+        err = capsys.readouterr().err
+        assert "the shipped base model not found" in err and "demo --tiny" in err and "Traceback" not in err
+    assert not (tmp_path / "demo").exists()
