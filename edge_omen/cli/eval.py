@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from ..durable import atomic_write
+from ..errors import UsageError
 from ..model.checkpoint import load_checkpoint
 from ..model.inference import DEFAULT_MIN_SCORE
 from ..train.data import build_index, find_sequences, frame_targets
@@ -32,6 +33,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, metavar="REPORT.md", help="write a Markdown report")
     p.add_argument("--pictures", type=Path, metavar="DIR", help="write a few bird's-eye-view PNGs here")
     p.add_argument("--min-score", type=float, default=DEFAULT_MIN_SCORE, help="lowest detection score scored")
+    p.add_argument("--nms-radius", type=float, default=0.0, metavar="M",
+                   help="drop a detection within M metres (bird's-eye) of a better one of its class (default: off)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     add_json_flag(p)
     p.set_defaults(func=cmd_eval)
@@ -40,16 +43,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def cmd_eval(args: argparse.Namespace) -> int:
     import torch
 
+    if args.nms_radius < 0:
+        raise UsageError(f"--nms-radius must be at least 0, got {args.nms_radius:g}")
     torch.set_num_threads(max(1, args.threads))
     if args.snapshots:
         return _curve(args)
     model, meta, _ = load_checkpoint(args.model)
     paths = find_sequences(args.data)
     classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else list(model.classes)
-    preds = predict_sequences(model, paths, args.min_score)
+    preds = predict_sequences(model, paths, args.min_score, nms_radius_m=args.nms_radius)
     report = evaluate_model(model, paths, classes, predictions=preds)
     pictures = _pictures(args.pictures, paths, preds, classes) if args.pictures else []
     result: dict[str, Any] = {"model": str(args.model), "sequences": len(paths), "classes": classes,
+                              "nms_radius_m": args.nms_radius,
                               "model_sim_version": meta.sim_version, **report.to_dict(), "pictures": pictures}
     if args.out:
         head = (f"# Evaluation of {args.model.name}\n\n{len(paths)} sequences, classes {', '.join(classes)}, "
@@ -65,7 +71,7 @@ def _curve(args: argparse.Namespace) -> int:
 
     paths = curve.snapshot_paths(args.snapshots)
     classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else read_meta(paths[0]).classes
-    rows = curve.score_snapshots(paths, find_sequences(args.data), classes)
+    rows = curve.score_snapshots(paths, find_sequences(args.data), classes, nms_radius_m=args.nms_radius)
     if args.out:
         atomic_write(args.out, curve.markdown_table(rows, classes))
     if args.curve:

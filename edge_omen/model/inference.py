@@ -4,6 +4,11 @@ each keyframe's detections decoded into `Prediction` records (ego frame of that 
 Score = max class probability x centerness probability (Sparse4Dv3). Every returned detection has a
 track id (the bank gives one to each slot that reaches `track_threshold`, and `min_score` is never below
 it). Modes are sorted by mode score, descending; mode scores are the softmax over the K mode logits.
+
+`nms_radius_m` > 0 adds a bird's-eye circle NMS (CenterPoint's): a detection whose centre lies within
+that distance of a better-scoring one of the same class is dropped. Sparse4D needs none once its
+one-to-one matching has taught the queries to suppress duplicates; a briefly trained model has not
+learned that yet (docs/model.md measures it), so it is an option, off by default.
 """
 
 from __future__ import annotations
@@ -26,14 +31,28 @@ DEFAULT_MIN_SCORE = 0.05
 DEFAULT_MAX_DETECTIONS = 100
 
 
+def circle_nms(centres: np.ndarray, labels: np.ndarray, radius_m: float) -> np.ndarray:
+    """centres (N, 2) and labels (N,), best first -> bool (N,) kept."""
+    keep = np.ones(len(centres), dtype=bool)
+    for i in range(len(centres)):
+        if keep[i]:
+            near = np.hypot(*(centres[i + 1:] - centres[i]).T) <= radius_m
+            keep[i + 1:] &= ~(near & (labels[i + 1:] == labels[i]))
+    return keep
+
+
 def decode(out: FrameOutput, classes: list[str], b: int = 0, min_score: float = DEFAULT_MIN_SCORE,
-           max_detections: int = DEFAULT_MAX_DETECTIONS) -> list[Prediction]:
+           max_detections: int = DEFAULT_MAX_DETECTIONS, nms_radius_m: float = 0.0) -> list[Prediction]:
     """Batch element b of a frame's output -> predictions, best score first."""
     score = out.score[b]  # (N,)
-    order = torch.argsort(score, descending=True)[:max_detections]
+    order = torch.argsort(score, descending=True)
     order = order[score[order] >= min_score]
     labels = out.cls[-1][b].argmax(dim=-1)  # (N,)
     boxes = out.boxes[-1][b].detach().numpy()
+    if nms_radius_m > 0:
+        kept = circle_nms(boxes[order.numpy(), :2].astype(np.float64), labels[order].numpy(), nms_radius_m)
+        order = order[torch.from_numpy(kept)]
+    order = order[:max_detections]
     preds = []
     for i in order.tolist():
         fields = decode_box(boxes[i])
@@ -65,13 +84,14 @@ class Tracker:
     """Feeds keyframes of one sequence, in order, to the model and keeps its instance bank between them."""
 
     def __init__(self, model: SparseDrive, cameras: tuple[str, ...], min_score: float = DEFAULT_MIN_SCORE,
-                 max_detections: int = DEFAULT_MAX_DETECTIONS) -> None:
+                 max_detections: int = DEFAULT_MAX_DETECTIONS, nms_radius_m: float = 0.0) -> None:
         if min_score < model.cfg.track_threshold:
             raise ValueError(f"min_score {min_score} is below the model's track_threshold {model.cfg.track_threshold}")
         self.model = model.eval()
         self.cameras = cameras
         self.min_score = min_score
         self.max_detections = max_detections
+        self.nms_radius_m = nms_radius_m
         self.state: BankState | None = None
 
     def reset(self) -> None:
@@ -81,14 +101,15 @@ class Tracker:
     def step(self, kf: Keyframe, where: str = "") -> tuple[list[Prediction], FrameOutput]:
         frame = frame_input(kf, self.cameras, self.model.image_hw, where)
         out, self.state = self.model(frame, self.state)
-        return decode(out, self.model.classes, 0, self.min_score, self.max_detections), out
+        return decode(out, self.model.classes, 0, self.min_score, self.max_detections, self.nms_radius_m), out
 
 
 def predict_sequence(model: SparseDrive, path: str | os.PathLike[str], min_score: float = DEFAULT_MIN_SCORE,
-                     max_detections: int = DEFAULT_MAX_DETECTIONS) -> Iterator[tuple[Keyframe, list[Prediction]]]:
+                     max_detections: int = DEFAULT_MAX_DETECTIONS, nms_radius_m: float = 0.0
+                     ) -> Iterator[tuple[Keyframe, list[Prediction]]]:
     """Every keyframe of a sequence file with its predictions, in time order."""
     reader = SequenceReader(path)
-    tracker = Tracker(model, tuple(reader.meta.cameras), min_score, max_detections)
+    tracker = Tracker(model, tuple(reader.meta.cameras), min_score, max_detections, nms_radius_m)
     for kf in reader.keyframes(with_gt=False):
         preds, _ = tracker.step(kf, str(path))
         yield kf, preds

@@ -29,12 +29,13 @@ def snapshot_paths(directory: str | os.PathLike[str]) -> list[Path]:
 
 
 def score_snapshots(paths: Sequence[Path], data: list[Path], classes: list[str],
-                    on_done: Callable[[dict[str, float]], None] | None = None) -> list[dict[str, float]]:
+                    on_done: Callable[[dict[str, float]], None] | None = None, nms_radius_m: float = 0.0
+                    ) -> list[dict[str, float]]:
     """One row per checkpoint: its minutes (as trained, wall, CPU), stage, step, and per-class AP / mAP_f."""
     rows = []
     for path in paths:
         model, meta, _ = load_checkpoint(path)
-        summary = evaluate_model(model, data, classes).summary()
+        summary = evaluate_model(model, data, classes, nms_radius_m=nms_radius_m).summary()
         row: dict[str, float] = {k: meta.train[k] for k in ("minutes", "wall_minutes", "cpu_minutes", "stage", "step")
                                  if k in meta.train}
         row["checkpoint"] = str(path)  # type: ignore[assignment]

@@ -20,12 +20,12 @@ Predictions = dict[str, dict[int, list[Prediction]]]  # sequence id -> keyframe 
 
 def predict_sequences(model: SparseDrive, paths: Iterable[str | os.PathLike[str]],
                       min_score: float = DEFAULT_MIN_SCORE, max_detections: int = DEFAULT_MAX_DETECTIONS,
-                      on_keyframe: Callable[[], None] | None = None) -> Predictions:
+                      on_keyframe: Callable[[], None] | None = None, nms_radius_m: float = 0.0) -> Predictions:
     out: Predictions = {}
     for path in paths:
         seq_id = SequenceReader(path).meta.sequence_id
         frames = out.setdefault(seq_id, {})
-        for kf, preds in predict_sequence(model, path, min_score, max_detections):
+        for kf, preds in predict_sequence(model, path, min_score, max_detections, nms_radius_m):
             frames[kf.timestamp_ns] = preds
             if on_keyframe:
                 on_keyframe()
@@ -34,10 +34,10 @@ def predict_sequences(model: SparseDrive, paths: Iterable[str | os.PathLike[str]
 
 def evaluate_model(model: SparseDrive, paths: list[Path], classes: list[str] | None = None,
                    min_score: float = DEFAULT_MIN_SCORE, predictions: Predictions | None = None,
-                   on_keyframe: Callable[[], None] | None = None) -> Any:
+                   on_keyframe: Callable[[], None] | None = None, nms_radius_m: float = 0.0) -> Any:
     """-> edge_omen.metrics EvaluationReport over `paths` for `classes` (default: the model's)."""
     from ..metrics.evaluate import evaluate_sequences
 
     if predictions is None:
-        predictions = predict_sequences(model, paths, min_score, on_keyframe=on_keyframe)
+        predictions = predict_sequences(model, paths, min_score, on_keyframe=on_keyframe, nms_radius_m=nms_radius_m)
     return evaluate_sequences(paths, predictions, classes=classes or model.classes)

@@ -99,3 +99,15 @@ def test_decoded_modes_are_sorted_by_score(tiny_model, tiny_cfg, make_frame):
     best = int(torch.argmax(probs))
     rel = out.trajectories[0, i, best].numpy()
     assert np.allclose(preds[0].modes[0], rel + np.asarray(preds[0].center[:2]), atol=1e-5)
+
+
+def test_circle_nms_drops_lower_scored_duplicates_of_the_same_class_only():
+    import numpy as np
+
+    from edge_omen.model.inference import circle_nms
+
+    centres = np.array([[0, 0], [0.5, 0], [5, 0], [0.2, 0], [6.0, 0], [10, 0]], dtype=float)  # best first
+    labels = np.array([0, 0, 0, 1, 0, 0])
+    assert circle_nms(centres, labels, 1.0).tolist() == [True, False, True, True, False, True]
+    assert circle_nms(centres, labels, 0.99).tolist() == [True, False, True, True, True, True]
+    assert circle_nms(centres, labels, 0.0).tolist() == [True, True, True, True, True, True]
