@@ -64,6 +64,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "it cannot fit); per process under torchrun")
     p.add_argument("--checkpoint-every", type=int, default=200, metavar="STEPS",
                    help="write OUT.resume.pt every this many optimiser steps (and on SIGINT/SIGTERM; 0: only then)")
+    p.add_argument("--assign-k", type=int, default=DEFAULTS.assign_k, metavar="K",
+                   help="match up to K predictions per label (one-to-many, DETA-style; score it with eval "
+                        "--nms-radius); default 1: one-to-one, as SparseDrive")
     p.add_argument("--log", type=Path, metavar="FILE", help="also append the JSON-line records to FILE")
     p.add_argument("--log-every", type=int, default=DEFAULTS.log_every, metavar="STEPS", help="steps between step records")
     add_json_flag(p)
@@ -125,6 +128,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     classes = [c.strip() for c in args.classes.split(",") if c.strip()]
     if not classes:
         raise UsageError("--classes is empty")
+    if args.assign_k < 1:
+        raise UsageError(f"--assign-k must be at least 1, got {args.assign_k}")
     e1, e2 = _pair(args.epochs, int, "epochs")
     lr1, lr2 = _pair(args.lr, float, "lr", second=lambda v: v / 2)
     stages = {"1": [1], "2": [2], "both": [1, 2]}[args.stage]
@@ -132,7 +137,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                       clip_length=args.clip_length, seed=args.seed, max_minutes=args.max_minutes,
                       snapshot_every_min=args.snapshot_every, clock=args.clock, micro_batch_size=args.micro_batch_size,
                       memory_budget_mb=args.memory_budget_mb, checkpoint_every=args.checkpoint_every,
-                      log_every=max(1, args.log_every))
+                      log_every=max(1, args.log_every), assign_k=args.assign_k)
     dist = init_from_env()
     try:
         code = _train(args, classes, stages, cfg, dist)

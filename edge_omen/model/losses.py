@@ -15,6 +15,7 @@ normalise by the whole batch and their gradients add up to the full batch's exac
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -104,18 +105,21 @@ def _cat_targets(targets: list[Targets], b: torch.Tensor, g: torch.Tensor, field
 
 
 def detection_loss(out: FrameOutput, targets: list[Targets], norm: LossNorm,
-                   forced: list[tuple[torch.Tensor, torch.Tensor]] | None = None
+                   forced: list[tuple[torch.Tensor, torch.Tensor]] | None = None, assign_k: int = 1
                    ) -> tuple[dict[str, torch.Tensor], list[tuple[torch.Tensor, torch.Tensor]]]:
     """Summed over decoder layers -> ({cls, box, cns, yns}, the last layer's matches). `forced` pairs
-    (carried slot, label) apply from the second layer on, where slots 0..N_t-1 are the carried ones."""
+    (carried slot, label) apply from the second layer on, where slots 0..N_t-1 are the carried ones.
+    assign_k > 1: up to k predictions per label (matching.one_to_many); the matched predictions' box and
+    quality terms are divided by k so a label weighs the same."""
     denom = max(norm.detection, 1.0)
+    pos_denom = denom * max(assign_k, 1)
     dims = out.boxes[0].new_tensor(BOX_DIMS)
     labels = [t.labels for t in targets]
     gt_boxes = [t.boxes for t in targets]
     total = {k: out.boxes[0].new_zeros(()) for k in ("cls", "box", "cns", "yns")}
     matches: list[tuple[torch.Tensor, torch.Tensor]] = []
     for layer, (boxes, cls, quality) in enumerate(zip(out.boxes, out.cls, out.quality)):
-        matches = match_batch(cls, boxes, labels, gt_boxes, forced if layer else None)
+        matches = match_batch(cls, boxes, labels, gt_boxes, forced if layer else None, assign_k)
         b, p, g = _gather_matches(matches)
         w = _cat_targets(targets, b, g, "weights")  # (K,)
         target = torch.zeros_like(cls)  # (B, N, C)
@@ -128,14 +132,14 @@ def detection_loss(out: FrameOutput, targets: list[Targets], norm: LossNorm,
             continue
         pred = boxes[b, p]  # (K, 11)
         gt = _cat_targets(targets, b, g, "boxes")  # (K, 11)
-        total["box"] = total["box"] + (((pred - gt).abs() * dims).sum(-1) * w).sum() / denom
+        total["box"] = total["box"] + (((pred - gt).abs() * dims).sum(-1) * w).sum() / pos_denom
         cns_target = torch.exp(-(pred[:, X:Z + 1] - gt[:, X:Z + 1]).norm(dim=-1)).detach()
         q = quality[b, p]  # (K, 2)
         cns = F.binary_cross_entropy_with_logits(q[:, CNS], cns_target, reduction="none")
-        total["cns"] = total["cns"] + (cns * w).sum() / denom
+        total["cns"] = total["cns"] + (cns * w).sum() / pos_denom
         yaw_target = (F.cosine_similarity(pred[:, SIN_YAW:COS_YAW + 1], gt[:, SIN_YAW:COS_YAW + 1], dim=-1) > 0)
         yns = sigmoid_focal(q[:, YNS], yaw_target.to(q.dtype).detach())
-        total["yns"] = total["yns"] + (yns * w).sum() / denom
+        total["yns"] = total["yns"] + (yns * w).sum() / pos_denom
     return total, matches
 
 
@@ -192,7 +196,7 @@ def denoising_loss(out: FrameOutput, targets: list[Targets], dn: Denoising, norm
 
 
 def total_loss(out: FrameOutput, targets: list[Targets], with_motion: bool, norm: LossNorm | None = None,
-               denoising: Denoising | None = None, carried_tracks: torch.Tensor | None = None
+               denoising: Denoising | None = None, carried_tracks: torch.Tensor | None = None, assign_k: int = 1
                ) -> tuple[torch.Tensor, dict[str, float]]:
     """The weighted sum that is back-propagated, and every component (weighted) as floats for logging.
 
@@ -202,7 +206,7 @@ def total_loss(out: FrameOutput, targets: list[Targets], with_motion: bool, norm
     forced = None
     if carried_tracks is not None and out.carried is not None:
         forced = forced_pairs(carried_tracks, out.carried, [track_keys(t.track_id, t.from_annotation) for t in targets])
-    det, matches = detection_loss(out, targets, norm, forced)
+    det, matches = detection_loss(out, targets, norm, forced, assign_k)
     out.matches = matches
     parts = {"cls": W_CLS * det["cls"], "box": W_BOX * det["box"], "cns": W_CNS * det["cns"], "yns": W_YNS * det["yns"]}
     if out.dense:
@@ -218,7 +222,9 @@ def total_loss(out: FrameOutput, targets: list[Targets], with_motion: bool, norm
         parts["dn_cls"] = W_CLS * dn["dn_cls"]
         parts["dn_box"] = W_BOX * dn["dn_box"]
     if with_motion:
-        mot = motion_loss(out, targets, matches, norm)
+        k = max(assign_k, 1)  # k matches per label share its motion loss
+        mot = motion_loss(out, targets, matches, dataclasses.replace(norm, motion_steps=norm.motion_steps * k,
+                                                                      motion_agents=norm.motion_agents * k))
         parts["motion_reg"] = W_MOTION_REG * mot["motion_reg"]
         parts["motion_cls"] = W_MOTION_CLS * mot["motion_cls"]
     loss = sum(parts.values())

@@ -57,11 +57,31 @@ def hungarian(logits: torch.Tensor, boxes: torch.Tensor, labels: torch.Tensor, g
     return torch.as_tensor(rows, dtype=torch.long), torch.as_tensor(cols, dtype=torch.long)
 
 
+@torch.no_grad()
+def one_to_many(logits: torch.Tensor, boxes: torch.Tensor, labels: torch.Tensor, gt_boxes: torch.Tensor, k: int,
+                forced: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Up to k predictions per label, each prediction to at most one label: the Hungarian assignment
+    against the labels repeated k times (H-DETR's one-to-many branch; DETA trains this way and keeps NMS
+    at inference). Forced pairs take the first copies of their label. -> (pred idx, label idx)."""
+    m = len(labels)
+    if m == 0 or k <= 1:
+        return hungarian(logits, boxes, labels, gt_boxes, forced)
+    cost = cost_matrix(logits.float(), boxes.float(), labels, gt_boxes.float()).repeat(1, k)  # (N, k*M)
+    if forced is not None and len(forced[0]):
+        copy = torch.zeros(m, dtype=torch.long)
+        for slot, label in zip(forced[0].tolist(), forced[1].tolist()):
+            if copy[label] < k:
+                cost[slot, copy[label] * m + label] = FORCED
+                copy[label] += 1
+    rows, cols = linear_sum_assignment(cost.numpy())
+    return torch.as_tensor(rows, dtype=torch.long), torch.as_tensor(cols % m, dtype=torch.long)
+
+
 def match_batch(logits: torch.Tensor, boxes: torch.Tensor, labels: list[torch.Tensor],
-                gt_boxes: list[torch.Tensor], forced: list[tuple[torch.Tensor, torch.Tensor]] | None = None
-                ) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """(B, N, C), (B, N, 11) and per-element labels/boxes -> per element (pred idx, gt idx)."""
-    return [hungarian(logits[b].detach(), boxes[b].detach(), labels[b], gt_boxes[b], forced[b] if forced else None)
+                gt_boxes: list[torch.Tensor], forced: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+                k: int = 1) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(B, N, C), (B, N, 11) and per-element labels/boxes -> per element (pred idx, gt idx); k > 1: one-to-many."""
+    return [one_to_many(logits[b].detach(), boxes[b].detach(), labels[b], gt_boxes[b], k, forced[b] if forced else None)
             for b in range(len(labels))]
 
 

@@ -75,6 +75,7 @@ class TrainConfig:
     clock: Literal["wall", "cpu"] = "wall"  # what max_minutes and snapshots count (cpu: CPU seconds / threads)
     checkpoint_every: int = 0  # optimiser steps between resume files (0: only when stopped)
     memory_budget_mb: int = 0  # 0: none; else peak RSS (VmHWM) stays under it (fit_memory_budget)
+    assign_k: int = 1  # predictions matched per label; > 1: one-to-many (matching.one_to_many), evaluate with NMS
 
     def epochs(self, stage: Stage) -> int:
         return self.epochs_stage1 if stage == 1 else self.epochs_stage2
@@ -159,7 +160,7 @@ def micro_batches(batch: int, micro: int) -> list[list[int]]:
 def forward_backward(model: SparseDrive, frame: FrameInput, targets: list[Targets], micro_rows: list[list[int]],
                      states: list[BankState | None], norm: LossNorm, *, with_motion: bool, dn_groups: int,
                      dense: bool, noise: Noise = None, dn_pad: int | None = None,
-                     extra: Extra | None = None) -> tuple[bool, dict[str, float]]:
+                     extra: Extra | None = None, assign_k: int = 1) -> tuple[bool, dict[str, float]]:
     """One keyframe of a batch, forward and backward micro-batch by micro-batch into the parameters' .grad.
 
     Each micro-batch carries its own bank state (`states[m]`, replaced in place) and every loss is
@@ -177,7 +178,7 @@ def forward_backward(model: SparseDrive, frame: FrameInput, targets: list[Target
         dn = make_denoising(sub, dn_groups, generator=gen, pad_to=dn_pad) if dn_groups else None
         prev = states[m]
         out, states[m] = model(frame.select(rows), prev, with_motion=with_motion, denoising=dn, dense=dense)
-        loss, p = total_loss(out, sub, with_motion, norm, dn, None if prev is None else prev.gt_track)
+        loss, p = total_loss(out, sub, with_motion, norm, dn, None if prev is None else prev.gt_track, assign_k)
         keep_tracks(states[m], out, sub)  # type: ignore[arg-type]
         if extra is not None:
             d, dp = extra(out, rows, sub)
@@ -388,7 +389,7 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
                             if dn_groups else None
                         finite, parts = forward_backward(model, frame, targets, rows, states, norm, with_motion=with_motion,
                                                          dn_groups=dn_groups, dense=cfg.dense_aux and stage == 1,
-                                                         noise=noise, dn_pad=dn_pad)
+                                                         noise=noise, dn_pad=dn_pad, assign_k=cfg.assign_k)
                         nonfinite, stops = dist.sync_gradients(params, [float(not finite),
                                                                         float(stop is not None and stop.is_set())])
                         if nonfinite:

@@ -143,3 +143,31 @@ def test_a_carried_slot_keeps_its_track_over_a_nearer_fresh_query():
     assert matched_keys([(rows, cols)], [keys], 3).tolist() == [[14, 18, -1]]
     # a label set's track 7 is not the annotation's track 7
     assert track_keys(torch.tensor([7]), torch.tensor([False])).tolist() == [15]
+
+
+def test_one_to_many_gives_each_label_its_k_nearest_predictions_and_each_prediction_one_label():
+    from edge_omen.model.matching import one_to_many
+
+    preds = [[0, 0, 0], [0.3, 0, 0], [0.6, 0, 0], [20, 0, 0], [20.4, 0, 0], [50, 0, 0]]
+    gts = [[0.1, 0, 0], [20.1, 0, 0]]
+    logits, labels = torch.zeros(6, 1), torch.zeros(2, dtype=torch.long)
+    rows, cols = one_to_many(logits, _boxes(preds), labels, _boxes(gts), k=2)
+    pairs = sorted(zip(cols.tolist(), rows.tolist()))
+    assert pairs == [(0, 0), (0, 1), (1, 3), (1, 4)]  # the far query stays background
+    assert [t.tolist() for t in one_to_many(logits, _boxes(preds), labels, _boxes(gts), k=1)] == \
+        [t.tolist() for t in hungarian(logits, _boxes(preds), labels, _boxes(gts))]
+    # a forced (carried) slot takes one copy of its label even when far
+    rows, cols = one_to_many(logits, _boxes(preds), labels, _boxes(gts), k=2,
+                             forced=(torch.tensor([5]), torch.tensor([0])))
+    assert sorted(zip(cols.tolist(), rows.tolist())) == [(0, 0), (0, 5), (1, 3), (1, 4)]
+
+
+def test_one_to_many_divides_the_matched_terms_by_k():
+    out = _output([[0, 0, 0], [0.2, 0, 0], [30, 0, 0]], n_classes=1)
+    targets = [_targets([[0.1, 0, 0]], [0], [1.0])]
+    norm = LossNorm.of(targets)
+    one, m1 = detection_loss(out, targets, norm, assign_k=1)
+    two, m2 = detection_loss(out, targets, norm, assign_k=2)
+    assert len(m1[0][0]) == 1 and sorted(m2[0][0].tolist()) == [0, 1]
+    # both matched boxes are 0.1 m off: the mean of the two equals the one, so the box term is unchanged
+    assert torch.isclose(one["box"], two["box"], atol=1e-6)
