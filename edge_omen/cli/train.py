@@ -3,7 +3,7 @@
 Stoppable and resumable: SIGINT / SIGTERM stop after the current optimiser step, write OUT.resume.pt and
 exit 75; running the same command again continues exactly where it stopped (OUT.resume.pt is removed
 once OUT is written). `--memory-budget-mb` keeps the peak RSS under a budget (exit 79 if it cannot). Under
-`torchrun --nproc_per_node=N -m edge_omen.cli train ...` it trains data-parallel; rank 0 writes and prints.
+`torchrun --nproc_per_node=N -m edge_omen train ...` it trains data-parallel; rank 0 writes and prints.
 """
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ def command_line(args: argparse.Namespace) -> list[str]:
     cmd = ["edge-omen", "train", "--data", *map(str, args.data), "--classes", args.classes, "--out", str(args.out)]
     for flag in ("init", "stage", "epochs", "lr", "batch_size", "clip_length", "max_minutes", "clock", "snapshot_every",
                  "model_preset", "model_config", "image_size", "seed", "threads", "cache_mb", "micro_batch_size",
-                 "memory_budget_mb", "checkpoint_every"):
+                 "memory_budget_mb", "checkpoint_every", "assign_k"):
         value = getattr(args, flag)
         if value is not None:
             cmd += [f"--{flag.replace('_', '-')}", str(value)]

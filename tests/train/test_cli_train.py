@@ -30,6 +30,9 @@ def test_train_writes_a_checkpoint_with_provenance(trained, sample_dir):
     assert meta.classes == ["car", "pedestrian"] and meta.stages == [1, 2]
     assert meta.sim_version is None  # the sample sequences are not from the simulator
     assert meta.train["command"][:2] == ["edge-omen", "train"] and meta.train["steps"] > 0
+    cmd = meta.train["command"]
+    assert cmd[cmd.index("--assign-k") + 1] == "1" and cmd[cmd.index("--model-preset") + 1] == "tiny"
+    assert meta.train["config"]["assign_k"] == 1
     assert [h["stage"] for h in meta.history] == [1, 2]
 
 
