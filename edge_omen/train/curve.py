@@ -25,7 +25,12 @@ def snapshot_paths(directory: str | os.PathLike[str]) -> list[Path]:
     paths = sorted(Path(directory).glob("t*min-stage*.pt"))
     if not paths:
         raise BadInput(f"no snapshots (t*min-stage*.pt) in {directory}", "train with --snapshot-every MINUTES")
-    return sorted(paths, key=lambda p: read_meta(p).train.get("minutes", 0.0))
+    return sorted(paths, key=lambda p: _minutes(read_meta(p).train))
+
+
+def _minutes(train: dict) -> float:
+    """A snapshot records `minutes`; a finished run's checkpoint `train_minutes` (both on its clock)."""
+    return float(train.get("minutes", train.get("train_minutes", 0.0)))
 
 
 def score_snapshots(paths: Sequence[Path], data: list[Path], classes: list[str],
@@ -36,8 +41,11 @@ def score_snapshots(paths: Sequence[Path], data: list[Path], classes: list[str],
     for path in paths:
         model, meta, _ = load_checkpoint(path)
         summary = evaluate_model(model, data, classes, nms_radius_m=nms_radius_m).summary()
-        row: dict[str, float] = {k: meta.train[k] for k in ("minutes", "wall_minutes", "cpu_minutes", "stage", "step")
+        row: dict[str, float] = {k: meta.train[k] for k in ("wall_minutes", "cpu_minutes", "stage", "step")
                                  if k in meta.train}
+        row["minutes"] = _minutes(meta.train)
+        row.setdefault("stage", meta.stages[-1] if meta.stages else 0)
+        row.setdefault("step", sum(h.get("steps", 0) for h in meta.history if h.get("stage") == row["stage"]))
         row["checkpoint"] = str(path)  # type: ignore[assignment]
         for c in classes:
             for m in METRICS:

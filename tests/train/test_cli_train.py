@@ -98,6 +98,18 @@ def test_snapshots_for_learning_curves(sample_dir, tmp_path, capsys):
     snaps = sorted((tmp_path / "m.pt.snapshots").glob("t*min-stage*.pt"))
     assert snaps and read_meta(snaps[-1]).train["cpu_minutes"] >= 0
     assert [json.loads(x)["event"] for x in out.splitlines()].count("snapshot") == len(snaps)
+    # the finished checkpoint beside its snapshots ends the curve (it records train_minutes, not minutes)
+    import shutil
+
+    shutil.copy(tmp_path / "m.pt", tmp_path / "m.pt.snapshots" / "t999.00min-stage1-final.pt")
+    code, out, _ = run(capsys, "eval", "--snapshots", tmp_path / "m.pt.snapshots", "--data", sample_dir,
+                       "--classes", "car", "--curve", tmp_path / "curve.png", "--json")
+    assert code == 0 and (tmp_path / "curve.png").stat().st_size > 1000
+    rows = json.loads(out)["rows"]
+    final = read_meta(tmp_path / "m.pt")
+    assert len(rows) == len(snaps) + 1 and rows[-1]["checkpoint"].endswith("final.pt")
+    assert [r["minutes"] for r in rows] == sorted(r["minutes"] for r in rows)
+    assert rows[-1]["minutes"] == final.train["train_minutes"] and rows[-1]["step"] == final.train["steps"]
 
 
 def test_bad_flags(sample_dir, tmp_path, capsys):
