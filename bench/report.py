@@ -22,7 +22,7 @@ import platform
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -37,7 +37,6 @@ class Bench:
     quick: tuple[str, ...] = ()
     needs_model: bool = False
     timeout_s: int = 1800
-    extra: dict[str, str] = field(default_factory=dict)
 
 
 BENCHES = (

@@ -174,7 +174,7 @@ def run_demo(workdir: Path, size: DemoSize, say: Callable[[str], None] = print,
     }
     if size.name == "tiny":
         base_model = base_model or _tiny_model(fleet / "base_car_tiny.pt")
-    base_model = base_model or shipped_base_model()
+    assert base_model is not None
     segmenter = segmenter or _shipped_segmenter()
 
     say(f"[2/5] the fleet chooses the first replay buffer ({size.buffer} of {size.base_sequences} drives, by "
