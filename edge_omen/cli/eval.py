@@ -33,8 +33,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, metavar="REPORT.md", help="write a Markdown report")
     p.add_argument("--pictures", type=Path, metavar="DIR", help="write a few bird's-eye-view PNGs here")
     p.add_argument("--min-score", type=float, default=DEFAULT_MIN_SCORE, help="lowest detection score scored")
-    p.add_argument("--nms-radius", type=float, default=0.0, metavar="M",
-                   help="drop a detection within M metres (bird's-eye) of a better one of its class (default: off)")
+    p.add_argument("--nms-radius", type=float, metavar="M",
+                   help="drop a detection within M metres (bird's-eye) of a better one of its class "
+                        "(default: the model's own, train --nms-radius; 0: off)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     add_json_flag(p)
     p.set_defaults(func=cmd_eval)
@@ -43,7 +44,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def cmd_eval(args: argparse.Namespace) -> int:
     import torch
 
-    if args.nms_radius < 0:
+    if args.nms_radius is not None and args.nms_radius < 0:
         raise UsageError(f"--nms-radius must be at least 0, got {args.nms_radius:g}")
     torch.set_num_threads(max(1, args.threads))
     if args.snapshots:
@@ -55,7 +56,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     report = evaluate_model(model, paths, classes, predictions=preds)
     pictures = _pictures(args.pictures, paths, preds, classes) if args.pictures else []
     result: dict[str, Any] = {"model": str(args.model), "sequences": len(paths), "classes": classes,
-                              "nms_radius_m": args.nms_radius,
+                              "nms_radius_m": model.cfg.nms_radius_m if args.nms_radius is None else args.nms_radius,
                               "model_sim_version": meta.sim_version, **report.to_dict(), "pictures": pictures}
     if args.out:
         head = (f"# Evaluation of {args.model.name}\n\n{len(paths)} sequences, classes {', '.join(classes)}, "

@@ -67,6 +67,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--assign-k", type=int, default=DEFAULTS.assign_k, metavar="K",
                    help="match up to K predictions per label (one-to-many, DETA-style; score it with eval "
                         "--nms-radius); default 1: one-to-one, as SparseDrive")
+    p.add_argument("--nms-radius", type=float, metavar="M",
+                   help="store this decode-time bird's-eye NMS radius in the checkpoint (eval, predict, steps and "
+                        "the daemon use it; 0: off; default: the --init model's, else off)")
     p.add_argument("--log", type=Path, metavar="FILE", help="also append the JSON-line records to FILE")
     p.add_argument("--log-every", type=int, default=DEFAULTS.log_every, metavar="STEPS", help="steps between step records")
     add_json_flag(p)
@@ -109,7 +112,7 @@ def command_line(args: argparse.Namespace) -> list[str]:
     cmd = ["edge-omen", "train", "--data", *map(str, args.data), "--classes", args.classes, "--out", str(args.out)]
     for flag in ("init", "stage", "epochs", "lr", "batch_size", "clip_length", "max_minutes", "clock", "snapshot_every",
                  "model_preset", "model_config", "image_size", "seed", "threads", "cache_mb", "micro_batch_size",
-                 "memory_budget_mb", "checkpoint_every", "assign_k"):
+                 "memory_budget_mb", "checkpoint_every", "assign_k", "nms_radius"):
         value = getattr(args, flag)
         if value is not None:
             cmd += [f"--{flag.replace('_', '-')}", str(value)]
@@ -128,6 +131,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     classes = [c.strip() for c in args.classes.split(",") if c.strip()]
     if not classes:
         raise UsageError("--classes is empty")
+    if args.nms_radius is not None and not args.nms_radius >= 0:
+        raise UsageError(f"--nms-radius must be at least 0, got {args.nms_radius:g}")
     if args.assign_k < 1:
         raise UsageError(f"--assign-k must be at least 1, got {args.assign_k}")
     e1, e2 = _pair(args.epochs, int, "epochs")
@@ -165,7 +170,7 @@ def _train(args: argparse.Namespace, classes: list[str], stages: list[int], cfg:
     req = TrainRequest(data=args.data, classes=classes, out=args.out, stages=stages, train=cfg,  # type: ignore[arg-type]
                        model=model_config_from_args(args), init=args.init, cache_mb=args.cache_mb,
                        snapshot_dir=args.out.with_name(args.out.name + ".snapshots") if args.snapshot_every else None,
-                       half=args.half, command=command_line(args))
+                       half=args.half, nms_radius_m=args.nms_radius, command=command_line(args))
     stop = threading.Event()
     undo = stop_on_signals(stop)
     try:

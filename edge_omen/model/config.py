@@ -48,6 +48,8 @@ class ModelConfig:
     motion_interaction_agents: int = 32  # every agent attends to the top-M agents by score
     # --- training-only ---------------------------------------------------------------------------------
     dense_aux: bool = True  # the dense heatmap + depth head on the image features (auxiliary.py)
+    # --- inference ---------------------------------------------------------------------------------
+    nms_radius_m: float = 0.0  # decode-time bird's-eye circle NMS (0: off, as Sparse4D); see inference.py
     # --- misc --------------------------------------------------------------------------------------------
     max_range_m: float = 60.0  # scale of positions in the anchor embedding; anchors are clamped to it
 
@@ -80,6 +82,8 @@ class ModelConfig:
             raise BadInput(f"num_temporal {self.num_temporal} must be in (0, num_anchors={self.num_anchors})")
         if self.num_decoder_layers < 2:
             raise BadInput("num_decoder_layers must be at least 2 (one single-frame + one temporal)")
+        if not self.nms_radius_m >= 0:
+            raise BadInput(f"nms_radius_m must be at least 0, got {self.nms_radius_m}")
         if max(self.fpn_levels) >= len(self.encoder_channels):
             raise BadInput(f"fpn_levels {self.fpn_levels} refer to missing encoder stages")
 

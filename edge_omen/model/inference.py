@@ -8,7 +8,9 @@ it). Modes are sorted by mode score, descending; mode scores are the softmax ove
 `nms_radius_m` > 0 adds a bird's-eye circle NMS (CenterPoint's): a detection whose centre lies within
 that distance of a better-scoring one of the same class is dropped. Sparse4D needs none once its
 one-to-one matching has taught the queries to suppress duplicates; a briefly trained model has not
-learned that yet (docs/model.md measures it), so it is an option, off by default.
+learned that yet (docs/model.md measures it), so it is an option, off by default. The radius a model
+was shipped with lives in its config (`nms_radius_m`, set by `train --nms-radius`); `None` below means
+that one, so every caller (eval, predict, pseudo-labels, the daemon's gate) decodes the same way.
 """
 
 from __future__ import annotations
@@ -84,14 +86,14 @@ class Tracker:
     """Feeds keyframes of one sequence, in order, to the model and keeps its instance bank between them."""
 
     def __init__(self, model: SparseDrive, cameras: tuple[str, ...], min_score: float = DEFAULT_MIN_SCORE,
-                 max_detections: int = DEFAULT_MAX_DETECTIONS, nms_radius_m: float = 0.0) -> None:
+                 max_detections: int = DEFAULT_MAX_DETECTIONS, nms_radius_m: float | None = None) -> None:
         if min_score < model.cfg.track_threshold:
             raise ValueError(f"min_score {min_score} is below the model's track_threshold {model.cfg.track_threshold}")
         self.model = model.eval()
         self.cameras = cameras
         self.min_score = min_score
         self.max_detections = max_detections
-        self.nms_radius_m = nms_radius_m
+        self.nms_radius_m = model.cfg.nms_radius_m if nms_radius_m is None else nms_radius_m
         self.state: BankState | None = None
 
     def reset(self) -> None:
@@ -105,7 +107,7 @@ class Tracker:
 
 
 def predict_sequence(model: SparseDrive, path: str | os.PathLike[str], min_score: float = DEFAULT_MIN_SCORE,
-                     max_detections: int = DEFAULT_MAX_DETECTIONS, nms_radius_m: float = 0.0
+                     max_detections: int = DEFAULT_MAX_DETECTIONS, nms_radius_m: float | None = None
                      ) -> Iterator[tuple[Keyframe, list[Prediction]]]:
     """Every keyframe of a sequence file with its predictions, in time order."""
     reader = SequenceReader(path)

@@ -34,7 +34,7 @@ def _minutes(train: dict) -> float:
 
 
 def score_snapshots(paths: Sequence[Path], data: list[Path], classes: list[str],
-                    on_done: Callable[[dict[str, float]], None] | None = None, nms_radius_m: float = 0.0
+                    on_done: Callable[[dict[str, float]], None] | None = None, nms_radius_m: float | None = None
                     ) -> list[dict[str, float]]:
     """One row per checkpoint: its minutes (as trained, wall, CPU), stage, step, and per-class AP / mAP_f."""
     rows = []

@@ -20,7 +20,7 @@ Predictions = dict[str, dict[int, list[Prediction]]]  # sequence id -> keyframe 
 
 def predict_sequences(model: SparseDrive, paths: Iterable[str | os.PathLike[str]],
                       min_score: float = DEFAULT_MIN_SCORE, max_detections: int = DEFAULT_MAX_DETECTIONS,
-                      on_keyframe: Callable[[], None] | None = None, nms_radius_m: float = 0.0) -> Predictions:
+                      on_keyframe: Callable[[], None] | None = None, nms_radius_m: float | None = None) -> Predictions:
     out: Predictions = {}
     for path in paths:
         seq_id = SequenceReader(path).meta.sequence_id
@@ -34,7 +34,7 @@ def predict_sequences(model: SparseDrive, paths: Iterable[str | os.PathLike[str]
 
 def evaluate_model(model: SparseDrive, paths: list[Path], classes: list[str] | None = None,
                    min_score: float = DEFAULT_MIN_SCORE, predictions: Predictions | None = None,
-                   on_keyframe: Callable[[], None] | None = None, nms_radius_m: float = 0.0) -> Any:
+                   on_keyframe: Callable[[], None] | None = None, nms_radius_m: float | None = None) -> Any:
     """-> edge_omen.metrics EvaluationReport over `paths` for `classes` (default: the model's)."""
     from ..metrics.evaluate import evaluate_sequences
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,7 @@ class TrainRequest:
     cache_mb: int = 256
     snapshot_dir: Path | None = None  # checkpoints every train.snapshot_every_min (learning curves)
     half: bool = False  # store float16 weights (shipping)
+    nms_radius_m: float | None = None  # decode-time NMS stored in the checkpoint's config (None: keep)
     command: list[str] = field(default_factory=list)  # recorded in the checkpoint
 
 
@@ -87,6 +89,8 @@ def run_training(req: TrainRequest, log: Log, progress: bool = True, stop: threa
         if init_meta and init_meta.sim_version != sim_version:
             log({"event": "warning", "message": f"{req.init} was trained on sim {init_meta.sim_version}, "
                                                 f"the data is sim {sim_version}"})
+    if req.nms_radius_m is not None:  # decode-only: no weight depends on it
+        model.cfg = dataclasses.replace(model.cfg, nms_radius_m=req.nms_radius_m)
     prep_s = time.monotonic() - t0
 
     def snapshot(m: SparseDrive, when: dict[str, float], history: list[dict[str, Any]]) -> None:

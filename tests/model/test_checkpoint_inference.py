@@ -111,3 +111,17 @@ def test_circle_nms_drops_lower_scored_duplicates_of_the_same_class_only():
     assert circle_nms(centres, labels, 1.0).tolist() == [True, False, True, True, False, True]
     assert circle_nms(centres, labels, 0.99).tolist() == [True, False, True, True, True, True]
     assert circle_nms(centres, labels, 0.0).tolist() == [True, True, True, True, True, True]
+
+
+def test_the_model_config_carries_the_decode_nms_radius(tiny_model, tiny_cfg, tmp_path):
+    import dataclasses
+
+    from edge_omen.model.inference import Tracker
+
+    assert Tracker(tiny_model, ("cam",)).nms_radius_m == 0.0
+    tiny_model.cfg = dataclasses.replace(tiny_cfg, nms_radius_m=2.0)
+    save_checkpoint(tmp_path / "n.pt", tiny_model, CheckpointMeta([], {}))
+    model, _, _ = load_checkpoint(tmp_path / "n.pt")
+    assert Tracker(model, ("cam",)).nms_radius_m == 2.0 and Tracker(model, ("cam",), nms_radius_m=0.0).nms_radius_m == 0
+    with pytest.raises(BadInput, match="nms_radius_m"):
+        dataclasses.replace(tiny_cfg, nms_radius_m=-1.0).validate()

@@ -49,10 +49,14 @@ def test_train_json_lines(sample_dir, tmp_path, capsys):
 
 def test_init_appends_new_classes(trained, sample_dir, tmp_path, capsys):
     code, _, _ = run(capsys, "train", "--data", sample_dir, "--classes", "car,pedestrian,truck", "--init", trained,
-                     "--out", tmp_path / "x.pt", "--stage", "2", "--epochs", "1", "--clip-length", "4", "--json")
+                     "--out", tmp_path / "x.pt", "--stage", "2", "--epochs", "1", "--clip-length", "4", "--json",
+                     "--nms-radius", "1.5")
     assert code == 0
     meta = read_meta(tmp_path / "x.pt")
     assert meta.classes == ["car", "pedestrian", "truck"] and meta.stages == [1, 2, 2]
+    assert read_meta(trained).model_config["nms_radius_m"] == 0.0 and meta.model_config["nms_radius_m"] == 1.5
+    code, out, _ = run(capsys, "eval", "--model", tmp_path / "x.pt", "--data", sample_dir / "seq0.mcap", "--json")
+    assert code == 0 and json.loads(out)["nms_radius_m"] == 1.5  # the model's own radius is the default
     code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "pedestrian", "--init", trained,
                        "--out", tmp_path / "y.pt", "--epochs", "1", "--clip-length", "4")
     assert code == EXIT_BAD_INPUT and "must start with" in err
@@ -116,3 +120,6 @@ def test_bad_flags(sample_dir, tmp_path, capsys):
     code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt",
                        "--epochs", "a,b")
     assert code == EXIT_USAGE
+    code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt",
+                       "--nms-radius", "-1")
+    assert code == EXIT_USAGE and "--nms-radius" in err
