@@ -63,6 +63,18 @@ class Trainer:
     preempt_deadline: float | None = None
 
 
+
+def lower_priority(nice: int) -> None:
+    """Run in the trainer child (after setsid, before exec). A new session gets its own scheduler
+    autogroup on Linux, and niceness only ranks tasks inside their group: without the group's own nice
+    the trainer would take an equal share of the CPUs from the recorder whatever its `trainer_nice`."""
+    os.nice(nice)
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(f"{nice}\n")
+    except OSError:
+        pass  # no autogroups (kernel without them, or not Linux): the niceness alone is what counts
+
 class Daemon:
     def __init__(self, cfg: Config, config_path: str | None = None, overrides: list[str] | None = None,
                  notifier: Notifier | None = None, clock: Callable[[], int] = time.time_ns,
@@ -249,7 +261,7 @@ class Daemon:
         if shutil.which("ionice"):
             cmd = ["ionice", "-c", "3", *cmd]  # idle I/O: the recorder's writes come first
         nice = self.cfg.daemon.trainer_nice
-        proc = subprocess.Popen(cmd, preexec_fn=lambda: os.nice(nice), start_new_session=True)
+        proc = subprocess.Popen(cmd, preexec_fn=lambda: lower_priority(nice), start_new_session=True)
         self.jobs.start(job_id, proc.pid)
         self.trainer = Trainer(job_id, proc, time.monotonic())
         self._event(f"trainer_started job={job_id} pid={proc.pid}")
