@@ -1,0 +1,141 @@
+"""The tiny experiment end to end: every method row and step scored and saved, resumed per step, reported."""
+
+import importlib.util
+import json
+import math
+import shutil
+import sys
+from pathlib import Path
+
+import cv2
+import pytest
+import torch
+
+from edge_omen.continual.methods import METHODS
+from edge_omen.errors import BadInput, UsageError
+from edge_omen.experiments import report as rep
+from edge_omen.experiments.results import read_record, record_path
+from edge_omen.experiments.runner import RunConfig, run_experiment
+from edge_omen.experiments.sizes import size
+
+ROOT = Path(__file__).resolve().parents[2]
+spec = importlib.util.spec_from_file_location("bench_cil", ROOT / "bench" / "cil.py")
+cil = importlib.util.module_from_spec(spec)
+sys.modules["bench_cil"] = cil
+spec.loader.exec_module(cil)
+
+torch.set_num_threads(1)  # tiny models: a second thread only waits on a busy shared machine
+TINY = size("tiny")
+
+
+def _cfg(root: Path, results: Path | None = None, methods=tuple(METHODS)) -> RunConfig:
+    return RunConfig("per-class", TINY, 0, methods, root / "work", results or root / "results")
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cil")
+    return root, run_experiment(_cfg(root), say=lambda line: None)
+
+
+def test_every_method_row_and_step_is_saved_with_finite_scores(tiny_run):
+    root, report = tiny_run
+    assert report.ran == [("base", 0)] + [(m, i) for m in METHODS for i in (1, 2)] and report.kept == []
+    base = read_record(record_path(root / "results", "base", 0))
+    assert base.classes == ["car"] and base.phase_seconds == {}
+    for m in METHODS:
+        for i, classes in ((1, ["car", "pedestrian"]), (2, ["car", "pedestrian", "truck"])):
+            r = read_record(record_path(root / "results", m, i))
+            assert (r.method, r.step, r.classes, r.new_classes) == (m, i, classes, classes[-1:])
+            assert set(r.summary) == {*classes, "All"} and math.isfinite(r.summary["All"]["mAP_f"])
+            assert all(math.isfinite(r.summary[c]["mAP_f"]) for c in ("car", "pedestrian"))
+            assert r.phase_seconds["stage1"] > 0 and r.phase_seconds["stage2"] > 0
+            assert (r.phase_seconds["pseudo_label"] > 0) == (METHODS[m].pseudo_labels != "none")
+            assert (r.phase_seconds["replay_selection"] > 0) == (METHODS[m].replay is not None)
+            # joint: the union so far; replay methods: N_S + N_replay; the rest: N_S
+            assert r.train_sequences == {"joint": 2 * (i + 1), "cldetr": 3, "omen": 3}.get(m, 2)
+            assert sum(r.buffer.values()) == (1 if METHODS[m].replay else 0)
+            assert Path(r.checkpoint) == root / "work" / m / f"step-{i}" / "model.pt"
+    omen = read_record(record_path(root / "results", "omen", 2))
+    assert set(omen.filter_stats) == {"car", "pedestrian"}  # step 2 pseudo-labels both older classes
+
+
+def test_the_report_has_every_table_and_its_numbers(tiny_run, tmp_path):
+    root, _ = tiny_run
+    text, pictures = rep.render([root / "results"], tmp_path / "results.md")
+    for title in ("Forecasting after step 2 (Table I)", "Detection and tracking after step 2",
+                  "Forgetting of the step-0 classes (Table IV)", "Accuracy matrix: OMEN", "Accuracy matrix: Forgetting",
+                  "Cost of each step (Table XII)"):
+        assert f"### {title}" in text
+    exp = rep.load(root / "results")
+    assert list(exp.finished()) == list(METHODS)
+    for m in METHODS:
+        assert text.count(f"| {rep.TITLES[m]} |") == 5  # Table I, detection, FPP, and one time row per step
+    base_car = exp.base.summary["car"]["mAP_f"]
+    for m in METHODS:
+        assert rep.fpp(exp, m) == pytest.approx(100 * (base_car - exp.methods[m][-1].summary["car"]["mAP_f"]))
+    joint_total = sum(exp.methods["joint"][0].phase_seconds.values())
+    omen_total = sum(exp.methods["omen"][0].phase_seconds.values())
+    assert f"| 1 | OMEN | 3 | " in text and f"| {omen_total / joint_total:.2f} |" in text
+    assert [p.name for p in pictures] == ["results-per-class-tiny-seed0-omen.png", "results-per-class-tiny-seed0-forgetting.png"]
+    assert all(cv2.imread(str(p)).shape[0] > 200 for p in pictures)
+
+
+def test_a_rerun_redoes_only_the_step_whose_json_is_gone(tiny_run, tmp_path):
+    root, _ = tiny_run
+    results = tmp_path / "results"
+    shutil.copytree(root / "results", results)
+    gone = record_path(results, "omen", 1)
+    before = read_record(gone)
+    gone.unlink()
+    others = {p: p.stat().st_mtime_ns for p in results.rglob("step-*.json")}
+    models = {p: p.stat().st_mtime_ns for p in (root / "work").rglob("model.pt")}
+    report = run_experiment(_cfg(root, results), say=lambda line: None)
+    assert report.ran == [("omen", 1)] and len(report.kept) == 1 + 2 * len(METHODS) - 1
+    assert {p: p.stat().st_mtime_ns for p in others} == others  # the other results untouched
+    assert {p: p.stat().st_mtime_ns for p in models} == models  # no model trained again: the step was done
+    again = read_record(gone)
+    assert again.to_json()["summary"] == before.to_json()["summary"] and again.phase_seconds == before.phase_seconds
+
+
+def test_bad_input_is_named(tiny_run, tmp_path):
+    root, _ = tiny_run
+    with pytest.raises(UsageError, match="unknown method 'sgd'"):
+        run_experiment(_cfg(tmp_path, methods=("omen", "sgd")))
+    assert not (tmp_path / "work").exists()  # refused before any work
+    results = tmp_path / "results"
+    shutil.copytree(root / "results", results)
+    record_path(results, "lwf", 2).write_text('{"format": "edge_omen.cil_result", "version": 1, "step": ')
+    with pytest.raises(BadInput, match=r"lwf/step-2.json is not valid JSON .*delete it and run the experiment again"):
+        run_experiment(_cfg(root, results), say=lambda line: None)
+    with pytest.raises(BadInput, match="lwf/step-2.json is not valid JSON"):
+        rep.load(results)
+    doc = json.loads(record_path(results, "pl", 1).read_text())
+    del doc["summary"]["All"]
+    record_path(results, "pl", 1).write_text(json.dumps(doc))
+    with pytest.raises(BadInput, match="pl/step-1.json is malformed: no mAP_f for All"):
+        read_record(record_path(results, "pl", 1))
+    other = tmp_path / "other"
+    shutil.copytree(root / "results", other)
+    with pytest.raises(BadInput, match="holds another experiment .*differs in seed"):
+        run_experiment(RunConfig("per-class", TINY, 4, ("omen",), root / "work", other))
+
+
+def test_the_command_maps_errors_to_exit_codes(tiny_run, tmp_path, capsys):
+    root, _ = tiny_run
+    work = ["--workdir", str(tmp_path / "w"), "--results", str(tmp_path / "r")]
+    assert cil.main(["--setting", "per-step", "--size", "tiny", *work]) == 2
+    assert "cil: error: unknown setting 'per-step' (one of per-class, group)" in capsys.readouterr().err
+    assert cil.main(["--setting", "group", "--size", "huge", *work]) == 2
+    assert "unknown size 'huge'" in capsys.readouterr().err
+    assert cil.main(["--setting", "group", "--size", "tiny", "--methods", "omen,sgd", *work]) == 2
+    assert "unknown method 'sgd'" in capsys.readouterr().err
+    bad = tmp_path / "bad"
+    shutil.copytree(root / "results", bad)
+    record_path(bad, "omen", 2).write_text("[]")
+    assert cil.main(["report", "--results", str(bad), "--out", str(tmp_path / "r.md")]) == 65
+    assert "is not an experiment result" in capsys.readouterr().err
+    assert cil.main(["report", "--results", str(root / "results"), "--out", str(tmp_path / "r.md")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["out"] == str(tmp_path / "r.md") and len(out["pictures"]) == 2
+    assert "| OMEN |" in (tmp_path / "r.md").read_text()
