@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -36,9 +37,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
     size = SIZES[args.size]
     say = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
     say(f"edge-omen demo ({size.name}, about {size.expected_minutes} minutes here); writing to {args.workdir}")
+    signal.signal(signal.SIGTERM, _stop)  # like Ctrl-C: the simulated vehicle shuts down (trainer checkpointed)
     result = run_demo(args.workdir, size, say=say)
     emit(args, result, _text)
     return 0
+
+
+def _stop(signum: int, frame: object) -> None:
+    from ..errors import Interrupted
+
+    raise Interrupted("the demo was stopped by SIGTERM; its vehicle was shut down", "run it again to start over")
 
 
 def _text(r: dict[str, Any]) -> str:

@@ -41,3 +41,29 @@ def test_the_real_sizes_stop_before_any_work_when_the_base_model_is_missing(tmp_
         err = capsys.readouterr().err
         assert "the shipped base model not found" in err and "demo --tiny" in err and "Traceback" not in err
     assert not (tmp_path / "demo").exists()
+
+
+def test_sigterm_shuts_the_simulated_vehicle_down_and_leaves_the_step_resumable(tmp_path, capsys):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    workdir = tmp_path / "demo"
+    proc = subprocess.Popen([sys.executable, "-m", "edge_omen", "demo", "--tiny", "--workdir", str(workdir)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    deadline = time.monotonic() + 300
+    for line in proc.stdout:  # the story, line by line
+        if "step: running" in line or time.monotonic() > deadline:
+            break
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 75, err
+    assert "stopped by SIGTERM" in err and "Traceback" not in err
+    assert main(["--config", str(workdir / "vehicle.toml"), "jobs", "ls", "--json"]) == 0
+    (job,) = json.loads(capsys.readouterr().out)
+    assert job["state"] == "preempted" and job["pid"] is None  # checkpointed by its trainer, which has exited
+    left = subprocess.run(["pgrep", "-f", str(workdir)], capture_output=True, text=True).stdout.split()
+    assert left == [], f"processes of the demo still running: {left}"
