@@ -35,7 +35,7 @@ def results_folder(setting: str, size: str, seed: int) -> Path:
 def run(argv: list[str]) -> dict:
     from edge_omen.cli.signals import stop_on_signals
     from edge_omen.continual.methods import METHODS
-    from edge_omen.experiments.runner import RunConfig, check_methods, run_experiment
+    from edge_omen.experiments.runner import RunConfig, run_experiment
     from edge_omen.experiments.sizes import SIZES, size
     from edge_omen.experiments.splits import SETTINGS
 
@@ -44,7 +44,9 @@ def run(argv: list[str]) -> dict:
     p.add_argument("--size", required=True, help="one of " + ", ".join(SIZES))
     p.add_argument("--workdir", type=Path, required=True, help="data and checkpoints (large; not committed)")
     p.add_argument("--results", type=Path, help="the JSON files (default bench/results/cil-SETTING-SIZE[-seedS])")
-    p.add_argument("--methods", default=",".join(METHODS), help="comma-separated rows (default: all)")
+    p.add_argument("--methods", default=",".join(METHODS),
+                   help="comma-separated rows, each METHOD[:filter=on|off][:replay=S][:theta=T][:buffer=N] "
+                        "(default: every method as it is)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--base-model", type=Path, help="the step-0 car model (default: the shipped one)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
@@ -54,7 +56,7 @@ def run(argv: list[str]) -> dict:
     import torch
 
     torch.set_num_threads(max(1, args.threads))
-    cfg = RunConfig(args.setting, size(args.size), args.seed, check_methods(args.methods.split(",")), args.workdir,
+    cfg = RunConfig(args.setting, size(args.size), args.seed, tuple(args.methods.split(",")), args.workdir,
                     args.results or results_folder(args.setting, args.size, args.seed), args.base_model,
                     max(1, args.jobs))
     stop = threading.Event()

@@ -45,9 +45,16 @@ class Experiment:
         return {m: recs[-1] for m, recs in self.methods.items() if recs[-1].step == self.last_step}
 
 
+def title(row: str) -> str:
+    """"omen:filter=off" -> "OMEN (filter=off)"."""
+    method, *toggles = row.split(":")
+    return TITLES.get(method, method) + (f" ({', '.join(toggles)})" if toggles else "")
+
+
 def load(folder: Path) -> Experiment:
     header, base, by_method = read_experiment(folder)
-    order = [m for m in METHODS if m in by_method] + sorted(m for m in by_method if m not in METHODS)
+    rank = {m: i for i, m in enumerate(METHODS)}
+    order = sorted(by_method, key=lambda r: (rank.get(r.split(":")[0], len(rank)), r))
     return Experiment(folder, header, base, {m: by_method[m] for m in order})
 
 
@@ -91,7 +98,7 @@ def _section(exp: Experiment) -> str:
              f"{sz['epochs'][0]} + {sz['epochs'][1]} (stage 1 + stage 2) for every row, scored on "
              f"{sz['validation']} held-out sequences with every class labelled. Results: `{exp.folder}`.", ""]
     done = exp.finished()
-    unfinished = [f"{TITLES.get(m, m)} ({recs[-1].step} of {exp.last_step} steps)"
+    unfinished = [f"{title(m)} ({recs[-1].step} of {exp.last_step} steps)"
                   for m, recs in exp.methods.items() if m not in done]
     if unfinished:
         lines += ["Not finished yet, left out of the tables: " + ", ".join(unfinished) + ".", ""]
@@ -101,13 +108,13 @@ def _section(exp: Experiment) -> str:
     first, second = exp.base.classes, steps[1]["classes"]
     lines += [f"### Forecasting after step {exp.last_step} (Table I)", "",
               f"(1) = {', '.join(first)}, (2) = {', '.join(second)}, All = the mean over {', '.join(last)}; percent.",
-              "", table_one({TITLES.get(m, m): r.summary for m, r in done.items()},
+              "", table_one({title(m): r.summary for m, r in done.items()},
                             [("(1)", first), ("(2)", second), ("All", ["All"])]),
               f"### Detection and tracking after step {exp.last_step}", "", _detection(done, last),
               "### Forgetting of the step-0 classes (Table IV)", "",
               f"FPP = mAP_f({', '.join(first)}) after step 0 − after step {exp.last_step}, in percentage points; "
               "lower is better, negative = improved.", "",
-              fpp_table({TITLES.get(m, m): {h["setting"]: fpp(exp, m)} for m in done}), ]
+              fpp_table({title(m): {h["setting"]: fpp(exp, m)} for m in done}), ]
     for method in MATRIX_METHODS:
         if method in done:
             lines += [f"### Accuracy matrix: {TITLES[method]} (mAP_f, percent)", "",
@@ -122,7 +129,7 @@ def _detection(done: dict[str, StepRecord], classes: list[str]) -> str:
     for m, r in done.items():
         cells = [percent(r.summary["All"]["AP"]), percent(r.summary["All"]["AMOTA"])]
         cells += [percent(r.summary[c]["AP"]) for c in classes] + [percent(r.summary[c]["AMOTA"]) for c in classes]
-        rows.append(f"| {TITLES.get(m, m)} | " + " | ".join(cells) + " |")
+        rows.append(f"| {title(m)} | " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"
 
 
@@ -138,7 +145,7 @@ def _times(exp: Experiment) -> str:
                 continue
             s = r.phase_seconds
             ratio = _total(r) / joint[step] if joint.get(step) else float("nan")
-            rows.append(f"| {step} | {TITLES.get(m, m)} | {r.train_sequences} | {_min(s['stage1'] + s['stage2'])} | "
+            rows.append(f"| {step} | {title(m)} | {r.train_sequences} | {_min(s['stage1'] + s['stage2'])} | "
                         f"{_min(s['pseudo_label'] + s['filter'])} | {_min(s['replay_selection'])} | {_min(_total(r))} | "
                         f"{'–' if math.isnan(ratio) else f'{ratio:.2f}'} |")
     return "\n".join(rows) + "\n\nMinutes of wall time on the machine that ran the step (see each JSON's load_avg_1m).\n"

@@ -1,19 +1,19 @@
 """Run every method row through the incremental steps of a split, scoring each model as it finishes.
 
-Each method chains its own models and replay buffers: step i starts from the method's model and buffer
+Each row (a method, maybe with ablation toggles: rows.py) chains its own models and replay buffers: step i starts from the method's model and buffer
 after step i-1 (joint training instead retrains from nothing on the union of every step so far, with
 every class labelled). The first buffer is chosen from D^0 with the step-0 model, the way the fleet
 chooses the one it ships with the base model, by each method's own strategy.
 
 After every step the model is scored on the validation set for every class learned so far, and the
-(method, step) is saved as its checkpoint (work directory) and one JSON file (results folder). A rerun
+(row, step) is saved as its checkpoint (work directory) and one JSON file (results folder). A rerun
 skips what has its JSON and resumes the rest: `run_step` continues a step from its work directory, so
 a step whose JSON is missing but whose training finished is only scored again.
 
 Work directory:
     data/           the split (splits.py)            base/        the step-0 model, the first buffers
     masks/step-i/   old-class masks for OMEN's filter (size.filter == "masks")
-    <method>/step-i/  run_step's work directory: checkpoints, pseudo-labels, buffer
+    <row>/step-i/   run_step's work directory: checkpoints, pseudo-labels, buffer (+ buffer-labels/)
 """
 
 from __future__ import annotations
@@ -28,10 +28,10 @@ from typing import Any, Callable
 
 from .. import durable
 from ..continual.buffer import BufferEntry, buffer_label_source, read_manifest, write_manifest
-from ..continual.methods import METHODS, resolve
-from ..errors import UsageError
+from ..errors import InputMissing
 from ..store.labels import to_json
 from . import results as res
+from .rows import Row, parse_rows
 from .sizes import Size
 from .splits import Split, SplitFiles, make_split, write_split
 
@@ -43,7 +43,7 @@ class RunConfig:
     setting: str
     size: Size
     seed: int
-    methods: tuple[str, ...]
+    methods: tuple[str, ...]  # table rows: a method, with ablation toggles if any (rows.py)
     workdir: Path  # checkpoints and data: large, not committed
     results: Path  # the JSON files: small, committed
     base_model: Path | None = None  # None: the size's (the shipped car model, or an untrained tiny one)
@@ -52,49 +52,39 @@ class RunConfig:
 
 @dataclass
 class RunReport:
-    ran: list[tuple[str, int]] = field(default_factory=list)  # (method, step) scored in this run
-    kept: list[tuple[str, int]] = field(default_factory=list)  # (method, step) whose JSON was already there
+    ran: list[tuple[str, int]] = field(default_factory=list)  # (row, step) scored in this run
+    kept: list[tuple[str, int]] = field(default_factory=list)  # (row, step) whose JSON was already there
     wall_s: float = 0.0
-
-
-def check_methods(methods: tuple[str, ...] | list[str]) -> tuple[str, ...]:
-    unknown = [m for m in methods if m not in METHODS]
-    if unknown:
-        raise UsageError(f"unknown method {unknown[0]!r}", "methods are " + ", ".join(METHODS))
-    if not methods or len(set(methods)) != len(methods):
-        raise UsageError(f"methods must be distinct and not empty: {list(methods)}")
-    return tuple(methods)
 
 
 def run_experiment(cfg: RunConfig, stop: threading.Event | None = None, say: Say | None = None) -> RunReport:
     """Run (or resume) the experiment `cfg`; see the module docstring."""
     t0 = time.monotonic()
-    methods = check_methods(cfg.methods)
+    rows = parse_rows(cfg.methods)
     split = make_split(cfg.setting, cfg.seed, cfg.size)
+    base = _base_model(cfg)
     work = durable.make_dirs(cfg.workdir)
-    base = _base_model(cfg, split, work)
     res.check_experiment(cfg.results, {"setting": cfg.setting, "size": cfg.size.to_dict(), "seed": cfg.seed,
                                        "split": split.to_dict(), "base_model_sha256": _sha256(base)})
     report = RunReport()
-    with _Progress(say, 1 + len(methods) * (len(split.steps) - 1)) as bar:
-        files = write_split(split, work / "data", joint="joint" in methods, jobs=cfg.jobs, progress=bar.note)
+    with _Progress(say, 1 + len(rows) * (len(split.steps) - 1)) as bar:
+        files = write_split(split, work / "data", joint=any(r.resolved().fresh for r in rows), jobs=cfg.jobs,
+                            progress=bar.note)
         runs = _Runs(cfg, split, files, work, bar, stop, report)
         step0 = runs.step0(base)
-        for method in methods:
-            runs.method(method, step0)
+        for row in rows:
+            runs.row(row, step0)
     report.wall_s = round(time.monotonic() - t0, 1)
     return report
 
 
-def _base_model(cfg: RunConfig, split: Split, work: Path) -> Path:
+def _base_model(cfg: RunConfig) -> Path:
     if cfg.base_model is not None:
-        from ..errors import InputMissing
-
         if not Path(cfg.base_model).is_file():
             raise InputMissing(cfg.base_model, "base model")
         return Path(cfg.base_model)
     if cfg.size.base == "tiny":
-        path = work / "base" / "tiny-car.pt"
+        path = cfg.workdir / "base" / "tiny-car.pt"
         return path if path.is_file() else _untrained_tiny(path)
     from ..model.shipped import base_model_path
 
@@ -156,7 +146,8 @@ class _Runs:
         self.bar.done()
         return model
 
-    def method(self, name: str, step0: Path) -> None:
+    def row(self, row: Row, step0: Path) -> None:
+        name = row.name
         steps = range(1, len(self.split.steps))
         have = {i for i in steps if res.record_path(self.cfg.results, name, i).is_file()}
         for i in sorted(have):
@@ -165,10 +156,10 @@ class _Runs:
             self.report.kept += [(name, i) for i in steps]
             self.bar.skip(len(steps))
             return
-        model, entries = step0, self._first_buffer(name, step0)
+        model, entries = step0, self._first_buffer(row, step0)
         for i in steps:
             self.bar.start(name, i)
-            model, entries, result = self._step(name, i, model, step0, entries)
+            model, entries, result = self._step(row, i, model, step0, entries)
             if i in have:
                 self.report.kept.append((name, i))
             else:
@@ -176,31 +167,34 @@ class _Runs:
                             result.filter_stats, result.peak_rss_mb)
             self.bar.done()
 
-    def _first_buffer(self, name: str, step0: Path) -> list[BufferEntry]:
-        strategy = resolve(name).replay
+    def _first_buffer(self, row: Row, step0: Path) -> list[BufferEntry]:
+        strategy = row.resolved().replay
         if strategy is None:
             return []
-        path = self.work / res.BASE / f"buffer-{strategy}.json"
+        n = self._buffer_size(row)
+        path = self.work / res.BASE / f"buffer-{strategy}-{n}.json"
         if not path.is_file():
             from ..continual.step import choose_buffer
 
             classes = self.split.learned(0)
-            self.bar.note(f"choosing the first replay buffer ({strategy}, {self.cfg.size.replay} of "
-                          f"{len(self.files.steps[0])} step-0 sequences)")
-            picks = choose_buffer(step0, self.files.steps[0], None, classes, classes, self.cfg.size.replay, strategy,
-                                  self.cfg.seed)
+            self.bar.note(f"choosing the first replay buffer ({strategy}, {n} of {len(self.files.steps[0])} step-0 "
+                          "sequences)")
+            picks = choose_buffer(step0, self.files.steps[0], None, classes, classes, n, strategy, self.cfg.seed)
             write_manifest(path, [BufferEntry(p.sequence, p.sequence_id, p.cls, p.score, tuple(classes)) for p in picks],
-                           classes=classes, size=self.cfg.size.replay, model=str(step0), strategy=strategy)
+                           classes=classes, size=n, model=str(step0), strategy=strategy)
         return read_manifest(path)
 
-    def _step(self, name: str, i: int, model: Path, step0: Path, entries: list[BufferEntry]
+    def _buffer_size(self, row: Row) -> int:
+        return self.cfg.size.replay if row.replay_size is None else row.replay_size
+
+    def _step(self, row: Row, i: int, model: Path, step0: Path, entries: list[BufferEntry]
               ) -> tuple[Path, list[BufferEntry], _Done]:
         from ..continual.step import StepSpec, run_step
 
-        sz, split = self.cfg.size, self.split
+        sz, split, method = self.cfg.size, self.split, row.resolved()
         classes = split.learned(i)
-        work = self.work / name / f"step-{i}"
-        if resolve(name).fresh:  # joint: from nothing, on every step so far with every class labelled
+        work = self.work / row.name / f"step-{i}"
+        if method.fresh:  # joint: from nothing, on every step so far with every class labelled
             assert self.files.joint is not None
             new = [p for s in self.files.joint[:i + 1] for p in s]
             init, new_classes, replay = step0, tuple(c for c in classes if c not in split.learned(0)), []
@@ -208,12 +202,13 @@ class _Runs:
             new, init, new_classes, replay = self.files.steps[i], model, split.steps[i].classes, entries
         spec = StepSpec(model=init, new=new, new_classes=new_classes, replay=[e.sequence for e in replay],
                         replay_labels=buffer_label_source(replay, classes) if replay else None, workdir=work,
-                        method=name, masks=self._masks(i) if resolve(name).filter else None, replay_size=sz.replay,
+                        method=row.method, masks=self._masks(i) if method.filter else None,
+                        theta=StepSpec.theta if row.theta is None else row.theta, replay_size=self._buffer_size(row),
                         epochs_stage1=sz.epochs[0], epochs_stage2=sz.epochs[1], clip_length=sz.clip_length,
-                        seed=self.cfg.seed)
+                        seed=self.cfg.seed, filter=row.filter, replay_strategy=row.replay_strategy)
         result = run_step(spec, progress=self.bar.phase, stop=self.stop)
         buffer = _next_buffer(result.buffer, result.label_sets, replay, work / "buffer-labels")
-        uses_replay = bool(resolve(name).replay) and bool(replay)
+        uses_replay = bool(method.replay) and bool(replay)
         done = _Done(result.phase_seconds, result.buffer, len(new) + (len(replay) if uses_replay else 0),
                      result.filter_stats, result.peak_rss_mb)
         return result.checkpoint, buffer, done

@@ -15,7 +15,9 @@ from edge_omen.continual.methods import METHODS
 from edge_omen.errors import BadInput, UsageError
 from edge_omen.experiments import report as rep
 from edge_omen.experiments.results import read_record, record_path
+from edge_omen.experiments.rows import Row, parse_row, parse_rows
 from edge_omen.experiments.runner import RunConfig, run_experiment
+from edge_omen.model.checkpoint import read_meta
 from edge_omen.experiments.sizes import size
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -26,9 +28,10 @@ spec.loader.exec_module(cil)
 
 torch.set_num_threads(1)  # tiny models: a second thread only waits on a busy shared machine
 TINY = size("tiny")
+ROWS = (*METHODS, "omen:filter=off:buffer=2")
 
 
-def _cfg(root: Path, results: Path | None = None, methods=tuple(METHODS)) -> RunConfig:
+def _cfg(root: Path, results: Path | None = None, methods=ROWS) -> RunConfig:
     return RunConfig("per-class", TINY, 0, methods, root / "work", results or root / "results")
 
 
@@ -40,7 +43,7 @@ def tiny_run(tmp_path_factory):
 
 def test_every_method_row_and_step_is_saved_with_finite_scores(tiny_run):
     root, report = tiny_run
-    assert report.ran == [("base", 0)] + [(m, i) for m in METHODS for i in (1, 2)] and report.kept == []
+    assert report.ran == [("base", 0)] + [(m, i) for m in ROWS for i in (1, 2)] and report.kept == []
     base = read_record(record_path(root / "results", "base", 0))
     assert base.classes == ["car"] and base.phase_seconds == {}
     for m in METHODS:
@@ -58,6 +61,22 @@ def test_every_method_row_and_step_is_saved_with_finite_scores(tiny_run):
             assert Path(r.checkpoint) == root / "work" / m / f"step-{i}" / "model.pt"
     omen = read_record(record_path(root / "results", "omen", 2))
     assert set(omen.filter_stats) == {"car", "pedestrian"}  # step 2 pseudo-labels both older classes
+    ablation = read_record(record_path(root / "results", "omen:filter=off:buffer=2", 2))
+    assert sum(ablation.buffer.values()) == 2 and ablation.train_sequences == 4
+    trained = read_meta(Path(ablation.checkpoint)).train
+    assert (trained["method"], trained["filter"], trained["replay_size"]) == ("omen", False, 2)
+    assert read_meta(Path(omen.checkpoint)).train["filter"] is True
+
+
+def test_rows_and_their_toggles_are_checked():
+    assert parse_row("omen:theta=0.2:replay=random") == Row("omen:theta=0.2:replay=random", "omen", None, "random", 0.2)
+    for bad, why in (("sgd", "unknown method 'sgd'"), ("omen:filter=maybe", "filter='maybe' is not valid"),
+                     ("omen:lr=1", "bad toggle 'lr=1'"), ("forgetting:filter=on", "no pseudo-labels to filter"),
+                     ("joint:replay=random", "it has no replay buffer"), ("omen:replay=best", "unknown replay strategy")):
+        with pytest.raises(UsageError, match=why):
+            parse_row(bad)
+    with pytest.raises(UsageError, match="distinct"):
+        parse_rows(["omen", "omen"])
 
 
 def test_the_report_has_every_table_and_its_numbers(tiny_run, tmp_path):
@@ -68,9 +87,10 @@ def test_the_report_has_every_table_and_its_numbers(tiny_run, tmp_path):
                   "Cost of each step (Table XII)"):
         assert f"### {title}" in text
     exp = rep.load(root / "results")
-    assert list(exp.finished()) == list(METHODS)
+    assert list(exp.finished()) == list(ROWS)
     for m in METHODS:
         assert text.count(f"| {rep.TITLES[m]} |") == 5  # Table I, detection, FPP, and one time row per step
+    assert text.count("| OMEN (filter=off, buffer=2) |") == 5
     base_car = exp.base.summary["car"]["mAP_f"]
     for m in METHODS:
         assert rep.fpp(exp, m) == pytest.approx(100 * (base_car - exp.methods[m][-1].summary["car"]["mAP_f"]))
@@ -91,7 +111,7 @@ def test_a_rerun_redoes_only_the_step_whose_json_is_gone(tiny_run, tmp_path):
     others = {p: p.stat().st_mtime_ns for p in results.rglob("step-*.json")}
     models = {p: p.stat().st_mtime_ns for p in (root / "work").rglob("model.pt")}
     report = run_experiment(_cfg(root, results), say=lambda line: None)
-    assert report.ran == [("omen", 1)] and len(report.kept) == 1 + 2 * len(METHODS) - 1
+    assert report.ran == [("omen", 1)] and len(report.kept) == 1 + 2 * len(ROWS) - 1
     assert {p: p.stat().st_mtime_ns for p in others} == others  # the other results untouched
     assert {p: p.stat().st_mtime_ns for p in models} == models  # no model trained again: the step was done
     again = read_record(gone)
