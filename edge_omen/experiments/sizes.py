@@ -20,7 +20,7 @@ class Size:
     sequences: int  # N_S: sequences per step
     replay: int  # N_replay
     validation: int  # held-out sequences, every class labelled
-    steps: int  # incremental steps after step 0 (at most 6 per-class, 2 in the group setting)
+    steps: int  # incremental steps after step 0 (per-class: at most 6; the group setting has 2 whatever this says)
     epochs: tuple[int, int]  # stage 1, stage 2, the same for every method row and step
     clip_length: int
     filter: Literal["segmenter", "masks"]  # OMEN's filter: the shipped segmenter, or the simulator's own masks
@@ -33,8 +33,8 @@ class Size:
 
 SIZES: dict[str, Size] = {s.name: s for s in (
     Size("tiny", "tiny", 8, 2, 1, 1, 2, (1, 1), 4, "masks", "tiny", (1, 1)),
-    Size("quick", "surround", 20, 10, 1, 3, 1, (1, 1), 8, "segmenter", "shipped", (1, 1)),
-    Size("default", "surround", 20, 50, 5, 8, 3, (2, 1), 8, "segmenter", "shipped", (4, 2)),
+    Size("quick", "surround", 20, 20, 2, 4, 1, (1, 1), 8, "segmenter", "shipped", (2, 1)),
+    Size("default", "surround", 20, 50, 5, 8, 3, (1, 1), 8, "segmenter", "shipped", (2, 1)),
     Size("full", "surround", 40, 300, 30, 50, 6, (10, 2), 8, "segmenter", "shipped", (30, 30)),
 )}
 

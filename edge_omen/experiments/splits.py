@@ -76,17 +76,17 @@ def _seed(seed: int, offset: int) -> int:
 
 
 def make_split(setting: str, seed: int, sz: Size) -> Split:
-    """The split of `setting` for harness seed `seed`, cut to `sz.steps` incremental steps."""
+    """The split of `setting` for harness seed `seed`, cut to `sz.steps` incremental steps (at most 6 per-class,
+    2 in the group setting)."""
     if setting not in SETTINGS:
         raise UsageError(f"unknown setting {setting!r}", "one of " + ", ".join(SETTINGS))
     if seed < 0:
         raise UsageError(f"--seed must be a non-negative integer, got {seed}")
     order = [(c, (c,)) for c in PAPER_CLASSES] if setting == "per-class" else list(GROUPS)
-    if not 1 <= sz.steps < len(order):
-        raise UsageError(f"size {sz.name} has {sz.steps} incremental steps; the {setting} setting has 1 to "
-                         f"{len(order) - 1}")
+    if sz.steps < 1:
+        raise UsageError(f"size {sz.name} has {sz.steps} incremental steps; a split needs at least one")
     steps = []
-    for i, (name, classes) in enumerate(order[:sz.steps + 1]):
+    for i, (name, classes) in enumerate(order[:sz.steps + 1]):  # the group setting has two, whatever the size
         world = BASE_TRAINING_SEED if (i == 0 and setting == "per-class") else _seed(seed, i)
         steps.append(StepData(i, name, tuple(classes), world, sz.sequences))
     every = tuple(c for s in steps for c in s.classes)

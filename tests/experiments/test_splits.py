@@ -90,8 +90,10 @@ def test_group_steps_hold_disjoint_sequences(tmp_path):
 def test_bad_settings_and_another_splits_folder_are_refused(per_class, tmp_path):
     with pytest.raises(UsageError, match="unknown setting 'per-step'"):
         make_split("per-step", 0, SMALL)
-    with pytest.raises(UsageError, match="1 to 2"):
-        make_split("group", 0, replace(SMALL, steps=3))
+    assert len(make_split("group", 0, replace(SMALL, steps=6)).steps) == 3 and \
+        len(make_split("per-class", 0, replace(SMALL, steps=9)).steps) == 7
+    with pytest.raises(UsageError, match="at least one"):
+        make_split("group", 0, replace(SMALL, steps=0))
     with pytest.raises(UsageError, match="non-negative"):
         make_split("group", -1, SMALL)
     write_split(make_split("per-class", 0, replace(SMALL, steps=1, sequences=1)), tmp_path)
