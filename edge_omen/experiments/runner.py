@@ -65,9 +65,15 @@ def run_experiment(cfg: RunConfig, stop: threading.Event | None = None, say: Say
     base = _base_model(cfg)
     work = durable.make_dirs(cfg.workdir)
     res.check_experiment(cfg.results, {"setting": cfg.setting, "size": cfg.size.to_dict(), "seed": cfg.seed,
-                                       "split": split.to_dict(), "base_model_sha256": _sha256(base)})
+                                       "split": split.to_dict(), "base_model": _identity(cfg, base)})
     report = RunReport()
-    with _Progress(say, 1 + len(rows) * (len(split.steps) - 1)) as bar:
+    wanted = [(res.BASE, 0)] + [(r.name, i) for r in rows for i in range(1, len(split.steps))]
+    if all(res.record_path(cfg.results, m, i).is_file() for m, i in wanted):  # nothing to do: no data, no base step
+        for m, i in wanted:
+            res.read_record(res.record_path(cfg.results, m, i))
+        report.kept, report.wall_s = wanted, round(time.monotonic() - t0, 1)
+        return report
+    with _Progress(say, len(wanted)) as bar:
         files = write_split(split, work / "data", joint=any(r.resolved().fresh for r in rows), jobs=cfg.jobs,
                             progress=bar.note)
         runs = _Runs(cfg, split, files, work, bar, stop, report)
@@ -106,10 +112,13 @@ def _untrained_tiny(path: Path) -> Path:
     return path
 
 
-def _sha256(path: Path) -> str:
+def _identity(cfg: RunConfig, base: Path) -> str:
+    """What the results depend on: a given or shipped model's SHA-256; the untrained tiny one is made again in a
+    new work directory (same weights, not the same bytes), so it is named instead."""
     from ..store.store import file_sha256
 
-    return file_sha256(path)
+    return "untrained tiny car model, seed 0" if cfg.base_model is None and cfg.size.base == "tiny" else \
+        f"sha256:{file_sha256(base)}"
 
 
 @dataclass
@@ -180,6 +189,7 @@ class _Runs:
             self.bar.note(f"choosing the first replay buffer ({strategy}, {n} of {len(self.files.steps[0])} step-0 "
                           "sequences)")
             picks = choose_buffer(step0, self.files.steps[0], None, classes, classes, n, strategy, self.cfg.seed)
+            durable.make_dirs(path.parent)
             write_manifest(path, [BufferEntry(p.sequence, p.sequence_id, p.cls, p.score, tuple(classes)) for p in picks],
                            classes=classes, size=n, model=str(step0), strategy=strategy)
         return read_manifest(path)

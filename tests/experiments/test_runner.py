@@ -5,6 +5,7 @@ import json
 import math
 import shutil
 import sys
+import threading
 from pathlib import Path
 
 import cv2
@@ -12,7 +13,7 @@ import pytest
 import torch
 
 from edge_omen.continual.methods import METHODS
-from edge_omen.errors import BadInput, UsageError
+from edge_omen.errors import BadInput, InputMissing, Interrupted, UsageError
 from edge_omen.experiments import report as rep
 from edge_omen.experiments.results import read_record, record_path
 from edge_omen.experiments.rows import Row, parse_row, parse_rows
@@ -114,8 +115,51 @@ def test_a_rerun_redoes_only_the_step_whose_json_is_gone(tiny_run, tmp_path):
     assert report.ran == [("omen", 1)] and len(report.kept) == 1 + 2 * len(ROWS) - 1
     assert {p: p.stat().st_mtime_ns for p in others} == others  # the other results untouched
     assert {p: p.stat().st_mtime_ns for p in models} == models  # no model trained again: the step was done
+    assert run_experiment(_cfg(tmp_path / "fresh", results), say=lambda line: None).ran == []  # all done: no work
+    assert not (tmp_path / "fresh" / "work" / "data").exists()
     again = read_record(gone)
     assert again.to_json()["summary"] == before.to_json()["summary"] and again.phase_seconds == before.phase_seconds
+
+
+def test_a_given_base_model_starts_a_fresh_work_directory(tiny_run, tmp_path):
+    root, _ = tiny_run
+    base = tmp_path / "elsewhere" / "car.pt"
+    base.parent.mkdir()
+    shutil.copy(root / "work" / "base" / "tiny-car.pt", base)
+    cfg = RunConfig("per-class", TINY, 0, ("omen",), tmp_path / "work", tmp_path / "results", base)
+    assert run_experiment(cfg, say=lambda line: None).ran == [("base", 0), ("omen", 1), ("omen", 2)]
+    assert read_record(record_path(tmp_path / "results", "omen", 2)).to_json()["summary"] == \
+        read_record(record_path(root / "results", "omen", 2)).to_json()["summary"]  # the same run, elsewhere
+    with pytest.raises(InputMissing, match="base model not found"):
+        run_experiment(RunConfig("per-class", TINY, 0, ("omen",), tmp_path / "w2", tmp_path / "r2", tmp_path / "no.pt"))
+
+
+class _StopAfter(threading.Event):
+    """A stop request that arrives at the n-th time the work asks (the step checks at every safe point)."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__()
+        self.left = n
+
+    def is_set(self) -> bool:
+        self.left -= 1
+        return self.left < 0
+
+
+def test_a_stopped_run_resumes_to_the_same_results(tiny_run, tmp_path):
+    root, _ = tiny_run
+    base = tmp_path / "car.pt"
+    shutil.copy(root / "work" / "base" / "tiny-car.pt", base)
+    cfg = RunConfig("per-class", TINY, 0, ("omen",), tmp_path / "work", tmp_path / "results", base)
+    with pytest.raises(Interrupted, match="stopped during"):
+        run_experiment(cfg, stop=_StopAfter(12), say=lambda line: None)
+    first = sorted(p.relative_to(tmp_path / "results") for p in (tmp_path / "results").rglob("step-*.json"))
+    assert first in ([Path("base/step-0.json")], [Path("base/step-0.json"), Path("omen/step-1.json")])
+    report = run_experiment(cfg, say=lambda line: None)
+    assert [r for r in report.ran if r[0] == "omen"][-1] == ("omen", 2)
+    for i in (1, 2):
+        assert read_record(record_path(tmp_path / "results", "omen", i)).to_json()["summary"] == \
+            read_record(record_path(root / "results", "omen", i)).to_json()["summary"]
 
 
 def test_bad_input_is_named(tiny_run, tmp_path):
