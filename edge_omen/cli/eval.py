@@ -25,8 +25,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(NAME, description=HELP)
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--model", type=Path, metavar="CKPT")
-    which.add_argument("--snapshots", type=Path, metavar="DIR",
-                       help="score every snapshot of a run (train --snapshot-every): a learning curve")
+    which.add_argument("--snapshots", type=Path, nargs="+", metavar="DIR",
+                       help="score every snapshot of a run (train --snapshot-every): a learning curve; several "
+                            "DIRs: runs each continued (--init) from the one before, minutes added up")
     p.add_argument("--curve", type=Path, metavar="PNG", help="with --snapshots: draw AP and mAP_f against minutes")
     p.add_argument("--data", nargs="+", required=True, metavar="DIR_OR_FILE", help="sequence directories or files")
     p.add_argument("--classes", help="comma-separated classes to score (default: the model's)")
@@ -70,14 +71,16 @@ def _curve(args: argparse.Namespace) -> int:
     from ..model.checkpoint import read_meta
     from ..train import curve
 
-    paths = curve.snapshot_paths(args.snapshots)
-    classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else read_meta(paths[0]).classes
-    rows = curve.score_snapshots(paths, find_sequences(args.data), classes, nms_radius_m=args.nms_radius)
+    runs = [curve.snapshot_paths(d) for d in args.snapshots]
+    classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else read_meta(runs[0][0]).classes
+    data = find_sequences(args.data)
+    rows = curve.continued([curve.score_snapshots(p, data, classes, nms_radius_m=args.nms_radius) for p in runs])
     if args.out:
         atomic_write(args.out, curve.markdown_table(rows, classes))
     if args.curve:
-        curve.plot(rows, classes, args.curve, title=f"{args.snapshots.name}: held-out {', '.join(classes)}")
-    emit(args, {"snapshots": str(args.snapshots), "classes": classes, "rows": rows},
+        names = " + ".join(d.name for d in args.snapshots)
+        curve.plot(rows, classes, args.curve, title=f"{names}: held-out {', '.join(classes)}")
+    emit(args, {"snapshots": [str(d) for d in args.snapshots], "classes": classes, "rows": rows},
          lambda r: curve.markdown_table(r["rows"], classes))
     return 0
 

@@ -56,13 +56,30 @@ def score_snapshots(paths: Sequence[Path], data: list[Path], classes: list[str],
     return rows
 
 
+def continued(runs: list[list[dict[str, float]]]) -> list[dict[str, float]]:
+    """Rows of runs that each started from the one before (train --init): every run's minutes continue from
+    the previous run's last row, and each row says its run (1, 2, ...) once there is more than one."""
+    if len(runs) == 1:
+        return runs[0]
+    out: list[dict[str, float]] = []
+    offset = {k: 0.0 for k in ("minutes", "cpu_minutes", "wall_minutes")}
+    for i, rows in enumerate(runs, 1):
+        for r in rows:
+            out.append({**r, "run": i, **{k: r[k] + offset[k] for k in offset if k in r}})
+        if rows:
+            offset = {k: offset[k] + rows[-1].get(k, 0.0) for k in offset}
+    return out
+
+
 def markdown_table(rows: list[dict[str, float]], classes: list[str]) -> str:
     cols = [f"{c}_{m}" for c in classes for m in METRICS]
-    lines = ["| minutes | CPU minutes | stage | step | " + " | ".join(cols) + " |",
-             "|---:|---:|---:|---:|" + "---:|" * len(cols)]
+    runs = any("run" in r for r in rows)
+    lines = ["| " + ("run | " if runs else "") + "minutes | CPU minutes | stage | step | " + " | ".join(cols) + " |",
+             "|" + ("---:|" if runs else "") + "---:|---:|---:|---:|" + "---:|" * len(cols)]
     for r in rows:
-        cells = [f"{r.get('minutes', float('nan')):.1f}", f"{r.get('cpu_minutes', float('nan')):.1f}",
-                 str(int(r.get("stage", 0))), str(int(r.get("step", 0)))]
+        cells = [str(int(r["run"]))] if runs else []
+        cells += [f"{r.get('minutes', float('nan')):.1f}", f"{r.get('cpu_minutes', float('nan')):.1f}",
+                  str(int(r.get("stage", 0))), str(int(r.get("step", 0)))]
         cells += [f"{r[c]:.3f}" if not math.isnan(r[c]) else "-" for c in cols]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

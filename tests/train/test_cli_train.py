@@ -114,6 +114,14 @@ def test_snapshots_for_learning_curves(sample_dir, tmp_path, capsys):
     assert len(rows) == len(snaps) + 1 and rows[-1]["checkpoint"].endswith("final.pt")
     assert [r["minutes"] for r in rows] == sorted(r["minutes"] for r in rows)
     assert rows[-1]["minutes"] == final.train["train_minutes"] and rows[-1]["step"] == final.train["steps"]
+    # a run continued from this one (train --init): its minutes follow on, each row names its run
+    code, out, _ = run(capsys, "eval", "--snapshots", tmp_path / "m.pt.snapshots", tmp_path / "m.pt.snapshots",
+                       "--data", sample_dir / "seq0.mcap", "--classes", "car", "--json", "--out", tmp_path / "c.md")
+    both = json.loads(out)["rows"]
+    assert code == 0 and [r["run"] for r in both] == [1] * len(rows) + [2] * len(rows)
+    end = both[len(rows) - 1]
+    assert [r["minutes"] for r in both[len(rows):]] == pytest.approx([end["minutes"] + r["minutes"] for r in rows])
+    assert (tmp_path / "c.md").read_text().startswith("| run | minutes |")
 
 
 def test_bad_flags(sample_dir, tmp_path, capsys):
