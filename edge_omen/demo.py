@@ -250,10 +250,16 @@ def run_demo(workdir: Path, size: DemoSize, say: Callable[[str], None] = print,
         stop.set()
         thread.join()
         daemon.shutdown()
-    if job.state != "done":
-        raise EdgeOmenError(f"the step did not commit: {(job.result or {}).get('reason')}",
-                            "see `edge-omen --config vehicle.toml jobs show 1`")
-    committed = daemon.registry.model_path(job.model)
+    reason = (job.result or {}).get("reason")
+    if job.state != "done" and not (job.model and daemon.registry.model_path(job.model).is_file()):
+        raise EdgeOmenError(f"the step failed before it made a model: {reason}",
+                            f"see `edge-omen --config {workdir / 'vehicle.toml'} jobs show {job.id}`")
+    candidate = daemon.registry.model_path(job.model)
+    if job.state == "done":
+        omen_row = "OMEN (committed on the vehicle)"
+    else:  # the vehicle did its job: the candidate does not drive; it is still scored below, for the record
+        omen_row = "OMEN (refused by the vehicle)"
+        say(f"      the vehicle refused {job.model} and keeps {daemon.registry.active_version()}: {reason}")
 
     say("[4/5] the contrast: the same step with plain fine-tuning (same data, same epochs)")
     contrast = run_step(StepSpec(model=base_model, new=data["new"], new_classes=(NEW_CLASS,), replay=[],
@@ -261,7 +267,7 @@ def run_demo(workdir: Path, size: DemoSize, say: Callable[[str], None] = print,
                                  epochs_stage1=size.epochs[0], epochs_stage2=size.epochs[1]))
 
     say(f"[5/5] scoring all three models on {len(data['test'])} held-out test drives")
-    rows, pictures = _score(workdir, {"before (base model)": base_model, "OMEN (committed on the vehicle)": committed,
+    rows, pictures = _score(workdir, {"before (base model)": base_model, omen_row: candidate,
                                       "plain fine-tuning": contrast.checkpoint}, data["test"])
     before_car = rows[0]["car"]
     for r in rows:
@@ -270,6 +276,8 @@ def run_demo(workdir: Path, size: DemoSize, say: Callable[[str], None] = print,
         "size": size.name, "workdir": str(workdir), "wall_s": round(time.monotonic() - t0, 1),
         "model": {"version": job.model, "state": daemon.registry.slot(job.model).state,
                   "classes": list(daemon.registry.slot(job.model).classes)},
+        "committed": job.state == "done", "refused_because": None if job.state == "done" else reason,
+        "active": daemon.registry.active_version(),
         "buffer": {"size": status["buffer"]["size"], "target": size.buffer},
         "gate": (job.result or {}).get("gate"), "trial": (job.result or {}).get("trial"),
         "step": (job.result or {}).get("step", {}).get("phase_seconds"),

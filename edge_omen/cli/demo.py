@@ -55,10 +55,11 @@ def _text(r: dict[str, Any]) -> str:
     gate = r.get("gate") or {}
     lines = [
         "",
-        f"committed model {r['model']['version']} ({', '.join(r['model']['classes'])}), "
-        f"replay buffer {r['buffer']['size']} of {r['buffer']['target']} drives, in {r['wall_s'] / 60:.1f} min",
+        (f"committed model {r['model']['version']} ({', '.join(r['model']['classes'])})" if r["committed"] else
+         f"the vehicle refused model {r['model']['version']} and drives on {r['active']}: {r['refused_because']}")
+        + f"; replay buffer {r['buffer']['size']} of {r['buffer']['target']} drives; {r['wall_s'] / 60:.1f} min",
         f"gate: {'passed' if gate.get('passed') else 'failed'}; trial: "
-        f"{'passed' if (r.get('trial') or {}).get('passed') else 'failed'}",
+        f"{'not run' if r.get('trial') is None else 'passed' if r['trial'].get('passed') else 'failed'}",
         "",
         "mAP_f on the held-out test drives (percent; FPP: car points lost against the base model):",
         table_markdown(r["table"]),

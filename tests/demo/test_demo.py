@@ -67,3 +67,22 @@ def test_sigterm_shuts_the_simulated_vehicle_down_and_leaves_the_step_resumable(
     assert job["state"] == "preempted" and job["pid"] is None  # checkpointed by its trainer, which has exited
     left = subprocess.run(["pgrep", "-f", str(workdir)], capture_output=True, text=True).stdout.split()
     assert left == [], f"processes of the demo still running: {left}"
+
+
+def test_a_model_the_gate_refuses_is_reported_and_scored_and_the_vehicle_keeps_its_model(tmp_path, monkeypatch,
+                                                                                          capsys):
+    import dataclasses
+
+    from edge_omen import demo
+
+    # the real gate (pedestrian mAP_f >= 0.05) against an untrained tiny model: refused
+    monkeypatch.setitem(demo.SIZES, "tiny", dataclasses.replace(SIZES["tiny"], relaxed_gate=False))
+    assert main(["demo", "--tiny", "--workdir", str(tmp_path / "demo")]) == 0
+    out = capsys.readouterr().out
+    r = json.loads((tmp_path / "demo" / "result.json").read_text())
+    assert not r["committed"] and r["active"] == "v0001" and r["model"]["version"] == "v0002"
+    assert r["model"]["state"] == "REJECTED" and "needs 0.05" in r["refused_because"]
+    assert not r["gate"]["passed"] and r["trial"] is None
+    assert [row["model"] for row in r["table"]] == ["before (base model)", "OMEN (refused by the vehicle)",
+                                                  "plain fine-tuning"]
+    assert "the vehicle refused model v0002 and drives on v0001" in out and "trial: not run" in out
