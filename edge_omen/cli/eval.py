@@ -78,7 +78,8 @@ def _curve(args: argparse.Namespace) -> int:
     if args.out:
         atomic_write(args.out, curve.markdown_table(rows, classes))
     if args.curve:
-        names = " + ".join(d.name for d in args.snapshots)
+        several = len(args.snapshots) > 1
+        names = " + ".join(f"{d.parent.name}/{d.name}" if several else d.name for d in args.snapshots)
         curve.plot(rows, classes, args.curve, title=f"{names}: held-out {', '.join(classes)}")
     emit(args, {"snapshots": [str(d) for d in args.snapshots], "classes": classes, "rows": rows},
          lambda r: curve.markdown_table(r["rows"], classes))

@@ -1,0 +1,116 @@
+"""Train the shipped base car model from nothing, score it held out, and (with --ship) ship it.
+
+The recipe of docs/model.md, as the commands it runs: generate the training and validation worlds,
+train 60 CPU-minutes from scratch (run 1), continue 60 more from run 1 with the decode-time NMS stored
+(run 2), score run 2 on the held-out sequences. Every step is skipped when its output exists, and an
+interrupted training continues from its resume file, so running it again picks up where it stopped.
+`--ship` copies run 2 to edge_omen/model/weights/base_car.pt and writes base_car.json beside it: the
+commands as they ran (from the checkpoints' own provenance), the minutes, the data and the scores that
+tests/model/test_shipped_model.py holds the file to. Prints ONE JSON line.
+
+    .venv/bin/python bench/base_model.py --workdir DIR [--ship]    # about 3 hours here (2 cores)
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+WEIGHTS = ROOT / "edge_omen" / "model" / "weights"
+TRAIN_DATA = {"sequences": 200, "seed": 1}  # 8 000 keyframes
+VAL_DATA = {"sequences": 12, "seed": 2}  # 480 held-out keyframes
+RUN = ["--classes", "car", "--stage", "both", "--epochs", "30,30", "--batch-size", "2", "--clip-length", "8",
+       "--max-minutes", "60", "--clock", "cpu", "--threads", "2", "--cache-mb", "2048"]
+NMS_RADIUS_M = "2"
+
+
+def edge_omen(*argv: str) -> str:
+    cmd = [sys.executable, "-m", "edge_omen", *argv]
+    print("+ edge-omen " + " ".join(argv), file=sys.stderr, flush=True)
+    p = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)}, check=False)
+    if p.returncode != 0:
+        raise SystemExit(f"edge-omen {argv[0]} failed with exit code {p.returncode} (its message is above)")
+    return p.stdout
+
+
+def generate(out: Path, sequences: int, seed: int) -> list[str]:
+    argv = ["sim", "generate", "--out", str(out), "--sequences", str(sequences), "--seed", str(seed),
+            "--preset", "surround", "--jobs", "2"]
+    index = out / "dataset.json"
+    if not (index.is_file() and len(json.loads(index.read_text())["sequences"]) == sequences):
+        edge_omen(*argv, "--overwrite")
+    return ["edge-omen", *argv]
+
+
+def train(out: Path, *argv: str) -> None:
+    if not out.is_file():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        edge_omen("train", "--out", str(out), *argv)
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def card(runs: list[Path], data_commands: list[str], eval_command: list[str], report: dict[str, Any],
+         shipped: Path) -> dict[str, Any]:
+    from edge_omen.model.checkpoint import read_meta
+
+    metas = [read_meta(p) for p in runs]
+    last = metas[-1]
+    keep = ("cpu_minutes", "wall_minutes", "steps", "sequences", "clips", "peak_rss_mb")
+    return {
+        "file": shipped.name, "bytes": shipped.stat().st_size, "sha256": sha256(shipped),
+        "classes": last.classes, "sim_version": last.sim_version,
+        "nms_radius_m": last.model_config["nms_radius_m"], "stages": last.stages,
+        "commands": [" ".join(c) for c in data_commands] + [" ".join(m.train["command"]) for m in metas]
+                    + [" ".join(eval_command)],
+        "runs": [{k: m.train[k] for k in keep} for m in metas],
+        "cpu_minutes": round(sum(m.train["cpu_minutes"] for m in metas), 1),
+        "machine": f"{os.cpu_count()} cores, no GPU",
+        "validation": {"sim_generate": VAL_DATA, "preset": "surround", "sequences": report["sequences"]},
+        "scores": report["summary"],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--workdir", type=Path, required=True, help="data, runs and the evaluation go here")
+    ap.add_argument("--ship", action="store_true", help="copy the model and its card into edge_omen/model/weights")
+    args = ap.parse_args()
+    w = args.workdir.resolve()
+    data = [generate(w / "train", **TRAIN_DATA), generate(w / "val", **VAL_DATA)]
+    run1, run2 = w / "run1" / "base_car.pt", w / "run2" / "base_car.pt"
+    train(run1, "--data", str(w / "train"), *RUN, "--lr", "1e-3,5e-4", "--seed", "0", "--snapshot-every", "10")
+    train(run2, "--data", str(w / "train"), *RUN, "--lr", "5e-4,2.5e-4", "--seed", "1", "--snapshot-every", "15",
+          "--init", str(run1), "--nms-radius", NMS_RADIUS_M, "--half")
+    eval_argv = ["eval", "--model", str(run2), "--data", str(w / "val"), "--classes", "car", "--json",
+                 "--out", str(w / "eval.md")]
+    report = json.loads(edge_omen(*eval_argv))
+    shipped = run2
+    if args.ship:
+        WEIGHTS.mkdir(exist_ok=True)
+        shipped = WEIGHTS / "base_car.pt"
+        shutil.copyfile(run2, shipped)
+    info = card([run1, run2], data, ["edge-omen", *eval_argv], report, shipped)
+    if args.ship:
+        (WEIGHTS / "base_car.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
+    car = report["summary"]["car"]
+    print(json.dumps({"bench": "base_model", "car_AP": round(car["AP"], 4), "car_mAP_f": round(car["mAP_f"], 4),
+                      "cpu_minutes": info["cpu_minutes"], "bytes": info["bytes"], "shipped": args.ship}))
+
+
+if __name__ == "__main__":
+    main()

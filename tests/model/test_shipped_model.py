@@ -1,0 +1,42 @@
+"""The shipped base car model is what its card says, was trained on today's simulated world, and (slow)
+scores what the card says when `edge-omen eval` regenerates the held-out data and scores it again."""
+
+import hashlib
+import json
+
+import pytest
+
+from edge_omen.cli import main
+from edge_omen.model import read_meta, shipped
+from edge_omen.sim import SIM_VERSION
+
+CARD = shipped.base_model_card()
+
+
+def test_the_card_describes_the_file():
+    path = shipped.base_model_path()
+    assert CARD["bytes"] == path.stat().st_size <= 8 * 1024 ** 2  # "a few MB at most"
+    assert CARD["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+    meta = read_meta(path)
+    assert meta.classes == CARD["classes"] == ["car"] and meta.stages == CARD["stages"]
+    assert meta.model_config["nms_radius_m"] == CARD["nms_radius_m"]
+    assert any(c.startswith("edge-omen train ") for c in CARD["commands"])
+    assert 0 <= CARD["scores"]["car"]["AP"] <= 1 and 0 <= CARD["scores"]["car"]["mAP_f"] <= 1
+
+
+def test_it_was_trained_on_the_current_simulated_world():
+    """A change to the world (SIM_VERSION) must retrain the model (bench/base_model.py --ship), not drift."""
+    assert read_meta(shipped.base_model_path()).sim_version == CARD["sim_version"] == SIM_VERSION
+
+
+@pytest.mark.slow
+def test_eval_reproduces_the_documented_scores(tmp_path, capsys):
+    val = CARD["validation"]["sim_generate"]
+    assert main(["sim", "generate", "--out", str(tmp_path / "val"), "--sequences", str(val["sequences"]),
+                 "--seed", str(val["seed"]), "--preset", CARD["validation"]["preset"], "--jobs", "2"]) == 0
+    capsys.readouterr()
+    assert main(["eval", "--model", str(shipped.base_model_path()), "--data", str(tmp_path / "val"),
+                 "--classes", "car", "--json"]) == 0
+    car = json.loads(capsys.readouterr().out)["summary"]["car"]
+    for metric in ("AP", "mAP_f"):
+        assert car[metric] == pytest.approx(CARD["scores"]["car"][metric], abs=0.02), metric
