@@ -10,7 +10,7 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/pip install --quiet --disable-pip-version-check -e '.[test,onnxruntime]'
 	@rm -f $(VENV)/.installed-* && touch $@
 
-# the tiny size until the trained base car model ships (docs/model.md); then plain `edge-omen demo`
+# the tiny size until a real-size step passes the vehicle's gate with the shipped base model (README); then plain `edge-omen demo`
 demo: $(STAMP)
 	$(VENV)/bin/edge-omen demo --tiny
 
