@@ -6,7 +6,7 @@ train 60 CPU-minutes from scratch (run 1), continue 60 more from run 1 with the 
 interrupted training continues from its resume file, so running it again picks up where it stopped.
 `--ship` copies run 2 to edge_omen/model/weights/base_car.pt and writes base_car.json beside it: the
 commands as they ran (from the checkpoints' own provenance), the minutes, the data and the scores that
-tests/model/test_shipped_model.py holds the file to. Prints ONE JSON line.
+tests/model/test_shipped_base_model.py holds the file to. Prints ONE JSON line.
 
     .venv/bin/python bench/base_model.py --workdir DIR [--ship]    # about 3 hours here (2 cores)
 """
