@@ -37,8 +37,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     size = SIZES[args.size]
     say = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
     say(f"edge-omen demo ({size.name}, about {size.expected_minutes} minutes here); writing to {args.workdir}")
-    signal.signal(signal.SIGTERM, _stop)  # like Ctrl-C: the simulated vehicle shuts down (trainer checkpointed)
-    result = run_demo(args.workdir, size, say=say)
+    previous = signal.signal(signal.SIGTERM, _stop)  # like Ctrl-C: the vehicle shuts down, the trainer checkpoints
+    try:
+        result = run_demo(args.workdir, size, say=say)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     emit(args, result, _text)
     return 0
 
