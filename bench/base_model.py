@@ -14,7 +14,6 @@ tests/model/test_shipped_base_model.py holds the file to. Prints ONE JSON line.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import shutil
@@ -56,23 +55,16 @@ def train(out: Path, *argv: str) -> None:
         edge_omen("train", "--out", str(out), *argv)
 
 
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def card(runs: list[Path], data_commands: list[str], eval_command: list[str], report: dict[str, Any],
          shipped: Path) -> dict[str, Any]:
     from edge_omen.model.checkpoint import read_meta
+    from edge_omen.store.store import file_sha256
 
     metas = [read_meta(p) for p in runs]
     last = metas[-1]
     keep = ("cpu_minutes", "wall_minutes", "steps", "sequences", "clips", "peak_rss_mb")
     return {
-        "file": shipped.name, "bytes": shipped.stat().st_size, "sha256": sha256(shipped),
+        "file": shipped.name, "bytes": shipped.stat().st_size, "sha256": file_sha256(shipped),
         "classes": last.classes, "sim_version": last.sim_version,
         "nms_radius_m": last.model_config["nms_radius_m"], "stages": last.stages,
         "commands": [" ".join(c) for c in data_commands] + [" ".join(m.train["command"]) for m in metas]

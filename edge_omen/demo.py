@@ -75,19 +75,6 @@ def shipped_base_model() -> Path:
     return shipped.base_model_path()
 
 
-def _tiny_model(path: Path) -> Path:
-    import torch
-
-    from .model.checkpoint import CheckpointMeta, save_checkpoint
-    from .model.config import preset
-    from .model.sparse_drive import SparseDrive
-    from .sim import SIM_VERSION
-
-    torch.manual_seed(0)
-    save_checkpoint(path, SparseDrive(preset("tiny"), ["car"]), CheckpointMeta(["car"], {}, sim_version=SIM_VERSION))
-    return path
-
-
 def _generate(out: Path, n: int, seed: int, size: DemoSize, classes: tuple[str, ...]) -> list[Path]:
     from .sim.generate import DatasetSpec, generate_dataset
     from .sim.rig import preset
@@ -173,7 +160,9 @@ def run_demo(workdir: Path, size: DemoSize, say: Callable[[str], None] = print,
         "new": _generate(fleet / "data" / NEW_CLASS, size.new_sequences, SEEDS["new"], size, (NEW_CLASS,)),
     }
     if size.name == "tiny":
-        base_model = base_model or _tiny_model(fleet / "base_car_tiny.pt")
+        from .model.shipped import untrained_tiny_car
+
+        base_model = base_model or untrained_tiny_car(fleet / "base_car_tiny.pt")
     assert base_model is not None
     segmenter = segmenter or _shipped_segmenter()
 

@@ -63,7 +63,6 @@ class Trainer:
     preempt_deadline: float | None = None
 
 
-
 def lower_priority(nice: int) -> None:
     """Run in the trainer child (after setsid, before exec). A new session gets its own scheduler
     autogroup on Linux, and niceness only ranks tasks inside their group: without the group's own nice
@@ -74,6 +73,7 @@ def lower_priority(nice: int) -> None:
             f.write(f"{nice}\n")
     except OSError:
         pass  # no autogroups (kernel without them, or not Linux): the niceness alone is what counts
+
 
 class Daemon:
     def __init__(self, cfg: Config, config_path: str | None = None, overrides: list[str] | None = None,

@@ -29,6 +29,7 @@ from typing import Any, Callable
 from .. import durable
 from ..continual.buffer import BufferEntry, buffer_label_source, read_manifest, write_manifest
 from ..errors import InputMissing
+from ..model.shipped import base_model_path, untrained_tiny_car
 from ..store.labels import to_json
 from . import results as res
 from .rows import Row, parse_rows
@@ -91,25 +92,8 @@ def _base_model(cfg: RunConfig) -> Path:
         return Path(cfg.base_model)
     if cfg.size.base == "tiny":
         path = cfg.workdir / "base" / "tiny-car.pt"
-        return path if path.is_file() else _untrained_tiny(path)
-    from ..model.shipped import base_model_path
-
+        return path if path.is_file() else untrained_tiny_car(path)
     return base_model_path()
-
-
-def _untrained_tiny(path: Path) -> Path:
-    """A pipeline check needs a loadable car model, not a good one: the tiny preset, seeded weights."""
-    import torch
-
-    from ..model.checkpoint import CheckpointMeta, save_checkpoint
-    from ..model.config import preset
-    from ..model.sparse_drive import SparseDrive
-    from ..sim import SIM_VERSION
-
-    durable.make_dirs(path.parent)
-    torch.manual_seed(0)
-    save_checkpoint(path, SparseDrive(preset("tiny"), ["car"]), CheckpointMeta(["car"], {}, sim_version=SIM_VERSION))
-    return path
 
 
 def _identity(cfg: RunConfig, base: Path) -> str:

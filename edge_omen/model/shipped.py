@@ -20,6 +20,23 @@ def base_model_path() -> Path:
     return BASE_MODEL
 
 
+def untrained_tiny_car(path: Path) -> Path:
+    """The stand-in for the base model in pipeline checks (the demo's and the experiments' tiny sizes): a
+    loadable car model, not a good one: the tiny preset with seeded weights."""
+    import torch
+
+    from .. import durable
+    from ..sim import SIM_VERSION
+    from .checkpoint import CheckpointMeta, save_checkpoint
+    from .config import preset
+    from .sparse_drive import SparseDrive
+
+    durable.make_dirs(path.parent)
+    torch.manual_seed(0)
+    save_checkpoint(path, SparseDrive(preset("tiny"), ["car"]), CheckpointMeta(["car"], {}, sim_version=SIM_VERSION))
+    return path
+
+
 def base_model_card() -> dict[str, Any]:
     """The provenance written when the model was shipped: command, minutes, data, scores."""
     return json.loads(BASE_MODEL.with_suffix(".json").read_text())

@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
-import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -90,7 +89,7 @@ def run_training(req: TrainRequest, log: Log, progress: bool = True, stop: threa
             log({"event": "warning", "message": f"{req.init} was trained on sim {init_meta.sim_version}, "
                                                 f"the data is sim {sim_version}"})
     if req.nms_radius_m is not None:  # decode-only: no weight depends on it
-        model.cfg = dataclasses.replace(model.cfg, nms_radius_m=req.nms_radius_m)
+        model.cfg = replace(model.cfg, nms_radius_m=req.nms_radius_m)
     prep_s = time.monotonic() - t0
 
     def snapshot(m: SparseDrive, when: dict[str, float], history: list[dict[str, Any]]) -> None:
