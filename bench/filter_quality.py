@@ -59,7 +59,8 @@ def main() -> None:
                                           classes=(args.new_class,)), jobs=1, overwrite=True))
     gen_s = time.monotonic() - t0
     seqs = find_sequences(args.data)
-    old = read_meta(args.model).classes
+    meta = read_meta(args.model)
+    old, max_range = meta.classes, meta.model_config.get("max_range_m", 60.0)  # recall over the cars the model can see
     masks_dir = work / "gt-masks"
     masks_dir.mkdir(exist_ok=True)
     masks = {}
@@ -82,7 +83,7 @@ def main() -> None:
         label_sets, stats = pseudo_label_sets(spec)
         by_path = {s: ls for s, ls in zip(seqs, label_sets)}
         state = json.loads((wd / "step.json").read_text())
-        result[name] = {"filter_stats": stats, "quality": filter_quality(by_path),
+        result[name] = {"filter_stats": stats, "quality": filter_quality(by_path, range_m=max_range),
                         "seconds": {k: state["seconds"][k] for k in ("pseudo_label", "filter")}}
     result["keyframes"] = sum(len(ls.keyframes) for ls in label_sets)
     result["load_avg_1m"] = round(os.getloadavg()[0], 2)

@@ -9,6 +9,13 @@ would choose it from the base data D^0 (variance of motion queries, with the bas
 
     .venv/bin/python bench/omen_step.py --model BASE.pt --base-data D0/ --new D1/ --val VAL/ [--segmenter M.onnx]
         [--new-class pedestrian] [--methods omen,forgetting] [--epochs 4,1] [--replay-size 30] [--work DIR]
+        [--oracle D1_ALL/]
+
+`--oracle` adds a diagnostic row: plain fine-tuning (no replay) on the same scenes with the old classes'
+*ground truth* standing in for the pseudo-labels, i.e. pseudo-labels of perfect recall and precision. The
+folder holds the same worlds as --new (same simulator seed) annotated for every class. The gap between it
+and plain fine-tuning is what the old-class labels on D^1 can save; OMEN's pseudo-labels reach it only as
+far as the old model detects (bench/filter_quality.py: recall).
 """
 
 from __future__ import annotations
@@ -29,6 +36,19 @@ def _scores(report: dict, classes: list[str]) -> dict:
             for c in classes if c in s}
 
 
+def _ground_truth_of(classes: list[str]):
+    """A label source that hands a sequence's own annotations of `classes` back as extra labels: the step
+    drops the old classes' annotations of new data, and this puts them back, as a perfect pseudo-labeller."""
+    from edge_omen.sequence.reader import SequenceReader
+    from edge_omen.train.data import ExtraLabels
+
+    def source(path, meta):
+        kfs = SequenceReader(path).keyframes(with_images=False)
+        return ExtraLabels({kf.timestamp_ns: [b for b in (kf.boxes or ()) if b.label in classes] for kf in kfs})
+
+    return source
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", type=Path, required=True)
@@ -45,6 +65,7 @@ def main() -> None:
     p.add_argument("--clip-length", type=int, default=8)
     p.add_argument("--work", type=Path, required=True)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--oracle", type=Path, help="--new's worlds annotated for every class: adds the oracle row")
     args = p.parse_args()
 
     import torch
@@ -86,13 +107,19 @@ def main() -> None:
         out["buffer0_s"] = round(time.monotonic() - t0, 1)
     entries = read_manifest(manifest)
 
-    for method in args.methods.split(","):
+    rows = args.methods.split(",") + (["oracle"] if args.oracle else [])
+    for method in rows:
         t0 = time.monotonic()
-        spec = StepSpec(model=args.model, new=[args.new], new_classes=(args.new_class,),
-                        replay=[e.sequence for e in entries], replay_labels=buffer_label_source(entries, classes),
-                        workdir=args.work / method, method=method, segmenter=args.segmenter,
-                        masks=masks_directory(args.masks) if args.masks else None, epochs_stage1=e1, epochs_stage2=e2,
-                        replay_size=args.replay_size, clip_length=args.clip_length)
+        if method == "oracle":
+            spec = StepSpec(model=args.model, new=[args.oracle], new_classes=(args.new_class,), replay=[],
+                            replay_labels=None, new_labels=_ground_truth_of(old), workdir=args.work / method,
+                            method="forgetting", epochs_stage1=e1, epochs_stage2=e2, clip_length=args.clip_length)
+        else:
+            spec = StepSpec(model=args.model, new=[args.new], new_classes=(args.new_class,),
+                            replay=[e.sequence for e in entries], replay_labels=buffer_label_source(entries, classes),
+                            workdir=args.work / method, method=method, segmenter=args.segmenter,
+                            masks=masks_directory(args.masks) if args.masks else None, epochs_stage1=e1,
+                            epochs_stage2=e2, replay_size=args.replay_size, clip_length=args.clip_length)
         result = run_step(spec)
         step_s = time.monotonic() - t0
         eval_file = args.work / f"{method}_eval.json"

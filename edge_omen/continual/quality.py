@@ -7,7 +7,9 @@ proposal for an object already taken) it is a false positive. With the label set
     fp_zeroed = false positives the filter gave weight 0 / false positives
     tp_kept   = true positives with weight 1 / true positives
 both over all proposals and over the *tested* ones only (a track's first keyframe as a proposal; later
-ones skip the test, method.md §2).
+ones skip the test, method.md §2). `recall` (all proposals only) is the share of the class's ground-truth
+objects within `range_m` of the ego that some proposal took: the old-class labels the step trains on at
+all, whatever the filter says.
 """
 
 from __future__ import annotations
@@ -43,9 +45,11 @@ def _match(labels: list[Any], gt: list[Any], match_m: float) -> list[bool]:
     return out
 
 
-def filter_quality(sequences: dict[Path, LabelSet], match_m: float = MATCH_M) -> dict[str, Any]:
+def filter_quality(sequences: dict[Path, LabelSet], match_m: float = MATCH_M,
+                   range_m: float | None = None) -> dict[str, Any]:
     """Per class and over all: counts and the two shares, for label sets of simulated sequences."""
     counts: dict[str, Counter[str]] = {}
+    truth: Counter[str] = Counter()  # ground-truth objects per class within range_m
     for path, ls in sequences.items():
         seen: set[int] = set()
         for kf in SequenceReader(path).keyframes(with_images=False):
@@ -53,6 +57,8 @@ def filter_quality(sequences: dict[Path, LabelSet], match_m: float = MATCH_M) ->
             if kf.gt_boxes is None:
                 raise BadInput(f"{path} has no ground truth (simulated sequences only)")
             tp = _match(labels, list(kf.gt_boxes), match_m)
+            truth.update(g.label for g in kf.gt_boxes
+                         if range_m is None or math.hypot(g.center[0], g.center[1]) <= range_m)
             for lab, is_tp in zip(labels, tp):
                 c = counts.setdefault(lab.box.label, Counter())
                 kept = lab.box.weight > 0
@@ -60,11 +66,15 @@ def filter_quality(sequences: dict[Path, LabelSet], match_m: float = MATCH_M) ->
                 for scope in ("all", "tested") if tested else ("all",):
                     c[f"{scope}_{'tp' if is_tp else 'fp'}"] += 1
                     c[f"{scope}_{'tp_kept' if is_tp else 'fp_kept'}"] += kept
+                if is_tp and (range_m is None or math.hypot(*lab.box.center[:2]) <= range_m):
+                    c["tp_in_range"] += 1
             seen |= {lab.box.track_id for lab in labels}
     total: Counter[str] = Counter()
-    for c in counts.values():
+    for k, c in counts.items():
+        c["ground_truth"] = truth[k]
         total.update(c)
-    return {"match_m": match_m, "classes": {k: _shares(v) for k, v in sorted(counts.items())}, "all": _shares(total)}
+    return {"match_m": match_m, "range_m": range_m, "classes": {k: _shares(v) for k, v in sorted(counts.items())},
+            "all": _shares(total)}
 
 
 def _shares(c: Counter[str]) -> dict[str, Any]:
@@ -78,4 +88,6 @@ def _shares(c: Counter[str]) -> dict[str, Any]:
                       "precision_before": round(tp / (tp + fp), 4) if tp + fp else None,
                       "precision_after": round(c[f"{scope}_tp_kept"] / max(c[f"{scope}_tp_kept"] + c[f"{scope}_fp_kept"], 1), 4)
                       if tp + fp else None}
+    out["all"]["ground_truth"] = c["ground_truth"]
+    out["all"]["recall"] = round(c["tp_in_range"] / c["ground_truth"], 4) if c["ground_truth"] else None
     return out

@@ -29,3 +29,7 @@ def test_true_and_false_proposals_are_told_apart_by_the_ground_truth(new_sequenc
     assert (t["tp"], t["fp"], t["tp_kept"], t["fp_zeroed"]) == (1, 2, 1, 1)  # keyframe 1's label skipped the test
     assert t["precision_before"] == round(1 / 3, 4) and t["precision_after"] == 0.5
     assert q["all"] == q["classes"]["car"]
+    cars = sum(b.label == "car" for kf in kfs for b in kf.gt_boxes)
+    assert a["ground_truth"] == cars and a["recall"] == round(2 / cars, 4)  # the phantom takes no car
+    near = filter_quality({seq: ls}, range_m=0.01)["classes"]["car"]["all"]  # nothing is that close to the ego
+    assert near["ground_truth"] == 0 and near["recall"] is None
