@@ -10,9 +10,8 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/pip install --quiet --disable-pip-version-check -e '.[test,onnxruntime]'
 	@rm -f $(VENV)/.installed-* && touch $@
 
-# the tiny size until a real-size step passes the vehicle's gate with the shipped base model (README); then plain `edge-omen demo`
 demo: $(STAMP)
-	$(VENV)/bin/edge-omen demo --tiny
+	$(VENV)/bin/edge-omen demo
 
 test: $(STAMP)
 	$(VENV)/bin/pytest

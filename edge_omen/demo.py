@@ -11,7 +11,7 @@
 5. all three models are scored on the test set: mAP_f per class and overall, and FPP for the cars.
 
 Sizes: `tiny` (a pipeline check for tests: the tiny rig and an untrained tiny model, with the gate
-relaxed, so the numbers mean nothing), `quick` (about ten minutes here) and `full`.
+relaxed, so the numbers mean nothing), `quick` (about 5 minutes here) and `full`, the default (about 35).
 """
 
 from __future__ import annotations
@@ -62,9 +62,9 @@ SIZES = {
     "tiny": DemoSize("tiny", "tiny", 8, 3, 2, 2, 2, 2, (1, 1), 20.0, 7200.0, 20.0, relaxed_gate=True, fleet_masks=True,
                      timeout_s=600, expected_minutes=5),
     "quick": DemoSize("quick", "surround", 24, 6, 4, 3, 3, 8, (2, 1), 40.0, 7200.0, 4.0, timeout_s=1500,
-                      expected_minutes=10),
-    "full": DemoSize("full", "surround", 40, 30, 10, 8, 8, 30, (8, 2), 60.0, 36000.0, 2.0, timeout_s=3000,
-                     expected_minutes=45),
+                      expected_minutes=5),
+    "full": DemoSize("full", "surround", 40, 30, 10, 8, 8, 30, (4, 1), 60.0, 36000.0, 2.0, timeout_s=3000,
+                     expected_minutes=35),
 }
 
 
@@ -294,25 +294,52 @@ def _shipped_segmenter() -> Path | None:
     return Path(path) if path and Path(path).exists() else None
 
 
-def _score(workdir: Path, models: dict[str, Path], test: list[Path]) -> tuple[list[dict[str, Any]], list[str]]:
-    from .model.checkpoint import load_checkpoint
-    from .model.inference import predict_sequence
-    from .train.evaluation import evaluate_model
-    from .viz.bev import draw_bev
+def _busiest_keyframe(test: list[Path], range_m: float = 40.0) -> tuple[Path, int]:
+    """The test keyframe with the most ground-truth objects near the ego: the picture worth looking at."""
+    from .sequence.reader import SequenceReader
 
-    rows, pictures = [], []
-    for i, (name, path) in enumerate(models.items()):
-        model = load_checkpoint(path)[0]
-        s = evaluate_model(model, test, classes=["car", NEW_CLASS]).summary()
+    best = (-1, test[0], 0)
+    for path in test:
+        for pos, kf in enumerate(SequenceReader(path).keyframes(with_images=False)):
+            n = sum(max(abs(b.center[0]), abs(b.center[1])) < range_m for b in kf.boxes or ())
+            if n > best[0]:
+                best = (n, path, pos)
+    return best[1], best[2]
+
+
+def _score(workdir: Path, models: dict[str, Path], test: list[Path]) -> tuple[list[dict[str, Any]], list[str]]:
+    """Each model's scores on the test drives, and the pictures (`_pictures`)."""
+    from .model.checkpoint import load_checkpoint
+    from .train.evaluation import evaluate_model
+
+    rows = []
+    for name, path in models.items():
+        s = evaluate_model(load_checkpoint(path)[0], test, classes=["car", NEW_CLASS]).summary()
         rows.append({"model": name, "car": s["car"]["mAP_f"], NEW_CLASS: s[NEW_CLASS]["mAP_f"],
                      "All": s["All"]["mAP_f"], "car_AP": s["car"]["AP"], f"{NEW_CLASS}_AP": s[NEW_CLASS]["AP"]})
-        frames = list(predict_sequence(model, test[0]))
-        kf, preds = frames[len(frames) // 2]
-        img = draw_bev(kf.boxes or (), preds, title=f"{name}: {test[0].stem} keyframe {kf.index}")
+    return rows, _pictures(workdir, models, test)
+
+
+def _pictures(workdir: Path, models: dict[str, Path], test: list[Path]) -> list[str]:
+    """Each model's bird's-eye view of the busiest test keyframe (`bev-I.png`, every prediction the
+    tracker reports), and the views side by side (`bev.png`)."""
+    from .model.checkpoint import load_checkpoint
+    from .model.inference import predict_sequence
+    from .viz.bev import draw_bev
+
+    seq, pos = _busiest_keyframe(test)
+    pictures, panels = [], []
+    for i, (name, path) in enumerate(models.items()):
+        for j, (kf, preds) in enumerate(predict_sequence(load_checkpoint(path)[0], seq)):
+            if j == pos:  # the tracker has seen the keyframes before
+                break
+        img = draw_bev(kf.boxes or (), preds, title=f"{name}: {seq.stem} keyframe {kf.index}")
         out = workdir / f"bev-{i}.png"
         cv2.imwrite(str(out), img)
         pictures.append(str(out))
-    return rows, pictures
+        panels.append(img)
+    cv2.imwrite(str(workdir / "bev.png"), cv2.hconcat(panels))
+    return pictures + [str(workdir / "bev.png")]
 
 
 def table_markdown(rows: list[dict[str, Any]]) -> str:
