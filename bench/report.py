@@ -52,6 +52,8 @@ BENCHES = (
           quick=("--frames", "4")),
     Bench("filter_quality", "pseudo-labelling and the keypoint-voting filter against the simulated truth",
           quick=("--sequences", "2"), needs_model=True, timeout_s=3600),
+    Bench("replay_speed", "replay selection (motion queries, image features) against plain inference per keyframe",
+          quick=("--sequences", "1", "--keyframes", "8"), needs_model=True),
     Bench("nuscenes_import", "nuScenes import at nuScenes image size", quick=("--scenes", "1", "--keyframes", "10")),
 )
 
