@@ -68,6 +68,9 @@ def fpp(exp: Experiment, method: str) -> float:
     return accuracy_matrix(exp, method).fpp(exp.base.classes)
 
 
+NOTES = "notes.md"  # optional, in a results folder: the findings, written by whoever ran it
+
+
 def render(folders: Sequence[Path], out: Path) -> tuple[str, list[Path]]:
     """-> (the Markdown, the pictures written beside `out`)."""
     from ..viz.accuracy_matrix import write_accuracy_matrix
@@ -75,7 +78,12 @@ def render(folders: Sequence[Path], out: Path) -> tuple[str, list[Path]]:
     parts, pictures = [], []
     for folder in folders:
         exp = load(folder)
-        parts.append(_section(exp))
+        section = _section(exp)
+        notes = Path(folder) / NOTES
+        if notes.is_file():  # what a person found in these numbers, after the section's heading
+            head, _, rest = section.partition("\n")
+            section = f"{head}\n\n{notes.read_text().strip()}\n{rest}"
+        parts.append(section)
         h = exp.header
         for method in MATRIX_METHODS:
             if method in exp.finished():

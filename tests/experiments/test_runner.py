@@ -102,6 +102,17 @@ def test_the_report_has_every_table_and_its_numbers(tiny_run, tmp_path):
     assert all(cv2.imread(str(p)).shape[0] > 200 for p in pictures)
 
 
+def test_a_results_folders_notes_open_its_section(tiny_run, tmp_path):
+    root, _ = tiny_run
+    results = tmp_path / "results"
+    shutil.copytree(root / "results", results)
+    (results / "notes.md").write_text("OMEN forgot least here.\n")
+    text, _ = rep.render([results], tmp_path / "results.md")
+    heading, blank, notes = text.split("\n")[:3]
+    assert heading.startswith("## per-class, size tiny") and blank == "" and notes == "OMEN forgot least here."
+    assert text.count("OMEN forgot least here.") == 1 and "### Forecasting after step 2 (Table I)" in text
+
+
 def test_a_rerun_redoes_only_the_step_whose_json_is_gone(tiny_run, tmp_path):
     root, _ = tiny_run
     results = tmp_path / "results"
