@@ -45,6 +45,10 @@ def _match(labels: list[Any], gt: list[Any], match_m: float) -> list[bool]:
     return out
 
 
+def _within(center: Any, range_m: float | None) -> bool:
+    return range_m is None or math.hypot(center[0], center[1]) <= range_m
+
+
 def filter_quality(sequences: dict[Path, LabelSet], match_m: float = MATCH_M,
                    range_m: float | None = None) -> dict[str, Any]:
     """Per class and over all: counts and the two shares, for label sets of simulated sequences."""
@@ -57,8 +61,7 @@ def filter_quality(sequences: dict[Path, LabelSet], match_m: float = MATCH_M,
             if kf.gt_boxes is None:
                 raise BadInput(f"{path} has no ground truth (simulated sequences only)")
             tp = _match(labels, list(kf.gt_boxes), match_m)
-            truth.update(g.label for g in kf.gt_boxes
-                         if range_m is None or math.hypot(g.center[0], g.center[1]) <= range_m)
+            truth.update(g.label for g in kf.gt_boxes if _within(g.center, range_m))
             for lab, is_tp in zip(labels, tp):
                 c = counts.setdefault(lab.box.label, Counter())
                 kept = lab.box.weight > 0
@@ -66,7 +69,7 @@ def filter_quality(sequences: dict[Path, LabelSet], match_m: float = MATCH_M,
                 for scope in ("all", "tested") if tested else ("all",):
                     c[f"{scope}_{'tp' if is_tp else 'fp'}"] += 1
                     c[f"{scope}_{'tp_kept' if is_tp else 'fp_kept'}"] += kept
-                if is_tp and (range_m is None or math.hypot(*lab.box.center[:2]) <= range_m):
+                if is_tp and _within(lab.box.center, range_m):
                     c["tp_in_range"] += 1
             seen |= {lab.box.track_id for lab in labels}
     total: Counter[str] = Counter()

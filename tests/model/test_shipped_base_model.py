@@ -1,7 +1,6 @@
 """The shipped base car model is what its card says, was trained on today's simulated world, and (slow)
 scores what the card says when `edge-omen eval` regenerates the held-out data and scores it again."""
 
-import hashlib
 import json
 
 import pytest
@@ -9,6 +8,7 @@ import pytest
 from edge_omen.cli import main
 from edge_omen.model import read_meta, shipped
 from edge_omen.sim import SIM_VERSION
+from edge_omen.store.store import file_sha256
 
 CARD = shipped.base_model_card()
 
@@ -16,7 +16,7 @@ CARD = shipped.base_model_card()
 def test_the_card_describes_the_file():
     path = shipped.base_model_path()
     assert CARD["bytes"] == path.stat().st_size <= 8 * 1024 ** 2  # "a few MB at most"
-    assert CARD["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert CARD["sha256"] == file_sha256(path)
     meta = read_meta(path)
     assert meta.classes == CARD["classes"] == ["car"] and meta.stages == CARD["stages"]
     assert meta.model_config["nms_radius_m"] == CARD["nms_radius_m"]
