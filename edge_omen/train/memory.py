@@ -45,6 +45,17 @@ def peak_rss_mb() -> float:
     return v if v is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
 
 
+def reset_peak_rss() -> bool:
+    """Restart VmHWM from the current RSS (Linux's clear_refs "5"), so that a process running jobs in turn (the
+    experiment harness) reports each job's peak instead of the largest so far. False where the kernel refuses."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        return False
+    return True
+
+
 def rss_mb() -> float:
     v = _status_mb("VmRSS")
     return v if v is not None else peak_rss_mb()

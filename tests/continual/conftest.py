@@ -38,20 +38,9 @@ def new_sequences(world):
 @pytest.fixture(scope="session")
 def confident_base(tmp_path_factory):
     """A tiny car model that calls every anchor a confident car: proposals everywhere, so the filter decides."""
-    from edge_omen.model.checkpoint import CheckpointMeta, save_checkpoint
-    from edge_omen.model.config import preset
-    from edge_omen.model.decoder import CNS
-    from edge_omen.model.sparse_drive import SparseDrive
+    from tiny_models import confident_car_checkpoint
 
-    torch.manual_seed(0)
-    model = SparseDrive(preset("tiny"), ["car"])
-    with torch.no_grad():
-        for layer in model.layers:
-            layer.refine.cls[-1].bias.fill_(2.0)
-            layer.refine.quality[-1].bias[CNS] = 2.0
-    path = tmp_path_factory.mktemp("base") / "base.pt"
-    save_checkpoint(path, model, CheckpointMeta(["car"], {}, train={"config": {"lr_stage1": 1e-3, "lr_stage2": 5e-4}}))
-    return path
+    return confident_car_checkpoint(tmp_path_factory.mktemp("base") / "base.pt")
 
 
 @pytest.fixture(scope="session")

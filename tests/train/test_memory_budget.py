@@ -3,6 +3,9 @@ and micro-batches that give the batch's gradient."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import torch
 
 from edge_omen.cli import main
@@ -96,3 +99,20 @@ def test_one_step_with_and_without_accumulation_has_the_same_gradient(sample_dir
         assert whole.keys() == split.keys() and len(whole) > 50
         for n in whole:  # float32 sums in another order: relative error ~1e-6
             assert float((whole[n] - split[n]).norm()) <= 1e-4 * float(whole[n].norm()) + 1e-7, (stage, n)
+
+
+def test_reset_peak_rss_restarts_the_high_water_mark_from_the_current_rss():
+    # in a child: the reset must not disturb this process's own VmHWM, which other tests read
+    code = (
+        "from edge_omen.train.memory import peak_rss_mb, reset_peak_rss\n"
+        "b = bytearray(300 * 2**20)\n"
+        "b[::4096] = b'x' * len(b[::4096])\n"
+        "del b\n"
+        "before = peak_rss_mb()\n"
+        "ok = reset_peak_rss()\n"
+        "print(before, peak_rss_mb(), ok)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    before, after, ok = float(out[0]), float(out[1]), out[2] == "True"
+    assert ok
+    assert before - after > 250  # the freed 300 MB no longer counts
