@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from edge_omen.errors import EXIT_BAD_INPUT
 from tiny_models import confident_car_checkpoint, tiny_checkpoint
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -33,10 +34,10 @@ def test_counts_fall_with_theta_and_a_timid_model_is_compared_with_the_first(tmp
     assert "pedestrian" not in second["ratio_to_first"]  # the first model does not know it
 
 
-def test_a_folder_without_sequences_is_one_line_and_a_usage_exit(tmp_path):
+def test_a_folder_without_sequences_is_one_line_and_the_bad_input_exit(tmp_path):
     timid = tiny_checkpoint(tmp_path / "timid.pt")
     (tmp_path / "empty").mkdir()
     p = subprocess.run([sys.executable, str(ROOT / "bench" / "proposal_yield.py"), "--models", str(timid),
                         "--data", str(tmp_path / "empty")], capture_output=True, text=True, timeout=300)
-    assert p.returncode != 0 and "Traceback" not in p.stderr
+    assert p.returncode == EXIT_BAD_INPUT and "Traceback" not in p.stderr
     assert p.stderr.startswith("proposal_yield: error: no sequence files") and p.stdout == ""
