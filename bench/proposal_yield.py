@@ -41,19 +41,15 @@ def main() -> None:
     sequences = find_sequences(args.data)[:args.limit]
     rows = []
     for path in args.models:
-        model, _, _ = load_checkpoint(path)
-        model.eval()
-        old = set(model.classes)
+        model = load_checkpoint(path)[0]
         scores: dict[str, list[float]] = {}
         keyframes = 0
-        with torch.no_grad():
-            for s in sequences:
-                sp = propose(model, s, theta=0.0)  # everything that gets a track id
-                keyframes += len(sp.frames)
-                for f in sp.frames:
-                    for q in f.proposals:
-                        if q.label in old:
-                            scores.setdefault(q.label, []).append(q.score)
+        for s in sequences:
+            sp = propose(model, s, theta=0.0)  # everything that gets a track id, as pseudo-labelling sees it
+            keyframes += len(sp.frames)
+            for f in sp.frames:
+                for q in f.proposals:
+                    scores.setdefault(q.label, []).append(q.score)
         per_class = {}
         for c in model.classes:
             v = np.asarray(scores.get(c, []), dtype=np.float64)

@@ -43,7 +43,7 @@ from ..store.labels import LabelSet, read_label_set, to_json
 from ..store.store import file_sha256
 from ..train.data import DEFAULT_MIN_VISIBILITY, ClipDataset, ExtraLabels, LabelSource, build_index, find_sequences
 from ..train.loop import TrainConfig, build_model
-from ..train.memory import peak_rss_mb
+from ..train.memory import peak_rss_mb, reset_peak_rss
 from ..train.sampler import ClipSampler
 from . import proposals as props
 from .buffer import BufferEntry, entry_from_json
@@ -101,7 +101,7 @@ class StepResult:
     phase_seconds: dict[str, float]  # pseudo_label, filter, replay_selection, stage1, stage2 (Table XII)
     classes: list[str] = field(default_factory=list)
     method: str = ""
-    peak_rss_mb: float = 0.0
+    peak_rss_mb: float = 0.0  # since run_step began (VmHWM restarted there)
 
 
 # --- the work directory's state -----------------------------------------------------------------
@@ -248,6 +248,7 @@ def _open(spec: StepSpec, progress: Progress | None, stop: threading.Event | Non
 
 def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: threading.Event | None = None) -> StepResult:
     """Run (or resume) one incremental step; see the module docstring."""
+    reset_peak_rss()  # StepResult.peak_rss_mb is this step's, not the largest of earlier work in this process
     st = _open(spec, progress, stop)
     label_sets, stats = _labels(st)
     _train(st, label_sets, stats)

@@ -122,7 +122,6 @@ class _Runs:
         extra = [c for c in classes if c not in _classes_of(base)]
         if extra:  # group: vehicles at once from the car model's config, as joint training does
             from ..continual.step import StepSpec, run_step
-            from ..train.memory import reset_peak_rss
 
             e1, e2 = self.cfg.size.group_base_epochs
             self.bar.start(res.BASE, 0)
@@ -130,7 +129,6 @@ class _Runs:
                             replay_labels=None, workdir=self.work / res.BASE / "step-0", method="joint",
                             epochs_stage1=e1, epochs_stage2=e2, clip_length=self.cfg.size.clip_length,
                             seed=self.cfg.seed)
-            reset_peak_rss()
             result = run_step(spec, progress=self.bar.phase, stop=self.stop)
             model, seconds = result.checkpoint, result.phase_seconds
         if not res.record_path(self.cfg.results, res.BASE, 0).is_file():
@@ -186,7 +184,6 @@ class _Runs:
     def _step(self, row: Row, i: int, model: Path, step0: Path, entries: list[BufferEntry]
               ) -> tuple[Path, list[BufferEntry], _Done]:
         from ..continual.step import StepSpec, run_step
-        from ..train.memory import reset_peak_rss
 
         sz, split, method = self.cfg.size, self.split, row.resolved()
         classes = split.learned(i)
@@ -203,7 +200,6 @@ class _Runs:
                         theta=StepSpec.theta if row.theta is None else row.theta, replay_size=self._buffer_size(row),
                         epochs_stage1=sz.epochs[0], epochs_stage2=sz.epochs[1], clip_length=sz.clip_length,
                         seed=self.cfg.seed, filter=row.filter, replay_strategy=row.replay_strategy)
-        reset_peak_rss()  # the step's own peak, not the largest of the rows before it in this process
         result = run_step(spec, progress=self.bar.phase, stop=self.stop)
         buffer = _next_buffer(result.buffer, result.label_sets, replay, work / "buffer-labels")
         uses_replay = bool(method.replay) and bool(replay)
