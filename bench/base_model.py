@@ -23,6 +23,10 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from edge_omen.sim.generate import current_manifest  # noqa: E402
+
 WEIGHTS = ROOT / "edge_omen" / "model" / "weights"
 TRAIN_DATA = {"sequences": 200, "seed": 1}  # 8 000 keyframes
 VAL_DATA = {"sequences": 12, "seed": 2}  # 480 held-out keyframes
@@ -43,8 +47,8 @@ def edge_omen(*argv: str) -> str:
 def generate(out: Path, sequences: int, seed: int) -> list[str]:
     argv = ["sim", "generate", "--out", str(out), "--sequences", str(sequences), "--seed", str(seed),
             "--preset", "surround", "--jobs", "2"]
-    index = out / "dataset.json"
-    if not (index.is_file() and len(json.loads(index.read_text())["sequences"]) == sequences):
+    doc = current_manifest(out)  # None when another world (or nothing) wrote the folder
+    if doc is None or len(doc["sequences"]) != sequences:
         edge_omen(*argv, "--overwrite")
     return ["edge-omen", *argv]
 
@@ -56,7 +60,7 @@ def train(out: Path, *argv: str) -> None:
 
 
 def card(runs: list[Path], data_commands: list[str], eval_command: list[str], report: dict[str, Any],
-         shipped: Path) -> dict[str, Any]:
+         shipped: Path, world: str) -> dict[str, Any]:
     from edge_omen.model.checkpoint import read_meta
     from edge_omen.store.store import file_sha256
 
@@ -65,7 +69,7 @@ def card(runs: list[Path], data_commands: list[str], eval_command: list[str], re
     keep = ("cpu_minutes", "wall_minutes", "steps", "sequences", "clips", "peak_rss_mb")
     return {
         "file": shipped.name, "bytes": shipped.stat().st_size, "sha256": file_sha256(shipped),
-        "classes": last.classes, "sim_version": last.sim_version,
+        "classes": last.classes, "sim_version": last.sim_version, "world_fingerprint": world,
         "nms_radius_m": last.model_config["nms_radius_m"], "stages": last.stages,
         "commands": [" ".join(c) for c in data_commands] + [" ".join(m.train["command"]) for m in metas]
                     + [" ".join(eval_command)],
@@ -96,7 +100,8 @@ def main() -> None:
         WEIGHTS.mkdir(exist_ok=True)
         shipped = WEIGHTS / "base_car.pt"
         shutil.copyfile(run2, shipped)
-    info = card([run1, run2], data, ["edge-omen", *eval_argv], report, shipped)
+    world = current_manifest(w / "train")["world_fingerprint"]
+    info = card([run1, run2], data, ["edge-omen", *eval_argv], report, shipped, world)
     if args.ship:
         (WEIGHTS / "base_car.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
     car = report["summary"]["car"]

@@ -118,18 +118,17 @@ def write_split(split: Split, root: Path, joint: bool = True, jobs: int = 1,
 
 def _dataset(out: Path, step: StepData, classes: tuple[str, ...], split: Split, jobs: int,
              progress: Callable[[str], None] | None) -> list[Path]:
-    from ..sim.generate import MANIFEST, DatasetSpec, generate_dataset
+    from ..sim.generate import DatasetSpec, current_manifest, generate_dataset
     from ..sim.rig import preset
 
-    index = out / MANIFEST
-    if index.is_file():
+    doc = current_manifest(out)  # None for another world's folder or an unreadable manifest: made again
+    if doc is not None:
         try:
-            doc = json.loads(index.read_text())
             if (doc["seed"], doc["keyframes"], tuple(doc["classes"]), len(doc["sequences"])) == \
                     (step.seed, split.keyframes, classes, step.sequences):
                 return sorted(out / s["path"] for s in doc["sequences"])
-        except (ValueError, KeyError, TypeError):
-            pass  # an unreadable manifest: the folder is made again
+        except (KeyError, TypeError):
+            pass
     if progress:
         progress(f"simulating {out.name}: {step.sequences} sequences, {split.keyframes} keyframes, "
                  f"labelled {', '.join(classes)}")

@@ -9,12 +9,13 @@ truth and the instance masks, then the keyframe marker.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterator
 
 import cv2
 import numpy as np
@@ -26,6 +27,7 @@ from ..sequence.writer import SequenceWriter
 from . import SIM_VERSION
 from .classes import CLASS_NAMES
 from .ego import CENTRE_AHEAD_M, EgoState
+from .fingerprint import world_fingerprint
 from .render import Frame, Renderer
 from .rig import Preset
 from .scene import SceneOptions, sample_world
@@ -238,8 +240,25 @@ def _generate(spec: DatasetSpec, jobs: int) -> Iterator[SequenceSummary]:
 
 def manifest(spec: DatasetSpec, done: list[SequenceSummary]) -> dict[str, object]:
     return {
-        "sim_version": SIM_VERSION, "seed": spec.seed, "preset": spec.preset.name,
+        "sim_version": SIM_VERSION, "world_fingerprint": world_fingerprint(), "seed": spec.seed,
+        "preset": spec.preset.name,
         "keyframes": spec.keyframes or spec.preset.keyframes, "classes": list(spec.classes), "only": list(spec.only),
         "sequences": [asdict(s) | {"path": Path(s.path).name} for s in done],
     }
 
+
+
+def current_manifest(out: Path) -> dict[str, Any] | None:
+    """`out`'s manifest when today's world wrote it (same SIM_VERSION and world fingerprint), else None.
+
+    Code that reuses a generated folder asks this first, so data from an older world (or an unreadable
+    manifest) is made again instead of being trained or scored on as if it were today's."""
+    try:
+        doc = json.loads((out / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(doc, dict):
+        return None
+    if doc.get("sim_version") != SIM_VERSION or doc.get("world_fingerprint") != world_fingerprint():
+        return None
+    return doc

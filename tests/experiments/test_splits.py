@@ -1,5 +1,6 @@
 """The simulated splits: deterministic for a seed, each step labelled for its classes only, disjoint steps."""
 
+import json
 from dataclasses import replace
 
 import pytest
@@ -8,6 +9,8 @@ from edge_omen.errors import BadInput, UsageError
 from edge_omen.experiments.sizes import size
 from edge_omen.experiments.splits import BASE_TRAINING_SEED, make_split, write_split
 from edge_omen.sequence.reader import SequenceReader
+from edge_omen.sim.fingerprint import world_fingerprint
+from edge_omen.sim.generate import MANIFEST
 from edge_omen.store.store import file_sha256
 
 SMALL = replace(size("tiny"), sequences=2, keyframes=3, validation=1, steps=2)
@@ -99,3 +102,17 @@ def test_bad_settings_and_another_splits_folder_are_refused(per_class, tmp_path)
     write_split(make_split("per-class", 0, replace(SMALL, steps=1, sequences=1)), tmp_path)
     with pytest.raises(BadInput, match="holds the data of another split"):
         write_split(make_split("per-class", 1, replace(SMALL, steps=1, sequences=1)), tmp_path)
+
+
+def test_a_folder_from_another_world_is_made_again_not_reused(tmp_path):
+    split = make_split("per-class", 0, replace(SMALL, steps=1, sequences=1))
+    first = write_split(split, tmp_path, joint=False)
+    stale = tmp_path / first.validation[0].parent.name / MANIFEST
+    kept = first.steps[0][0].parent / MANIFEST
+    doc = json.loads(stale.read_text())
+    stale.write_text(json.dumps({**doc, "world_fingerprint": "0123456789abcdef"}))
+    before = kept.stat().st_mtime_ns
+    again = write_split(split, tmp_path, joint=False)
+    assert again.validation == first.validation
+    assert json.loads(stale.read_text())["world_fingerprint"] == world_fingerprint()  # regenerated
+    assert kept.stat().st_mtime_ns == before  # today's folder reused as it was

@@ -1,4 +1,4 @@
-"""The shipped base car model is what its card says, was trained on today's simulated world, and (slow)
+"""The shipped base car model is what its card says, belongs to today's simulated world, and (slow)
 scores what the card says when `edge-omen eval` regenerates the held-out data and scores it again."""
 
 import json
@@ -8,6 +8,7 @@ import pytest
 from edge_omen.cli import main
 from edge_omen.model import read_meta, shipped
 from edge_omen.sim import SIM_VERSION
+from edge_omen.sim.fingerprint import world_fingerprint
 from edge_omen.store.store import file_sha256
 
 CARD = shipped.base_model_card()
@@ -24,9 +25,18 @@ def test_the_card_describes_the_file():
     assert 0 <= CARD["scores"]["car"]["AP"] <= 1 and 0 <= CARD["scores"]["car"]["mAP_f"] <= 1
 
 
-def test_it_was_trained_on_the_current_simulated_world():
-    """A change to the world (SIM_VERSION) must retrain the model (bench/base_model.py --ship), not drift."""
+# The one model whose training folders predate the world fingerprint (its card's training_world_note).
+TRAINED_BEFORE_FINGERPRINTS = "57d9b4c77d2c2d16c6679a915717a270e6c5e66d5398d90c8e91767a402e323b"
+
+
+def test_it_belongs_to_the_current_simulated_world():
+    """A change to the world (SIM_VERSION) must retrain the model (bench/base_model.py --ship), not drift;
+    a retrained model's card names the fingerprint of the world its data came from, and it must be today's."""
     assert read_meta(shipped.base_model_path()).sim_version == CARD["sim_version"] == SIM_VERSION
+    if CARD["sha256"] == TRAINED_BEFORE_FINGERPRINTS:
+        assert CARD["world_fingerprint"] is None and "training_world_note" in CARD
+    else:
+        assert CARD["world_fingerprint"] == world_fingerprint()
 
 
 @pytest.mark.slow

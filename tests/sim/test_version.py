@@ -1,4 +1,4 @@
-"""SIM_VERSION must change when the world does: a fingerprint of a tiny sequence is pinned per version.
+"""SIM_VERSION must change when the world does: the world's fingerprint is pinned per version.
 
 If this fails after you changed the world, its sampling or its rendering: bump SIM_VERSION
 (edge_omen/sim/__init__.py, policy in docs/sim.md) and pin the new fingerprint here. If it fails and
@@ -7,13 +7,11 @@ you changed nothing, this platform's numerics differ from the one that pinned it
 
 from __future__ import annotations
 
-import hashlib
+import json
 
-import numpy as np
-
-from edge_omen.sequence.reader import SequenceReader
 from edge_omen.sim import SIM_VERSION
-from edge_omen.sim.generate import DatasetSpec, generate_sequence
+from edge_omen.sim.fingerprint import sequence_fingerprint, world_fingerprint
+from edge_omen.sim.generate import MANIFEST, DatasetSpec, current_manifest, generate_dataset, generate_sequence
 from edge_omen.sim.rig import preset
 
 FINGERPRINTS = {
@@ -21,23 +19,32 @@ FINGERPRINTS = {
 }
 
 
-def fingerprint(path) -> str:
-    """Boxes to 1 cm, visibility to 0.1, mask pixel counts per id, image levels to 1 grey level."""
-    h = hashlib.sha256()
-    for kf in SequenceReader(path).keyframes():
-        for b in sorted(kf.gt_boxes, key=lambda b: b.track_id):
-            h.update(f"{b.track_id} {b.label} {b.center[0]:.2f} {b.center[1]:.2f} {b.size[0]:.2f} {b.yaw:.2f} "
-                     f"{b.velocity[0]:.2f} {b.visibility:.1f};".encode())
-        for cam in sorted(kf.cameras):
-            ids, counts = np.unique(kf.mask(cam), return_counts=True)
-            h.update(f"{cam} {ids.tolist()} {counts.tolist()} {kf.image(cam).mean():.0f};".encode())
-    return h.hexdigest()[:16]
-
-
-def test_the_world_of_this_version_is_the_one_pinned(tmp_path):
-    s = generate_sequence(tmp_path / "v.mcap", DatasetSpec(tmp_path, 1, 99, preset("tiny"), keyframes=4), 0)
-    got = fingerprint(s.path)
+def test_the_world_of_this_version_is_the_one_pinned():
+    got = world_fingerprint()
     assert SIM_VERSION in FINGERPRINTS, f"pin SIM_VERSION {SIM_VERSION}'s fingerprint: {got}"
     assert got == FINGERPRINTS[SIM_VERSION], (
         f"the simulated world changed (fingerprint {got}, pinned {FINGERPRINTS[SIM_VERSION]}) but SIM_VERSION is "
         f"still {SIM_VERSION}: bump it and pin the new fingerprint")
+
+
+def test_the_fingerprint_sees_a_different_sequence(tmp_path):
+    spec = DatasetSpec(tmp_path, 1, 99, preset("tiny"), keyframes=4)
+    same = generate_sequence(tmp_path / "same.mcap", spec, 0)
+    other = generate_sequence(tmp_path / "other.mcap", spec, 1)
+    assert sequence_fingerprint(same.path) == world_fingerprint() != sequence_fingerprint(other.path)
+
+
+def test_only_a_folder_written_by_todays_world_is_reused(tmp_path):
+    out = tmp_path / "d"
+    list(generate_dataset(DatasetSpec(out, 1, 5, preset("tiny"), keyframes=2)))
+    doc = current_manifest(out)
+    assert doc is not None and doc["world_fingerprint"] == world_fingerprint() and len(doc["sequences"]) == 1
+    old = json.loads((out / MANIFEST).read_text())
+    for stale in ({**old, "world_fingerprint": "0123456789abcdef"}, {k: v for k, v in old.items()
+                                                                       if k != "world_fingerprint"},
+                  {**old, "sim_version": "0.9"}):
+        (out / MANIFEST).write_text(json.dumps(stale))
+        assert current_manifest(out) is None
+    (out / MANIFEST).write_text("{ truncated")
+    assert current_manifest(out) is None
+    assert current_manifest(tmp_path / "missing") is None
