@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
@@ -231,7 +232,9 @@ def _generate(spec: DatasetSpec, jobs: int) -> Iterator[SequenceSummary]:
             done.append(_one(item))
             yield done[-1]
     else:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
+        # forkserver, not fork: a child forked from a parent whose OpenCV thread pool has run (the world
+        # fingerprint renders; so may the caller) waits forever on that pool's locks.
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("forkserver")) as pool:
             for summary in pool.map(_one, work):
                 done.append(summary)
                 yield summary

@@ -8,6 +8,8 @@ you changed nothing, this platform's numerics differ from the one that pinned it
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 from edge_omen.sim import SIM_VERSION
 from edge_omen.sim.fingerprint import sequence_fingerprint, world_fingerprint
@@ -48,3 +50,16 @@ def test_only_a_folder_written_by_todays_world_is_reused(tmp_path):
     (out / MANIFEST).write_text("{ truncated")
     assert current_manifest(out) is None
     assert current_manifest(tmp_path / "missing") is None
+
+
+def test_parallel_generation_after_the_parent_rendered_finishes(tmp_path):
+    """The fingerprint renders in the parent before a pool starts; children forked from it used to hang
+    forever on OpenCV's thread pool (an experiment stopped at its first folder)."""
+    code = ("import sys; from pathlib import Path; from edge_omen.sim.fingerprint import world_fingerprint; "
+            "from edge_omen.sim.generate import DatasetSpec, generate_dataset; from edge_omen.sim.rig import preset; "
+            "world_fingerprint(); "
+            "print(len(list(generate_dataset(DatasetSpec(Path(sys.argv[1]), 2, 3, preset('tiny'), keyframes=2), "
+            "jobs=2))))")
+    done = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split() == ["2"] and current_manifest(tmp_path) is not None
