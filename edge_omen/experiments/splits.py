@@ -6,8 +6,9 @@
 - a held-out validation set with every class labelled, which no step trains on.
 
 Every step draws its own worlds (its own simulator seed), so steps hold disjoint sequence sets. Step 0
-of the per-class setting is the shipped base model's training: its worlds are the base data's
-(BASE_TRAINING_SEED), used here for the first replay buffer and for joint training. Joint training needs
+of the per-class setting stands for the base model's training: its worlds are the base data's seed
+(BASE_TRAINING_SEED), used here for the first replay buffer and for joint training (the shipped model was
+trained on an older world's seed 1, so for it these are unseen drives; docs/model.md). Joint training needs
 every class labelled on every step's sequences, so each step also gets a *joint view*: the same seeds
 with every class annotated. The simulator makes sequence i of a seed from (seed, i) alone, so the two
 views hold the same scenes and images, and differ only in which annotations they carry.
@@ -28,7 +29,7 @@ from .sizes import Size
 
 Setting = Literal["per-class", "group"]
 SETTINGS: tuple[str, ...] = ("per-class", "group")
-BASE_TRAINING_SEED = 1  # bench/base_model.py TRAIN_DATA: the worlds the shipped car model was trained on
+BASE_TRAINING_SEED = 1  # bench/base_model.py TRAIN_DATA (the shipped model's own folders predate the 1.0 world)
 SPLIT_FILE = "split.json"
 JOINT_SUFFIX = "-all"
 _VALIDATION = 900  # seed offsets within a harness seed: step i -> i, validation -> 900
