@@ -16,12 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ..durable import os_error
 from ..sequence.reader import SequenceReader
 
 
 def sequence_fingerprint(path: Path) -> str:
     """Boxes to 1 cm, visibility to 0.1, mask pixel counts per id, image levels to 1 grey level: coarse
-    enough to survive a different JPEG build, fine enough to catch any change to the world or its camera."""
+    enough to survive a different JPEG build, fine enough to see a change to the scenes, the objects'
+    motion or the cameras."""
     h = hashlib.sha256()
     for kf in SequenceReader(path).keyframes():
         for b in sorted(kf.gt_boxes, key=lambda b: b.track_id):
@@ -39,7 +41,11 @@ def world_fingerprint() -> str:
     from .generate import DatasetSpec, generate_sequence  # generate writes this into its manifests
     from .rig import preset
 
-    with tempfile.TemporaryDirectory(prefix="edge-omen-fingerprint-") as tmp:
-        out = Path(tmp)
-        summary = generate_sequence(out / "witness.mcap", DatasetSpec(out, 1, 99, preset("tiny"), keyframes=4), 0)
-        return sequence_fingerprint(Path(summary.path))
+    try:
+        with tempfile.TemporaryDirectory(prefix="edge-omen-fingerprint-") as tmp:
+            out = Path(tmp)
+            spec = DatasetSpec(out, 1, 99, preset("tiny"), keyframes=4)
+            summary = generate_sequence(out / "witness.mcap", spec, 0)
+            return sequence_fingerprint(Path(summary.path))
+    except OSError as e:  # a full or read-only temporary directory: say where, before any dataset is written
+        raise os_error(e, Path(tempfile.gettempdir()) / "edge-omen-fingerprint-*") from e

@@ -221,6 +221,7 @@ def generate_dataset(spec: DatasetSpec, jobs: int = 1, overwrite: bool = False) 
     if existing and not overwrite:
         raise OutputError(f"{existing[0]} already exists ({len(existing)} of the {spec.sequences} files do)",
                           "use another --out or pass --overwrite")
+    world_fingerprint()  # the manifest needs it: fail on an unwritable temporary directory now, not at the end
     return _generate(spec, jobs)
 
 

@@ -10,7 +10,11 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tempfile
 
+import pytest
+
+from edge_omen.errors import EdgeOmenError
 from edge_omen.sim import SIM_VERSION
 from edge_omen.sim.fingerprint import sequence_fingerprint, world_fingerprint
 from edge_omen.sim.generate import MANIFEST, DatasetSpec, current_manifest, generate_dataset, generate_sequence
@@ -63,3 +67,11 @@ def test_parallel_generation_after_the_parent_rendered_finishes(tmp_path):
     done = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.split() == ["2"] and current_manifest(tmp_path) is not None
+
+
+def test_an_unwritable_temporary_directory_is_named(tmp_path, monkeypatch):
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("")
+    monkeypatch.setattr(tempfile, "tempdir", str(not_a_dir))
+    with pytest.raises(EdgeOmenError, match="edge-omen-fingerprint"):
+        world_fingerprint.__wrapped__()  # the cached value would not touch the disk
