@@ -1,4 +1,5 @@
-"""`edge-omen train`: train the forecasting model on sequences (stage 1 detection/tracking, stage 2 all).
+"""`edge-omen train`: train the forecasting model on sequences (stage 0 the image encoder alone, stage 1
+detection/tracking, stage 2 all).
 
 Stoppable and resumable: SIGINT / SIGTERM stop after the current optimiser step, write OUT.resume.pt and
 exit 75; running the same command again continues exactly where it stopped (OUT.resume.pt is removed
@@ -36,8 +37,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--classes", required=True, help="comma-separated, in model order (e.g. car,pedestrian)")
     p.add_argument("--out", type=Path, required=True, metavar="CKPT", help="checkpoint to write")
     p.add_argument("--init", type=Path, metavar="CKPT", help="start from this checkpoint (new classes are appended)")
-    p.add_argument("--stage", choices=("1", "2", "both"), default="both",
-                   help="1: detection + tracking; 2: everything incl. the motion head; both: 1 then 2")
+    p.add_argument("--stage", choices=("0", "1", "2", "both", "all"), default="both",
+                   help="0: the image encoder alone, on the dense heatmap + depth targets (cheap steps); "
+                        "1: detection + tracking; 2: everything incl. the motion head; both: 1 then 2; all: 0, 1, 2")
+    p.add_argument("--stage0-epochs", type=int, default=DEFAULTS.epochs_stage0, metavar="N",
+                   help="epochs of stage 0 (its learning rate is stage 1's)")
+    p.add_argument("--stage0-share", type=float, default=DEFAULTS.stage0_time_share, metavar="F",
+                   help="with --max-minutes and --stage all: the share of the time stage 0 gets")
     p.add_argument("--epochs", default=f"{DEFAULTS.epochs_stage1},{DEFAULTS.epochs_stage2}", metavar="N[,N2]",
                    help="epochs of stage 1 and 2 (one number: both)")
     p.add_argument("--lr", default=f"{DEFAULTS.lr_stage1:g},{DEFAULTS.lr_stage2:g}", metavar="LR[,LR2]",
@@ -110,7 +116,7 @@ def model_config_from_args(args: argparse.Namespace) -> ModelConfig:
 def command_line(args: argparse.Namespace) -> list[str]:
     """The run as a complete command (every option spelled out), for the checkpoint's provenance."""
     cmd = ["edge-omen", "train", "--data", *map(str, args.data), "--classes", args.classes, "--out", str(args.out)]
-    for flag in ("init", "stage", "epochs", "lr", "batch_size", "clip_length", "max_minutes", "clock", "snapshot_every",
+    for flag in ("init", "stage", "stage0_epochs", "stage0_share", "epochs", "lr", "batch_size", "clip_length", "max_minutes", "clock", "snapshot_every",
                  "model_preset", "model_config", "image_size", "seed", "threads", "cache_mb", "micro_batch_size",
                  "memory_budget_mb", "checkpoint_every", "assign_k", "nms_radius"):
         value = getattr(args, flag)
@@ -135,10 +141,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise UsageError(f"--nms-radius must be at least 0, got {args.nms_radius:g}")
     if args.assign_k < 1:
         raise UsageError(f"--assign-k must be at least 1, got {args.assign_k}")
+    if args.stage0_epochs < 1 or not 0 < args.stage0_share < 1:
+        raise UsageError(f"--stage0-epochs must be at least 1 and --stage0-share between 0 and 1 (exclusive), got "
+                         f"{args.stage0_epochs} and {args.stage0_share:g}")
     e1, e2 = _pair(args.epochs, int, "epochs")
     lr1, lr2 = _pair(args.lr, float, "lr", second=lambda v: v / 2)
-    stages = {"1": [1], "2": [2], "both": [1, 2]}[args.stage]
-    cfg = TrainConfig(epochs_stage1=e1, epochs_stage2=e2, lr_stage1=lr1, lr_stage2=lr2, batch_size=args.batch_size,
+    stages = {"0": [0], "1": [1], "2": [2], "both": [1, 2], "all": [0, 1, 2]}[args.stage]
+    cfg = TrainConfig(epochs_stage0=args.stage0_epochs, stage0_time_share=args.stage0_share, epochs_stage1=e1, epochs_stage2=e2, lr_stage1=lr1, lr_stage2=lr2, batch_size=args.batch_size,
                       clip_length=args.clip_length, seed=args.seed, max_minutes=args.max_minutes,
                       snapshot_every_min=args.snapshot_every, clock=args.clock, micro_batch_size=args.micro_batch_size,
                       memory_budget_mb=args.memory_budget_mb, checkpoint_every=args.checkpoint_every,

@@ -195,6 +195,17 @@ def denoising_loss(out: FrameOutput, targets: list[Targets], dn: Denoising, norm
     return total
 
 
+def dense_terms(maps: list[torch.Tensor], targets: list[Targets], lidar2img: torch.Tensor, image_hw: tuple[int, int],
+                norm: LossNorm) -> dict[str, torch.Tensor]:
+    """The weighted dense auxiliary terms (auxiliary.py) of the dense head's maps: stage 1 adds them to the
+    sparse losses, stage 0 trains on them alone."""
+    from .auxiliary import W_DEPTH, W_HEAT, dense_loss
+
+    dense = dense_loss(maps, [t.boxes for t in targets], [t.weights for t in targets], lidar2img, image_hw,
+                       norm.detection)
+    return {"dense_heat": W_HEAT * dense["dense_heat"], "dense_depth": W_DEPTH * dense["dense_depth"]}
+
+
 def total_loss(out: FrameOutput, targets: list[Targets], with_motion: bool, norm: LossNorm | None = None,
                denoising: Denoising | None = None, carried_tracks: torch.Tensor | None = None, assign_k: int = 1
                ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -210,13 +221,8 @@ def total_loss(out: FrameOutput, targets: list[Targets], with_motion: bool, norm
     out.matches = matches
     parts = {"cls": W_CLS * det["cls"], "box": W_BOX * det["box"], "cns": W_CNS * det["cns"], "yns": W_YNS * det["yns"]}
     if out.dense:
-        from .auxiliary import W_DEPTH, W_HEAT, dense_loss
-
         assert out.lidar2img is not None
-        dense = dense_loss(out.dense, [t.boxes for t in targets], [t.weights for t in targets], out.lidar2img,
-                           out.image_hw, norm.detection)
-        parts["dense_heat"] = W_HEAT * dense["dense_heat"]
-        parts["dense_depth"] = W_DEPTH * dense["dense_depth"]
+        parts.update(dense_terms(out.dense, targets, out.lidar2img, out.image_hw, norm))
     if denoising is not None and out.dn_boxes:
         dn = denoising_loss(out, targets, denoising, norm)
         parts["dn_cls"] = W_CLS * dn["dn_cls"]

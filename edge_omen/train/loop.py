@@ -1,4 +1,5 @@
-"""The training loop: stage 1 (detection + tracking), stage 2 (everything), AdamW + warm-up + cosine decay.
+"""The training loop: stage 0 (the image encoder alone, densely supervised), stage 1 (detection + tracking),
+stage 2 (everything); AdamW + warm-up + cosine decay.
 
 One optimiser step per keyframe: a batch is B clips of consecutive keyframes; frame f of every clip goes
 through the model with the instance-bank state the clip's frame f-1 left (detached), so the temporal
@@ -34,7 +35,7 @@ from ..model.checkpoint import CheckpointMeta, load_checkpoint, save_checkpoint
 from ..model.config import ModelConfig
 from ..model.denoising import make_denoising, usable_labels
 from ..model.instance_bank import BankState
-from ..model.losses import LossNorm, Targets, total_loss
+from ..model.losses import LossNorm, Targets, dense_terms, total_loss
 from ..model.matching import matched_keys, track_keys
 from ..model.sparse_drive import FrameInput, FrameOutput, SparseDrive
 from .data import ClipDataset, collate
@@ -44,7 +45,7 @@ from .memory import (FIRST_STEP_MB, MB, PLAN_FRACTION, MemoryGuard, MemoryPlan, 
 from .sampler import ClipSampler
 from .state import bank_from_dict, bank_to_dict, merge_banks, rng_state, set_rng_state, split_bank
 
-Stage = Literal[1, 2]
+Stage = Literal[0, 1, 2]
 MIN_LR_RATIO = 1e-3
 MAX_BAD_STEPS = 20  # consecutive non-finite losses before giving up
 
@@ -55,6 +56,7 @@ class TrainingDiverged(EdgeOmenError):
 
 @dataclass(frozen=True)
 class TrainConfig:
+    epochs_stage0: int = 1
     epochs_stage1: int = 10
     epochs_stage2: int = 2
     batch_size: int = 2
@@ -68,7 +70,8 @@ class TrainConfig:
     seed: int = 0
     log_every: int = 10  # steps between JSON step records
     max_minutes: float = 0.0  # 0: run the planned epochs; else stop at this wall time (schedule follows time)
-    stage1_time_share: float = 0.75  # of max_minutes, when both stages run
+    stage0_time_share: float = 0.2  # of max_minutes, when stage 0 runs before other stages
+    stage1_time_share: float = 0.75  # of what stage 0 leaves of max_minutes, when stages 1 and 2 run
     snapshot_every_min: float = 0.0  # 0: no snapshots
     denoising_groups: int = 3  # stage 1 query denoising (annotated labels only); 0: off
     dense_aux: bool = True  # stage 1 dense heatmap + depth supervision of the image features (if the model has it)
@@ -78,10 +81,27 @@ class TrainConfig:
     assign_k: int = 1  # predictions matched per label; > 1: one-to-many (matching.one_to_many), evaluate with NMS
 
     def epochs(self, stage: Stage) -> int:
-        return self.epochs_stage1 if stage == 1 else self.epochs_stage2
+        return (self.epochs_stage0, self.epochs_stage1, self.epochs_stage2)[stage]
 
     def lr(self, stage: Stage) -> float:
-        return self.lr_stage1 if stage == 1 else self.lr_stage2
+        """Stage 0 trains at stage 1's peak learning rate."""
+        return self.lr_stage2 if stage == 2 else self.lr_stage1
+
+    def time_shares(self, stages: list[Stage]) -> dict[Stage, float]:
+        """The share of max_minutes each of `stages` gets."""
+        share: dict[Stage, float] = {}
+        rest = 1.0
+        if 0 in stages and len(stages) > 1:
+            share[0] = self.stage0_time_share
+            rest -= self.stage0_time_share
+        later = [s for s in stages if s != 0]
+        if len(later) == 2:
+            share[1], share[2] = rest * self.stage1_time_share, rest * (1 - self.stage1_time_share)
+        elif later:
+            share[later[0]] = rest
+        else:
+            share[0] = 1.0
+        return share
 
 
 def build_model(dataset: ClipDataset, model_cfg: ModelConfig, seed: int = 0) -> SparseDrive:
@@ -99,8 +119,17 @@ def build_model(dataset: ClipDataset, model_cfg: ModelConfig, seed: int = 0) -> 
 
 
 def stage_parameters(model: SparseDrive, stage: Stage) -> list[torch.nn.Parameter]:
-    """Stage 1 trains everything but the motion head; stage 2 trains everything."""
+    """Stage 0 trains the image encoder and the dense head; stage 1 everything but the motion head; stage 2
+    everything."""
+    if stage == 0:
+        return [p for name, p in model.named_parameters() if name.startswith(("encoder.", "dense."))]
     return [p for name, p in model.named_parameters() if stage == 2 or not name.startswith("motion.")]
+
+
+def check_stages(model: SparseDrive, cfg: TrainConfig, stages: list[Stage]) -> None:
+    if 0 in stages and (model.dense is None or not cfg.dense_aux):
+        raise BadInput("stage 0 trains the image encoder through the dense auxiliary head, which this model or "
+                       "run does not have (dense_aux is off)", "train stages 1 and 2 only")
 
 
 def lr_factor(progress: float, step: int, warmup_steps: int) -> float:
@@ -194,6 +223,28 @@ def forward_backward(model: SparseDrive, frame: FrameInput, targets: list[Target
     return finite, parts
 
 
+def dense_backward(model: SparseDrive, frame: FrameInput, targets: list[Targets], micro_rows: list[list[int]],
+                   norm: LossNorm) -> tuple[bool, dict[str, float]]:
+    """Stage 0, one keyframe of a batch: the image encoder and the dense head alone on the labels (no queries,
+    no bank), about a fifth of a full step. In stages 1-2 the encoder's only dense signal shares it with the
+    sparse head's gradients and learns several times more slowly per step (docs/model.md)."""
+    assert model.dense is not None
+    parts: dict[str, float] = defaultdict(float)
+    finite = True
+    for rows in micro_rows:
+        sub = frame.select(rows)
+        terms = dense_terms(model.dense(model.encoder(sub.images)), [targets[r] for r in rows], sub.lidar2img.float(),
+                            model.image_hw, norm)
+        loss = sum(terms.values())
+        if torch.isfinite(loss):
+            loss.backward()
+        else:
+            finite = False
+        for k, v in terms.items():
+            parts[k] += float(v.detach())
+    return finite, parts
+
+
 def row_noise(seed: int, where: tuple[int, ...], first_row: int, rows: int) -> list[torch.Generator]:
     """Denoising noise per global batch row, a pure function of (seed, position, row): the same whatever
     micro-batch or rank the row is in, and after a resume."""
@@ -256,7 +307,7 @@ def fit_memory_budget(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig
     requested = dataset.cache_bytes / MB
     dataset.set_cache_bytes(_cache_bytes(clip_mb))  # the probe reads one clip, not a cache full
     clip = dataset.load_clip(*dataset.clips[0])
-    with_motion, dense = 2 in stages, cfg.dense_aux and 1 in stages
+    with_motion, dense = 2 in stages, cfg.dense_aux and (0 in stages or 1 in stages)  # the full model: an upper bound
     dn_groups = cfg.denoising_groups if 1 in stages else 0
     probe_model = copy.deepcopy(model)  # the probe trains a copy: the model, its RNG and buffers stay as they are
     probe_model.train()
@@ -307,6 +358,7 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
         raise ValueError(f"dataset clips have {dataset.clip_length} keyframes, the config says {cfg.clip_length}")
     if not dataset.clips:
         raise BadInput(f"no clip of {cfg.clip_length} keyframes in the data", "use shorter clips or longer sequences")
+    check_stages(model, cfg, stages)
     dist = dist or Dist()
     if not dist.is_main:
         log, progress = (lambda record: None), False
@@ -317,7 +369,7 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
     steps_planned = {s: sum(len(b) for b in plans[s]) * cfg.clip_length for s in stages}
     budget_s = {s: 0.0 for s in stages}
     if cfg.max_minutes > 0:
-        share = {1: cfg.stage1_time_share, 2: 1 - cfg.stage1_time_share} if len(stages) == 2 else {stages[0]: 1.0}
+        share = cfg.time_shares(stages)
         budget_s = {s: cfg.max_minutes * 60 * share[s] for s in stages}
     micro = cfg.micro_batch_size or cfg.batch_size
     guard = None
@@ -387,9 +439,13 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
                         norm, dn_pad = _global_norm(targets, dn_groups, dist)
                         noise = row_noise(cfg.seed, (stage, epoch, bi, f), dist.rank * cfg.batch_size, len(targets)) \
                             if dn_groups else None
-                        finite, parts = forward_backward(model, frame, targets, rows, states, norm, with_motion=with_motion,
-                                                         dn_groups=dn_groups, dense=cfg.dense_aux and stage == 1,
-                                                         noise=noise, dn_pad=dn_pad, assign_k=cfg.assign_k)
+                        if stage == 0:
+                            finite, parts = dense_backward(model, frame, targets, rows, norm)
+                        else:
+                            finite, parts = forward_backward(model, frame, targets, rows, states, norm,
+                                                             with_motion=with_motion, dn_groups=dn_groups,
+                                                             dense=cfg.dense_aux and stage == 1, noise=noise,
+                                                             dn_pad=dn_pad, assign_k=cfg.assign_k)
                         nonfinite, stops = dist.sync_gradients(params, [float(not finite),
                                                                         float(stop is not None and stop.is_set())])
                         if nonfinite:

@@ -47,6 +47,21 @@ def test_train_json_lines(sample_dir, tmp_path, capsys):
     assert len((tmp_path / "log.jsonl").read_text().splitlines()) == len(records) - 1
 
 
+def test_stage_all_warms_the_encoder_up_first(sample_dir, tmp_path, capsys):
+    code, _, _ = run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "s.pt",
+                     "--model-preset", "tiny", "--stage", "all", "--stage0-epochs", "2", "--epochs", "1",
+                     "--clip-length", "4", "--json")
+    assert code == 0
+    meta = read_meta(tmp_path / "s.pt")
+    assert meta.stages == [0, 1, 2] and [h["stage"] for h in meta.history] == [0, 0, 1, 2]
+    assert "dense_heat" in meta.history[0] and "motion_reg" not in meta.history[0]
+    cmd = meta.train["command"]
+    assert cmd[cmd.index("--stage0-epochs") + 1] == "2" and meta.train["config"]["epochs_stage0"] == 2
+    code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "t.pt",
+                       "--stage", "all", "--stage0-share", "1.5")
+    assert code == EXIT_USAGE and "--stage0-share" in err
+
+
 def test_init_appends_new_classes(trained, sample_dir, tmp_path, capsys):
     code, _, _ = run(capsys, "train", "--data", sample_dir, "--classes", "car,pedestrian,truck", "--init", trained,
                      "--out", tmp_path / "x.pt", "--stage", "2", "--epochs", "1", "--clip-length", "4", "--json",

@@ -5,6 +5,7 @@ import copy
 import pytest
 import torch
 
+from edge_omen.errors import BadInput
 from edge_omen.model.config import preset
 from edge_omen.model.losses import LossNorm, total_loss
 from edge_omen.train import ClipDataset, TrainConfig, build_model, collate, train
@@ -65,7 +66,38 @@ def test_schedule_and_stage_parameters(sample_dir):
     assert lr_factor(0.0, 100, 10) == pytest.approx(1.0)
     assert lr_factor(1.0, 100, 10) == pytest.approx(1e-3)
     model = build_model(_dataset(sample_dir), TINY)
-    assert len(stage_parameters(model, 2)) > len(stage_parameters(model, 1))
+    assert len(stage_parameters(model, 2)) > len(stage_parameters(model, 1)) > len(stage_parameters(model, 0))
+
+
+def test_stage0_trains_the_encoder_alone_and_lowers_the_dense_loss(sample_dir):
+    ds = _dataset(sample_dir)
+    torch.manual_seed(0)
+    model = build_model(ds, TINY)
+    before = copy.deepcopy(model.state_dict())
+    cfg = TrainConfig(epochs_stage0=6, clip_length=4, lr_stage1=3e-3, warmup_steps=5)
+    history = train(model, ds, cfg, [0], lambda r: None, progress=False)
+    after = model.state_dict()
+    changed = {k.split(".")[0] for k in before if not torch.equal(before[k], after[k])}
+    assert changed == {"encoder", "dense"}  # decoder, bank, anchors and motion head untouched
+    assert [h["stage"] for h in history] == [0] * 6
+    assert set(history[0]) >= {"dense_heat", "dense_depth"} and "cls" not in history[0]
+    assert history[-1]["dense_heat"] < 0.6 * history[0]["dense_heat"]
+    assert history[-1]["dense_depth"] < history[0]["dense_depth"]
+
+
+def test_stage0_needs_the_dense_head(sample_dir):
+    ds = _dataset(sample_dir)
+    model = build_model(ds, TINY)
+    with pytest.raises(BadInput, match="stage 0"):
+        train(model, ds, TrainConfig(clip_length=4, dense_aux=False), [0, 1], lambda r: None, progress=False)
+
+
+def test_time_shares_of_the_stages():
+    cfg = TrainConfig(stage0_time_share=0.2, stage1_time_share=0.75)
+    assert cfg.time_shares([1, 2]) == {1: 0.75, 2: 0.25}  # as before stage 0 existed
+    assert cfg.time_shares([0, 1, 2]) == pytest.approx({0: 0.2, 1: 0.6, 2: 0.2})
+    assert cfg.time_shares([0, 2]) == pytest.approx({0: 0.2, 2: 0.8})
+    assert cfg.time_shares([0]) == {0: 1.0} and cfg.time_shares([2]) == {2: 1.0}
 
 
 def test_time_budget_stops_training(sample_dir):
