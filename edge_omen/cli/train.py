@@ -116,8 +116,8 @@ def model_config_from_args(args: argparse.Namespace) -> ModelConfig:
 def command_line(args: argparse.Namespace) -> list[str]:
     """The run as a complete command (every option spelled out), for the checkpoint's provenance."""
     cmd = ["edge-omen", "train", "--data", *map(str, args.data), "--classes", args.classes, "--out", str(args.out)]
-    for flag in ("init", "stage", "stage0_epochs", "stage0_share", "epochs", "lr", "batch_size", "clip_length", "max_minutes", "clock", "snapshot_every",
-                 "model_preset", "model_config", "image_size", "seed", "threads", "cache_mb", "micro_batch_size",
+    for flag in ("init", "stage", "stage0_epochs", "stage0_share", "epochs", "lr", "batch_size", "clip_length",
+                 "max_minutes", "clock", "snapshot_every", "model_preset", "model_config", "image_size", "seed", "threads", "cache_mb", "micro_batch_size",
                  "memory_budget_mb", "checkpoint_every", "assign_k", "nms_radius"):
         value = getattr(args, flag)
         if value is not None:
@@ -147,7 +147,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     e1, e2 = _pair(args.epochs, int, "epochs")
     lr1, lr2 = _pair(args.lr, float, "lr", second=lambda v: v / 2)
     stages = {"0": [0], "1": [1], "2": [2], "both": [1, 2], "all": [0, 1, 2]}[args.stage]
-    cfg = TrainConfig(epochs_stage0=args.stage0_epochs, stage0_time_share=args.stage0_share, epochs_stage1=e1, epochs_stage2=e2, lr_stage1=lr1, lr_stage2=lr2, batch_size=args.batch_size,
+    cfg = TrainConfig(epochs_stage0=args.stage0_epochs, stage0_time_share=args.stage0_share, epochs_stage1=e1,
+                      epochs_stage2=e2, lr_stage1=lr1, lr_stage2=lr2, batch_size=args.batch_size,
                       clip_length=args.clip_length, seed=args.seed, max_minutes=args.max_minutes,
                       snapshot_every_min=args.snapshot_every, clock=args.clock, micro_batch_size=args.micro_batch_size,
                       memory_budget_mb=args.memory_budget_mb, checkpoint_every=args.checkpoint_every,

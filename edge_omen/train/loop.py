@@ -226,8 +226,7 @@ def forward_backward(model: SparseDrive, frame: FrameInput, targets: list[Target
 def dense_backward(model: SparseDrive, frame: FrameInput, targets: list[Targets], micro_rows: list[list[int]],
                    norm: LossNorm) -> tuple[bool, dict[str, float]]:
     """Stage 0, one keyframe of a batch: the image encoder and the dense head alone on the labels (no queries,
-    no bank), about a fifth of a full step. In stages 1-2 the encoder's only dense signal shares it with the
-    sparse head's gradients and learns several times more slowly per step (docs/model.md)."""
+    no bank). Per step the dense loss falls about as in stage 1, at a fifth of the step's cost (docs/model.md)."""
     assert model.dense is not None
     parts: dict[str, float] = defaultdict(float)
     finite = True
