@@ -103,6 +103,16 @@ class TrainConfig:
             share[0] = 1.0
         return share
 
+    def stage_seconds(self, stages: list[Stage], index: int, used_s: float) -> float:
+        """The time budget of stages[index] when the earlier stages used `used_s` seconds: what is left of
+        max_minutes, divided among this and the later stages by their shares, so a stage that ends early
+        (stage 0 at its epoch cap) hands its unused time on instead of losing it. 0 when no max_minutes."""
+        if self.max_minutes <= 0:
+            return 0.0
+        share = self.time_shares(stages)
+        left = max(self.max_minutes * 60 - used_s, 0.0)
+        return left * share[stages[index]] / sum(share[s] for s in stages[index:])
+
 
 def build_model(dataset: ClipDataset, model_cfg: ModelConfig, seed: int = 0) -> SparseDrive:
     """A fresh model whose detection anchors and motion anchors come from k-means over the training labels,
@@ -366,10 +376,6 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
     sampler = ClipSampler(dataset.clips, cfg.batch_size, cfg.seed, dist.rank, dist.world_size)
     plans = {s: [sampler.batches(e) for e in range(cfg.epochs(s))] for s in stages}
     steps_planned = {s: sum(len(b) for b in plans[s]) * cfg.clip_length for s in stages}
-    budget_s = {s: 0.0 for s in stages}
-    if cfg.max_minutes > 0:
-        share = cfg.time_shares(stages)
-        budget_s = {s: cfg.max_minutes * 60 * share[s] for s in stages}
     micro = cfg.micro_batch_size or cfg.batch_size
     guard = None
     if cfg.memory_budget_mb:
@@ -414,6 +420,10 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
                 saved_opt = None
             model.train()
             stage_t0 = clock.seconds() - pos.stage_seconds
+            used_s = float(dist.max_(torch.tensor([stage_t0], dtype=torch.float64))[0])  # one budget on every rank
+            budget_s = cfg.stage_seconds(stages, si, used_s)
+            log({"event": "stage", "stage": stage, "budget_minutes": round(budget_s / 60, 3),
+                 "steps_planned": steps_planned[stage]})
             total, done = steps_planned[stage], False
             for epoch in range(pos.epoch, len(plans[stage])):
                 batches = plans[stage][epoch]
@@ -424,9 +434,9 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
                     saved_bank = None
                     for f in range(pos.frame, cfg.clip_length):
                         elapsed = clock.seconds() - stage_t0
-                        if budget_s[stage]:  # every rank follows the slowest clock
+                        if budget_s:  # every rank follows the slowest clock
                             elapsed = float(dist.max_(torch.tensor([elapsed], dtype=torch.float64))[0])
-                        prog = pos.step / total if not budget_s[stage] else max(pos.step / total, elapsed / budget_s[stage])
+                        prog = pos.step / total if not budget_s else max(pos.step / total, elapsed / budget_s)
                         if prog >= 1.0:
                             done = True
                             break

@@ -100,6 +100,30 @@ def test_time_shares_of_the_stages():
     assert cfg.time_shares([0]) == {0: 1.0} and cfg.time_shares([2]) == {2: 1.0}
 
 
+def test_a_stage_that_ends_early_hands_its_time_on():
+    cfg = TrainConfig(max_minutes=10, stage0_time_share=0.2, stage1_time_share=0.75)
+    assert cfg.stage_seconds([0, 1, 2], 0, 0.0) == pytest.approx(120)
+    assert cfg.stage_seconds([0, 1, 2], 1, 120.0) == pytest.approx(360)  # on plan: as time_shares says
+    assert cfg.stage_seconds([0, 1, 2], 1, 30.0) == pytest.approx(570 * 0.75)  # stage 0 stopped at 30 s
+    assert cfg.stage_seconds([0, 1, 2], 2, 30.0 + 570 * 0.75) == pytest.approx(570 * 0.25)
+    assert cfg.stage_seconds([1, 2], 1, 700.0) == 0.0  # nothing left: the stage ends at once
+    assert TrainConfig().stage_seconds([1, 2], 0, 0.0) == 0.0  # no time budget: the epochs decide
+
+
+def test_stage1_gets_what_stage0_leaves_at_its_epoch_cap(sample_dir):
+    ds = _dataset(sample_dir)
+    model = build_model(ds, TINY)
+    records = []
+    cfg = TrainConfig(epochs_stage0=1, epochs_stage1=1, clip_length=4, max_minutes=4, stage0_time_share=0.5,
+                      clock="cpu")  # CPU time: a loaded machine does not stretch it
+    train(model, ds, cfg, [0, 1], records.append, progress=False)
+    stage0_end = next(r for r in records if r["event"] == "epoch" and r["stage"] == 0)["minutes"]
+    budget = {r["stage"]: r["budget_minutes"] for r in records if r["event"] == "stage"}
+    assert stage0_end < 1  # one epoch of the sample is far under stage 0's half of the 4 minutes
+    assert budget[0] == pytest.approx(2, abs=0.05)  # less the set-up before the first step
+    assert budget[1] == pytest.approx(4 - stage0_end, abs=2e-3)
+
+
 def test_time_budget_stops_training(sample_dir):
     ds = _dataset(sample_dir)
     model = build_model(ds, TINY)
