@@ -46,6 +46,8 @@ BENCHES = (
     Bench("metrics", "metrics speed (mAP_f, EPA, AP, AMOTA)", quick=("--logs", "5", "--frames", "20")),
     Bench("model_speed", "forecasting model: inference per keyframe, training step, peak RSS",
           quick=("--frames", "5", "--steps", "5")),
+    Bench("aggregation_speed", "multi-view aggregation: the cameras that see, side by side, against every camera",
+          quick=("--rounds", "1", "--steps", "3", "--frames", "3")),
     Bench("train_memory", "training with and without a memory budget: peak RSS and step time",
           quick=("--repeats", "1", "--keyframes", "8")),
     Bench("segment_speed", "segmenter latency per six-camera keyframe, OpenCV DNN against onnxruntime",

@@ -81,7 +81,7 @@ class DecoderLayer(nn.Module):
 
     def forward(self, feature: torch.Tensor, anchor: torch.Tensor, anchor_embed: torch.Tensor,
                 temp_feature: torch.Tensor | None, temp_embed: torch.Tensor | None, temp_valid: torch.Tensor | None,
-                feature_maps: list[torch.Tensor], lidar2img: torch.Tensor, image_hw: tuple[int, int],
+                strips: list[torch.Tensor], lidar2img: torch.Tensor, image_hw: tuple[int, int],
                 dt: torch.Tensor, attn_mask: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """One layer. temp_* are the carried instances (B, N_t, D) and which batch elements have them (B,);
@@ -94,7 +94,7 @@ class DecoderLayer(nn.Module):
             q = feature + anchor_embed
             attn, _ = self.self_attn(q, q, feature, attn_mask=attn_mask, need_weights=False)
             feature = self.norm_attn(feature + attn)
-        feature = self.aggregation(feature, anchor, anchor_embed, feature_maps, lidar2img, image_hw)
+        feature = self.aggregation(feature, anchor, anchor_embed, strips, lidar2img, image_hw)
         feature = self.norm_ffn(self.ffn(feature))
         box, cls, quality = self.refine(feature, anchor, anchor_embed, dt)
         return feature, box, cls, quality

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from .aggregation import camera_strips
 from .anchors import AnchorEncoder, default_motion_anchors, ring_anchors
 from .auxiliary import DenseHead
 from .config import ModelConfig
@@ -103,6 +104,7 @@ class SparseDrive(nn.Module):
         n = self.cfg.num_anchors
         maps = self.encoder(frame.images)  # [(B*N_cam, F, H_l, W_l)] x levels
         lidar2img = frame.lidar2img.float()
+        strips = camera_strips(maps, frame.images.shape[1])  # [(B, F, H_l, N_cam*(W_l+1))], shared by the layers
         feature, anchor, carried, dt = self.bank.get(b, state, frame.timestamp, frame.ego_pose)
         attn_mask = None
         if denoising is not None:
@@ -116,7 +118,7 @@ class SparseDrive(nn.Module):
         boxes, clss, quals, dn_boxes, dn_cls = [], [], [], [], []
         for i, layer in enumerate(self.layers):
             feature, box, cls, quality = layer(feature, anchor, anchor_embed, temp_feature, temp_embed, temp_valid,
-                                               maps, lidar2img, self.image_hw, dt, attn_mask if i else None)
+                                               strips, lidar2img, self.image_hw, dt, attn_mask if i else None)
             boxes.append(box[:, :n])
             clss.append(cls[:, :n])
             quals.append(quality[:, :n])

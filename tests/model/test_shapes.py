@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from edge_omen.model.aggregation import project_points
+from edge_omen.model.aggregation import camera_strips, project_points
 from edge_omen.model.box import BOX_DIM
 from edge_omen.model.config import ModelConfig, preset
 from edge_omen.errors import BadInput
@@ -92,7 +92,52 @@ def test_aggregation_weights_cover_only_visible_samples(tiny_cfg, lidar2img):
     box[..., 7] = 1.0
     maps = [torch.ones(2, tiny_cfg.fpn_channels, 8, 16) for _ in tiny_cfg.fpn_levels]  # features all 1
     feature = torch.zeros(1, 2, d)
-    out = agg(feature, box, torch.zeros(1, 2, d), maps, lidar2img(tiny_cfg, 2)[None], (tiny_cfg.image_height, tiny_cfg.image_width))
+    out = agg(feature, box, torch.zeros(1, 2, d), camera_strips(maps, 2), lidar2img(tiny_cfg, 2)[None],
+              (tiny_cfg.image_height, tiny_cfg.image_width))
     # all-ones features: the output is the sum of weights per group = 1 where something is visible, 0 where not
     assert torch.allclose(out[0, 0], torch.ones(tiny_cfg.fpn_channels), atol=1e-4)
     assert torch.allclose(out[0, 1], torch.zeros(tiny_cfg.fpn_channels), atol=1e-6)
+
+
+def _all_cameras_forward():
+    """The formula the aggregation replaced, from its bench (bench/aggregation_speed.py)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "bench" / "aggregation_speed.py"
+    spec = importlib.util.spec_from_file_location("bench_aggregation_speed", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.all_cameras_forward
+
+
+def test_sampling_only_the_cameras_that_see_gives_the_all_camera_result(tiny_cfg, lidar2img):
+    """Six 90-degree cameras 60 degrees apart overlap, so keypoints are seen by two cameras, one or none."""
+    from edge_omen.model.aggregation import DeformableAggregation
+
+    torch.manual_seed(0)
+    agg = DeformableAggregation(tiny_cfg).eval()
+    torch.nn.init.normal_(agg.weights_fc.weight, std=0.5)  # weights that differ per camera, level and point
+    b, n, d, c = 2, 40, tiny_cfg.embed_dim, 6
+    yaw = torch.rand(b, n) * 2 * math.pi
+    dist = 4 + torch.rand(b, n) * 30
+    box = torch.zeros(b, n, BOX_DIM)
+    box[..., 0], box[..., 1], box[..., 2] = dist * torch.cos(yaw), dist * torch.sin(yaw), 0.8
+    box[..., 3:6] = torch.log(torch.tensor([4.5, 1.9, 1.6]))
+    box[..., 6], box[..., 7] = torch.sin(yaw), torch.cos(yaw)
+    box[:, 0, :3] = torch.tensor([0.0, 0.0, 60.0])  # above every camera: seen by none
+    feature = torch.randn(b, n, d, requires_grad=True)
+    embed = torch.randn(b, n, d)
+    maps = [torch.randn(b * c, tiny_cfg.fpn_channels, tiny_cfg.image_height // s, tiny_cfg.image_width // s,
+                        requires_grad=True) for s in tiny_cfg.fpn_levels]
+    l2i = lidar2img(tiny_cfg, c)[None].repeat(b, 1, 1, 1)
+    hw = (tiny_cfg.image_height, tiny_cfg.image_width)
+    ref = _all_cameras_forward()(agg, feature, box, embed, maps, l2i, hw)
+    counts = project_points(agg.keypoints(box, feature), l2i, hw)[1].sum(dim=1)
+    assert (counts == 2).any() and (counts == 1).any() and (counts == 0).any()  # the case is the real one
+    out = agg(feature, box, embed, camera_strips(maps, c), l2i, hw)
+    assert torch.allclose(out, ref, atol=1e-4)  # float32 rounding of coordinates in a wider image
+    g_ref = torch.autograd.grad((ref ** 2).sum(), [feature, *maps])
+    g_out = torch.autograd.grad((out ** 2).sum(), [feature, *maps])
+    for a, e in zip(g_out, g_ref):
+        assert torch.allclose(a, e, atol=1e-4, rtol=1e-4)
