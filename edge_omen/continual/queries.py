@@ -4,7 +4,9 @@ The model runs over a whole sequence in time order, as at inference (the bank tr
 every label with a positive weight (ground truth, or a confirmed pseudo-label) is matched to one
 prediction with the training's Hungarian assignment (edge_omen.model.matching), and that prediction's
 motion query (docs/model.md: `instance_feature + anchor_embedding` after the motion head's interaction
-blocks) is kept with the label's class. An object is counted once per keyframe it is labelled in.
+blocks) is kept with the label's class. An object is counted once per keyframe it is labelled in, matched
+or not: a keyframe with more labels than the model has queries leaves some unmatched, and which ones
+depends on the model's outputs, but whether a sequence holds a class must not.
 
 For the image-diversity strategy, a frame's feature is the encoder's coarsest FPN level averaged over
 space, one vector per camera, concatenated (**ours**: the model's own encoder stands in for DINOv3).
@@ -12,6 +14,8 @@ space, one vector per camera, concatenated (**ours**: the model's own encoder st
 
 from __future__ import annotations
 
+from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -34,12 +38,14 @@ class SequenceQueries:
     labels: tuple[str, ...]  # class of each matched object occurrence
     queries: np.ndarray  # (M, D) float32 motion queries, one per entry of `labels`
     features: np.ndarray | None  # (F, C * D_f) float32 per-keyframe image features, or None
+    objects: Mapping[str, int] | None = None  # labelled objects per class, matched or not (None: `labels`')
 
     def of(self, cls: str) -> np.ndarray:
         return self.queries[np.array([c == cls for c in self.labels], bool)] if self.labels else self.queries[:0]
 
     def count(self, cls: str) -> int:
-        return sum(c == cls for c in self.labels)
+        """Labelled objects of `cls` (occurrences over keyframes)."""
+        return self.objects.get(cls, 0) if self.objects is not None else sum(c == cls for c in self.labels)
 
 
 @torch.no_grad()
@@ -51,6 +57,7 @@ def sequence_queries(model: SparseDrive, index: SequenceIndex, with_features: bo
     steps, max_range = model.cfg.future_steps, model.cfg.max_range_m
     state = None
     labels: list[str] = []
+    objects: Counter[str] = Counter()
     queries: list[np.ndarray] = []
     features: list[np.ndarray] = []
     pos = -1
@@ -62,6 +69,7 @@ def sequence_queries(model: SparseDrive, index: SequenceIndex, with_features: bo
         targets = frame_targets(index, pos, model.classes, steps, max_range)
         keep = targets.weights > 0
         if keep.any():
+            objects.update(model.classes[int(c)] for c in targets.labels[keep])
             pred, gt = hungarian(out.cls[-1][0], out.boxes[-1][0], targets.labels[keep], targets.boxes[keep])
             assert out.motion_query is not None
             queries.append(out.motion_query[0, pred].numpy().astype(np.float32))  # (m, D)
@@ -76,4 +84,4 @@ def sequence_queries(model: SparseDrive, index: SequenceIndex, with_features: bo
     d = model.cfg.embed_dim
     return SequenceQueries(index.path, index.meta.sequence_id, tuple(labels),
                            np.concatenate(queries) if queries else np.zeros((0, d), np.float32),
-                           np.stack(features) if with_features and features else None)
+                           np.stack(features) if with_features and features else None, dict(objects))

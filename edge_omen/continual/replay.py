@@ -72,10 +72,11 @@ def class_means(cands: Sequence[SequenceQueries], classes: Sequence[str]) -> dic
 
 
 def deviation_score(queries: np.ndarray, mean: np.ndarray, kind: str) -> float:
-    """SS, STD or MAD of one sequence's queries (n, D) of a class around the class mean (D,)."""
+    """SS, STD or MAD of one sequence's queries (n, D) of a class around the class mean (D,); 0 without any
+    (a sequence whose objects of the class the model matched none of shows no variety to prefer it for)."""
     n = len(queries)
     if n == 0:
-        return float("nan")
+        return 0.0
     diff = queries.astype(np.float64) - mean
     ss = float((diff ** 2).sum())
     if kind == "variance":
@@ -107,7 +108,7 @@ class _Picker:
             means = class_means(cands, classes)
             for c in classes:
                 m = means[c]
-                self.scores[c] = np.array([deviation_score(s.of(c), m, strategy) if m is not None else np.nan
+                self.scores[c] = np.array([deviation_score(s.of(c), m, strategy) if m is not None else 0.0
                                            for s in cands])
         elif strategy == "random":
             for i, c in enumerate(classes):

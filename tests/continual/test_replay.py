@@ -24,7 +24,21 @@ def test_scores_by_hand():
     assert deviation_score(q, mean, "variance") == 2.0  # SS: 1 + 1
     assert deviation_score(q, mean, "std") == 1.0  # sqrt(2 / 2)
     assert deviation_score(q, mean, "mad") == 0.5  # (1 + 1) / (2 objects * 2 dims)
-    assert np.isnan(deviation_score(q[:0], mean, "variance"))
+    assert deviation_score(q[:0], mean, "variance") == 0.0  # no matched object: no variety shown
+
+
+def test_a_sequence_holds_a_class_by_its_labels_even_when_no_query_matched_them():
+    """More labels than queries leave some unmatched (which ones depends on the model's outputs); the
+    sequence still holds the class, so the quotas do not move with the model's numerics."""
+    rng = np.random.default_rng(0)
+    crowded = SequenceQueries(Path("/data/crowded.mcap"), "crowded", ("car",) * 3, rng.normal(0, 1, (3, 4)).astype(np.float32),
+                              None, {"car": 3, "pedestrian": 2})
+    others = [seq("a", {"car": rng.normal(0, 1, (2, 4))}), seq("b", {"car": rng.normal(0, 1, (2, 4)),
+                                                                      "pedestrian": rng.normal(0, 1, (1, 4))})]
+    assert crowded.count("pedestrian") == 2 and len(crowded.of("pedestrian")) == 0
+    for strategy in ("variance", "std", "label-distribution"):
+        buffer = select([crowded, *others], ["car", "pedestrian"], ["pedestrian"], 3, strategy)
+        assert sorted(b.sequence_id for b in buffer if b.cls == "pedestrian") == ["b", "crowded"], strategy
 
 
 def _movers_static_single(rng):
