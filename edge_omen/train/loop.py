@@ -106,7 +106,8 @@ class TrainConfig:
     def stage_seconds(self, stages: list[Stage], index: int, used_s: float) -> float:
         """The time budget of stages[index] when the earlier stages used `used_s` seconds: what is left of
         max_minutes, divided among this and the later stages by their shares, so a stage that ends early
-        (stage 0 at its epoch cap) hands its unused time on instead of losing it. 0 when no max_minutes."""
+        (stage 0 at its epoch cap) hands its unused time on instead of losing it; 0 when nothing is left
+        (the stage ends at once) or there is no max_minutes (the epochs decide)."""
         if self.max_minutes <= 0:
             return 0.0
         share = self.time_shares(stages)
@@ -433,10 +434,10 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
                     states = split_bank(saved_bank, rows)
                     saved_bank = None
                     for f in range(pos.frame, cfg.clip_length):
-                        elapsed = clock.seconds() - stage_t0
-                        if budget_s:  # every rank follows the slowest clock
-                            elapsed = float(dist.max_(torch.tensor([elapsed], dtype=torch.float64))[0])
-                        prog = pos.step / total if not budget_s else max(pos.step / total, elapsed / budget_s)
+                        prog = pos.step / total
+                        if cfg.max_minutes > 0:  # every rank follows the slowest clock; no time left: done
+                            elapsed = float(dist.max_(torch.tensor([clock.seconds() - stage_t0], dtype=torch.float64))[0])
+                            prog = max(prog, elapsed / budget_s) if budget_s > 0 else 1.0
                         if prog >= 1.0:
                             done = True
                             break

@@ -124,6 +124,16 @@ def test_stage1_gets_what_stage0_leaves_at_its_epoch_cap(sample_dir):
     assert budget[1] == pytest.approx(4 - stage0_end, abs=2e-3)
 
 
+def test_a_stage_with_no_time_left_takes_no_step(sample_dir):
+    ds = _dataset(sample_dir)
+    model = build_model(ds, TINY)
+    records = []
+    cfg = TrainConfig(epochs_stage1=1, epochs_stage2=1, clip_length=4, max_minutes=1e-6, log_every=1)
+    train(model, ds, cfg, [1, 2], records.append, progress=False)
+    budget = {r["stage"]: r["budget_minutes"] for r in records if r["event"] == "stage"}
+    assert budget[2] == 0.0 and not [r for r in records if r["event"] == "step" and r["stage"] == 2]
+
+
 def test_time_budget_stops_training(sample_dir):
     ds = _dataset(sample_dir)
     model = build_model(ds, TINY)
