@@ -34,16 +34,12 @@ def all_cameras_forward(self: aggregation.DeformableAggregation, feature: torch.
                         anchor_embed: torch.Tensor, maps: list[torch.Tensor], lidar2img: torch.Tensor,
                         image_hw: tuple[int, int]) -> torch.Tensor:
     """The aggregation as first written: every camera sampled by a 2-D grid_sample of its own feature maps
-    [(B*C, F, H, W)], the weighted sum by einsum. The baseline here and the reference of tests/model."""
+    [(B*C, F, H, W)], the weighted sum by einsum (the weights are the module's own). The baseline here and
+    the reference of tests/model."""
     b, n, _ = feature.shape
-    c, lv, p, g = lidar2img.shape[1], self.num_levels, self.num_points, self.num_groups
+    c, p, g = lidar2img.shape[1], self.num_points, self.num_groups
     grid, visible = aggregation.project_points(self.keypoints(box, feature), lidar2img, image_hw)
-    cam_embed = self.camera_encoder(aggregation.camera_features(lidar2img, image_hw))  # (B, C, D)
-    logits = self.weights_fc((feature + anchor_embed)[:, :, None, :] + cam_embed[:, None]).reshape(b, n, c, lv, p, g)
-    mask = visible.permute(0, 2, 1, 3)[:, :, :, None, :, None]  # (B, N, C, 1, P, 1)
-    seen = mask.flatten(2).any(dim=2).view(b, n, 1, 1, 1, 1)
-    logits = logits.masked_fill(~mask & seen, float("-inf")).reshape(b, n, c * lv * p, g)
-    weights = logits.softmax(dim=2).reshape(b, n, c, lv, p, g) * mask
+    weights = self.sample_weights(feature, anchor_embed, visible, lidar2img, image_hw)  # (B, N, C, L, P, G)
     out = feature.new_zeros(b, n, g, maps[0].shape[1] // g)
     for level, fmap in enumerate(maps):
         f = fmap.shape[1]

@@ -66,15 +66,11 @@ class DeformableAggregation(nn.Module):
         nn.init.zeros_(self.weights_fc.weight)  # start from uniform weights
         nn.init.zeros_(self.weights_fc.bias)
 
-    def forward(self, feature: torch.Tensor, box: torch.Tensor, anchor_embed: torch.Tensor,
-                strips: list[torch.Tensor], lidar2img: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
-        """feature/anchor_embed (B, N, D), box (B, N, 11), strips [(B, F, H_l, C*(W_l+1))] (camera_strips),
-        lidar2img (B, C, 4, 4)."""
+    def sample_weights(self, feature: torch.Tensor, anchor_embed: torch.Tensor, visible: torch.Tensor,
+                       lidar2img: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
+        """The weight of every sample, (B, N, C, L, P, G): a softmax per group over the visible ones, 0 elsewhere."""
         b, n, _ = feature.shape
         n_cam = lidar2img.shape[1]
-        points = self.keypoints(box, feature)  # (B, N, P, 3)
-        grid, visible = project_points(points, lidar2img, image_hw)  # (B, C, N, P, 2), (B, C, N, P)
-
         cam_embed = self.camera_encoder(camera_features(lidar2img, image_hw))  # (B, C, D)
         query = (feature + anchor_embed)[:, :, None, :] + cam_embed[:, None, :, :]  # (B, N, C, D)
         logits = self.weights_fc(query)  # (B, N, C, L*P*G)
@@ -87,7 +83,17 @@ class DeformableAggregation(nn.Module):
         logits = logits.reshape(b, n, n_cam * self.num_levels * self.num_points, self.num_groups)
         weights = logits.softmax(dim=2).reshape(b, n, n_cam, self.num_levels, self.num_points, self.num_groups)
         weights = weights * mask.to(weights.dtype)  # ... and then weight 0 everywhere
+        return weights
 
+    def forward(self, feature: torch.Tensor, box: torch.Tensor, anchor_embed: torch.Tensor,
+                strips: list[torch.Tensor], lidar2img: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
+        """feature/anchor_embed (B, N, D), box (B, N, 11), strips [(B, F, H_l, C*(W_l+1))] (camera_strips),
+        lidar2img (B, C, 4, 4)."""
+        b, n, _ = feature.shape
+        n_cam = lidar2img.shape[1]
+        points = self.keypoints(box, feature)  # (B, N, P, 3)
+        grid, visible = project_points(points, lidar2img, image_hw)  # (B, C, N, P, 2), (B, C, N, P)
+        weights = self.sample_weights(feature, anchor_embed, visible, lidar2img, image_hw)  # (B, N, C, L, P, G)
         cams = seeing_cameras(visible)  # (B, K, N, P)
         k, lv, p, g = cams.shape[1], self.num_levels, self.num_points, self.num_groups
         w = torch.gather(weights, 2, cams.permute(0, 2, 1, 3)[:, :, :, None, :, None].expand(-1, -1, -1, lv, -1, g))
