@@ -38,14 +38,14 @@ class SequenceQueries:
     labels: tuple[str, ...]  # class of each matched object occurrence
     queries: np.ndarray  # (M, D) float32 motion queries, one per entry of `labels`
     features: np.ndarray | None  # (F, C * D_f) float32 per-keyframe image features, or None
-    objects: Mapping[str, int] | None = None  # labelled objects per class, matched or not (None: `labels`')
+    objects: Mapping[str, int]  # labelled objects per class, matched or not
 
     def of(self, cls: str) -> np.ndarray:
         return self.queries[np.array([c == cls for c in self.labels], bool)] if self.labels else self.queries[:0]
 
     def count(self, cls: str) -> int:
         """Labelled objects of `cls` (occurrences over keyframes)."""
-        return self.objects.get(cls, 0) if self.objects is not None else sum(c == cls for c in self.labels)
+        return self.objects.get(cls, 0)
 
 
 @torch.no_grad()

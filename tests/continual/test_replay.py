@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,7 @@ def seq(name: str, per_class: dict[str, np.ndarray], features: np.ndarray | None
     labels = tuple(c for c, q in per_class.items() for _ in range(len(q)))
     queries = np.concatenate([np.asarray(q, np.float32).reshape(-1, 4) for q in per_class.values()]) \
         if per_class else np.zeros((0, 4), np.float32)
-    return SequenceQueries(Path(f"/data/{name}.mcap"), name, labels, queries, features)
+    return SequenceQueries(Path(f"/data/{name}.mcap"), name, labels, queries, features, Counter(labels))
 
 
 def test_scores_by_hand():
