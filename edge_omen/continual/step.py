@@ -90,6 +90,7 @@ class StepSpec:
     denoising_groups: int = 3  # stage 1 query denoising from ground truth only; 0: off
     segment: SegmentConfig = field(default_factory=SegmentConfig)  # runtime, thresholds, threads
     new_labels: LabelSource | None = None  # new-class labels delivered beside the new sequences (a labels pack)
+    adaptive_threads: bool = False  # training follows the cores other processes leave free (train/threads.py)
 
 
 @dataclass
@@ -326,7 +327,7 @@ def _train(st: _Step, label_sets: dict[Path, LabelSet], stats: dict[str, dict[st
     def stage_cfg(stage: int, epochs: int) -> StageConfig:
         return StageConfig(stage, epochs, lr[stage - 1], spec.batch_size, micro, spec.clip_length,  # type: ignore[arg-type]
                            checkpoint_every=spec.checkpoint_every, denoising_groups=spec.denoising_groups,
-                           seed=spec.seed)
+                           seed=spec.seed, adaptive_threads=spec.adaptive_threads)
 
     teacher = None
     if method.distill:

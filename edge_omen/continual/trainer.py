@@ -37,6 +37,7 @@ from ..train.loop import (MAX_BAD_STEPS, Stage, TrainingDiverged, forward_backwa
                           stage_parameters)
 from ..train.sampler import ClipId
 from ..train.state import bank_from_dict, bank_to_dict
+from ..train.threads import ThreadChange, adaptive_threads
 from .distill import distill_loss, with_teacher_labels
 
 Plan = Callable[[int], list[list[ClipId]]]  # epoch -> batches of clips
@@ -57,6 +58,7 @@ class StageConfig:
     denoising_groups: int = 3  # stage 1 query denoising from annotated labels only (never pseudo-labels); 0: off
     dense_aux: bool = True  # stage 1 dense heatmap + depth supervision of the image features (if the model has it)
     seed: int = 0  # of the denoising noise
+    adaptive_threads: bool = False  # follow the cores other processes leave free (train/threads.py); not bit-repeatable
 
 
 @dataclass(frozen=True)
@@ -122,68 +124,72 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
                  "noise_rng": noise.get_state()}
         save_checkpoint(resume, model, CheckpointMeta([], {}, stages=[stage]), extra=extra)
 
-    while epoch < cfg.epochs:
-        while bi < len(batches[epoch]):
-            batch = batches[epoch][bi]
-            clips = [dataset.load_clip(*c) for c in batch]
-            micro_rows = micro_batches(len(batch), micro)
-            states: list[BankState | None] = [None] * len(micro_rows)
-            t_state: BankState | None = None
-            if resumed_states is not None:
-                states, t_state = resumed_states
-                resumed_states = None
-            for f in range(f0, length):
-                lr = cfg.lr * lr_factor(step / total, step, warmup)
-                for group in opt.param_groups:
-                    group["lr"] = lr
-                frame, targets = collate(clips, f)
-                rows = None
-                t_out = None
-                if teacher is not None:
-                    with torch.no_grad():
-                        t_out, t_state = teacher.model(frame, t_state, with_motion=with_motion)
-                    targets, rows = with_teacher_labels(targets, t_out, teacher.theta)
-                norm = LossNorm.of(targets, dn_groups)  # the whole batch's: micro-batches add up exactly
-                pairs = float(sum(len(r.teacher_index) for r in rows)) if rows else 0.0
+    with adaptive_threads(cfg.adaptive_threads) as tuner:
+        thread_changes: list[ThreadChange] = []
+        while epoch < cfg.epochs:
+            while bi < len(batches[epoch]):
+                batch = batches[epoch][bi]
+                clips = [dataset.load_clip(*c) for c in batch]
+                micro_rows = micro_batches(len(batch), micro)
+                states: list[BankState | None] = [None] * len(micro_rows)
+                t_state: BankState | None = None
+                if resumed_states is not None:
+                    states, t_state = resumed_states
+                    resumed_states = None
+                for f in range(f0, length):
+                    lr = cfg.lr * lr_factor(step / total, step, warmup)
+                    for group in opt.param_groups:
+                        group["lr"] = lr
+                    frame, targets = collate(clips, f)
+                    rows = None
+                    t_out = None
+                    if teacher is not None:
+                        with torch.no_grad():
+                            t_out, t_state = teacher.model(frame, t_state, with_motion=with_motion)
+                        targets, rows = with_teacher_labels(targets, t_out, teacher.theta)
+                    norm = LossNorm.of(targets, dn_groups)  # the whole batch's: micro-batches add up exactly
+                    pairs = float(sum(len(r.teacher_index) for r in rows)) if rows else 0.0
 
-                def lwf(out: FrameOutput, mrows: list[int], sub: list[Targets]) -> tuple[torch.Tensor, dict[str, float]]:
-                    assert t_out is not None and rows is not None
-                    return distill_loss(out, t_out, sub, [rows[r] for r in mrows], mrows, with_motion, pairs)
+                    def lwf(out: FrameOutput, mrows: list[int], sub: list[Targets]) -> tuple[torch.Tensor, dict[str, float]]:
+                        assert t_out is not None and rows is not None
+                        return distill_loss(out, t_out, sub, [rows[r] for r in mrows], mrows, with_motion, pairs)
 
-                finite, parts = forward_backward(model, frame, targets, micro_rows, states, norm, with_motion=with_motion,
-                                                 dn_groups=dn_groups, dense=cfg.dense_aux and stage == 1, noise=noise,
-                                                 extra=lwf if t_out is not None else None)
-                if not finite:
-                    opt.zero_grad(set_to_none=True)
-                    bad += 1
-                    _check_divergence(bad, stage, step)
-                else:
-                    bad = 0
-                    torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-                    opt.step()
-                    opt.zero_grad(set_to_none=True)
-                    step += 1
-                    n_steps += 1
-                    parts["loss"] = sum(v for k, v in parts.items() if k != "loss")
-                    for k, v in parts.items():
-                        sums[k] += v
-                if progress:
-                    progress(min(step / total, 1.0))
-                stopping = stop is not None and stop.is_set()
-                if stopping or (step and step % cfg.checkpoint_every == 0 and finite):
-                    nxt = (bi, f + 1) if f + 1 < length else (bi + 1, 0)
-                    save(states if f + 1 < length else [None] * len(micro_rows),
-                         t_state if f + 1 < length else None, epoch, *nxt)
-                if stopping:
-                    raise Interrupted(f"stopped in stage {stage} after optimiser step {step} of {total}; "
-                                      f"resume state in {resume}", "run the same step again to continue")
-            f0 = 0
-            bi += 1
-            del clips
-        history.append({"stage": stage, "epoch": epoch, "steps": n_steps, "lr_peak": cfg.lr, "at_unix": round(time.time()),
-                        **{k: round(v / max(n_steps, 1), 5) for k, v in sums.items()}})
-        sums, n_steps = defaultdict(float), 0
-        epoch += 1
-        bi = 0
+                    finite, parts = forward_backward(model, frame, targets, micro_rows, states, norm, with_motion=with_motion,
+                                                     dn_groups=dn_groups, dense=cfg.dense_aux and stage == 1, noise=noise,
+                                                     extra=lwf if t_out is not None else None)
+                    if not finite:
+                        opt.zero_grad(set_to_none=True)
+                        bad += 1
+                        _check_divergence(bad, stage, step)
+                    else:
+                        bad = 0
+                        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+                        opt.step()
+                        opt.zero_grad(set_to_none=True)
+                        step += 1
+                        n_steps += 1
+                        parts["loss"] = sum(v for k, v in parts.items() if k != "loss")
+                        for k, v in parts.items():
+                            sums[k] += v
+                    if progress:
+                        progress(min(step / total, 1.0))
+                    stopping = stop is not None and stop.is_set()
+                    if stopping or (step and step % cfg.checkpoint_every == 0 and finite):
+                        nxt = (bi, f + 1) if f + 1 < length else (bi + 1, 0)
+                        save(states if f + 1 < length else [None] * len(micro_rows),
+                             t_state if f + 1 < length else None, epoch, *nxt)
+                    if stopping:
+                        raise Interrupted(f"stopped in stage {stage} after optimiser step {step} of {total}; "
+                                          f"resume state in {resume}", "run the same step again to continue")
+                f0 = 0
+                bi += 1
+                del clips
+            history.append({"stage": stage, "epoch": epoch, "steps": n_steps, "lr_peak": cfg.lr, "at_unix": round(time.time()),
+                            **{k: round(v / max(n_steps, 1), 5) for k, v in sums.items()},
+                            **({"threads": [c.threads for c in thread_changes]} if thread_changes else {})})
+            thread_changes = []
+            sums, n_steps = defaultdict(float), 0
+            epoch += 1
+            bi = 0
     model.eval()
     return history

@@ -44,6 +44,7 @@ from .memory import (FIRST_STEP_MB, MB, PLAN_FRACTION, MemoryGuard, MemoryPlan, 
                      plan_memory, too_small)
 from .sampler import ClipSampler
 from .state import bank_from_dict, bank_to_dict, merge_banks, rng_state, set_rng_state, split_bank
+from .threads import adaptive_threads
 
 Stage = Literal[0, 1, 2]
 MIN_LR_RATIO = 1e-3
@@ -79,6 +80,7 @@ class TrainConfig:
     checkpoint_every: int = 0  # optimiser steps between resume files (0: only when stopped)
     memory_budget_mb: int = 0  # 0: none; else peak RSS (VmHWM) stays under it (fit_memory_budget)
     assign_k: int = 1  # predictions matched per label; > 1: one-to-many (matching.one_to_many), evaluate with NMS
+    adaptive_threads: bool = False  # follow the cores other processes leave free (threads.py); not bit-repeatable
 
     def epochs(self, stage: Stage) -> int:
         return (self.epochs_stage0, self.epochs_stage1, self.epochs_stage2)[stage]
@@ -166,14 +168,20 @@ class _Clock:
         """`wall_s`, `cpu_s`: what an earlier run of the same training already counted (resume)."""
         self.kind = kind
         self.threads = max(1, torch.get_num_threads())
-        self.start_wall, self.start_cpu = time.monotonic() - wall_s, time.process_time() - cpu_s * self.threads
+        self.start_wall, self.start_cpu = time.monotonic() - wall_s, time.process_time()
+        self.cpu_before = cpu_s  # counted at earlier thread counts
         self.paused_wall = self.paused_cpu = 0.0
 
     def wall(self) -> float:
         return time.monotonic() - self.start_wall - self.paused_wall
 
     def cpu(self) -> float:
-        return (time.process_time() - self.start_cpu - self.paused_cpu) / self.threads
+        return self.cpu_before + (time.process_time() - self.start_cpu - self.paused_cpu) / self.threads
+
+    def set_threads(self, threads: int) -> None:
+        """The CPU time so far counts at the old thread count, from now on at `threads`."""
+        self.cpu_before, self.start_cpu, self.paused_cpu = self.cpu(), time.process_time(), 0.0
+        self.threads = max(1, threads)
 
     def seconds(self) -> float:
         return self.cpu() if self.kind == "cpu" else self.wall()
@@ -293,7 +301,8 @@ def _fingerprint(cfg: TrainConfig, stages: list[Stage], dataset: ClipDataset, wo
                  steps_planned: dict[Stage, int]) -> str:
     """What the run's result depends on; a resume file written under anything else is refused."""
     keep = {k: v for k, v in cfg.__dict__.items()
-            if k not in ("micro_batch_size", "log_every", "snapshot_every_min", "checkpoint_every", "memory_budget_mb")}
+            if k not in ("micro_batch_size", "log_every", "snapshot_every_min", "checkpoint_every", "memory_budget_mb",
+                         "adaptive_threads")}
     return json.dumps({"config": keep, "stages": list(stages), "world_size": world_size, "classes": dataset.classes,
                        "sequences": [str(p) for p in dataset.sequences], "steps": {str(k): v for k, v in steps_planned.items()}},
                       sort_keys=True)
@@ -408,7 +417,7 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
             save_checkpoint(resume, model, CheckpointMeta([], {}, stages=list(stages)), extra=extra)
         dist.barrier()
 
-    with bar:
+    with bar, adaptive_threads(cfg.adaptive_threads) as tuner:
         for si in range(pos.stage_index, len(stages)):
             stage = stages[si]
             pos.stage_index = si
@@ -482,6 +491,10 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
                                      "grad_norm": round(grad_norm, 3), "step_s": round(time.monotonic() - t_step, 3),
                                      "micro_batch_size": len(rows[0]), "minutes": round(clock.seconds() / 60, 3),
                                      "wall_minutes": round(clock.wall() / 60, 3), "cpu_minutes": round(clock.cpu() / 60, 3)})
+                        if tuner is not None and (change := tuner.poll()) is not None:
+                            clock.set_threads(change.threads)
+                            log({"event": "threads", "threads": change.threads, "others_cores": change.others_cores,
+                                 "step": pos.step, "stage": stage})
                         if guard is not None:
                             new = guard.check(micro)
                             if new != micro:

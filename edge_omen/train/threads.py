@@ -1,0 +1,144 @@
+"""How many CPU threads training uses: the cores that the other processes leave free, read from /proc/stat.
+
+torch's CPU kernels run on an OpenMP team whose threads meet at a barrier after every operation, so a
+team is as fast as its slowest thread. When another process keeps one of the cores busy, the thread on
+that core gets a sliver of it (less still at the trainer's SCHED_IDLE priority) and every barrier waits
+for it: measured on 2 cores (bench/thread_count.py, docs/training.md), two threads beside one busy
+process train 8x (normal priority) to 35x (SCHED_IDLE) slower than one thread would; alone, two threads
+are 1.15-1.6x faster than one. OpenMP's spin settings do not help: OMP_WAIT_POLICY=PASSIVE takes 40-50 %
+of the idle machine's steps and is slower than one thread beside the busy core. So the count follows
+the machine: every `window_s`, the busy CPU time of the allowed cores minus this process's own is the
+others' load; the count is the number of cores it leaves at least 65 % free (one at least, `max_threads`
+at most), changed once readings covering two windows in a row ask for it, so a short burst does not make
+it flap (a single step longer than that, as at 2 threads beside a busy core, is evidence enough).
+
+Changing the count changes the order of floating-point sums, so a run with a tuner is not bit-for-bit
+repeatable; runs that must be (tests of exact resume, recipes measured in CPU minutes) keep a fixed count.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+FREE_FRACTION = 0.65  # a core counts as free when at least this share of it is idle (the measured crossover)
+WINDOW_S = 5.0
+AGREE_WINDOWS = 2  # a new count needs this many windows' worth of consecutive readings asking for it
+
+
+@dataclass(frozen=True)
+class ThreadChange:
+    threads: int
+    others_cores: float  # the other processes' load over the last window, in cores
+    at_s: float  # seconds since the tuner started
+
+
+def busy_seconds(cpus: set[int], stat: Path = Path("/proc/stat")) -> float:
+    """CPU seconds the allowed cores spent not idle (user, nice, system, irq, softirq, steal) since boot.
+    Steal counts as busy: a hypervisor that takes the core makes it as unavailable as a process does."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total, seen = 0, set()
+    for line in stat.read_text().splitlines():
+        name, _, rest = line.partition(" ")
+        if not (name.startswith("cpu") and name[3:].isdigit() and int(name[3:]) in cpus):
+            continue
+        try:
+            f = [int(x) for x in rest.split()]
+            total += f[0] + f[1] + f[2] + f[5] + f[6] + (f[7] if len(f) > 7 else 0)
+        except (ValueError, IndexError):
+            raise ValueError(f"{stat}: cannot read the line {line!r}") from None
+        seen.add(int(name[3:]))
+    if not seen:
+        raise ValueError(f"{stat} lists none of the allowed CPUs {sorted(cpus)}")
+    return total / tick
+
+
+def threads_for(cpus: int, others_cores: float, max_threads: int) -> int:
+    """The cores `others_cores` of load leaves at least FREE_FRACTION free, between 1 and max_threads."""
+    free = cpus - min(max(others_cores, 0.0), cpus)
+    return max(1, min(max_threads, math.floor(free + 1 - FREE_FRACTION + 1e-9)))
+
+
+class ThreadTuner:
+    """Call `poll()` once per optimiser step; it sets torch's thread count and returns a ThreadChange when
+    it changed it."""
+
+    def __init__(self, max_threads: int, window_s: float = WINDOW_S, *, cpus: set[int] | None = None,
+                 stat: Path = Path("/proc/stat"), clock: Callable[[], float] = time.monotonic,
+                 process_cpu: Callable[[], float] = time.process_time,
+                 set_threads: Callable[[int], None] = torch.set_num_threads) -> None:
+        self.cpus = cpus if cpus is not None else os.sched_getaffinity(0)
+        self.max_threads = max(1, min(max_threads, len(self.cpus)))
+        self.window_s, self.stat = window_s, stat
+        self.clock, self.process_cpu, self.set_threads = clock, process_cpu, set_threads
+        self.threads = self.max_threads
+        self.set_threads(self.threads)
+        self.start = self.clock()
+        self.changes: list[ThreadChange] = []
+        self._asked, self._agreed_s = self.threads, 0.0
+        self.others_cores: float | None = None  # the last window's reading
+        self._mark = self._sample()
+
+    @classmethod
+    def start_if_possible(cls, max_threads: int, stat: Path = Path("/proc/stat")) -> ThreadTuner | None:
+        """A tuner, or None where the machine has no /proc/stat to read (the count stays as it is)."""
+        try:
+            return cls(max_threads, WINDOW_S, stat=stat)
+        except (OSError, ValueError, AttributeError):  # AttributeError: no sched_getaffinity (not Linux)
+            return None
+
+    def _sample(self) -> tuple[float, float, float]:
+        return self.clock(), busy_seconds(self.cpus, self.stat), self.process_cpu()
+
+    def poll(self) -> ThreadChange | None:
+        if self.clock() - self._mark[0] < self.window_s:
+            return None
+        try:
+            now = self._sample()
+        except (OSError, ValueError):
+            return None  # an unreadable sample skips a window; the count stays
+        (t0, busy0, own0), (t1, busy1, own1) = self._mark, now
+        self._mark = now
+        others = max(0.0, (busy1 - busy0) - (own1 - own0)) / max(t1 - t0, 1e-9)
+        self.others_cores = others
+        want = threads_for(len(self.cpus), others, self.max_threads)
+        if want == self.threads:
+            self._agreed_s = 0.0
+            return None
+        self._agreed_s = (self._agreed_s if want == self._asked else 0.0) + (t1 - t0)
+        self._asked = want
+        if self._agreed_s < AGREE_WINDOWS * self.window_s:
+            return None
+        self.threads, self._agreed_s = want, 0.0
+        self.set_threads(want)
+        change = ThreadChange(want, round(others, 3), round(t1 - self.start, 3))
+        self.changes.append(change)
+        return change
+
+
+def use_threads(threads: int) -> bool:
+    """Set torch's thread count to `threads`, or for 0 to every core this process may use; True for 0, when
+    training should then follow the free cores (the `--threads auto` and `daemon.trainer_threads = 0` rule)."""
+    torch.set_num_threads(threads or len(os.sched_getaffinity(0)))
+    return threads == 0
+
+
+@contextlib.contextmanager
+def adaptive_threads(enabled: bool) -> Iterator[ThreadTuner | None]:
+    """A tuner for the block (None when not enabled, or where it cannot read the machine); afterwards the
+    thread count is what it was before, so evaluation after training does not inherit a busy moment's count."""
+    before = torch.get_num_threads()
+    tuner = ThreadTuner.start_if_possible(before) if enabled else None
+    try:
+        yield tuner
+    finally:
+        if tuner is not None:
+            torch.set_num_threads(before)
