@@ -197,6 +197,9 @@ class DaemonConfig:
     trainer_launch: Literal["process", "systemd"] = "process"
     trainer_nice: int = _bounded(19, 0, 19, "CPU niceness of the trainer process")
     memory_budget_mb: int = _bounded(4096, 64, 1_000_000, "the trainer's peak resident memory")
+    # 0: as many as the cores other processes leave free, re-read every few seconds (train/threads.py);
+    # N: exactly N (bit-repeatable training, but beside a busy process N > 1 threads collapse)
+    trainer_threads: int = _bounded(0, 0, 256, "CPU threads of the trainer (0: follow the free cores)")
     gate_max_fpp: float = _bounded(5.0, 0.0, 100.0, "old classes' mAP_f may drop by at most this (points)")
     gate_min_new_map_f: float = _bounded(0.05, 0.0, 1.0, "each new class must reach this mAP_f")
     trial_min_agreement: float = _bounded(0.7, 0.0, 1.0, "old-class detections the new model must agree on")

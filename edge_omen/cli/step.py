@@ -20,6 +20,7 @@ from .. import durable
 from ..errors import OutputError, UsageError
 from .output import add_json_flag, emit, table
 from .signals import stop_on_signals
+from .threads import add_threads_flag
 
 NAME = "step"
 AUDIENCE = "engineer"
@@ -57,7 +58,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--memory-budget-mb", type=int, metavar="N", help="train with micro-batches and a smaller cache")
     p.add_argument("--workdir", type=Path, metavar="DIR", help="intermediate state (default OUT.work/)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    add_threads_flag(p)
     add_json_flag(p)
     p.set_defaults(func=cmd_step)
 
@@ -112,16 +113,15 @@ class _Bars:
 
 
 def cmd_step(args: argparse.Namespace) -> int:
-    import torch
-
     from ..config import load_config
     from ..continual.buffer import BufferEntry, buffer_label_source, read_buffer, write_manifest
     from ..continual.masks import masks_directory
     from ..continual.step import StepSpec, run_step
     from ..model.checkpoint import read_meta
     from ..store.labels import LabelSet, to_json
+    from ..train.threads import use_threads
 
-    torch.set_num_threads(max(1, args.threads))
+    adaptive = use_threads(args.threads)
     new_classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
     if not new_classes:
         raise UsageError("--classes is empty")
@@ -139,7 +139,7 @@ def cmd_step(args: argparse.Namespace) -> int:
         epochs_stage1=e1, epochs_stage2=e2, lr_scale=args.lr_scale, memory_budget_mb=args.memory_budget_mb,
         seed=args.seed, filter=args.filter, replay_strategy=args.replay_strategy,
         replay_fraction=args.replay_fraction, batch_size=args.batch_size, clip_length=args.clip_length,
-        segment=load_config(args.config, overrides=args.overrides).segment)
+        segment=load_config(args.config, overrides=args.overrides).segment, adaptive_threads=adaptive)
     stop = threading.Event()
     undo = stop_on_signals(stop)
     try:

@@ -23,6 +23,7 @@ from ..train.loop import TrainConfig
 from ..train.session import TrainRequest, run_training
 from .output import add_json_flag, emit
 from .signals import stop_on_signals
+from .threads import add_threads_flag
 
 NAME = "train"
 AUDIENCE = "researcher"
@@ -61,7 +62,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--image-size", metavar="HxW", help="model input size, e.g. 128x352")
     p.add_argument("--half", action="store_true", help="store float16 weights (half the size, for shipping)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    add_threads_flag(p)
     p.add_argument("--cache-mb", type=int, default=256, help="decoded-image cache (a memory budget may lower it)")
     p.add_argument("--micro-batch-size", type=int, default=0, metavar="N",
                    help="gradient accumulation: forward N clips at a time (same result; 0: the whole batch)")
@@ -121,16 +122,15 @@ def command_line(args: argparse.Namespace) -> list[str]:
                  "memory_budget_mb", "checkpoint_every", "assign_k", "nms_radius"):
         value = getattr(args, flag)
         if value is not None:
-            cmd += [f"--{flag.replace('_', '-')}", str(value)]
+            cmd += [f"--{flag.replace('_', '-')}", "auto" if flag == "threads" and value == 0 else str(value)]
     return cmd + (["--half"] if args.half else [])
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    import torch
-
     from ..train.distributed import init_from_env, shutdown
+    from ..train.threads import use_threads
 
-    torch.set_num_threads(max(1, args.threads))
+    adaptive = use_threads(args.threads)
     if args.batch_size < 1 or args.micro_batch_size < 0 or args.memory_budget_mb < 0 or args.checkpoint_every < 0:
         raise UsageError("--batch-size must be positive; --micro-batch-size, --memory-budget-mb and "
                          "--checkpoint-every must not be negative")
@@ -152,7 +152,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                       clip_length=args.clip_length, seed=args.seed, max_minutes=args.max_minutes,
                       snapshot_every_min=args.snapshot_every, clock=args.clock, micro_batch_size=args.micro_batch_size,
                       memory_budget_mb=args.memory_budget_mb, checkpoint_every=args.checkpoint_every,
-                      log_every=max(1, args.log_every), assign_k=args.assign_k)
+                      log_every=max(1, args.log_every), assign_k=args.assign_k, adaptive_threads=adaptive)
     dist = init_from_env()
     try:
         code = _train(args, classes, stages, cfg, dist)

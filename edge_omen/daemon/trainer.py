@@ -99,7 +99,8 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
                             replay_size=cfg.daemon.replay_size, epochs_stage1=t.get("epochs_stage1"),
                             epochs_stage2=t.get("epochs_stage2"), lr_scale=0.5 * t.get("lr_scale", 1.0),
                             memory_budget_mb=cfg.daemon.memory_budget_mb,
-                            new_labels=views.label_source(store, labelled) if labelled else None)
+                            new_labels=views.label_source(store, labelled) if labelled else None,
+                            adaptive_threads=cfg.daemon.trainer_threads == 0)
             progress = _Progress(jobs, job.id)
             result = run_step(spec, progress=progress, stop=stop)
             for ls in result.label_sets:
@@ -216,6 +217,9 @@ def main(cfg: Config, job_id: int | None) -> int:
         log.info("event=trainer_idle reason=no runnable job")
         return EXIT_OK
     durable.durable_unlink(ctl / STOP_FILE)
+    from ..train.threads import use_threads  # imports torch: not for a trainer that has nothing to do
+
+    use_threads(cfg.daemon.trainer_threads)  # 0: every core, then the step follows the free ones
     stop = threading.Event()
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     threading.Thread(target=_watch_stop_file, args=(ctl / STOP_FILE, stop), daemon=True).start()

@@ -39,12 +39,15 @@ def test_train_writes_a_checkpoint_with_provenance(trained, sample_dir):
 def test_train_json_lines(sample_dir, tmp_path, capsys):
     code, out, _ = run(capsys, "train", "--data", sample_dir / "seq0.mcap", sample_dir / "seq1.mcap", "--classes", "car",
                        "--out", tmp_path / "c.pt", "--model-preset", "tiny", "--stage", "1", "--epochs", "1",
-                       "--clip-length", "4", "--json", "--log", tmp_path / "log.jsonl")
+                       "--clip-length", "4", "--json", "--log", tmp_path / "log.jsonl", "--threads", "auto")
     assert code == 0
     records = [json.loads(line) for line in out.splitlines()]
     assert records[0]["event"] == "start" and records[-1]["event"] == "done"
     assert records[-1]["stages"] == [1] and records[-1]["classes"] == ["car"]
     assert len((tmp_path / "log.jsonl").read_text().splitlines()) == len(records) - 1
+    train = read_meta(tmp_path / "c.pt").train
+    assert train["config"]["adaptive_threads"] is True
+    assert train["command"][train["command"].index("--threads") + 1] == "auto"
 
 
 def test_stage_all_warms_the_encoder_up_first(sample_dir, tmp_path, capsys):
@@ -146,3 +149,7 @@ def test_bad_flags(sample_dir, tmp_path, capsys):
     code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt",
                        "--nms-radius", "-1")
     assert code == EXIT_USAGE and "--nms-radius" in err
+    for bad, why in (("many", "'many' is neither a thread count nor 'auto'"), ("-2", "give a positive count, or 'auto'")):
+        with pytest.raises(SystemExit) as e:  # argparse's own exit, after one usage line
+            run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt", "--threads", bad)
+        assert e.value.code == EXIT_USAGE and why in capsys.readouterr().err
