@@ -26,8 +26,8 @@ import torch.nn.functional as F
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.model_speed import _inputs, _targets  # noqa: E402
-from edge_omen.model import aggregation, load_checkpoint, shipped, sparse_drive, total_loss  # noqa: E402
+from bench.model_speed import _inputs, train_step  # noqa: E402
+from edge_omen.model import aggregation, load_checkpoint, shipped, sparse_drive  # noqa: E402
 
 
 def all_cameras_forward(self: aggregation.DeformableAggregation, feature: torch.Tensor, box: torch.Tensor,
@@ -77,15 +77,8 @@ def train_s(model: sparse_drive.SparseDrive, steps: int, batch: int) -> float:
     opt = torch.optim.AdamW(model.parameters(), lr=1e-5, weight_decay=1e-3, fused=True)
     times, state = [], None
     for i in range(steps + 2):
-        frame = _inputs(model.cfg, batch, 0.5 * i)
-        targets = [_targets(model.cfg, 20, 10 * i + r) for r in range(batch)]
         t = time.perf_counter()
-        out, state = model(frame, state)
-        loss, _ = total_loss(out, targets, with_motion=True)
-        loss.backward()
-        opt.step()
-        opt.zero_grad(set_to_none=True)
-        del out, loss
+        state = train_step(model, opt, state, i, batch)
         if i >= 2:
             times.append(time.perf_counter() - t)
     return statistics.median(times)

@@ -59,6 +59,20 @@ def _targets(cfg, n: int, seed: int):  # noqa: ANN001, ANN202
                    torch.ones(n, cfg.future_steps, dtype=torch.bool), torch.arange(1, n + 1))
 
 
+def train_step(model, opt, state, i: int, batch: int):  # noqa: ANN001, ANN201
+    """One optimiser step on random images with ~20 labels per keyframe; -> the next bank state."""
+    from edge_omen.model import total_loss
+
+    frame = _inputs(model.cfg, batch, 0.5 * i)
+    targets = [_targets(model.cfg, 20, 10 * i + r) for r in range(batch)]
+    out, state = model(frame, state)
+    loss, _ = total_loss(out, targets, with_motion=True)
+    loss.backward()
+    opt.step()
+    opt.zero_grad(set_to_none=True)
+    return state
+
+
 def child_infer(frames: int) -> dict:
     import torch
 

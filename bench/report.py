@@ -48,6 +48,8 @@ BENCHES = (
           quick=("--frames", "5", "--steps", "5")),
     Bench("aggregation_speed", "multi-view aggregation: the cameras that see, side by side, against every camera",
           quick=("--rounds", "1", "--steps", "3", "--frames", "3")),
+    Bench("thread_count", "training threads: fixed 2 / 1 / OMP PASSIVE against auto, alone and beside a busy core",
+          quick=("--rounds", "1", "--seconds", "5", "--settle", "30")),
     Bench("train_memory", "training with and without a memory budget: peak RSS and step time",
           quick=("--repeats", "1", "--keyframes", "8")),
     Bench("segment_speed", "segmenter latency per six-camera keyframe, OpenCV DNN against onnxruntime",

@@ -1,0 +1,116 @@
+"""Training throughput with a fixed thread count against the adaptive one (edge_omen/train/threads.py), on
+the machine alone and beside one process that keeps a core busy. Prints ONE JSON line.
+
+The trainer child runs as the vehicle runs it (SCHED_IDLE, nice 19: systemd/edge-omen-trainer.service)
+and trains the shipped base model at batch 2 (forward, losses, backward, AdamW) on random images; each
+setting warms up for `--settle` seconds (the adaptive count needs two 5 s windows to move), then counts
+optimiser steps for `--seconds`. Settings: 2 threads, 1 thread, 2 threads with OMP_WAIT_POLICY=PASSIVE
+(OpenMP's own answer to oversubscription), and auto, one after another in each condition, for `--rounds`
+rounds; the medians over rounds are printed.
+
+    .venv/bin/python bench/thread_count.py [--seconds 20] [--settle 30] [--rounds 2]   # ~15 minutes
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+HOG = "while True: pass\n"
+SETTINGS = {"fixed_2": ("2", {}), "fixed_1": ("1", {}), "passive_2": ("2", {"OMP_WAIT_POLICY": "PASSIVE"}),
+            "auto": ("auto", {})}
+
+
+def child(threads: str, settle: float, seconds: float) -> dict:
+    sys.path.insert(0, str(ROOT))
+    import torch
+
+    from bench.model_speed import train_step
+    from edge_omen.model import load_checkpoint, shipped
+    from edge_omen.train.threads import ThreadTuner
+
+    torch.set_num_threads(2 if threads == "auto" else int(threads))
+    tuner = ThreadTuner(2) if threads == "auto" else None
+    model, _, _ = load_checkpoint(shipped.base_model_path())
+    model = model.float().train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-5, weight_decay=1e-3, fused=True)
+    state, steps, t0, start = None, 0, None, time.monotonic()
+    i = 0
+    while True:
+        state = train_step(model, opt, state, i, 2)
+        i += 1
+        if tuner is not None:
+            tuner.poll()
+        now = time.monotonic()
+        if t0 is None and now - start >= settle:
+            t0, steps = now, 0
+        elif t0 is not None:
+            steps += 1
+            if now - t0 >= seconds:
+                break
+    return {"steps_per_s": steps / (time.monotonic() - t0), "threads_at_end": torch.get_num_threads(),
+            "changes_s": [c.at_s for c in tuner.changes] if tuner else []}
+
+
+def _idle_priority() -> None:
+    os.nice(19)
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+
+
+def run(setting: str, busy: bool, settle: float, seconds: float) -> dict:
+    threads, env = SETTINGS[setting]
+    hog = subprocess.Popen([sys.executable, "-c", HOG]) if busy else None
+    try:
+        res = subprocess.run([sys.executable, __file__, "--child", threads, "--settle", str(settle), "--seconds", str(seconds)],
+                             env={**os.environ, **env}, capture_output=True, text=True, check=True,
+                             preexec_fn=_idle_priority)
+    finally:
+        if hog is not None:
+            hog.kill()
+            hog.wait()
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=20.0, help="counted training per setting")
+    ap.add_argument("--rounds", type=int, default=2, help="alternations of all settings per condition")
+    ap.add_argument("--settle", type=float, default=30.0, help="training before counting starts")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        print(json.dumps(child(args.child, args.settle, args.seconds)))
+        return
+    if len(os.sched_getaffinity(0)) < 2:
+        sys.exit("bench/thread_count.py needs two CPUs this process may use")
+    out: dict = {"bench": "thread_count", "model": "shipped base car model", "batch_size": 2,
+                 "priority": "SCHED_IDLE, nice 19", "cpus": len(os.sched_getaffinity(0)), "rounds": args.rounds,
+                 "seconds": args.seconds, "settle_s": args.settle}
+    for condition, busy in (("alone", False), ("one_core_busy", True)):
+        rates: dict[str, list[float]] = {s: [] for s in SETTINGS}
+        for _ in range(args.rounds):
+            for setting in SETTINGS:
+                r = run(setting, busy, args.settle, args.seconds)
+                rates[setting].append(r["steps_per_s"])
+                if setting == "auto":
+                    out.setdefault(f"{condition}_auto_threads_at_end", []).append(r["threads_at_end"])
+                    out.setdefault(f"{condition}_auto_changes_at_s", []).append(r["changes_s"])
+        for setting, values in rates.items():
+            out[f"{condition}_{setting}_steps_per_s"] = round(statistics.median(values), 3)
+        best_fixed = max(out[f"{condition}_fixed_2_steps_per_s"], out[f"{condition}_fixed_1_steps_per_s"])
+        out[f"{condition}_auto_vs_best_fixed"] = round(out[f"{condition}_auto_steps_per_s"] / best_fixed, 3)
+        out[f"{condition}_auto_vs_fixed_2"] = round(out[f"{condition}_auto_steps_per_s"]
+                                                    / out[f"{condition}_fixed_2_steps_per_s"], 3)
+    out["load_avg_1m"] = round(os.getloadavg()[0], 2)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
