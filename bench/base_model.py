@@ -6,7 +6,9 @@ train 60 CPU-minutes from scratch (run 1), continue 60 more from run 1 with the 
 interrupted training continues from its resume file, so running it again picks up where it stopped.
 `--ship` copies run 2 to edge_omen/model/weights/base_car.pt and writes base_car.json beside it: the
 commands as they ran (from the checkpoints' own provenance), the minutes, the data and the scores that
-tests/model/test_shipped_base_model.py holds the file to. Prints ONE JSON line.
+tests/model/test_shipped_base_model.py holds the file to. Each run's optimiser steps per CPU-minute are
+printed against the shipped card's, with a warning below 90 %: the recipe is a CPU-time budget, so a
+slower CPU trains fewer steps (an Intel Xeon here made about half the AMD EPYC's). Prints ONE JSON line.
 
     .venv/bin/python bench/base_model.py --workdir DIR [--ship]    # about 3 hours here (2 cores)
 """
@@ -25,6 +27,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.report import machine  # noqa: E402
 from edge_omen.sim.generate import current_manifest  # noqa: E402
 
 WEIGHTS = ROOT / "edge_omen" / "model" / "weights"
@@ -75,10 +78,30 @@ def card(runs: list[Path], data_commands: list[str], eval_command: list[str], re
                     + [" ".join(eval_command)],
         "runs": [{k: m.train[k] for k in keep} for m in metas],
         "cpu_minutes": round(sum(m.train["cpu_minutes"] for m in metas), 1),
-        "machine": f"{os.cpu_count()} cores, no GPU",
+        "machine": f"{machine()['cpu']}, {os.cpu_count()} cores, no GPU",
         "validation": {"sim_generate": VAL_DATA, "preset": "surround", "sequences": report["sequences"]},
         "scores": report["summary"],
     }
+
+
+def pace(run: Path, index: int) -> dict[str, Any]:
+    """Optimiser steps per CPU-minute of a finished run against the shipped model's same run. The recipe
+    is a CPU-time budget, so a slower machine trains fewer steps and scores lower: say so before shipping."""
+    from edge_omen.model import shipped
+    from edge_omen.model.checkpoint import read_meta
+
+    t = read_meta(run).train
+    here = t["steps"] / max(t["cpu_minutes"], 1e-9)
+    card = shipped.base_model_card()
+    ref = card["runs"][index]
+    there = ref["steps"] / max(ref["cpu_minutes"], 1e-9)
+    ratio = here / there
+    if ratio < 0.9:
+        print(f"note: run {index + 1} trained {here:.0f} steps per CPU-minute here ({machine()['cpu']}), the shipped "
+              f"model's {there:.0f} ({card['machine']}): with the same CPU-minutes it saw {ratio:.0%} of the steps, "
+              "so expect lower scores than the shipped card's; compare them before --ship", file=sys.stderr)
+    return {"steps_per_cpu_minute": round(here, 1), "shipped_steps_per_cpu_minute": round(there, 1),
+            "pace_vs_shipped": round(ratio, 3)}
 
 
 def main() -> None:
@@ -94,6 +117,7 @@ def main() -> None:
           "--init", str(run1), "--nms-radius", NMS_RADIUS_M, "--half")
     eval_argv = ["eval", "--model", str(run2), "--data", str(w / "val"), "--classes", "car", "--json",
                  "--out", str(w / "eval.md")]
+    paces = [pace(run1, 0), pace(run2, 1)]
     report = json.loads(edge_omen(*eval_argv))
     shipped = run2
     if args.ship:
@@ -106,7 +130,8 @@ def main() -> None:
         (WEIGHTS / "base_car.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
     car = report["summary"]["car"]
     print(json.dumps({"bench": "base_model", "car_AP": round(car["AP"], 4), "car_mAP_f": round(car["mAP_f"], 4),
-                      "cpu_minutes": info["cpu_minutes"], "bytes": info["bytes"], "shipped": args.ship}))
+                      "cpu_minutes": info["cpu_minutes"], "bytes": info["bytes"], "runs": paces,
+                      "machine": info["machine"], "shipped": args.ship}))
 
 
 if __name__ == "__main__":
