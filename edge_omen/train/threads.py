@@ -127,7 +127,8 @@ class ThreadTuner:
 def use_threads(threads: int) -> bool:
     """Set torch's thread count to `threads`, or for 0 to every core this process may use; True for 0, when
     training should then follow the free cores (the `--threads auto` and `daemon.trainer_threads = 0` rule)."""
-    torch.set_num_threads(threads or len(os.sched_getaffinity(0)))
+    allowed = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    torch.set_num_threads(threads or allowed)
     return threads == 0
 
 
