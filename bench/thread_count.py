@@ -41,8 +41,7 @@ def child(threads: str, settle: float, seconds: float) -> dict:
     model, _, _ = load_checkpoint(shipped.base_model_path())
     model = model.float().train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-5, weight_decay=1e-3, fused=True)
-    state, steps, t0, start = None, 0, None, time.monotonic()
-    i = 0
+    state, i, counted, t0, start = None, 0, 0, None, time.monotonic()
     while True:
         state = train_step(model, opt, state, i, 2)
         i += 1
@@ -50,12 +49,12 @@ def child(threads: str, settle: float, seconds: float) -> dict:
             tuner.poll()
         now = time.monotonic()
         if t0 is None and now - start >= settle:
-            t0, steps = now, 0
+            t0 = now
         elif t0 is not None:
-            steps += 1
+            counted += 1
             if now - t0 >= seconds:
                 break
-    return {"steps_per_s": steps / (time.monotonic() - t0), "threads_at_end": torch.get_num_threads(),
+    return {"steps_per_s": counted / (time.monotonic() - t0), "threads_at_end": torch.get_num_threads(),
             "changes_s": [c.at_s for c in tuner.changes] if tuner else []}
 
 

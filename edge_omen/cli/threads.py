@@ -17,8 +17,8 @@ def _count(text: str) -> int:
     return n
 
 
-def add_threads_flag(p: argparse.ArgumentParser, default: int = 2) -> None:
-    p.add_argument("--threads", type=_count, default=default, metavar="N|auto",
-                   help=f"torch CPU threads (default {default}: bit-repeatable); auto (or 0): as many as the cores "
+def add_threads_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--threads", type=_count, default=2, metavar="N|auto",
+                   help="torch CPU threads (default 2: bit-repeatable); auto (or 0): as many as the cores "
                         "other processes leave free, re-read every few seconds, so a busy machine does not stall training")
 

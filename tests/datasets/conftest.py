@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
@@ -40,11 +39,12 @@ def exported(sim_files: list[Path], tmp_path_factory: pytest.TempPathFactory) ->
     return root
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def devkit() -> Path:
-    """The devkit environment's Python; the test is skipped, saying why, where there is none."""
+    """The devkit environment's Python; the test is skipped, saying why, where there is none (a configured
+    path that does not run is an error, not a skip). CI creates it (`make nuscenes-env`)."""
     py = devkit_python()
-    if py is None or not os.access(py, os.X_OK):
+    if py is None:
         pytest.skip(f"nuScenes devkit environment missing: run `make nuscenes-env` (creates .venv-nuscenes) "
                     f"or set {ENV_VAR}")
     return py

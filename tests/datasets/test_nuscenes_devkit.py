@@ -19,7 +19,7 @@ from edge_omen.cli import main
 from edge_omen.datasets.nuscenes import frames
 from edge_omen.datasets.nuscenes.check import check_export
 from edge_omen.datasets.nuscenes.classes import PAPER_CLASSES
-from edge_omen.datasets.nuscenes.devkit import ENV_VAR, devkit_python, run_devkit
+from edge_omen.datasets.nuscenes.devkit import ENV_VAR, run_devkit
 from edge_omen.datasets.nuscenes.images import ImageFit
 from edge_omen.datasets.nuscenes.importer import Importer, ImportSpec
 from edge_omen.datasets.nuscenes.official import official_splits
@@ -31,10 +31,7 @@ from nuscenes_helpers import SPLIT, VERSION, read_table, write_table
 
 
 @pytest.fixture(scope="module")
-def devkit_answers(exported: Path) -> list[Any]:
-    if devkit_python() is None:
-        pytest.skip(f"nuScenes devkit environment missing: run `make nuscenes-env` (creates .venv-nuscenes) "
-                    f"or set {ENV_VAR}")
+def devkit_answers(exported: Path, devkit: Path) -> list[Any]:
     return run_devkit(exported, VERSION, [{"task": "versions"}, {"task": "splits"}, {"task": "dump"}])
 
 
@@ -85,10 +82,8 @@ def test_import_of_the_export_holds_the_devkits_values(devkit_answers: list[Any]
 
 
 @pytest.fixture(scope="module")
-def parity(exported: Path, sim_files: list[Path], tmp_path_factory: pytest.TempPathFactory) -> Any:
+def parity(exported: Path, sim_files: list[Path], tmp_path_factory: pytest.TempPathFactory, devkit: Path) -> Any:
     """Every 5th annotation without points (the devkit drops those), imported, scored both ways."""
-    if devkit_python() is None:
-        pytest.skip(f"nuScenes devkit environment missing: run `make nuscenes-env` or set {ENV_VAR}")
     root = tmp_path_factory.mktemp("parity") / "data"
     shutil.copytree(exported, root)
     anns = read_table(root, "sample_annotation")
