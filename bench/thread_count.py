@@ -1,5 +1,6 @@
 """Training throughput with a fixed thread count against the adaptive one (edge_omen/train/threads.py), on
-the machine alone and beside one process that keeps a core busy. Prints ONE JSON line.
+the machine alone, beside one process that keeps a core busy, and under a cgroup CPU quota of one core
+(systemd's CPUQuota=100%; where this machine lets the bench make a cgroup). Prints ONE JSON line.
 
 The trainer child runs as the vehicle runs it (SCHED_IDLE, nice 19: systemd/edge-omen-trainer.service)
 and trains the shipped base model at batch 2 (forward, losses, backward, AdamW) on random images; each
@@ -8,22 +9,27 @@ optimiser steps for `--seconds`. Settings: 2 threads, 1 thread, 2 threads with O
 (OpenMP's own answer to oversubscription), and auto, one after another in each condition, for `--rounds`
 rounds; the medians over rounds are printed.
 
-    .venv/bin/python bench/thread_count.py [--seconds 20] [--settle 30] [--rounds 2]   # ~15 minutes
+    .venv/bin/python bench/thread_count.py [--seconds 20] [--settle 30] [--rounds 2]   # ~22 minutes
+        [--conditions alone,one_core_busy,quota_one_core]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
 import subprocess
 import sys
 import time
+import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 HOG = "while True: pass\n"
+CONDITIONS = ("alone", "one_core_busy", "quota_one_core")
 SETTINGS = {"fixed_2": ("2", {}), "fixed_1": ("1", {}), "passive_2": ("2", {"OMP_WAIT_POLICY": "PASSIVE"}),
             "auto": ("auto", {})}
 
@@ -34,10 +40,9 @@ def child(threads: str, settle: float, seconds: float) -> dict:
 
     from bench.model_speed import train_step
     from edge_omen.model import load_checkpoint, shipped
-    from edge_omen.train.threads import ThreadTuner
+    from edge_omen.train.threads import ThreadTuner, use_threads
 
-    torch.set_num_threads(2 if threads == "auto" else int(threads))
-    tuner = ThreadTuner(2) if threads == "auto" else None
+    tuner = ThreadTuner(torch.get_num_threads()) if use_threads(0 if threads == "auto" else int(threads)) else None
     model, _, _ = load_checkpoint(shipped.base_model_path())
     model = model.float().train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-5, weight_decay=1e-3, fused=True)
@@ -58,18 +63,54 @@ def child(threads: str, settle: float, seconds: float) -> dict:
             "changes_s": [c.at_s for c in tuner.changes] if tuner else []}
 
 
-def _idle_priority() -> None:
-    os.nice(19)
-    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+def _cpu_controller() -> tuple[Path, bool] | None:
+    """A cgroup directory this process may make children in with the cpu controller: (dir, is v2)."""
+    v2 = Path("/sys/fs/cgroup")
+    control = v2 / "cgroup.subtree_control"
+    if control.exists() and "cpu" in control.read_text().split():
+        return (v2, True) if os.access(v2, os.W_OK) else None
+    v1 = Path("/sys/fs/cgroup/cpu")
+    return (v1, False) if (v1 / "cpu.cfs_quota_us").exists() and os.access(v1, os.W_OK) else None
 
 
-def run(setting: str, busy: bool, settle: float, seconds: float) -> dict:
-    threads, env = SETTINGS[setting]
-    hog = subprocess.Popen([sys.executable, "-c", HOG]) if busy else None
+@contextlib.contextmanager
+def one_core_quota() -> Iterator[Path]:
+    """A fresh cgroup limited to one core's CPU time per 100 ms period; its cgroup.procs to join it."""
+    found = _cpu_controller()
+    if found is None:
+        raise RuntimeError("no writable cgroup cpu controller")
+    parent, v2 = found
+    group = parent / f"edge-omen-bench-{uuid.uuid4().hex[:8]}"
+    group.mkdir()
     try:
-        res = subprocess.run([sys.executable, __file__, "--child", threads, "--settle", str(settle), "--seconds", str(seconds)],
-                             env={**os.environ, **env}, capture_output=True, text=True, check=True,
-                             preexec_fn=_idle_priority)
+        if v2:
+            (group / "cpu.max").write_text("100000 100000")
+        else:
+            (group / "cpu.cfs_period_us").write_text("100000")
+            (group / "cpu.cfs_quota_us").write_text("100000")
+        yield group / "cgroup.procs"
+    finally:
+        group.rmdir()
+
+
+def _start_child(procs: Path | None):
+    """The child's preexec: into the quota's cgroup first (if any), then the trainer unit's priority."""
+    def start() -> None:
+        if procs is not None:
+            procs.write_text(str(os.getpid()))
+        os.nice(19)
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    return start
+
+
+def run(setting: str, condition: str, settle: float, seconds: float) -> dict:
+    threads, env = SETTINGS[setting]
+    hog = subprocess.Popen([sys.executable, "-c", HOG]) if condition == "one_core_busy" else None
+    try:
+        with one_core_quota() if condition == "quota_one_core" else contextlib.nullcontext() as procs:
+            res = subprocess.run([sys.executable, __file__, "--child", threads, "--settle", str(settle),
+                                  "--seconds", str(seconds)], env={**os.environ, **env}, capture_output=True,
+                                 text=True, check=True, preexec_fn=_start_child(procs))
     finally:
         if hog is not None:
             hog.kill()
@@ -82,6 +123,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0, help="counted training per setting")
     ap.add_argument("--rounds", type=int, default=2, help="alternations of all settings per condition")
     ap.add_argument("--settle", type=float, default=30.0, help="training before counting starts")
+    ap.add_argument("--conditions", default=",".join(CONDITIONS), help="comma-separated, of " + ", ".join(CONDITIONS))
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -89,14 +131,20 @@ def main() -> None:
         return
     if len(os.sched_getaffinity(0)) < 2:
         sys.exit("bench/thread_count.py needs two CPUs this process may use")
+    conditions = args.conditions.split(",")
+    if set(conditions) - set(CONDITIONS):
+        sys.exit(f"--conditions: unknown {sorted(set(conditions) - set(CONDITIONS))}; known: {', '.join(CONDITIONS)}")
+    if "quota_one_core" in conditions and _cpu_controller() is None:
+        print("bench/thread_count.py: no writable cgroup cpu controller here; skipping quota_one_core", file=sys.stderr)
+        conditions.remove("quota_one_core")
     out: dict = {"bench": "thread_count", "model": "shipped base car model", "batch_size": 2,
                  "priority": "SCHED_IDLE, nice 19", "cpus": len(os.sched_getaffinity(0)), "rounds": args.rounds,
                  "seconds": args.seconds, "settle_s": args.settle}
-    for condition, busy in (("alone", False), ("one_core_busy", True)):
+    for condition in conditions:
         rates: dict[str, list[float]] = {s: [] for s in SETTINGS}
         for _ in range(args.rounds):
             for setting in SETTINGS:
-                r = run(setting, busy, args.settle, args.seconds)
+                r = run(setting, condition, args.settle, args.seconds)
                 rates[setting].append(r["steps_per_s"])
                 if setting == "auto":
                     out.setdefault(f"{condition}_auto_threads_at_end", []).append(r["threads_at_end"])

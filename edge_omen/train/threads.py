@@ -12,6 +12,9 @@ others' load; the count is the number of cores it leaves at least 65 % free (one
 at most), changed once readings covering two windows in a row ask for it, so a short burst does not make
 it flap (a single step longer than that, as at 2 threads beside a busy core, is evidence enough).
 
+A CPU bandwidth limit on the trainer's cgroup (systemd's CPUQuota=, cpu_quota.py) caps the free cores the
+same way: a quota of 1.5 cores leaves at most 1.5 of them, whatever /proc/stat says.
+
 Changing the count changes the order of floating-point sums, so a run with a tuner is not bit-for-bit
 repeatable; runs that must be (tests of exact resume, recipes measured in CPU minutes) keep a fixed count.
 """
@@ -28,6 +31,8 @@ from pathlib import Path
 from typing import Callable
 
 import torch
+
+from .cpu_quota import cpu_quota_cores
 
 FREE_FRACTION = 0.65  # a core counts as free when at least this share of it is idle (the measured crossover)
 WINDOW_S = 5.0
@@ -61,9 +66,12 @@ def busy_seconds(cpus: set[int], stat: Path = Path("/proc/stat")) -> float:
     return total / tick
 
 
-def threads_for(cpus: int, others_cores: float, max_threads: int) -> int:
-    """The cores `others_cores` of load leaves at least FREE_FRACTION free, between 1 and max_threads."""
+def threads_for(cpus: int, others_cores: float, max_threads: int, quota_cores: float | None = None) -> int:
+    """The cores `others_cores` of load (and a cgroup quota, if any) leave at least FREE_FRACTION free,
+    between 1 and max_threads."""
     free = cpus - min(max(others_cores, 0.0), cpus)
+    if quota_cores is not None:
+        free = min(free, quota_cores)
     return max(1, min(max_threads, math.floor(free + 1 - FREE_FRACTION + 1e-9)))
 
 
@@ -74,9 +82,11 @@ class ThreadTuner:
     def __init__(self, max_threads: int, window_s: float = WINDOW_S, *, cpus: set[int] | None = None,
                  stat: Path = Path("/proc/stat"), clock: Callable[[], float] = time.monotonic,
                  process_cpu: Callable[[], float] = time.process_time,
-                 set_threads: Callable[[int], None] = torch.set_num_threads) -> None:
+                 set_threads: Callable[[int], None] = torch.set_num_threads,
+                 quota: Callable[[], float | None] = cpu_quota_cores) -> None:
         self.cpus = cpus if cpus is not None else os.sched_getaffinity(0)
-        self.max_threads = max(1, min(max_threads, len(self.cpus)))
+        self.quota_cores = quota()
+        self.max_threads = threads_for(len(self.cpus), 0.0, max_threads, self.quota_cores)
         self.window_s, self.stat = window_s, stat
         self.clock, self.process_cpu, self.set_threads = clock, process_cpu, set_threads
         self.threads = self.max_threads
@@ -109,7 +119,7 @@ class ThreadTuner:
         self._mark = now
         others = max(0.0, (busy1 - busy0) - (own1 - own0)) / max(t1 - t0, 1e-9)
         self.others_cores = others
-        want = threads_for(len(self.cpus), others, self.max_threads)
+        want = threads_for(len(self.cpus), others, self.max_threads, self.quota_cores)
         if want == self.threads:
             self._agreed_s = 0.0
             return None
@@ -125,10 +135,11 @@ class ThreadTuner:
 
 
 def use_threads(threads: int) -> bool:
-    """Set torch's thread count to `threads`, or for 0 to every core this process may use; True for 0, when
-    training should then follow the free cores (the `--threads auto` and `daemon.trainer_threads = 0` rule)."""
-    allowed = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    torch.set_num_threads(threads or allowed)
+    """Set torch's thread count to `threads`, or for 0 to every core this process may use (its affinity
+    mask, capped by its cgroup's CPU quota); True for 0, when training should then follow the free cores
+    (the `--threads auto` and `daemon.trainer_threads = 0` rule)."""
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    torch.set_num_threads(threads or threads_for(cpus, 0.0, cpus, cpu_quota_cores()))
     return threads == 0
 
 

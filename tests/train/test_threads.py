@@ -11,6 +11,7 @@ import torch
 from edge_omen.model.config import preset
 from edge_omen.train import ClipDataset, TrainConfig, build_model, train
 from edge_omen.train import threads as threads_mod
+from edge_omen.train.cpu_quota import cpu_quota_cores
 from edge_omen.train.loop import _Clock
 from edge_omen.train.threads import ThreadTuner, adaptive_threads, busy_seconds, threads_for, use_threads
 
@@ -50,7 +51,7 @@ class _Machine:
 
     def tuner(self, window_s=5.0):
         return ThreadTuner(2, window_s, cpus={0, 1}, stat=self.path, clock=lambda: self.t,
-                           process_cpu=lambda: self.own, set_threads=self.calls.append)
+                           process_cpu=lambda: self.own, set_threads=self.calls.append, quota=lambda: None)
 
 
 def test_the_tuner_drops_to_one_thread_beside_a_busy_process_and_comes_back(tmp_path):
@@ -183,6 +184,8 @@ def test_the_context_restores_the_count_and_gives_none_when_off():
 
 
 def test_auto_starts_from_every_allowed_core():
-    assert use_threads(0) is True and torch.get_num_threads() == len(os.sched_getaffinity(0))
+    quota = cpu_quota_cores()
+    allowed = len(os.sched_getaffinity(0)) if quota is None else threads_for(len(os.sched_getaffinity(0)), 0, 99, quota)
+    assert use_threads(0) is True and torch.get_num_threads() == allowed
     assert use_threads(1) is False and torch.get_num_threads() == 1
     use_threads(2)
