@@ -11,6 +11,10 @@ would choose it from the base data D^0 (variance of motion queries, with the bas
         [--new-class pedestrian] [--methods omen,forgetting] [--epochs 4,1] [--replay-size 30] [--work DIR]
         [--oracle D1_ALL/]
 
+A method may carry its own pseudo-label threshold, `omen@0.1` (default θ = 0.3, method.md): the paper's
+θ ablation, one row per threshold, each in its own work folder; `omen@auto` calibrates θ per old class on
+the replay buffer (edge_omen/continual/calibration.py).
+
 `--oracle` adds a diagnostic row: plain fine-tuning (no replay) on the same scenes with the old classes'
 *ground truth* standing in for the pseudo-labels, i.e. pseudo-labels of perfect recall and precision. The
 folder holds the same worlds as --new (same simulator seed) annotated for every class. The gap between it
@@ -108,7 +112,8 @@ def main() -> None:
     entries = read_manifest(manifest)
 
     rows = args.methods.split(",") + (["oracle"] if args.oracle else [])
-    for method in rows:
+    for row in rows:
+        method, _, theta = row.partition("@")
         t0 = time.monotonic()
         if method == "oracle":
             spec = StepSpec(model=args.model, new=[args.oracle], new_classes=(args.new_class,), replay=[],
@@ -117,19 +122,21 @@ def main() -> None:
         else:
             spec = StepSpec(model=args.model, new=[args.new], new_classes=(args.new_class,),
                             replay=[e.sequence for e in entries], replay_labels=buffer_label_source(entries, classes),
-                            workdir=args.work / method, method=method, segmenter=args.segmenter,
+                            workdir=args.work / row, method=method, segmenter=args.segmenter,
                             masks=masks_directory(args.masks) if args.masks else None, epochs_stage1=e1,
+                            theta=float(theta) if theta not in ("", "auto") else StepSpec.theta,
+                            calibrate_theta=theta == "auto",
                             epochs_stage2=e2, replay_size=args.replay_size, clip_length=args.clip_length)
         result = run_step(spec)
         step_s = time.monotonic() - t0
-        eval_file = args.work / f"{method}_eval.json"
+        eval_file = args.work / f"{row}_eval.json"
         if not eval_file.exists():
             eval_file.write_text(json.dumps(evaluate_model(load_checkpoint(result.checkpoint)[0], val, classes).to_dict(),
                                             default=str))
         after = _scores(json.loads(eval_file.read_text()), classes)
         drops = {c: None if after[c]["mAP_f"] is None or out["before"][c]["mAP_f"] is None
                  else round(out["before"][c]["mAP_f"] - after[c]["mAP_f"], 2) for c in old}
-        out[method] = {"after": after, "mAP_f_drop": drops, "phase_seconds": result.phase_seconds,
+        out[row] = {"after": after, "theta": result.theta or spec.theta, "mAP_f_drop": drops, "phase_seconds": result.phase_seconds,
                        "filter_stats": result.filter_stats, "step_wall_s": round(step_s, 1),
                        "buffer": {c: sum(b.cls == c for b in result.buffer) for c in classes},
                        "peak_rss_mb": result.peak_rss_mb}

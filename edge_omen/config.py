@@ -200,6 +200,10 @@ class DaemonConfig:
     # 0: as many as the cores other processes leave free, re-read every few seconds (train/threads.py);
     # N: exactly N (bit-repeatable training, but beside a busy process N > 1 threads collapse)
     trainer_threads: int = _bounded(0, 0, 256, "CPU threads of the trainer (0: follow the free cores)")
+    pseudo_label_theta: float = _bounded(0.3, 0.0, 0.99, "old-class detections above this become pseudo-labels")
+    # true: per old class, the θ that best separates the old model's detections on the labelled replay
+    # buffer (continual/calibration.py); pseudo_label_theta is then the fallback for a class it cannot tell
+    calibrate_theta: bool = False
     gate_max_fpp: float = _bounded(5.0, 0.0, 100.0, "old classes' mAP_f may drop by at most this (points)")
     gate_min_new_map_f: float = _bounded(0.05, 0.0, 1.0, "each new class must reach this mAP_f")
     trial_min_agreement: float = _bounded(0.7, 0.0, 1.0, "old-class detections the new model must agree on")

@@ -45,7 +45,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", choices=sorted(METHODS), default="omen")
     p.add_argument("--segmenter", type=Path, metavar="M.onnx", help="YOLO-seg ONNX (default: [segment] model)")
     p.add_argument("--masks", type=Path, metavar="DIR", help="precomputed masks: <sha256 or id>.npz per sequence")
-    p.add_argument("--theta", type=float, default=0.3, help="proposal score threshold")
+    p.add_argument("--theta", default="0.3", metavar="T|auto",
+                   help="proposal score threshold; auto: per old class, the one that separates the old model's "
+                        "detections on the replay buffer best (0.3 for a class the buffer has no labels of)")
     p.add_argument("--replay-size", type=int, default=30, help="sequences in the new buffer")
     p.add_argument("--replay-strategy", choices=STRATEGIES, help="ablation: buffer selection (default: the method's)")
     p.add_argument("--filter", action=argparse.BooleanOptionalAction, default=None,
@@ -61,6 +63,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_threads_flag(p)
     add_json_flag(p)
     p.set_defaults(func=cmd_step)
+
+
+def _theta(text: str) -> tuple[float, bool]:
+    """--theta -> (fixed θ or the fallback, calibrate)."""
+    if text == "auto":
+        return 0.3, True
+    try:
+        return float(text), False
+    except ValueError:
+        raise UsageError(f"--theta {text!r}: expected a number in [0, 1) or auto") from None
 
 
 def _epochs(text: str | None) -> tuple[int | None, int | None]:
@@ -129,13 +141,15 @@ def cmd_step(args: argparse.Namespace) -> int:
     if not out.parent.is_dir():
         raise OutputError(f"cannot write {out}: its directory does not exist", "create it first")
     e1, e2 = _epochs(args.epochs)
+    theta, calibrate = _theta(args.theta)
     old = read_meta(args.model).classes
     entries = read_buffer(args.replay)
     spec = StepSpec(
         model=args.model, new=list(args.new), new_classes=new_classes, replay=[e.sequence for e in entries],
         replay_labels=buffer_label_source(entries, [*old, *new_classes]) if entries else None,
         workdir=args.workdir or out.with_name(out.name + ".work"), method=args.method, segmenter=args.segmenter,
-        masks=masks_directory(args.masks) if args.masks else None, theta=args.theta, replay_size=args.replay_size,
+        masks=masks_directory(args.masks) if args.masks else None, theta=theta, calibrate_theta=calibrate,
+        replay_size=args.replay_size,
         epochs_stage1=e1, epochs_stage2=e2, lr_scale=args.lr_scale, memory_budget_mb=args.memory_budget_mb,
         seed=args.seed, filter=args.filter, replay_strategy=args.replay_strategy,
         replay_fraction=args.replay_fraction, batch_size=args.batch_size, clip_length=args.clip_length,
@@ -173,7 +187,7 @@ def cmd_step(args: argparse.Namespace) -> int:
               "label_sets": {k: str(v) for k, v in written.items()},
               "buffer_manifest": str(buffer_file) if buffer else None,
               "buffer": [b.to_json(out.parent) for b in buffer],
-              "filter_stats": result.filter_stats, "phase_seconds": result.phase_seconds,
+              "theta": result.theta, "filter_stats": result.filter_stats, "phase_seconds": result.phase_seconds,
               "peak_rss_mb": result.peak_rss_mb, "workdir": str(spec.workdir)}
     durable.atomic_write_json(out.with_name(out.stem + ".step.json"), report)
     emit(args, report, _text)
@@ -188,6 +202,8 @@ def _method_replay(name: str) -> str | None:
 
 def _text(r: dict[str, Any]) -> str:
     lines = [f"wrote {r['checkpoint']}: classes {','.join(r['classes'])} ({r['method']})"]
+    if r["theta"]:
+        lines.append("proposal θ: " + ", ".join(f"{c} {t:g}" for c, t in r["theta"].items()))
     if r["filter_stats"]:
         rows = [[c, *(s.get(k, 0) for k in ("proposals", "accepted", "zero_weighted", "skipped", "unfiltered"))]
                 for c, s in r["filter_stats"].items()]

@@ -1,7 +1,8 @@
 """Pseudo-label proposals for the old classes (method.md §1): the previous model over a new sequence.
 
 The model runs over every keyframe in time order (its instance bank tracks, so track ids are stable);
-detections scoring above theta are proposals. Each proposal carries two candidate futures:
+detections scoring above theta are proposals (one θ for every old class, or one per class: calibration.py).
+Each proposal carries two candidate futures:
 
 * `future`: the detected centres of the *same track id* at t+1..t+T (only keyframes where that track is
   again a proposal, i.e. above theta: **ours**), moved from that keyframe's ego frame into the ego frame
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import io
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
@@ -64,7 +66,7 @@ class FrameProposals:
 class SequenceProposals:
     sequence_id: str
     classes: tuple[str, ...]  # the old model's classes
-    theta: float
+    theta: dict[str, float]  # per class: the score a proposal had to exceed
     frames: tuple[FrameProposals, ...]
 
     @property
@@ -108,26 +110,34 @@ def with_future_detections(frames: list[FrameProposals], steps: int) -> list[Fra
     return out
 
 
-def propose(model: SparseDrive, path: str | os.PathLike[str], theta: float,
+def class_thresholds(theta: float | Mapping[str, float], classes: tuple[str, ...] | list[str]) -> dict[str, float]:
+    """One θ for every class, or a mapping that must name each of them; every θ in [0, 1)."""
+    out = {c: float(theta) for c in classes} if not isinstance(theta, Mapping) else {c: theta.get(c) for c in classes}
+    for c, t in out.items():
+        if t is None or not 0.0 <= t < 1.0:
+            raise BadInput(f"theta of class {c} must be in [0, 1), got {t}")
+    return out  # type: ignore[return-value]
+
+
+def propose(model: SparseDrive, path: str | os.PathLike[str], theta: float | Mapping[str, float],
             on_keyframe: Callable[[], None] | None = None) -> SequenceProposals:
-    """Run the (old) model over one sequence and keep its detections scoring above theta.
+    """Run the (old) model over one sequence and keep its detections scoring above their class's theta.
 
     `on_keyframe` is called after each keyframe (progress; it may raise to stop)."""
-    if not 0.0 <= theta < 1.0:
-        raise BadInput(f"theta {theta} must be in [0, 1)")
+    thetas = class_thresholds(theta, tuple(model.classes))
     reader = SequenceReader(path)
     steps = model.cfg.future_steps
-    tracker = Tracker(model, tuple(reader.meta.cameras), min_score=max(theta, model.cfg.track_threshold))
+    tracker = Tracker(model, tuple(reader.meta.cameras), min_score=max(min(thetas.values()), model.cfg.track_threshold))
     frames = []
     for kf in reader.keyframes(with_gt=False):
         preds, _ = tracker.step(kf, str(path))
-        keep = tuple(_from_prediction(p, steps) for p in preds if p.score > theta)  # preds: best first
+        keep = tuple(_from_prediction(p, steps) for p in preds if p.score > thetas[p.label])  # preds: best first
         frames.append(FrameProposals(kf.index, kf.timestamp_ns, kf.ego_pose.matrix(), keep))
         if on_keyframe:
             on_keyframe()
     if not frames:
         raise BadInput(f"{path} has no keyframes")
-    return SequenceProposals(reader.meta.sequence_id, tuple(model.classes), float(theta),
+    return SequenceProposals(reader.meta.sequence_id, tuple(model.classes), thetas,
                              tuple(with_future_detections(frames, steps)))
 
 
@@ -143,7 +153,7 @@ def save(sp: SequenceProposals, path: Path, keypoints: int, steps: int) -> None:
 
     arrays = {
         "format": np.array(FORMAT), "version": np.array(VERSION), "sequence_id": np.array(sp.sequence_id),
-        "classes": np.array(sp.classes, dtype=str), "theta": np.array(sp.theta),
+        "classes": np.array(sp.classes, dtype=str), "theta": np.array([sp.theta[c] for c in sp.classes], np.float64),
         "frame_index": np.array([f.index for f in sp.frames], np.int64),
         "frame_timestamp_ns": np.array([f.timestamp_ns for f in sp.frames], np.int64),
         "frame_pose": np.array([f.ego_pose for f in sp.frames], np.float64).reshape(-1, 4, 4),
@@ -184,6 +194,7 @@ def load(path: Path) -> SequenceProposals:
                 a["keypoints"][i], a["forecast"][i], a["future"][i], a["future_valid"][i]))
         frames = tuple(FrameProposals(int(a["frame_index"][k]), int(a["frame_timestamp_ns"][k]), a["frame_pose"][k],
                                       tuple(per_frame[k])) for k in range(len(per_frame)))
-        return SequenceProposals(str(a["sequence_id"]), classes, float(a["theta"]), frames)
+        theta = np.broadcast_to(a["theta"], (len(classes),))  # files before per-class θ hold one scalar
+        return SequenceProposals(str(a["sequence_id"]), classes, {c: float(t) for c, t in zip(classes, theta)}, frames)
     except (KeyError, IndexError, ValueError) as e:
         raise BadInput(f"{path}: malformed proposals file: {e!r}") from None

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -26,22 +27,24 @@ from ..store.labels import LabelSet
 MATCH_M = 2.0  # the detection metrics' middle threshold (0.5 / 1 / 2 / 4 m)
 
 
-def _match(labels: list[Any], gt: list[Any], match_m: float) -> list[bool]:
-    """Greedy by score: each label takes the nearest free ground-truth box of its class within match_m."""
-    taken = [False] * len(gt)
-    out = [False] * len(labels)
-    for i in sorted(range(len(labels)), key=lambda i: -(labels[i].score or 0.0)):
-        box = labels[i].box
+def greedy_match(found: Sequence[tuple[str, float, float, float]], truth: Sequence[tuple[str, float, float]],
+                 match_m: float = MATCH_M) -> list[int]:
+    """found (label, x, y, score), truth (label, x, y) -> per found item, the index of the object it took
+    (-1: none): greedy by descending score, each item the nearest free object of its class within match_m."""
+    taken = [False] * len(truth)
+    out = [-1] * len(found)
+    for i in sorted(range(len(found)), key=lambda i: -found[i][3]):
+        label, x, y, _ = found[i]
         best, best_d = -1, match_m
-        for j, g in enumerate(gt):
-            if taken[j] or g.label != box.label:
+        for j, (g_label, gx, gy) in enumerate(truth):
+            if taken[j] or g_label != label:
                 continue
-            d = math.hypot(g.center[0] - box.center[0], g.center[1] - box.center[1])
+            d = math.hypot(gx - x, gy - y)
             if d < best_d:
                 best, best_d = j, d
         if best >= 0:
             taken[best] = True
-            out[i] = True
+            out[i] = best
     return out
 
 
@@ -60,7 +63,8 @@ def filter_quality(sequences: dict[Path, LabelSet], match_m: float = MATCH_M,
             labels = list(ls.keyframes.get(kf.timestamp_ns, ()))
             if kf.gt_boxes is None:
                 raise BadInput(f"{path} has no ground truth (simulated sequences only)")
-            tp = _match(labels, list(kf.gt_boxes), match_m)
+            tp = [j >= 0 for j in greedy_match([(lab.box.label, lab.box.center[0], lab.box.center[1], lab.score or 0.0) for lab in labels],
+                                              [(g.label, g.center[0], g.center[1]) for g in kf.gt_boxes], match_m)]
             truth.update(g.label for g in kf.gt_boxes if _within(g.center, range_m))
             for lab, is_tp in zip(labels, tp):
                 c = counts.setdefault(lab.box.label, Counter())

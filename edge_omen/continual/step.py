@@ -47,6 +47,7 @@ from ..train.memory import peak_rss_mb, reset_peak_rss
 from ..train.sampler import ClipSampler
 from . import proposals as props
 from .buffer import BufferEntry, entry_from_json
+from .calibration import calibrate, thresholds
 from .labelsets import add_stats, pseudo_label_set
 from .masks import MaskSource, find_masks, segmenter_masks
 from .methods import Method, resolve
@@ -74,6 +75,7 @@ class StepSpec:
     segmenter: Path | None = None  # YOLO-seg ONNX; None: `segment.model` (the shipped one) unless masks
     masks: dict[str, Path] | None = None  # precomputed masks (masks.py layout), by sequence SHA-256 or id
     theta: float = 0.3
+    calibrate_theta: bool = False  # θ per old class from the old model on the buffer (calibration.py; ours)
     replay_size: int = 30
     epochs_stage1: int | None = None  # None: TrainConfig's (10)
     epochs_stage2: int | None = None  # None: TrainConfig's (2)
@@ -103,6 +105,7 @@ class StepResult:
     classes: list[str] = field(default_factory=list)
     method: str = ""
     peak_rss_mb: float = 0.0  # since run_step began (VmHWM restarted there)
+    theta: dict[str, float] = field(default_factory=dict)  # the proposal threshold each old class had
 
 
 # --- the work directory's state -----------------------------------------------------------------
@@ -156,7 +159,8 @@ def _fingerprint(spec: StepSpec, method: Method, model_sha: str) -> dict[str, An
             "masks": sorted(str(v) for v in (spec.masks or {}).values()), "theta": spec.theta,
             "replay_size": spec.replay_size, "epochs": [spec.epochs_stage1, spec.epochs_stage2],
             "lr_scale": spec.lr_scale, "seed": spec.seed, "replay_fraction": spec.replay_fraction,
-            "batch_size": spec.batch_size, "clip_length": spec.clip_length, "denoising_groups": spec.denoising_groups}
+            "batch_size": spec.batch_size, "clip_length": spec.clip_length, "denoising_groups": spec.denoising_groups,
+            **({"calibrate_theta": True} if spec.calibrate_theta else {})}  # absent when off: older work dirs resume
 
 
 def _file_id(sequence_id: str) -> str:
@@ -224,6 +228,8 @@ class _Step:
 def _open(spec: StepSpec, progress: Progress | None, stop: threading.Event | None) -> _Step:
     _validate(spec)
     method = resolve(spec.method, spec.filter, spec.replay_strategy)
+    if spec.calibrate_theta and method.pseudo_labels == "none":
+        raise UsageError(f"method {method.name} makes no pseudo-labels: there is no threshold to calibrate")
     if not Path(spec.model).is_file():
         raise InputMissing(spec.model, "previous model checkpoint")
     prev_meta = read_meta(spec.model)
@@ -256,7 +262,7 @@ def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: threadin
     buffer = _buffer(st, label_sets)
     return StepResult(st.work / "model.pt", [label_sets[p.resolve()] for p in st.new if p.resolve() in label_sets],
                       buffer, stats, {k: float(st.state.doc["seconds"][k]) for k in PHASES}, st.classes, st.method.name,
-                      round(peak_rss_mb(), 1))
+                      round(peak_rss_mb(), 1), dict(st.state.doc.get("theta") or {}))
 
 
 def pseudo_label_sets(spec: StepSpec, *, progress: Progress | None = None, stop: threading.Event | None = None
@@ -362,7 +368,8 @@ def _train(st: _Step, label_sets: dict[Path, LabelSet], stats: dict[str, dict[st
         hist = train_stage(model, data, stage_cfg(2, e2), plan, work / "stage2.resume.pt", teacher=teacher,
                            stop=st.stop, progress=lambda f: report("stage2", f)) if e2 else []
         train_info = {"kind": "step", "method": method.name, "init": str(spec.model), "init_sha256": st.model_sha,
-                      "new_classes": list(spec.new_classes), "classes": st.classes, "theta": spec.theta,
+                      "new_classes": list(spec.new_classes), "classes": st.classes,
+                      "theta": state.doc.get("theta") or spec.theta,
                       "replay_size": spec.replay_size, "replay_strategy": method.replay,
                       "replay_fraction": spec.replay_fraction, "filter": method.filter,
                       "base_lr": list(base_lr), "lr": list(lr), "epochs": [e1, e2], "batch_size": spec.batch_size,
@@ -434,23 +441,39 @@ def _merge(given: Any, pseudo: Any) -> dict[int, tuple[Any, ...]]:
 def _pseudo_label(st: _Step, files: dict[Path, Path]) -> None:
     model = load_checkpoint(st.spec.model)[0]
     with st.state.timed("pseudo_label"):
-        sizes = {p: _keyframes(p) for p in st.new}
+        calibrating = st.spec.calibrate_theta and "theta" not in st.state.doc
+        sizes = {p: _keyframes(p) for p in st.new + (st.replay if calibrating else [])}
         done, total = 0, max(1, sum(sizes.values()))
+
+        def tick() -> None:
+            nonlocal done
+            done += 1
+            st.report("pseudo_label", min(done / total, 1.0))
+            st.check_stop("pseudo-labelling")
+
+        thetas = _thresholds(st, model, tick)
         for p in st.new:
             if files[p].exists():
                 done += sizes[p]
                 continue
-
-            def tick() -> None:
-                nonlocal done
-                done += 1
-                st.report("pseudo_label", min(done / total, 1.0))
-                st.check_stop("pseudo-labelling")
-
-            sp = props.propose(model, p, st.spec.theta, tick)
+            sp = props.propose(model, p, thetas, tick)
             durable.make_dirs(files[p].parent)
             props.save(sp, files[p], model.cfg.num_points, model.cfg.future_steps)
     st.state.finish("pseudo_label")
+
+
+def _thresholds(st: _Step, model: SparseDrive, tick: Callable[[], None]) -> dict[str, float]:
+    """Each old class's proposal θ: the fixed one, or calibrated on the replay buffer once and kept in
+    step.json, so that a resumed step proposes with the thresholds it started with."""
+    if "theta" not in st.state.doc:
+        if st.spec.calibrate_theta:
+            choices = calibrate(model, st.replay, st.spec.replay_labels, st.old, st.spec.theta, tick)
+            st.state.doc["calibration"] = {c: t.to_json() for c, t in choices.items()}
+            st.state.doc["theta"] = thresholds(choices)
+        else:
+            st.state.doc["theta"] = props.class_thresholds(st.spec.theta, st.old)
+        st.state.save()
+    return dict(st.state.doc["theta"])
 
 
 def _keyframes(path: Path) -> int:

@@ -4,6 +4,7 @@
     omen:filter=off             OMEN without the segmenter filter
     omen:replay=random          another replay strategy (continual.replay.STRATEGIES)
     omen:theta=0.2              another proposal threshold
+    omen:theta=auto             θ per old class, calibrated on the replay buffer (continual.calibration)
     omen:buffer=12              another N_replay
 
 The row's text is also its folder name in the results and the work directory.
@@ -27,6 +28,7 @@ class Row:
     filter: bool | None = None  # None: the method's own
     replay_strategy: str | None = None
     theta: float | None = None
+    calibrate_theta: bool = False
     replay_size: int | None = None  # None: the size's N_replay
 
     def resolved(self) -> Method:
@@ -49,6 +51,8 @@ def parse_row(text: str) -> Row:
                 kw["filter"] = value == "on"
             elif key == "replay":
                 kw["replay_strategy"] = value
+            elif key == "theta" and value == "auto":
+                kw["calibrate_theta"] = True
             elif key == "theta":
                 kw["theta"] = float(value)
             else:
@@ -58,7 +62,9 @@ def parse_row(text: str) -> Row:
     if not re.fullmatch(r"[A-Za-z0-9.=:_-]+", text):
         raise UsageError(f"row {text!r} has characters a folder name should not have")
     row = Row(text, method, **kw)  # type: ignore[arg-type]
-    row.resolved()  # a toggle the method cannot take (a filter without pseudo-labels, replay for joint) fails here
+    m = row.resolved()  # a toggle the method cannot take (a filter without pseudo-labels, replay for joint) fails here
+    if row.calibrate_theta and m.pseudo_labels == "none":
+        raise UsageError(f"row {text!r}: {method} makes no pseudo-labels, so it has no θ to calibrate")
     return row
 
 

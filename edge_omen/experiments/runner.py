@@ -197,7 +197,8 @@ class _Runs:
         spec = StepSpec(model=init, new=new, new_classes=new_classes, replay=[e.sequence for e in replay],
                         replay_labels=buffer_label_source(replay, classes) if replay else None, workdir=work,
                         method=row.method, masks=self._masks(i) if method.filter else None,
-                        theta=StepSpec.theta if row.theta is None else row.theta, replay_size=self._buffer_size(row),
+                        theta=StepSpec.theta if row.theta is None else row.theta, calibrate_theta=row.calibrate_theta,
+                        replay_size=self._buffer_size(row),
                         epochs_stage1=sz.epochs[0], epochs_stage2=sz.epochs[1], clip_length=sz.clip_length,
                         seed=self.cfg.seed, filter=row.filter, replay_strategy=row.replay_strategy)
         result = run_step(spec, progress=self.bar.phase, stop=self.stop)

@@ -41,7 +41,7 @@ class LabelSet:
     sequence_id: str
     name: str
     classes: tuple[str, ...]  # the classes this set labels; its boxes are exactly of these classes
-    producer: dict[str, Any]  # e.g. {"kind": "pseudo", "model": "...", "theta": 0.3, "segmenter": "..."}
+    producer: dict[str, Any]  # e.g. {"kind": "pseudo", "model": "...", "theta": {"car": 0.3}, "segmenter": "..."}
     keyframes: dict[int, tuple[Label, ...]] = field(default_factory=dict)  # keyframe timestamp_ns -> labels
     version: int = 0  # assigned by the store when written
 

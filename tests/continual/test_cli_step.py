@@ -73,6 +73,8 @@ def test_two_chained_steps(world, confident_base, mask_dir, tmp_path, capsys):
     (["--masks", "{tmp}/nomasks"], EXIT_NO_INPUT, "masks directory not found"),
     (["--replay", "{tmp}/bad.json"], EXIT_BAD_INPUT, "not a replay buffer manifest"),
     (["--theta", "1.5"], EXIT_USAGE, "theta 1.5"),
+    (["--theta", "high"], EXIT_USAGE, "--theta 'high': expected a number in [0, 1) or auto"),
+    (["--theta", "auto", "--method", "forgetting"], EXIT_USAGE, "no threshold to calibrate"),
 ])
 def test_bad_input_is_one_line(world, confident_base, mask_dir, tmp_path, capsys, argv, code, message):
     (tmp_path / "bad.json").write_text('{"format": "something else"}')

@@ -65,7 +65,7 @@ def test_propose_keeps_detections_above_theta_and_saves_them(confident_base, new
     path = tmp_path / "p.npz"
     props.save(sp, path, model.cfg.num_points, model.cfg.future_steps)
     back = props.load(path)
-    assert back.sequence_id == sp.sequence_id and back.count == sp.count and back.theta == 0.3
+    assert back.sequence_id == sp.sequence_id and back.count == sp.count and back.theta == {c: 0.3 for c in model.classes}
     a, b = sp.frames[2].proposals[0], back.frames[2].proposals[0]
     assert (a.track_id, a.label, a.center) == (b.track_id, b.label, b.center)
     np.testing.assert_array_equal(a.keypoints, b.keypoints)

@@ -50,7 +50,7 @@ def test_every_method_gives_a_consistent_step(first_step, world, confident_base,
         for ls in r.label_sets:
             assert ls.classes == ("car",) and ls.name == "pseudo"
             p = ls.producer
-            assert (p["method"], p["theta"], p["model"]) == (method, 0.3, str(confident_base))
+            assert (p["method"], p["theta"], p["model"]) == (method, {"car": 0.3}, str(confident_base))
             assert p["model_sha256"] == file_sha256(confident_base) and p["model_classes"] == ["car"]
             assert p["future"] == ("forecasts" if method == "pl" else "detections")
             assert p["filter"] == ("masks" if m.filter else "none") and (p["masks"] is not None) == m.filter

@@ -71,9 +71,11 @@ def test_every_method_row_and_step_is_saved_with_finite_scores(tiny_run):
 
 def test_rows_and_their_toggles_are_checked():
     assert parse_row("omen:theta=0.2:replay=random") == Row("omen:theta=0.2:replay=random", "omen", None, "random", 0.2)
+    assert parse_row("pl:theta=auto") == Row("pl:theta=auto", "pl", calibrate_theta=True)
     for bad, why in (("sgd", "unknown method 'sgd'"), ("omen:filter=maybe", "filter='maybe' is not valid"),
                      ("omen:lr=1", "bad toggle 'lr=1'"), ("forgetting:filter=on", "no pseudo-labels to filter"),
-                     ("joint:replay=random", "it has no replay buffer"), ("omen:replay=best", "unknown replay strategy")):
+                     ("joint:replay=random", "it has no replay buffer"), ("omen:replay=best", "unknown replay strategy"),
+                     ("lwf:theta=auto", "no θ to calibrate")):
         with pytest.raises(UsageError, match=why):
             parse_row(bad)
     with pytest.raises(UsageError, match="distinct"):
