@@ -23,6 +23,8 @@ from .errors import ConfigError
 
 ENV_PREFIX = "EDGE_OMEN_"
 ENV_CONFIG_FILE = "EDGE_OMEN_CONFIG"
+# EDGE_OMEN_* variables that are not configuration keys (datasets/nuscenes/devkit.py's interpreter)
+ENV_NOT_CONFIG = (ENV_CONFIG_FILE, "EDGE_OMEN_NUSCENES_PYTHON")
 
 
 def _bounded(default: Any, lo: float | None = None, hi: float | None = None, doc: str = "") -> Any:
@@ -294,7 +296,7 @@ def _read_toml(path: Path) -> dict[str, dict[str, Any]]:
 def _env_layer(env: Mapping[str, str]) -> dict[str, dict[str, Any]]:
     layer: dict[str, dict[str, Any]] = {}
     for name, value in env.items():
-        if not name.startswith(ENV_PREFIX) or name == ENV_CONFIG_FILE:
+        if not name.startswith(ENV_PREFIX) or name in ENV_NOT_CONFIG:
             continue
         section, sep, key = name[len(ENV_PREFIX):].lower().partition("__")
         if not sep:

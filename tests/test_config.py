@@ -49,6 +49,8 @@ def test_bad_environment_and_flags():
         load_config(env={"EDGE_OMEN_SEQUENCE__DURATION_S": "x"})
     with pytest.raises(ConfigError, match="not of the form EDGE_OMEN_SECTION__KEY"):
         load_config(env={"EDGE_OMEN_DURATION": "3"})
+    # the devkit's interpreter variable is the nuScenes tools', not a config key
+    assert load_config(env={"EDGE_OMEN_NUSCENES_PYTHON": "/opt/nus/bin/python"}) == load_config(env={})
     with pytest.raises(ConfigError, match="not of the form section.key=value"):
         load_config(env={}, overrides=["duration=3"])
     with pytest.raises(ConfigError, match="a finite number"):
