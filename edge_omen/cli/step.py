@@ -65,10 +65,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_step)
 
 
-def _theta(text: str) -> tuple[float, bool]:
-    """--theta -> (fixed θ or the fallback, calibrate)."""
+def _theta(text: str, fallback: float) -> tuple[float, bool]:
+    """--theta -> (the fixed θ, or for auto the fallback of a class calibration cannot tell; calibrate)."""
     if text == "auto":
-        return 0.3, True
+        return fallback, True
     try:
         return float(text), False
     except ValueError:
@@ -141,7 +141,7 @@ def cmd_step(args: argparse.Namespace) -> int:
     if not out.parent.is_dir():
         raise OutputError(f"cannot write {out}: its directory does not exist", "create it first")
     e1, e2 = _epochs(args.epochs)
-    theta, calibrate = _theta(args.theta)
+    theta, calibrate = _theta(args.theta, StepSpec.theta)
     old = read_meta(args.model).classes
     entries = read_buffer(args.replay)
     spec = StepSpec(
