@@ -12,6 +12,7 @@ from typing import Any
 from ..config import load_config
 from ..metrics.classes import PROJECT_TO_AV2
 from ..packs.build import PayloadFile, build_pack, push
+from ..packs.content import check_content
 from ..packs.ingest import process, recover_interrupted
 from ..packs.keys import TrustStore
 from ..packs.manifest import NewClass
@@ -49,7 +50,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--epochs-stage2", type=int)
     b.add_argument("--no-compress", action="store_true", help="plain tar instead of tar.zst")
     b.set_defaults(func=cmd_build)
-    v = s.add_parser("verify", help="check a pack's signature, hashes and members against a trust store")
+    v = s.add_parser("verify", help="check a pack's signature, hashes, members and contents against a trust store, as a vehicle would")
     v.add_argument("pack", type=Path)
     v.add_argument("--trust", type=Path, help="directory of trusted *.pub keys (default: packs.trust_dir)")
     v.set_defaults(func=cmd_verify)
@@ -106,11 +107,12 @@ def cmd_verify(args: argparse.Namespace) -> int:
     trust = TrustStore((args.trust or cfg.packs.trust_dir).expanduser())
     with tempfile.TemporaryDirectory() as staging:
         vp = verify_pack(args.pack, trust, Path(staging), now_ns=time.time_ns(), limits=_limits(cfg))
+        check_content(vp.manifest, vp.staged)
         sequences = {p: SequenceReader(f).meta.sequence_id for p, f in vp.staged.items() if p.endswith(".mcap")}
     m = vp.manifest
     result = {"ok": True, "file_sha256": vp.file_sha256, **dataclasses.asdict(m), "sequence_ids": sequences}
     emit(args, result, lambda d: f"{args.pack}: OK — {d['kind']} pack {d['pack_id']} v{d['version']} from "
-         f"{d['issuer']}, for classes {d['classes']}, {len(d['files'])} files verified")
+         f"{d['issuer']}, for classes {d['classes']}, {len(d['files'])} files verified, contents checked")
     return 0
 
 

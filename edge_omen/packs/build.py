@@ -20,8 +20,9 @@ import zstandard
 from .. import durable
 from ..errors import BadInput, InputMissing
 from ..store.store import file_sha256
+from .content import check_content
 from .keys import key_id, load_private
-from .manifest import MANIFEST_NAME, SIGNATURE_NAME, FileEntry, Manifest, NewClass, parse
+from .manifest import MANIFEST_NAME, SIGNATURE_NAME, FileEntry, Manifest, NewClass, PackRejected, parse
 
 DAY_NS = 86_400 * 10**9
 ROLE_DIRS = {"model": "model", "segmenter": "segmenter", "train": "sequences", "replay": "replay",
@@ -38,8 +39,12 @@ class PayloadFile:
 def build_pack(out: str | os.PathLike[str], *, kind: str, pack_id: str, version: int, key: str | os.PathLike[str],
                classes: tuple[str, ...], files: list[PayloadFile], new_classes: tuple[NewClass, ...] = (),
                training: dict[str, float] | None = None, valid_days: float = 30.0, compress: bool = True,
-               created_ns: int | None = None) -> Manifest:
-    """Write a signed pack to `out` (atomically) and return its manifest."""
+               created_ns: int | None = None, check: bool = True) -> Manifest:
+    """Write a signed pack to `out` (atomically) and return its manifest.
+
+    First the vehicle's own checks run on the manifest and the source files (content.py), so a pack
+    every vehicle would refuse is never signed; `check=False` skips the content checks, to make the
+    packs a faulty or hostile builder would (the vehicle's tests)."""
     private = load_private(key)
     created = time.time_ns() if created_ns is None else created_ns
     entries, names = [], set()
@@ -56,7 +61,12 @@ def build_pack(out: str | os.PathLike[str], *, kind: str, pack_id: str, version:
                         created_ns=created, expires_ns=created + int(valid_days * DAY_NS), classes=tuple(classes),
                         new_classes=new_classes, files=tuple(entries), training=dict(training or {}))
     data = manifest.to_json()
-    parse(data)  # the vehicle's own checks, before anything is signed
+    try:
+        parse(data)
+        if check:
+            check_content(manifest, {e.path: f.src for f, e in zip(files, entries)})
+    except PackRejected as e:
+        raise BadInput(f"not building {out}: every vehicle would refuse it ({e.code}): {e.reason}", e.hint) from None
     signature = private.sign(data)
     out = Path(out)
     tmp = out.with_name(f".{out.name}{durable.TEMP_SUFFIX}")

@@ -1,8 +1,10 @@
 """Vehicle side, step two: check what a verified pack means, then take it in whole or not at all.
 
-Semantic checks: every sequence complete and readable, its annotations finite with positive sizes,
-its classes exactly the declared ones; the pack built for the classes the vehicle will have when it
-is processed (its taxonomy); a base pack's model holding the manifest's classes. Ingest is journalled
+Semantic checks: the payload's own (content.py: every sequence complete and readable, its
+annotations finite with positive sizes, its classes the declared ones; a base pack's model holding
+the manifest's classes), then the vehicle's: the pack built for the classes the vehicle will have
+when it is processed (its taxonomy), its sequences not clashing with ones held, its label sets'
+sequences present. Ingest is journalled
 in the catalog: the pack's row is 'ingesting' while files are added, and becomes 'queued' (the
 daemon's queue, in order) in one transaction at the end; a crash in between is rolled back at
 start-up (`recover_interrupted`) and the pack, still in the inbox, is processed again. A rejected
@@ -20,13 +22,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .. import durable
-from ..errors import BadInput, DiskError, EdgeOmenError
-from ..metrics.classes import AV2_CATEGORIES
+from ..errors import DiskError, EdgeOmenError
 from ..sequence.reader import SequenceReader
+from ..store.labels import LabelSet
 from ..store.labels import from_json as label_set_from_json
 from ..store.store import Store
+from .content import check_content
 from .keys import TrustStore
-from .manifest import Manifest, PackRejected
+from .manifest import PackRejected
 from .verify import IssuerState, Limits, VerifiedPack, verify_pack
 
 log = logging.getLogger("edge_omen.packs")
@@ -94,79 +97,23 @@ def process(pack: Path, store: Store, trust: TrustStore, quarantine_dir: Path, *
 
 
 def check(vp: VerifiedPack, store: Store) -> tuple[str, ...]:
-    """Everything a pack's content must satisfy; returns the vehicle's classes after it."""
+    """Everything a pack's content must satisfy on this vehicle; returns the vehicle's classes after it."""
     m = vp.manifest
-    have = expected_classes(store)
-    if m.kind == "base":
-        if m.new_classes:
-            raise PackRejected("malformed_manifest", "a base pack declares its classes in `classes`, not new_classes")
-        _check_model(vp)
-        allowed = set(m.classes)
-    else:
+    if m.kind != "base":
+        have = expected_classes(store)
         if have is None:
             raise PackRejected("not_provisioned", f"a {m.kind} pack needs a base pack first")
         if m.classes != have:
             raise PackRejected("wrong_taxonomy", f"built for classes {list(m.classes)}, the vehicle will have "
                                f"{list(have)}", "rebuild the pack for this vehicle's classes")
-        if m.kind == "class" and not m.new_classes:
-            raise PackRejected("malformed_manifest", "a class pack declares no new classes")
-        for c in m.new_classes:
-            if c.name in m.classes:
-                raise PackRejected("unknown_class", f"new class {c.name!r} is already one of the vehicle's")
-            if c.av2 not in AV2_CATEGORIES:
-                raise PackRejected("unknown_class", f"new class {c.name!r} maps to {c.av2!r}, not an av2 category")
-        allowed = {c.name for c in m.new_classes}
+    check_content(m, vp.staged)
     for f in m.files:
         if f.role in ("train", "replay", "validation"):
-            _check_sequence(vp.staged[f.path], f.path, allowed if m.kind != "base" else set(m.classes))
             _check_unique(vp.staged[f.path], f, store)
-    if m.kind == "labels":
-        for f in m.files_with("labels"):
-            _check_labels(vp.staged[f.path], f, store, allowed)
-    for f in m.files_with("masks"):
-        if f.sequence_sha256 is None:
-            raise PackRejected("malformed_manifest", f"{f.path}: masks must name their sequence's SHA-256")
+        elif f.role == "labels" and (f.sequence_sha256 is None or store.find_by_hash(f.sequence_sha256) is None):
+            raise PackRejected("missing_sequence", f"{f.path} labels sequence {f.sequence_sha256}, which this "
+                               f"vehicle does not have")
     return m.all_classes
-
-
-def _check_model(vp: VerifiedPack) -> None:
-    from ..model.checkpoint import read_meta
-
-    models = vp.manifest.files_with("model")
-    if len(models) != 1:
-        raise PackRejected("malformed_manifest", f"a base pack holds exactly one model, not {len(models)}")
-    try:
-        meta = read_meta(vp.staged[models[0].path])
-    except BadInput as e:
-        raise PackRejected("bad_model", f"{models[0].path}: {e}") from None
-    if tuple(meta.classes) != vp.manifest.classes:
-        raise PackRejected("wrong_taxonomy", f"the model's classes {meta.classes} differ from the manifest's "
-                           f"{list(vp.manifest.classes)}")
-
-
-def _check_sequence(path: Path, name: str, allowed: set[str]) -> None:
-    try:
-        reader = SequenceReader(path)
-        labelled = set(reader.meta.annotated_classes)
-        if not labelled <= allowed:
-            raise PackRejected("unknown_class", f"{name} is annotated for {sorted(labelled - allowed)}, which the "
-                               f"manifest does not declare")
-        for kf in reader.keyframes(with_images=False, with_gt=False):
-            for b in kf.boxes or ():
-                problems = b.problems()
-                if problems:
-                    raise PackRejected("bad_annotation", f"{name} keyframe {kf.index}, track {b.track_id}: "
-                                       + "; ".join(problems))
-                if b.label not in labelled:
-                    raise PackRejected("unknown_class", f"{name} keyframe {kf.index} has a {b.label!r} box, not among "
-                                       f"its annotated classes {sorted(labelled)}")
-        state = reader.scan_state
-    except PackRejected:
-        raise
-    except BadInput as e:
-        raise PackRejected("unreadable_sequence", f"{name}: {e}") from None
-    if state is None or not state.complete:
-        raise PackRejected("unreadable_sequence", f"{name} is torn ({state.tail_problem if state else 'unread'})")
 
 
 def _check_unique(path: Path, entry: object, store: Store) -> None:
@@ -176,22 +123,6 @@ def _check_unique(path: Path, entry: object, store: Store) -> None:
     if have is not None and have.content_sha256 != getattr(entry, "sha256"):
         raise PackRejected("conflict", f"{getattr(entry, 'path')} is sequence {seq_id}, which this vehicle already "
                            f"holds with other content", "sequence ids must be unique across the fleet")
-
-
-def _check_labels(path: Path, entry: object, store: Store, allowed: set[str]) -> None:
-    seq_hash = getattr(entry, "sequence_sha256")
-    if seq_hash is None or store.find_by_hash(seq_hash) is None:
-        raise PackRejected("missing_sequence", f"{getattr(entry, 'path')} labels sequence {seq_hash}, which this "
-                           f"vehicle does not have")
-    try:
-        ls = label_set_from_json(json.loads(path.read_text()), getattr(entry, "path"))
-    except (ValueError, UnicodeDecodeError) as e:
-        raise PackRejected("bad_annotation", f"{getattr(entry, 'path')} is not JSON: {e}") from None
-    except BadInput as e:
-        raise PackRejected("bad_annotation", str(e)) from None
-    if not set(ls.classes) <= allowed:
-        raise PackRejected("unknown_class", f"{getattr(entry, 'path')} labels {sorted(set(ls.classes) - allowed)}, "
-                           f"not declared as new classes")
 
 
 # --- ingest ------------------------------------------------------------------------------------------
@@ -222,8 +153,6 @@ def _ingest(vp: VerifiedPack, store: Store, classes: tuple[str, ...], now: int) 
             target = store.find_by_hash(f.sequence_sha256)  # type: ignore[arg-type]
             assert target is not None  # checked above
             ls = label_set_from_json(json.loads(src.read_text()), f.path)
-            from ..store.labels import LabelSet
-
             ls = LabelSet(sequence_id=target.id, name=f"pack-{m.pack_id}", classes=ls.classes,
                           producer={"kind": "pack", "pack_id": m.pack_id, "issuer": m.issuer, **ls.producer},
                           keyframes=ls.keyframes)

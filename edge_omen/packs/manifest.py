@@ -41,6 +41,7 @@ class PackRejected(VerificationError):
     def __init__(self, code: str, message: str, hint: str | None = None) -> None:
         super().__init__(f"pack rejected ({code}): {message}", hint)
         self.code = code
+        self.reason = message
 
 
 @dataclass(frozen=True)

@@ -6,11 +6,11 @@ import tarfile
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import zstandard
 
 from edge_omen import durable
+from edge_omen.errors import BadInput
 from edge_omen.packs.build import PayloadFile, build_pack, push
 from edge_omen.packs.ingest import expected_classes, process, recover_interrupted
 from edge_omen.packs.keys import TrustStore, load_private
@@ -234,10 +234,30 @@ def test_wrong_taxonomy(vehicle, world, tmp_path):
     refused(vehicle, class_pack(world, tmp_path / "x.pack", classes=("car", "pedestrian")), "wrong_taxonomy")
 
 
+def hostile_class_pack(world, out, code, **kw):
+    """A class pack our builder refuses to sign (naming `code`), made anyway as a faulty builder would."""
+    with pytest.raises(BadInput, match=rf"every vehicle would refuse it \({code}\)"):
+        class_pack(world, out, **kw)
+    assert not out.exists()
+    return class_pack(world, out, check=False, **kw)
+
+
 def test_unknown_class(vehicle, world, tmp_path):
     provision(vehicle, world, tmp_path)
     bus = (NewClass("bus", "BUS"),)  # declares bus, but the sequences are annotated for scooter
-    refused(vehicle, class_pack(world, tmp_path / "x.pack", new=bus), "unknown_class")
+    refused(vehicle, hostile_class_pack(world, tmp_path / "x.pack", "unknown_class", new=bus), "unknown_class")
+
+
+def test_a_new_class_the_vehicle_has_or_without_an_av2_category(vehicle, world, tmp_path):
+    provision(vehicle, world, tmp_path)
+    again = (NewClass("car", "REGULAR_VEHICLE"),)
+    err = refused(vehicle, hostile_class_pack(world, tmp_path / "car.pack", "unknown_class", new=again),
+                  "unknown_class")
+    assert "'car' is already one of the vehicle's" in str(err)
+    odd = (NewClass("scooter", "SCOOTER"),)
+    err = refused(vehicle, hostile_class_pack(world, tmp_path / "odd.pack", "unknown_class", new=odd),
+                  "unknown_class")
+    assert "'SCOOTER', not an av2 category" in str(err)
 
 
 def test_nan_box(vehicle, world, tmp_path):
@@ -258,7 +278,8 @@ def test_nan_box(vehicle, world, tmp_path):
                        '"visibility":1.0,"weight":1.0}]}') % kf.timestamp_ns
             w._add("/annotations", kf.timestamp_ns, nan_box.encode())
             w.write_keyframe(kf.timestamp_ns, kf.image_times_ns)
-    err = refused(vehicle, class_pack(world, tmp_path / "x.pack", files=[PayloadFile(bad, "train")]), "bad_annotation")
+    err = refused(vehicle, hostile_class_pack(world, tmp_path / "x.pack", "bad_annotation",
+                                              files=[PayloadFile(bad, "train")]), "bad_annotation")
     assert "sim-nan" in str(err) and "non-finite" in str(err)
 
 
@@ -267,7 +288,8 @@ def test_truncated_mcap_inside(vehicle, world, tmp_path):
     cut = tmp_path / "cut" / world["scooter"][0].name
     cut.parent.mkdir()
     cut.write_bytes(world["scooter"][0].read_bytes()[:-500])
-    refused(vehicle, class_pack(world, tmp_path / "x.pack", files=[PayloadFile(cut, "train")]), "unreadable_sequence")
+    refused(vehicle, hostile_class_pack(world, tmp_path / "x.pack", "unreadable_sequence",
+                                        files=[PayloadFile(cut, "train")]), "unreadable_sequence")
 
 
 def test_truncated_pack_file(vehicle, world, tmp_path):
