@@ -362,7 +362,8 @@ def _coerce(cls: type, f: dataclasses.Field[Any], value: Any, name: str, origin:
             raise bad("a finite number")
         lo, hi = f.metadata.get("min"), f.metadata.get("max")
         if (lo is not None and number < lo) or (hi is not None and number > hi):
-            raise bad(f"a value in [{lo}, {hi}]")
+            raise bad(f"a value in [{lo}, {hi}]" if lo is not None and hi is not None
+                      else f"at least {lo}" if lo is not None else f"at most {hi}")
         return number
     if hint is Path:
         if not isinstance(value, str) or not value:

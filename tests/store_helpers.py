@@ -3,7 +3,6 @@
 import os
 from pathlib import Path
 
-from edge_omen.sequence import format as fmt
 from edge_omen.sequence.sample import SAMPLE_START_NS, write_sample_sequence
 from edge_omen.store.store import Store
 

@@ -20,9 +20,9 @@ HELP = "the replay buffer: ls, show SEQ, export SEQ --out DIR (contact sheet and
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(NAME, description=HELP)
     s = p.add_subparsers(dest="buffer_command", required=True, metavar="SUBCOMMAND")
-    ls = s.add_parser("ls")
+    ls = s.add_parser("ls", help="the buffered sequences: the class and score each was chosen for, size, boxes")
     ls.set_defaults(func=cmd_ls)
-    show = s.add_parser("show")
+    show = s.add_parser("show", help="one buffered sequence: its path, the step that chose it, its label sets")
     show.add_argument("sequence")
     show.set_defaults(func=cmd_show)
     ex = s.add_parser("export", help="the sequence file, a contact sheet of its cameras and a bird's-eye view")
@@ -89,7 +89,7 @@ def cmd_show(args: argparse.Namespace) -> int:
     r |= {"objects": mix["classes"], "motion_profiles_12_steps": mix["profiles_12_steps"]}
     emit(args, r, lambda d: "\n".join(
         [f"{k}: {v}" for k, v in d.items() if k not in ("objects", "motion_profiles_12_steps")]
-        + [f"objects: " + ", ".join(f"{c} {v['boxes']} boxes / {v['tracks']} tracks" for c, v in d["objects"].items())]
+        + ["objects: " + ", ".join(f"{c} {v['boxes']} boxes / {v['tracks']} tracks" for c, v in d["objects"].items())]
         + [f"motion ({c}): static {p['static']:.0%}, linear {p['linear']:.0%}, non-linear {p['non-linear']:.0%}"
            for c, p in d["motion_profiles_12_steps"].items()]))
     return 0

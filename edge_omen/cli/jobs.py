@@ -16,9 +16,9 @@ HELP = "incremental steps: ls, show, cancel"
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(NAME, description=HELP)
     s = p.add_subparsers(dest="jobs_command", required=True, metavar="SUBCOMMAND")
-    ls = s.add_parser("ls")
+    ls = s.add_parser("ls", help="every incremental step: pack, state, phase, progress, attempts, model")
     ls.set_defaults(func=cmd_ls)
-    show = s.add_parser("show")
+    show = s.add_parser("show", help="one step: every field of its record (result and error included)")
     show.add_argument("job", type=int)
     show.set_defaults(func=cmd_show)
     cancel = s.add_parser("cancel", help="give up a queued or preempted step (a running one: stop it first)")

@@ -124,7 +124,7 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
                  "noise_rng": noise.get_state()}
         save_checkpoint(resume, model, CheckpointMeta([], {}, stages=[stage]), extra=extra)
 
-    with adaptive_threads(cfg.adaptive_threads) as tuner:
+    with adaptive_threads(cfg.adaptive_threads):
         thread_changes: list[ThreadChange] = []
         while epoch < cfg.epochs:
             while bi < len(batches[epoch]):

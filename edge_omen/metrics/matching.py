@@ -58,7 +58,6 @@ def greedy_match(pred_frame: np.ndarray, pred_xy: np.ndarray, order: np.ndarray,
     rank = np.empty(P, dtype=np.int64)
     rank[by_frame] = np.arange(P) - first[lf_in_order[by_frame]]
     thr = np.asarray(thresholds, dtype=np.float64)[:, None]
-    cfg = np.arange(C)[:, None]
     for r in range(int(rank.max()) + 1):
         at = order[rank == r]  # (n,) one prediction per frame
         lf = pred_local[at]

@@ -19,7 +19,6 @@ from edge_omen.model.checkpoint import read_meta
 from edge_omen.packs import keys
 from edge_omen.packs.build import PayloadFile, build_pack, push
 from edge_omen.packs.manifest import NewClass
-from edge_omen.sequence.reader import SequenceReader
 from edge_omen.sim.generate import DatasetSpec, generate_dataset
 from edge_omen.sim.rig import preset as sim_preset
 from edge_omen.store.store import file_sha256

@@ -17,7 +17,7 @@ from edge_omen.datasets.nuscenes.images import ImageFit
 from edge_omen.datasets.nuscenes.importer import Importer, ImportSpec
 from edge_omen.datasets.nuscenes.tables import load_tables
 from edge_omen.datasets.nuscenes.velocity import box_velocity
-from edge_omen.errors import BadInput, InputMissing, UsageError
+from edge_omen.errors import BadInput, UsageError
 from edge_omen.sequence.reader import SequenceReader, read_keyframes
 from nuscenes_helpers import VERSION, read_table, write_table
 

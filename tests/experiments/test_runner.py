@@ -99,7 +99,7 @@ def test_the_report_has_every_table_and_its_numbers(tiny_run, tmp_path):
         assert rep.fpp(exp, m) == pytest.approx(100 * (base_car - exp.methods[m][-1].summary["car"]["mAP_f"]))
     joint_total = sum(exp.methods["joint"][0].phase_seconds.values())
     omen_total = sum(exp.methods["omen"][0].phase_seconds.values())
-    assert f"| 1 | OMEN | 3 | " in text and f"| {omen_total / joint_total:.2f} |" in text
+    assert "| 1 | OMEN | 3 | " in text and f"| {omen_total / joint_total:.2f} |" in text
     assert [p.name for p in pictures] == ["results-per-class-tiny-seed0-omen.png", "results-per-class-tiny-seed0-forgetting.png"]
     assert all(cv2.imread(str(p)).shape[0] > 200 for p in pictures)
 

@@ -1,8 +1,6 @@
 """Checkpoints load safely and exactly; decoded predictions are well-formed (modes sorted by score)."""
 
-import io
 import pickle
-import zipfile
 
 import numpy as np
 import pytest
