@@ -14,6 +14,7 @@ from ..model.checkpoint import load_checkpoint
 from ..model.inference import DEFAULT_MIN_SCORE
 from ..train.data import build_index, find_sequences, frame_targets
 from ..train.evaluation import evaluate_model, predict_sequences
+from .arguments import class_list
 from .output import add_json_flag, emit, table
 
 NAME = "eval"
@@ -30,7 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                             "DIRs: runs each continued (--init) from the one before, minutes added up")
     p.add_argument("--curve", type=Path, metavar="PNG", help="with --snapshots: draw AP and mAP_f against minutes")
     p.add_argument("--data", nargs="+", required=True, metavar="DIR_OR_FILE", help="sequence directories or files")
-    p.add_argument("--classes", help="comma-separated classes to score (default: the model's)")
+    p.add_argument("--classes", type=class_list, help="comma-separated classes to score (default: the model's)")
     p.add_argument("--out", type=Path, metavar="REPORT.md", help="write a Markdown report")
     p.add_argument("--pictures", type=Path, metavar="DIR", help="write a few bird's-eye-view PNGs here")
     p.add_argument("--min-score", type=float, default=DEFAULT_MIN_SCORE, help="lowest detection score scored")
@@ -52,7 +53,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         return _curve(args)
     model, meta, _ = load_checkpoint(args.model)
     paths = find_sequences(args.data)
-    classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else list(model.classes)
+    classes = list(args.classes) if args.classes else list(model.classes)
     preds = predict_sequences(model, paths, args.min_score, nms_radius_m=args.nms_radius)
     report = evaluate_model(model, paths, classes, predictions=preds)
     pictures = _pictures(args.pictures, paths, preds, classes) if args.pictures else []
@@ -72,7 +73,7 @@ def _curve(args: argparse.Namespace) -> int:
     from ..train import curve
 
     runs = [curve.snapshot_paths(d) for d in args.snapshots]
-    classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else read_meta(runs[0][0]).classes
+    classes = list(args.classes) if args.classes else read_meta(runs[0][0]).classes
     data = find_sequences(args.data)
     rows = curve.continued([curve.score_snapshots(p, data, classes, nms_radius_m=args.nms_radius) for p in runs])
     if args.out:

@@ -18,6 +18,7 @@ from ..packs.keys import TrustStore
 from ..packs.manifest import NewClass
 from ..packs.verify import Limits, verify_pack
 from ..sequence.reader import SequenceReader
+from .arguments import class_list
 from .output import add_json_flag, emit
 
 NAME = "pack"
@@ -34,7 +35,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--out", type=Path, required=True)
     b.add_argument("--id", dest="pack_id", required=True, help="pack id (letters, digits, '-', '_', '.')")
     b.add_argument("--version", type=int, required=True, help="per-issuer version; must exceed the last accepted")
-    b.add_argument("--classes", required=True, help="the vehicle's classes, in order (base: the model's)")
+    b.add_argument("--classes", required=True, type=class_list, help="the vehicle's classes, in order (base: the model's)")
     b.add_argument("--new-class", dest="new_classes", action="append", default=[], metavar="NAME[=AV2]",
                    help="a class this pack adds (repeatable); its av2 category defaults to the project map")
     b.add_argument("--model", type=Path, help="base: the model checkpoint")
@@ -89,7 +90,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     training = {k: v for k, v in (("epochs_stage1", args.epochs_stage1), ("epochs_stage2", args.epochs_stage2))
                 if v is not None}
     m = build_pack(args.out, kind=args.kind, pack_id=args.pack_id, version=args.version, key=args.key,
-                   classes=tuple(c for c in args.classes.split(",") if c), files=files, new_classes=tuple(new),
+                   classes=args.classes, files=files, new_classes=tuple(new),
                    training=training, valid_days=args.valid_days, compress=not args.no_compress)
     result = {"pack": str(args.out), "bytes": args.out.stat().st_size, **dataclasses.asdict(m)}
     emit(args, result, lambda d: f"built {d['pack']} ({d['kind']} pack {d['pack_id']} v{d['version']}, "

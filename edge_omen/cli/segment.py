@@ -11,6 +11,7 @@ from typing import Any
 from ..config import load_config
 from ..durable import atomic_write
 from ..errors import BadInput, OutputError, UsageError
+from .arguments import class_list
 from .output import add_json_flag, emit, table
 
 NAME = "segment"
@@ -30,7 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     run = s.add_parser("run", help="segment a sequence's keyframes: counts per camera, overlay PNGs")
     run.add_argument("--model", type=Path, help="ONNX file (default: segment.model)")
     run.add_argument("--sequence", type=Path, required=True, metavar="FILE")
-    run.add_argument("--classes", help="comma-separated class names to return (default: all the model knows)")
+    run.add_argument("--classes", type=class_list, help="comma-separated class names to return (default: all the model knows)")
     run.add_argument("--out", type=Path, metavar="DIR", help="write one overlay PNG per keyframe and camera here")
     run.add_argument("--runtime", choices=("opencv", "onnxruntime"), help="default: segment.runtime")
     run.add_argument("--keyframes", type=int, metavar="N", help="only the first N keyframes")
@@ -129,7 +130,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError("--keyframes must be at least 1")
     cfg = _settings(args)
     seg = OnnxSegmenter.from_config(cfg)
-    classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else list(seg.vocabulary)
+    classes = list(args.classes) if args.classes else list(seg.vocabulary)
     if not classes:
         raise UsageError("--classes names no class", f"the model knows: {', '.join(seg.vocabulary)}")
     reader = SequenceReader(args.sequence)

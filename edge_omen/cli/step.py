@@ -18,6 +18,7 @@ from typing import Any
 
 from .. import durable
 from ..errors import OutputError, UsageError
+from .arguments import class_list
 from .output import add_json_flag, emit, table
 from .signals import stop_on_signals
 from .threads import add_threads_flag
@@ -38,7 +39,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", type=Path, required=True, metavar="PREV", help="the previous checkpoint")
     p.add_argument("--new", nargs="+", type=Path, required=True, metavar="DATA",
                    help="this step's sequences (folders or files), annotated for the new classes")
-    p.add_argument("--classes", required=True, metavar="NEW[,...]", help="the new classes, comma-separated")
+    p.add_argument("--classes", required=True, type=class_list, metavar="NEW[,...]", help="the new classes, comma-separated")
     p.add_argument("--replay", nargs="+", type=Path, metavar="BUFFER",
                    help="the replay buffer: a manifest (OUT.buffer.json of the last step) or sequence folders/files")
     p.add_argument("--out", type=Path, required=True, metavar="NEW_CKPT", help="the new checkpoint to write")
@@ -134,9 +135,7 @@ def cmd_step(args: argparse.Namespace) -> int:
     from ..train.threads import use_threads
 
     adaptive = use_threads(args.threads)
-    new_classes = tuple(c.strip() for c in args.classes.split(",") if c.strip())
-    if not new_classes:
-        raise UsageError("--classes is empty")
+    new_classes = args.classes
     out: Path = args.out
     if not out.parent.is_dir():
         raise OutputError(f"cannot write {out}: its directory does not exist", "create it first")

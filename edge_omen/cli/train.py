@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import threading
 from pathlib import Path
@@ -21,6 +22,7 @@ from ..model.config import PRESETS, ModelConfig, preset
 from ..train.distributed import Dist
 from ..train.loop import TrainConfig
 from ..train.session import TrainRequest, run_training
+from .arguments import class_list
 from .output import add_json_flag, emit
 from .signals import stop_on_signals
 from .threads import add_threads_flag
@@ -35,7 +37,7 @@ DEFAULTS = TrainConfig()
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(NAME, description=HELP)
     p.add_argument("--data", nargs="+", required=True, metavar="DIR_OR_FILE", help="sequence directories or files")
-    p.add_argument("--classes", required=True, help="comma-separated, in model order (e.g. car,pedestrian)")
+    p.add_argument("--classes", required=True, type=class_list, help="comma-separated, in model order (e.g. car,pedestrian)")
     p.add_argument("--out", type=Path, required=True, metavar="CKPT", help="checkpoint to write")
     p.add_argument("--init", type=Path, metavar="CKPT", help="start from this checkpoint (new classes are appended)")
     p.add_argument("--stage", choices=("0", "1", "2", "both", "all"), default="both",
@@ -116,7 +118,7 @@ def model_config_from_args(args: argparse.Namespace) -> ModelConfig:
 
 def command_line(args: argparse.Namespace) -> list[str]:
     """The run as a complete command (every option spelled out), for the checkpoint's provenance."""
-    cmd = ["edge-omen", "train", "--data", *map(str, args.data), "--classes", args.classes, "--out", str(args.out)]
+    cmd = ["edge-omen", "train", "--data", *map(str, args.data), "--classes", ",".join(args.classes), "--out", str(args.out)]
     for flag in ("init", "stage", "stage0_epochs", "stage0_share", "epochs", "lr", "batch_size", "clip_length",
                  "max_minutes", "clock", "snapshot_every", "model_preset", "model_config", "image_size", "seed", "threads", "cache_mb", "micro_batch_size",
                  "memory_budget_mb", "checkpoint_every", "assign_k", "nms_radius"):
@@ -134,9 +136,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.batch_size < 1 or args.micro_batch_size < 0 or args.memory_budget_mb < 0 or args.checkpoint_every < 0:
         raise UsageError("--batch-size must be positive; --micro-batch-size, --memory-budget-mb and "
                          "--checkpoint-every must not be negative")
-    classes = [c.strip() for c in args.classes.split(",") if c.strip()]
-    if not classes:
-        raise UsageError("--classes is empty")
+    classes = list(args.classes)
     if args.nms_radius is not None and not args.nms_radius >= 0:
         raise UsageError(f"--nms-radius must be at least 0, got {args.nms_radius:g}")
     if args.assign_k < 1:
@@ -146,6 +146,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                          f"{args.stage0_epochs} and {args.stage0_share:g}")
     e1, e2 = _pair(args.epochs, int, "epochs")
     lr1, lr2 = _pair(args.lr, float, "lr", second=lambda v: v / 2)
+    if min(e1, e2) < 1 or not (math.isfinite(lr1) and math.isfinite(lr2) and lr1 > 0 and lr2 > 0):
+        raise UsageError(f"--epochs must be at least 1 and --lr positive, got {args.epochs} and {args.lr}")
     stages = {"0": [0], "1": [1], "2": [2], "both": [1, 2], "all": [0, 1, 2]}[args.stage]
     cfg = TrainConfig(epochs_stage0=args.stage0_epochs, stage0_time_share=args.stage0_share, epochs_stage1=e1,
                       epochs_stage2=e2, lr_stage1=lr1, lr_stage2=lr2, batch_size=args.batch_size,

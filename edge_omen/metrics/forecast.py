@@ -52,6 +52,8 @@ class ForecastSettings:
             raise BadInput(f"top_k {self.top_k} is not supported", "av2 defines top_k 1 and 5 only")
         if not isinstance(self.horizon_steps, int) or self.horizon_steps < 1:
             raise BadInput(f"horizon_steps {self.horizon_steps!r} must be a positive integer")
+        if not self.max_range_m > 0:  # NaN too
+            raise BadInput(f"max_range_m {self.max_range_m} must be positive (metres from the ego)")
         if self.scaling not in ("horizon", "time"):
             raise BadInput(f"unknown tolerance scaling {self.scaling!r}", "use 'horizon' or 'time'")
         if self.prediction_scalar not in ("modes", "steps"):

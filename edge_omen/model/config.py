@@ -74,6 +74,8 @@ class ModelConfig:
         return cls(**kw)
 
     def validate(self) -> None:
+        if self.image_height < 1 or self.image_width < 1:
+            raise BadInput(f"the image size must be positive, got {self.image_height}x{self.image_width}")
         if self.embed_dim % self.num_heads:
             raise BadInput(f"embed_dim {self.embed_dim} must be divisible by num_heads {self.num_heads}")
         if self.fpn_channels % self.num_groups:
