@@ -60,7 +60,7 @@ class Jobs:
     def get(self, job_id: int) -> Job:
         r = self.cat.db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
         if r is None:
-            raise InputMissing(job_id, "job")
+            raise InputMissing(job_id, "job", "`edge-omen jobs ls` lists them")
         return Job.from_row(r)
 
     def all(self) -> list[Job]:

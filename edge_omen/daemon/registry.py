@@ -69,7 +69,7 @@ class Registry:
         try:
             d = json.loads(path.read_text())
         except FileNotFoundError:
-            raise InputMissing(version, "model version") from None
+            raise InputMissing(version, "model version", "`edge-omen model ls` lists them") from None
         except ValueError as e:
             raise BadInput(f"{path} is not valid JSON: {e}") from None
         d["classes"] = tuple(d["classes"])

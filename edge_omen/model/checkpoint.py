@@ -31,6 +31,7 @@ from .sparse_drive import SparseDrive
 
 FORMAT = "edge-omen-model"
 VERSION = 1
+ZIP_MAGIC = b"PK\x03\x04"
 
 
 @dataclass
@@ -71,6 +72,11 @@ def _read(path: str | os.PathLike[str]) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise InputMissing(path, "model checkpoint")
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if head != ZIP_MAGIC:  # torch.save's archive; a legacy pickle or anything else is refused unread
+        raise BadInput(f"{path} is not an {FORMAT} checkpoint (not a torch zip archive: it starts with {head!r})",
+                       "pass a checkpoint written by edge-omen train or step")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # torch warns about foreign pickle protocols before refusing them
@@ -80,7 +86,9 @@ def _read(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise BadInput(f"{path} holds a pickled Python object, which edge-omen refuses to load ({first})",
                        "checkpoints hold only tensors and JSON; re-export it with edge-omen") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError) as e:
-        raise BadInput(f"{path} is not a readable checkpoint: {e}") from None
+        first = str(e).split(". ")[0].strip() or type(e).__name__  # torch appends paragraphs of advice
+        raise BadInput(f"{path} is not a readable checkpoint: {first}",
+                       "it is truncated or corrupt: copy or train it again") from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         raise BadInput(f"{path} is not an {FORMAT} checkpoint")
     if obj.get("version") != VERSION:

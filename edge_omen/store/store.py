@@ -283,7 +283,7 @@ class Store:
     def _row(self, sequence_id: str) -> SequenceRow:
         row = self.catalog.sequence(sequence_id)
         if row is None:
-            raise InputMissing(sequence_id, "sequence")
+            raise InputMissing(sequence_id, "sequence", "`edge-omen store ls` lists the ones in the store")
         return row
 
 

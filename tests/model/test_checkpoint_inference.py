@@ -58,11 +58,21 @@ def test_checkpoint_with_a_pickled_object_is_refused(tiny_model, tmp_path, capsy
     assert "pwned" not in capsys.readouterr().out
 
 
-def test_a_plain_pickle_is_refused(tmp_path):
+def test_a_plain_pickle_is_refused_unread(tmp_path, capsys):
     path = tmp_path / "p.pt"
     path.write_bytes(pickle.dumps({"state_dict": Evil()}))
-    with pytest.raises(BadInput):
+    with pytest.raises(BadInput, match="not a torch zip archive"):
         load_checkpoint(path)
+    assert "pwned" not in capsys.readouterr().out
+
+
+def test_a_truncated_checkpoint_names_the_problem(tiny_model, tmp_path):
+    path = tmp_path / "cut.pt"
+    save_checkpoint(path, tiny_model, CheckpointMeta([], {}))
+    path.write_bytes(path.read_bytes()[:-200])
+    with pytest.raises(BadInput, match=r"not a readable checkpoint: .*\(it is truncated or corrupt") as e:
+        read_meta(path)
+    assert "If you are seeing this error" not in str(e.value)  # torch's paragraphs of advice are cut
 
 
 def test_garbage_and_foreign_files_are_refused(tmp_path):
