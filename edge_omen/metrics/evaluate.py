@@ -66,6 +66,7 @@ def read_sequence(path: str | os.PathLike[str] | SequenceReader) -> SequenceFram
         ts.append(kf.timestamp_ns)
         poses.append(kf.ego_pose.matrix())
         boxes.append(kf.boxes)
+    reader.warn_if_torn(len(ts))
     return SequenceFrames(meta.sequence_id, ts, poses, boxes, tuple(meta.annotated_classes))
 
 

@@ -6,6 +6,7 @@ whose marker survived, and `scan_state` says afterwards how much was missing.
 
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,8 @@ from ..errors import BadInput, InputMissing, TruncatedInput
 from . import format as fmt
 from .records import Box3D, CameraCalibration, Keyframe, Pose, SequenceMeta
 from .scan import ScanState, scan
+
+log = logging.getLogger("edge_omen.sequence")
 
 
 @dataclass(frozen=True)
@@ -86,6 +89,14 @@ class SequenceReader:
                 elif isinstance(record, Schema):
                     schemas[record.id] = record
         self.scan_state = state
+
+    def warn_if_torn(self, keyframes: int) -> None:
+        """After a full read: say on the log that a torn file gave only `keyframes` (its readable part)."""
+        state = self.scan_state
+        if state is not None and not state.complete and not state.data_end_seen:
+            log.warning("event=torn_sequence path=%s keyframes=%d problem=%r hint=%r", self.path, keyframes,
+                        state.tail_problem, "using the keyframes before the tear; `edge-omen seq recover` "
+                        "rewrites the file whole")
 
     # --- keyframes -------------------------------------------------------------------------------
 

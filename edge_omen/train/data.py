@@ -126,6 +126,7 @@ def build_index(path: Path, classes: Sequence[str], label_source: LabelSource | 
                        for lab in frame if lab.box.label in wanted and not lab.box.problems()])
     if not times:
         raise BadInput(f"{path} has no keyframes")
+    reader.warn_if_torn(len(times))
     return SequenceIndex(path, reader.meta, kf_index, times, np.asarray(times, np.float64) / 1e9, np.stack(poses), labels)
 
 

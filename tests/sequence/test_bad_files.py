@@ -35,6 +35,24 @@ def test_flipped_byte_in_a_chunk_is_reported_and_recover_skips_only_that_chunk(t
     assert 0 < len(fixed) < total
 
 
+def test_a_torn_file_read_for_training_or_scoring_is_named_on_the_log(tmp_path, caplog):
+    from edge_omen.metrics.evaluate import read_sequence
+    from edge_omen.train.data import build_index
+
+    path = write_sample_sequence(tmp_path / "s.mcap", keyframes=12)
+    whole = read_sequence(path)
+    assert "torn" not in caplog.text
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size * 2 // 3])
+    caplog.set_level("WARNING", logger="edge_omen.sequence")
+    part = read_sequence(cut)
+    assert 0 < len(part.timestamps_ns) < len(whole.timestamps_ns)
+    assert f"event=torn_sequence path={cut} keyframes={len(part.timestamps_ns)}" in caplog.text
+    caplog.clear()
+    index = build_index(cut, ["car"])
+    assert len(index.timestamps_ns) == len(part.timestamps_ns) and "event=torn_sequence" in caplog.text
+
+
 def test_missing_and_foreign_files(tmp_path):
     with pytest.raises(InputMissing):
         SequenceReader(tmp_path / "nope.mcap")
