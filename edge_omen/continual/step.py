@@ -237,6 +237,8 @@ def _open(spec: StepSpec, progress: Progress | None, stop: threading.Event | Non
     clash = [c for c in spec.new_classes if c in old]
     if clash:
         raise UsageError(f"classes {clash} are already known to {spec.model}", "a step adds new classes only")
+    if method.filter and spec.masks is None:
+        _check_segmenter(Path(spec.segmenter or spec.segment.model), old)
     new = find_sequences(spec.new)
     replay = find_sequences(spec.replay) if spec.replay else []
     both = {p.resolve() for p in new} & {p.resolve() for p in replay}
@@ -251,6 +253,20 @@ def _open(spec: StepSpec, progress: Progress | None, stop: threading.Event | Non
     state = _State(work, _fingerprint(spec, method, model_sha))
     return _Step(spec, method, prev_meta, old, [*old, *spec.new_classes], new, replay, metas, work, model_sha, state,
                  progress or (lambda phase, fraction: None), stop)
+
+
+def _check_segmenter(model: Path, old: tuple[str, ...]) -> None:
+    """Before any phase runs (pseudo-labelling takes minutes): the filter's model is there, reads as a
+    YOLO-seg graph, and knows every old class."""
+    from ..segment.segmenter import UnknownClasses
+    from ..segment.yolo import read_yolo_seg
+
+    if not model.is_file():
+        raise InputMissing(model, "segmenter model", "pass a segmenter ONNX file or precomputed masks")
+    names = read_yolo_seg(model).names
+    unknown = [c for c in old if c not in names]
+    if unknown:
+        raise UnknownClasses(unknown, names, str(model))
 
 
 def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: threading.Event | None = None) -> StepResult:
@@ -493,8 +509,6 @@ def _mask_source(spec: StepSpec, path: Path, sequence_id: str, old: tuple[str, .
         from ..segment.segmenter import OnnxSegmenter
 
         model = Path(spec.segmenter or spec.segment.model)
-        if not model.is_file():
-            raise InputMissing(model, "segmenter model", "pass a segmenter ONNX file or precomputed masks")
         seg = spec.segment
         cache["segmenter"] = (OnnxSegmenter(model, seg.runtime, seg.score_threshold, seg.nms_iou, seg.threads),
                               {"filter": "segmenter", "segmenter": str(model), "segmenter_sha256": file_sha256(model),

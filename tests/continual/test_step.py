@@ -11,8 +11,9 @@ import torch
 from edge_omen.continual.masks import masks_directory
 from edge_omen.continual.methods import METHODS
 from edge_omen.continual.step import PHASES, StepSpec, run_step
-from edge_omen.errors import BadInput, Interrupted, ResourceLimit, UsageError
+from edge_omen.errors import BadInput, InputMissing, Interrupted, ResourceLimit, UsageError
 from edge_omen.model.checkpoint import load_checkpoint, read_meta
+from edge_omen.segment.segmenter import UnknownClasses
 from edge_omen.sequence.reader import SequenceReader
 from edge_omen.store.store import file_sha256
 
@@ -123,3 +124,18 @@ def test_bad_specs_are_refused(world, confident_base, masks, tmp_path):
         run_step(_spec(world, confident_base, {}, tmp_path / "d", "omen"))
     with pytest.raises(ResourceLimit, match="below what a step needs"):
         run_step(_spec(world, confident_base, masks, tmp_path / "e", "omen", memory_budget_mb=100))
+
+
+def test_an_unusable_segmenter_is_refused_before_any_phase(world, confident_base, tmp_path):
+    """Pseudo-labelling takes minutes on the vehicle: a segmenter that cannot serve the filter fails first."""
+    selftest = Path(__file__).resolve().parents[2] / "edge_omen" / "segment" / "selftest" / "v8.onnx"  # alpha, beta, gamma
+    cut = tmp_path / "cut.onnx"
+    cut.write_bytes(selftest.read_bytes()[:4000])
+    cases = [(tmp_path / "missing.onnx", InputMissing, "segmenter model not found"),
+             (cut, BadInput, "not a valid ONNX model"),
+             (selftest, UnknownClasses, "does not know class.es. car")]
+    for i, (model, kind, match) in enumerate(cases):
+        work = tmp_path / f"w{i}"
+        with pytest.raises(kind, match=match):
+            run_step(_spec(world, confident_base, None, work, "omen", segmenter=model))
+        assert not (work / "proposals").exists()
