@@ -9,7 +9,7 @@ import threading
 from typing import Any
 
 from ..config import load_config
-from ..errors import EXIT_OK
+from ..errors import EXIT_INTERNAL, EXIT_OK, EdgeOmenError
 from ..record.run import open_session, run_session
 from .output import add_json_flag, emit, human_bytes
 
@@ -30,9 +30,14 @@ def cmd_record(args: argparse.Namespace) -> int:
     session = open_session(cfg)
     stop = threading.Event()
     errors: list[str] = []
+    codes: list[int] = []
+
+    def failed(name: str, e: BaseException) -> None:
+        errors.append(f"{name}: {e}")
+        codes.append(e.exit_code if isinstance(e, EdgeOmenError) else EXIT_INTERNAL)
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
-        run_session(session, stop, args.duration, on_source_error=lambda n, e: errors.append(f"{n}: {e}"))
+        run_session(session, stop, args.duration, on_source_error=failed)
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
@@ -40,7 +45,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     stats = dataclasses.asdict(session.recorder.stats)
     result: dict[str, Any] = {"startup": dataclasses.asdict(session.startup), "stats": stats, "source_errors": errors}
     emit(args, result, _text)
-    return EXIT_OK
+    return codes[0] if codes else EXIT_OK  # what was recorded is kept; a script still learns a source failed
 
 
 def _text(r: dict[str, Any]) -> str:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import can
@@ -70,23 +70,45 @@ class CanReplaySource:
                            "use candump .log, .asc or .blf")
         self.realtime = cfg.replay_realtime
         self.listener = _Forward(sink)
+        for _ in self._messages(realtime=False):  # a log that does not parse fails here, before recording starts
+            break
 
     @property
     def frames(self) -> int:
         return self.listener.frames
 
-    def run(self, stop: threading.Event) -> None:
+    def _messages(self, realtime: bool) -> Iterator[can.Message]:
+        """The log's frames; any parser failure (each python-can reader raises its own kinds) is BadInput."""
+        def malformed(e: Exception, n: int) -> BadInput:
+            return BadInput(f"CAN replay log {self.path} is malformed at frame {n + 1}: {type(e).__name__}: {e}",
+                            "replay a log that candump, python-can or the vehicle's logger wrote")
+
+        # ASC files keep absolute time only in their header; ask for it rather than times from zero
+        extra = {"relative_timestamp": False} if self.path.suffix.lower() == ".asc" else {}
         try:
-            # ASC files keep absolute time only in their header; ask for it rather than times from zero
-            extra = {"relative_timestamp": False} if self.path.suffix.lower() == ".asc" else {}
             reader = can.LogReader(str(self.path), **extra)
-            messages = can.MessageSync(reader, timestamps=True) if self.realtime else reader
-            for msg in messages:
-                if stop.is_set():
-                    break
-                self.listener.on_message_received(msg)
-        except (ValueError, OSError, can.CanError) as e:
-            raise BadInput(f"CAN replay log {self.path} is malformed: {e}") from None
+            it = iter(can.MessageSync(reader, timestamps=True) if realtime else reader)
+        except Exception as e:  # noqa: BLE001 - untrusted file, parser-specific errors
+            raise malformed(e, 0) from None
+        n = 0
+        try:
+            while True:
+                try:
+                    msg = next(it)
+                except StopIteration:
+                    return
+                except Exception as e:  # noqa: BLE001
+                    raise malformed(e, n) from None
+                yield msg
+                n += 1
+        finally:
+            reader.stop()  # closes the file, also when the caller stops early
+
+    def run(self, stop: threading.Event) -> None:
+        for msg in self._messages(self.realtime):
+            if stop.is_set():
+                break
+            self.listener.on_message_received(msg)
 
 
 def make_can_source(cfg: CanConfig, sink: Callable[[CanFrame], object]) -> CanBusSource | CanReplaySource:

@@ -125,6 +125,21 @@ def test_replay_of_a_missing_or_unknown_log():
         CanReplaySource(CanConfig(interface="replay", replay_log="/no/such.log"), print)
 
 
+def test_a_log_that_does_not_parse_is_refused_at_start_or_named_at_its_frame(tmp_path):
+    blf = tmp_path / "junk.blf"
+    blf.write_bytes(bytes(range(256)) * 8)
+    with pytest.raises(BadInput, match=r"junk.blf is malformed at frame 1: BLFParseError"):
+        CanReplaySource(CanConfig(interface="replay", replay_log=str(blf)), print)
+    log = tmp_path / "cut.log"
+    log.write_text("(1735745033.000000) can0 123#0011223344556677\n(1735745033.010000) can0 124#00\n"
+                   "(1735745033.020000) can0 12#zz\n")
+    got = []
+    src = CanReplaySource(CanConfig(interface="replay", replay_log=str(log), replay_realtime=False), got.append)
+    with pytest.raises(BadInput, match=r"cut.log is malformed at frame 3: ValueError"):
+        src.run(threading.Event())
+    assert [f.arbitration_id for f in got] == [0x123, 0x124]  # the frames before the bad line were passed on
+
+
 def nmea(body: str) -> str:
     checksum = 0
     for ch in body:
