@@ -31,6 +31,7 @@ import cv2
 from . import durable
 from .config import load_config
 from .errors import EdgeOmenError, Unavailable
+from .viz.picture import write_picture
 
 log = logging.getLogger("edge_omen.demo")
 
@@ -335,10 +336,10 @@ def _pictures(workdir: Path, models: dict[str, Path], test: list[Path]) -> list[
                 break
         img = draw_bev(kf.boxes or (), preds, title=f"{name}: {seq.stem} keyframe {kf.index}")
         out = workdir / f"bev-{i}.png"
-        cv2.imwrite(str(out), img)
+        write_picture(out, img)
         pictures.append(str(out))
         panels.append(img)
-    cv2.imwrite(str(workdir / "bev.png"), cv2.hconcat(panels))
+    write_picture(workdir / "bev.png", cv2.hconcat(panels))
     return pictures + [str(workdir / "bev.png")]
 
 

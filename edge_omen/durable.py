@@ -292,10 +292,11 @@ def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> None:
     atomic_write(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
-def os_error(e: OSError, path: object) -> DiskError | OutputError:
+def os_error(e: OSError, path: object, full_hint: str = "free space on that disk, or write elsewhere"
+             ) -> DiskError | OutputError:
     """Name an OSError from writing `path` as the edge-omen error a user can act on."""
     if e.errno in (errno.ENOSPC, errno.EDQUOT):
-        return DiskError(f"disk full while writing {path}", "free space or lower the store quota")
+        return DiskError(f"disk full while writing {path}", full_hint)
     if e.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
         return OutputError(f"cannot write {path}: {e.strerror}", "check permissions and mount")
     if e.errno in (errno.ENOENT, errno.ENOTDIR):

@@ -14,6 +14,7 @@ from ..model.checkpoint import load_checkpoint
 from ..model.inference import DEFAULT_MIN_SCORE
 from ..train.data import build_index, find_sequences, frame_targets
 from ..train.evaluation import evaluate_model, predict_sequences
+from ..viz.picture import write_picture
 from .arguments import class_list
 from .output import add_json_flag, emit, table
 
@@ -97,8 +98,6 @@ def _pictures(out: Path, paths: list[Path], preds: dict[str, Any], classes: list
               min_score: float = 0.3) -> list[str]:
     """Bird's-eye views (edge_omen.viz) of the middle keyframe of the first `limit` sequences: ground truth
     with its future, predictions above `min_score` with their top-3 modes."""
-    import cv2
-
     from ..viz.bev import draw_bev
 
     out.mkdir(parents=True, exist_ok=True)
@@ -113,6 +112,6 @@ def _pictures(out: Path, paths: list[Path], preds: dict[str, Any], classes: list
         shown = [p for p in preds.get(index.meta.sequence_id, {}).get(index.timestamps_ns[i], []) if p.score >= min_score]
         img = draw_bev(boxes, shown, futures, title=f"{index.meta.sequence_id} keyframe {i}: score >= {min_score:g}")
         target = out / f"{index.meta.sequence_id}_kf{i:03d}.png"
-        cv2.imwrite(str(target), img)
+        write_picture(target, img)
         files.append(str(target))
     return files

@@ -7,6 +7,7 @@ tar is deterministic (sorted, no owners, fixed times), so the same inputs give t
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import shutil
@@ -71,19 +72,24 @@ def build_pack(out: str | os.PathLike[str], *, kind: str, pack_id: str, version:
     out = Path(out)
     tmp = out.with_name(f".{out.name}{durable.TEMP_SUFFIX}")
     mtime = created // 10**9
-    with durable.create_file(tmp) as raw:
-        sink = zstandard.ZstdCompressor(level=3).stream_writer(raw, closefd=False) if compress else raw
-        with tarfile.open(fileobj=sink, mode="w|", format=tarfile.PAX_FORMAT) as tar:
-            _add_bytes(tar, MANIFEST_NAME, data, mtime)
-            _add_bytes(tar, SIGNATURE_NAME, signature, mtime)
-            for f, e in zip(files, entries):
-                info = _info(e.path, e.bytes, mtime)
-                with open(f.src, "rb") as src:
-                    tar.addfile(info, src)
-        if compress:
-            sink.close()
-        durable.fsync_file(raw)
-    durable.durable_replace(tmp, out)
+    try:
+        with durable.create_file(tmp) as raw:
+            sink = zstandard.ZstdCompressor(level=3).stream_writer(raw, closefd=False) if compress else raw
+            with tarfile.open(fileobj=sink, mode="w|", format=tarfile.PAX_FORMAT) as tar:
+                _add_bytes(tar, MANIFEST_NAME, data, mtime)
+                _add_bytes(tar, SIGNATURE_NAME, signature, mtime)
+                for f, e in zip(files, entries):
+                    info = _info(e.path, e.bytes, mtime)
+                    with open(f.src, "rb") as src:
+                        tar.addfile(info, src)
+            if compress:
+                sink.close()
+            durable.fsync_file(raw)
+        durable.durable_replace(tmp, out)
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise durable.os_error(e, out) from e
     return manifest
 
 

@@ -14,6 +14,7 @@ Order of operations (what keeps a crash harmless, see reconcile.py for the other
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
@@ -159,7 +160,9 @@ class Store:
                 durable.fsync_file(o)
             durable.durable_replace(tmp, dst)
         except OSError as e:
-            raise durable.os_error(e, dst) from e
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise durable.os_error(e, dst, "free space, or lower store.quota_bytes so retention leaves more room") from e
         fields = _describe(dst, info, digest)
         if source is not None:
             fields["source"] = source

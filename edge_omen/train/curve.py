@@ -16,6 +16,7 @@ import numpy as np
 
 from ..errors import BadInput
 from ..model.checkpoint import load_checkpoint, read_meta
+from ..viz.picture import write_picture
 from .evaluation import evaluate_model
 
 METRICS = ("AP", "mAP_f")
@@ -120,4 +121,4 @@ def plot(rows: list[dict[str, float]], classes: list[str], path: str | os.PathLi
             cv2.line(img, (w - right + 10, y), (w - right + 30, y), col, 2)
             cv2.putText(img, f"{c} {m}", (w - right + 36, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.42, black, 1, cv2.LINE_AA)
             k += 1
-    cv2.imwrite(str(path), img)
+    write_picture(path, img)

@@ -10,7 +10,7 @@ import pytest
 import zstandard
 
 from edge_omen import durable
-from edge_omen.errors import BadInput
+from edge_omen.errors import BadInput, DiskError
 from edge_omen.packs.build import PayloadFile, build_pack, push
 from edge_omen.packs.ingest import expected_classes, process, recover_interrupted
 from edge_omen.packs.keys import TrustStore, load_private
@@ -95,6 +95,15 @@ def test_a_base_and_a_scooter_pack_verify_and_ingest(vehicle, world, tmp_path):
     queue = [tuple(r) for r in store.catalog.db.execute("SELECT pack_id FROM packs WHERE state = 'queued' "
                                                          "ORDER BY queued_ns")]
     assert queue == [("base-v1",), ("scooter-v2",)]
+
+
+def test_a_full_disk_while_building_leaves_no_pack_and_no_temp_file(world, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    with durable.simulate(durable.Faults(enospc_after_bytes=20_000)):
+        with pytest.raises(DiskError, match=f"disk full while writing {out / 'b.pack'}"):
+            base_pack(world, out / "b.pack")
+    assert list(out.iterdir()) == []
 
 
 def test_uncompressed_packs_are_fine_too(vehicle, world, tmp_path):
