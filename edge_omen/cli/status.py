@@ -40,7 +40,7 @@ def offline_status(cfg: Any) -> dict[str, Any]:
                 "job": None if running is None else {"id": running.id, "pack": running.pack_id,
                                                      "phase": running.phase, "progress": running.progress},
                 "queue": [dataclasses.asdict(j) for j in jobs.all() if j.state in ("queued", "preempted")],
-                "last_job": last_job(jobs), "last_rejection": None, "events": []}
+                "last_job": last_job(jobs), "last_rejection": None, "error": None, "events": []}
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -81,5 +81,7 @@ def _text(s: dict[str, Any]) -> str:
     if s["last_rejection"]:
         r = s["last_rejection"]
         lines.append(f"last rejected pack: {r['pack']} ({r['code']}): {r['reason']}")
+    if s.get("error"):
+        lines.append(f"error (retried every tick): {s['error']}")
     lines += [f"  {e}" for e in s["events"][-5:]]
     return "\n".join(lines)

@@ -90,6 +90,7 @@ class Daemon:
         self.trainer: Trainer | None = None
         self.last_rejection: dict[str, Any] | None = None
         self.events: list[str] = []  # the last few named events, for status
+        self.tick_error: str | None = None  # the loop's current fault, until a tick succeeds again
         self._last_watchdog = 0.0
         self._last_metrics = 0.0
 
@@ -139,17 +140,27 @@ class Daemon:
         try:
             self.start()
             while not self.stop_event.is_set():
-                try:
-                    self.tick()
-                except EdgeOmenError as e:  # the loop boundary: log, report, keep serving
-                    self._event(f"tick_failed error={e}")
-                    log.error("event=tick_failed error=%s", e)
+                self.guarded_tick()
                 self.stop_event.wait(self._next_wait())
             self.shutdown()
         finally:
             for s, h in previous.items():
                 signal.signal(s, h)
         return EXIT_OK
+
+    def guarded_tick(self) -> None:
+        """The loop boundary: an expected error is logged and shown in status, and the daemon keeps serving.
+        A fault that persists (a missing trust store, a full disk) is logged once, not every tick."""
+        try:
+            self.tick()
+        except EdgeOmenError as e:
+            if str(e) != self.tick_error:
+                self._event(f"tick_failed error={e}", logging.ERROR)
+            self.tick_error = str(e)
+            return
+        if self.tick_error is not None:
+            self._event("tick_recovered")
+        self.tick_error = None
 
     def handle_exit(self, sig: int, frame: object) -> None:
         self.stop_event.set()
@@ -351,6 +362,7 @@ class Daemon:
             "queue": [dataclasses.asdict(j) for j in self.jobs.all() if j.state in ("queued", "preempted")],
             "last_job": last_job(self.jobs),
             "last_rejection": self.last_rejection,
+            "error": self.tick_error,
             "events": self.events[-20:],
         }
 
@@ -400,10 +412,10 @@ class Daemon:
                                {(("class", c), ("when", "after")): v["after"] for c, v in gate["old"].items()})
         prometheus.write(self.cfg.daemon.metrics_file.expanduser(), m)
 
-    def _event(self, text: str) -> None:
+    def _event(self, text: str, level: int = logging.INFO) -> None:
         self.events.append(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {text}")
         del self.events[:-100]
-        log.info("event=%s", text)
+        log.log(level, "event=%s", text)
 
     def _handlers(self) -> dict[str, Callable[[dict[str, Any]], Any]]:
         return {"status": lambda req: self.status()}

@@ -8,6 +8,7 @@ are SubjectPublicKeyInfo PEM files named `<key id>.pub`.
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,8 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey,
 
 from .. import durable
 from ..errors import BadInput, InputMissing, OutputError
+
+log = logging.getLogger("edge_omen.packs")
 
 
 def key_id(public: Ed25519PublicKey) -> str:
@@ -68,22 +71,32 @@ def load_public(path: str | os.PathLike[str]) -> Ed25519PublicKey:
     try:
         key = serialization.load_pem_public_key(path.read_bytes())
     except (ValueError, TypeError) as e:
-        raise BadInput(f"{path} is not a PEM public key: {e}") from None
+        first = str(e).split(". ")[0]  # cryptography appends a link to its FAQ
+        raise BadInput(f"{path} is not a PEM public key: {first}", "copy the .pub that `edge-omen keygen` wrote") from None
     if not isinstance(key, Ed25519PublicKey):
         raise BadInput(f"{path} is not an Ed25519 public key")
     return key
 
 
 class TrustStore:
-    """The public keys a vehicle accepts packs from: every `*.pub` in a directory."""
+    """The public keys a vehicle accepts packs from: every `*.pub` in a directory.
+
+    A file that is not a readable Ed25519 key trusts no one: it is skipped with a warning (and listed in
+    `unreadable`), so one damaged entry does not stop packs signed by the other keys."""
 
     def __init__(self, directory: str | os.PathLike[str]) -> None:
         self.dir = Path(directory)
         if not self.dir.is_dir():
             raise InputMissing(self.dir, "trust store", "create it and add the fleet's public keys (*.pub)")
         self.keys: dict[str, Ed25519PublicKey] = {}
+        self.unreadable: dict[Path, str] = {}
         for p in sorted(self.dir.glob("*.pub")):
-            key = load_public(p)
+            try:
+                key = load_public(p)
+            except BadInput as e:
+                self.unreadable[p] = str(e)
+                log.warning("event=trust_key_unreadable path=%s error=%s", p, e)
+                continue
             self.keys[key_id(key)] = key
 
     def verify(self, issuer: str, data: bytes, signature: bytes) -> bool | None:

@@ -92,6 +92,28 @@ def test_a_rejected_pack_shows_in_status_and_outbox(daemon_config, fleet, tmp_pa
         d.shutdown()
 
 
+def test_a_fault_that_persists_is_logged_once_and_shown_until_it_clears(daemon_config, fleet, caplog):
+    cfg, sets = daemon_config
+    caplog.set_level("INFO", logger="edge_omen.daemon")
+    trust = cfg.packs.trust_dir
+    shutil.rmtree(trust)  # packs wait in the inbox: the trust store is gone
+    d = Daemon(cfg, None, sets, notifier=Notifier({}))
+    d.start()
+    try:
+        push(fleet["pack"], cfg.packs.inbox)
+        for _ in range(3):
+            d.guarded_tick()
+        assert caplog.text.count("event=tick_failed") == 1 and "trust store not found" in d.status()["error"]
+        assert (cfg.packs.inbox / fleet["pack"].name).exists()  # the pack is kept for later
+        trust.mkdir()
+        shutil.copy(fleet["pub"], trust / fleet["pub"].name)
+        d.guarded_tick()
+        assert d.status()["error"] is None and "event=tick_recovered" in caplog.text
+        assert d.registry.active_version() == "v0001"
+    finally:
+        d.shutdown()
+
+
 def test_systemd_launch_writes_a_request_and_a_stop_file(daemon_config, tmp_path):
     import dataclasses
 

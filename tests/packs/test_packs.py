@@ -1,6 +1,7 @@
 """Every attack and fault a vehicle must refuse, each with its exact reason and nothing changed."""
 
 import io
+import shutil
 import json
 import tarfile
 import time
@@ -162,6 +163,17 @@ def test_unsigned(vehicle, world, tmp_path):
 
 def test_unknown_key(vehicle, world, tmp_path):
     refused(vehicle, base_pack(world, tmp_path / "x.pack", key=world["other_key"]), "unknown_key")
+
+
+def test_a_damaged_trust_entry_is_skipped_not_fatal(vehicle, world, tmp_path, caplog):
+    trust = tmp_path / "trust"
+    shutil.copytree(world["trust"], trust)
+    (trust / "zz.pub").write_text("not a key\n")
+    store = TrustStore(trust)
+    assert set(store.keys) == set(vehicle["trust"].keys) and list(store.unreadable) == [trust / "zz.pub"]
+    assert "event=trust_key_unreadable" in caplog.text and "cryptography.io" not in caplog.text
+    vehicle["trust"] = store
+    assert provision(vehicle, world, tmp_path).kind == "base"  # packs by the readable keys still go in
 
 
 def test_tampered_manifest(vehicle, world, tmp_path):
