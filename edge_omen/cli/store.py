@@ -37,7 +37,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     show = s.add_parser("show", help="one sequence: catalog row, pins, label sets")
     show.add_argument("sequence")
     show.set_defaults(func=cmd_show)
-    ver = s.add_parser("verify", help="check every file's size, hash and chunk CRCs")
+    ver = s.add_parser("verify", help="check every sequence file's size, hash and chunk CRCs, and that its label sets read as valid")
     ver.add_argument("sequences", nargs="*")
     ver.set_defaults(func=cmd_verify)
     gc = s.add_parser("gc", help="run a retention pass now (evict the oldest unpinned sequences if over bounds)")
@@ -131,9 +131,13 @@ def cmd_show(args: argparse.Namespace) -> int:
 def cmd_verify(args: argparse.Namespace) -> int:
     with open_store(args) as store:
         verdicts = verify(store, args.sequences or None)
-    result = {"checked": len(verdicts), "bad": [dataclasses.asdict(v) for v in verdicts if not v.ok]}
-    emit(args, result, lambda d: "\n".join([f"checked {d['checked']} sequences, {len(d['bad'])} bad"]
-                                           + [f"  {b['sequence_id']}: {b['problem']}" for b in d["bad"]]))
+    result = {"checked": sum(v.label_set is None for v in verdicts),
+              "label_sets_checked": sum(v.label_set is not None for v in verdicts),
+              "bad": [dataclasses.asdict(v) for v in verdicts if not v.ok]}
+    emit(args, result, lambda d: "\n".join(
+        [f"checked {d['checked']} sequences and {d['label_sets_checked']} label sets, {len(d['bad'])} bad"]
+        + [f"  {b['sequence_id']}{' label set ' + b['label_set'] if b['label_set'] else ''}: {b['problem']}"
+           for b in d["bad"]]))
     return 0 if not result["bad"] else 65
 
 

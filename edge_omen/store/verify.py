@@ -1,4 +1,6 @@
-"""Check every stored file against its catalog row: present, same size and hash, every chunk's CRC."""
+"""Check every stored file against its catalog row: a sequence present, of the same size and hash, every
+chunk's CRC good; each of its label sets present, valid (finite boxes of its classes) and as large as
+catalogued. A bad label set is reported on its own: the sequence's integrity is about its file."""
 
 from __future__ import annotations
 
@@ -6,6 +8,7 @@ from dataclasses import dataclass
 
 from ..errors import BadInput
 from ..sequence.reader import SequenceReader
+from .catalog import LabelSetRow
 from .store import Store, file_sha256
 
 
@@ -14,6 +17,7 @@ class Verdict:
     sequence_id: str
     ok: bool
     problem: str | None
+    label_set: str | None = None  # set: this verdict is about that label-set file of the sequence
 
 
 def verify(store: Store, ids: list[str] | None = None) -> list[Verdict]:
@@ -29,7 +33,21 @@ def verify(store: Store, ids: list[str] | None = None) -> list[Verdict]:
             with store.catalog.transaction():
                 store.catalog.update_sequence(row.id, integrity=integrity, integrity_note=problem)
         out.append(Verdict(row.id, problem is None, problem))
+        for ls in store.label_sets(row.id):
+            ls_problem = _check_label_set(store, ls)
+            out.append(Verdict(row.id, ls_problem is None, ls_problem, ls.file))
     return out
+
+
+def _check_label_set(store: Store, row: LabelSetRow) -> str | None:
+    try:
+        ls = store.read_label_set(row)
+    except BadInput as e:
+        return str(e)
+    if ls.sequence_id != row.sequence_id or ls.boxes != row.boxes:
+        return (f"holds {ls.boxes} boxes of sequence {ls.sequence_id}, the catalog {row.boxes} of "
+                f"{row.sequence_id}")
+    return None
 
 
 def _check(store: Store, row) -> str | None:  # type: ignore[no-untyped-def]

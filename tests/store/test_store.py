@@ -99,6 +99,23 @@ def test_verify_finds_flipped_bytes_and_missing_files(store):
     assert (store.get("a").integrity, store.get("b").integrity, store.get("c").integrity) == ("corrupt", "missing", "ok")
 
 
+def test_verify_checks_label_sets_apart_from_their_sequence(store):
+    record(store, "e", keyframes=2)
+    t = store.get("e").start_ns
+    box = Box3D(7, "car", (5.0, 1.0, 0.8), (4.0, 1.8, 1.5), 0.3, (1.0, 0.0), 1.0, 0.0)
+    good = store.write_label_set(LabelSet("e", "pseudo", ("car",), {}, {t: (Label(box, score=0.8),)}))
+    nan = store.write_label_set(LabelSet("e", "pack", ("car",), {}, {t: (Label(box),)}))
+    gone = store.write_label_set(LabelSet("e", "other", ("car",), {}, {t: (Label(box),)}))
+    path = store.root / nan.file
+    path.write_text(path.read_text().replace("5.0", "NaN"))  # damaged on disk, below the writer's checks
+    (store.root / gone.file).unlink()
+    verdicts = {v.label_set: v for v in verify(store, ["e"])}
+    assert verdicts[None].ok and store.get("e").integrity == "ok"  # the sequence itself is fine
+    assert verdicts[good.file].ok
+    assert not verdicts[nan.file].ok and "non-finite" in verdicts[nan.file].problem
+    assert not verdicts[gone.file].ok and "missing" in verdicts[gone.file].problem
+
+
 def test_ids_must_be_safe_file_names(store):
     for bad in ("../x", "a/b", ".hidden", "", "x" * 200):
         with pytest.raises(BadInput, match="not a safe name"):
