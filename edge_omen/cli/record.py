@@ -43,7 +43,8 @@ def cmd_record(args: argparse.Namespace) -> int:
             signal.signal(s, h)
         session.store.close()
     stats = dataclasses.asdict(session.recorder.stats)
-    result: dict[str, Any] = {"startup": dataclasses.asdict(session.startup), "stats": stats, "source_errors": errors}
+    result: dict[str, Any] = {"startup": dataclasses.asdict(session.startup), "stats": stats, "source_errors": errors,
+                              "pose_source": cfg.pose.source}
     emit(args, result, _text)
     return codes[0] if codes else EXIT_OK  # what was recorded is kept; a script still learns a source failed
 
@@ -54,6 +55,11 @@ def _text(r: dict[str, Any]) -> str:
              f"{s['keyframes']} keyframes, {s['frames_written']} frames, {s['can_written']} CAN frames",
              f"dropped {s['frames_dropped']} camera frames and {s['can_dropped']} CAN frames; "
              f"{s['disk_errors']} disk errors"]
+    if s["keyframes_no_pose"] or s["keyframes_incomplete"]:
+        why = {"odometry": "; odometry needs the DBC's speed and yaw-rate signals",
+               "gnss": "; GNSS needs RMC sentences with a fix"}.get(r["pose_source"], "")
+        lines.append(f"keyframes skipped: {s['keyframes_no_pose']} without a pose ({s['poses_in']} pose samples "
+                     f"in from {r['pose_source']}{why}), {s['keyframes_incomplete']} missing a camera")
     if r["startup"]["recovered"]:
         lines.append("recovered at start-up: " + ", ".join(f"{x['id']} ({x['keyframes']} keyframes)"
                                                          for x in r["startup"]["recovered"]))

@@ -38,7 +38,7 @@ def check_content(m: Manifest, files: Mapping[str, Path]) -> None:
         allowed = {c.name for c in m.new_classes}
     for f in m.files:
         if f.role in ("train", "replay", "validation"):
-            check_sequence(files[f.path], f.path, allowed)
+            _check_sequence(files[f.path], f.path, allowed)
         elif f.role == "labels":
             _check_labels(files[f.path], f.path, allowed)
         elif f.role == "masks" and f.sequence_sha256 is None:
@@ -60,7 +60,7 @@ def _check_model(m: Manifest, files: Mapping[str, Path]) -> None:
                            f"{list(m.classes)}")
 
 
-def check_sequence(path: Path, name: str, allowed: set[str]) -> None:
+def _check_sequence(path: Path, name: str, allowed: set[str]) -> None:
     """Complete and readable, annotations finite with positive sizes, annotated for `allowed` classes only."""
     try:
         reader = SequenceReader(path)

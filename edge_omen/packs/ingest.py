@@ -4,11 +4,11 @@ Semantic checks: the payload's own (content.py: every sequence complete and read
 annotations finite with positive sizes, its classes the declared ones; a base pack's model holding
 the manifest's classes), then the vehicle's: the pack built for the classes the vehicle will have
 when it is processed (its taxonomy), its sequences not clashing with ones held, its label sets'
-sequences present. Ingest is journalled
-in the catalog: the pack's row is 'ingesting' while files are added, and becomes 'queued' (the
-daemon's queue, in order) in one transaction at the end; a crash in between is rolled back at
-start-up (`recover_interrupted`) and the pack, still in the inbox, is processed again. A rejected
-pack is moved to quarantine beside a reason file, and the store is left as it was.
+sequences present. Ingest is journalled in the catalog: the pack's row is 'ingesting' while files
+are added, and becomes 'queued' (the daemon's queue, in order) in one transaction at the end; a
+crash in between is rolled back at start-up (`recover_interrupted`) and the pack, still in the
+inbox, is processed again. A rejected pack is moved to quarantine beside a reason file, and the
+store is left as it was.
 """
 
 from __future__ import annotations

@@ -58,3 +58,27 @@ def test_sigkill_mid_recording_is_recovered_at_next_start(tmp_path):
     rows = store.catalog.sequences()
     assert rows[0].integrity == "ok" and rows[-1].id == report.recovered[0]["id"]
     assert len(list(SequenceReader(store.path_of(rows[-1])).keyframes())) == rows[-1].keyframes
+
+
+def test_a_source_failing_mid_recording_sets_the_exit_code_and_the_summary_says_why(tmp_path):
+    import cv2
+    import numpy as np
+
+    video = tmp_path / "front.avi"
+    vw = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (80, 60))
+    for i in range(30):
+        vw.write(np.full((60, 80, 3), i * 8, np.uint8))
+    vw.release()
+    log = tmp_path / "can.log"  # frames the vehicle DBC does not know, then a line that does not parse
+    log.write_text("(1735745033.000000) can0 123#0011223344556677\n(1735745033.010000) can0 12#zz\n")
+    cfg = tmp_path / "vehicle.toml"
+    cfg.write_text(f'[store]\nroot = "{tmp_path / "st"}"\n[record]\nsource = "sensors"\n[[record.cameras]]\n'
+                   f'name = "CAM_FRONT"\nsource = "file:{video}"\nwidth = 80\nheight = 60\n'
+                   'K = [60.0, 0.0, 40.0, 0.0, 60.0, 30.0, 0.0, 0.0, 1.0]\ntranslation = [1.5, 0.0, 1.6]\n'
+                   f'[can]\ninterface = "replay"\nreplay_log = "{log}"\n[pose]\nsource = "odometry"\n')
+    proc = subprocess.run([sys.executable, "-m", "edge_omen", "--config", str(cfg), "record", "--duration", "2"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 65, proc.stderr  # the CAN source's BadInput
+    assert "Traceback" not in proc.stderr
+    assert "source failed: can: CAN replay log" in proc.stdout and "malformed at frame 2" in proc.stdout
+    assert "without a pose (0 pose samples in from odometry" in proc.stdout
