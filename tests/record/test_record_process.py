@@ -60,15 +60,8 @@ def test_sigkill_mid_recording_is_recovered_at_next_start(tmp_path):
     assert len(list(SequenceReader(store.path_of(rows[-1])).keyframes())) == rows[-1].keyframes
 
 
-def test_a_source_failing_mid_recording_sets_the_exit_code_and_the_summary_says_why(tmp_path):
-    import cv2
-    import numpy as np
-
-    video = tmp_path / "front.avi"
-    vw = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (80, 60))
-    for i in range(30):
-        vw.write(np.full((60, 80, 3), i * 8, np.uint8))
-    vw.release()
+def test_a_source_failing_mid_recording_sets_the_exit_code_and_the_summary_says_why(tmp_path, make_video):
+    video = make_video(tmp_path / "front.avi", frames=30, step=8)
     log = tmp_path / "can.log"  # frames the vehicle DBC does not know, then a line that does not parse
     log.write_text("(1735745033.000000) can0 123#0011223344556677\n(1735745033.010000) can0 12#zz\n")
     cfg = tmp_path / "vehicle.toml"

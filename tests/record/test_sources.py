@@ -37,12 +37,8 @@ def cam_cfg(**kw):
     return CameraConfig(**{**base, **kw})
 
 
-def test_video_file_camera_delivers_jpeg_frames(tmp_path):
-    path = tmp_path / "clip.avi"
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (80, 60))
-    for i in range(12):
-        vw.write(np.full((60, 80, 3), i * 20, np.uint8))
-    vw.release()
+def test_video_file_camera_delivers_jpeg_frames(tmp_path, make_video):
+    path = make_video(tmp_path / "clip.avi")
     got = []
     cam = OpenCVCamera(cam_cfg(source=f"file:{path}"), got.append, pace=False)
     cam.run(threading.Event())
