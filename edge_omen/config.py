@@ -285,6 +285,8 @@ def _read_toml(path: Path) -> dict[str, dict[str, Any]]:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {path}", "pass an existing file with --config") from None
+    except OSError as e:  # a directory, no permission, an I/O error
+        raise ConfigError(f"cannot read config file {path}: {e.strerror}", "pass a readable TOML file") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(f"{path} is not valid TOML: {e}") from None
     for section, values in data.items():

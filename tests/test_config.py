@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import pytest
 
 from edge_omen.config import Config, load_config
@@ -57,6 +59,8 @@ def test_bad_environment_and_flags():
         load_config(env={}, overrides=["sequence.duration_s=nan"])
     with pytest.raises(ConfigError, match="config file not found"):
         load_config("/nonexistent.toml", env={})
+    with pytest.raises(ConfigError, match="cannot read config file .*: Is a directory"):
+        load_config(Path(__file__).parent, env={})
 
 
 def test_cameras_are_an_array_of_tables(tmp_path):
