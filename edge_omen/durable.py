@@ -301,4 +301,6 @@ def os_error(e: OSError, path: object, full_hint: str = "free space on that disk
         return OutputError(f"cannot write {path}: {e.strerror}", "check permissions and mount")
     if e.errno in (errno.ENOENT, errno.ENOTDIR):
         return OutputError(f"cannot write {path}: its directory does not exist", "create it first")
+    if e.errno == errno.EISDIR:
+        return OutputError(f"cannot write {path}: it is a directory", "name a file, e.g. one inside that directory")
     return DiskError(f"I/O error writing {path}: {e.strerror}")

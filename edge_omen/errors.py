@@ -99,3 +99,14 @@ class VerificationError(EdgeOmenError):
 
 class ResourceLimit(EdgeOmenError):
     exit_code = EXIT_RESOURCE
+
+
+def require_file(path: object, what: str) -> None:
+    """An input that must be a regular file: missing is InputMissing, a directory (or other) BadInput."""
+    import os
+
+    p = os.fspath(path)  # type: ignore[call-overload]
+    if not os.path.exists(p):
+        raise InputMissing(path, what)
+    if not os.path.isfile(p):
+        raise BadInput(f"{path} is a directory (or other non-file), not a {what} file", "name the file itself")

@@ -45,6 +45,10 @@ def test_failed_write_keeps_the_old_file(tmp_path, monkeypatch):
 def test_missing_directory_is_a_named_error(tmp_path):
     with pytest.raises(OutputError, match="directory does not exist"):
         durable.atomic_write(tmp_path / "no" / "x", b"1")
+    (tmp_path / "d").mkdir()
+    with pytest.raises(OutputError, match="it is a directory"):
+        durable.atomic_write(tmp_path / "d", b"1")
+    assert os.listdir(tmp_path / "d") == [] and sorted(os.listdir(tmp_path)) == ["d"]  # no temp file left
 
 
 def _state(directory):

@@ -25,7 +25,7 @@ from typing import Any
 import torch
 
 from ..durable import atomic_write
-from ..errors import BadInput, InputMissing, UnsupportedVersion
+from ..errors import BadInput, UnsupportedVersion, require_file
 from .config import ModelConfig
 from .sparse_drive import SparseDrive
 
@@ -70,8 +70,7 @@ def save_checkpoint(path: str | os.PathLike[str], model: SparseDrive, meta: Chec
 
 def _read(path: str | os.PathLike[str]) -> dict[str, Any]:
     path = Path(path)
-    if not path.is_file():
-        raise InputMissing(path, "model checkpoint")
+    require_file(path, "model checkpoint")
     with open(path, "rb") as f:
         head = f.read(4)
     if head != ZIP_MAGIC:  # torch.save's archive; a legacy pickle or anything else is refused unread

@@ -19,7 +19,7 @@ from pathlib import Path
 import zstandard
 
 from .. import durable
-from ..errors import BadInput, InputMissing
+from ..errors import BadInput, InputMissing, require_file
 from ..store.store import file_sha256
 from .content import check_content
 from .keys import key_id, load_private
@@ -96,8 +96,7 @@ def build_pack(out: str | os.PathLike[str], *, kind: str, pack_id: str, version:
 def push(pack: str | os.PathLike[str], inbox: str | os.PathLike[str]) -> Path:
     """Copy a pack into an inbox under a temporary name, fsync, then rename: never half a file there."""
     pack, inbox = Path(pack), durable.make_dirs(inbox)
-    if not pack.is_file():
-        raise InputMissing(pack, "pack")
+    require_file(pack, "pack")
     dst = inbox / pack.name
     tmp = inbox / f".{pack.name}{durable.TEMP_SUFFIX}"
     with open(pack, "rb") as src, durable.create_file(tmp) as out:

@@ -18,7 +18,7 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from .. import durable
-from ..errors import BadInput, InputMissing, OutputError
+from ..errors import BadInput, InputMissing, OutputError, require_file
 
 log = logging.getLogger("edge_omen.packs")
 
@@ -53,10 +53,9 @@ def generate(out_dir: str | os.PathLike[str]) -> KeyPair:
 
 def load_private(path: str | os.PathLike[str]) -> Ed25519PrivateKey:
     path = Path(path)
+    require_file(path, "signing key")
     try:
         key = serialization.load_pem_private_key(path.read_bytes(), password=None)
-    except FileNotFoundError:
-        raise InputMissing(path, "signing key") from None
     except (ValueError, TypeError) as e:
         raise BadInput(f"{path} is not an unencrypted PEM private key: {e}") from None
     if not isinstance(key, Ed25519PrivateKey):

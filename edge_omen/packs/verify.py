@@ -21,7 +21,7 @@ from typing import BinaryIO, Mapping
 
 import zstandard
 
-from ..errors import InputMissing
+from ..errors import require_file
 from .keys import TrustStore
 from .manifest import MANIFEST_NAME, SIGNATURE_NAME, Manifest, PackRejected, parse
 
@@ -75,8 +75,7 @@ def verify_pack(path: str | os.PathLike[str], trust: TrustStore, staging: Path, 
                 issuers: Mapping[str, IssuerState] | None = None, limits: Limits = Limits()) -> VerifiedPack:
     """Verify `path` completely, staging its payload under `staging`; raises PackRejected with a code."""
     path = Path(path)
-    if not path.is_file():
-        raise InputMissing(path, "pack")
+    require_file(path, "pack")
     size = path.stat().st_size
     if size > limits.max_pack_bytes:
         raise PackRejected("oversize", f"pack file is {size} bytes, more than the {limits.max_pack_bytes} allowed")
