@@ -62,11 +62,44 @@ def test_bad_input_gives_one_line_and_the_documented_code(capsys, argv, code, me
     assert message in err and err.count("\n") == 1 and "Traceback" not in err
 
 
-def test_usage_errors_exit_2(capsys):
+@pytest.mark.parametrize("argv, code, message", [
+    (["train", "--data", "{tmp}", "--classes", "car", "--out", "{tmp}/m.pt", "--lr", "nan"], EXIT_USAGE,
+     "--lr positive, got 10,2 and nan"),
+    (["train", "--data", "{tmp}", "--classes", "car", "--out", "{tmp}/m.pt", "--epochs", "0"], EXIT_USAGE,
+     "--epochs must be at least 1"),
+    (["predict", "--model", "{tmp}/dir", "--sequence", "{tmp}/s.mcap"], EXIT_BAD_INPUT,
+     "{tmp}/dir is a directory (or other non-file), not a model checkpoint file"),
+    (["predict", "--model", "{tmp}/model.json", "--sequence", "{tmp}/s.mcap"], EXIT_BAD_INPUT,
+     "not a torch zip archive"),
+    (["--config", "{tmp}/dir", "config"], EXIT_CONFIG, "cannot read config file {tmp}/dir: Is a directory"),
+    (["pack", "build", "--kind", "base", "--key", "{tmp}/dir", "--out", "{tmp}/b.pack", "--id", "b", "--version", "1",
+      "--classes", "car", "--model", "{tmp}/model.json"], EXIT_BAD_INPUT, "not a signing key file"),
+    (["store", "--root", "{tmp}/store", "show", "nope"], EXIT_NO_INPUT, "`edge-omen store ls` lists"),
+    (["--set", "store.root={tmp}/store", "jobs", "show", "5"], EXIT_NO_INPUT, "job not found: 5 (`edge-omen jobs ls`"),
+])
+def test_bad_files_and_values_give_one_line_and_the_documented_code(tmp_path, capsys, argv, code, message):
+    from edge_omen.store.store import Store
+
+    (tmp_path / "dir").mkdir()
+    (tmp_path / "model.json").write_text('{"not": "a checkpoint"}')
+    Store(tmp_path / "store", quota_bytes=10**9).close()
+    fill = lambda a: a.replace("{tmp}", str(tmp_path))  # noqa: E731
+    got, out, err = run(capsys, *map(fill, argv))
+    assert got == code, err
+    assert fill(message) in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["train", "--data", "x", "--classes", "car,car", "--out", "m.pt"], "argument --classes: names car more than once"),
+    (["step", "--model", "m.pt", "--new", "x", "--classes", ",", "--out", "s.pt"], "argument --classes: names no class"),
+    (["seq", "frobnicate"], "invalid choice"),
+])
+def test_usage_errors_exit_2(capsys, argv, message):
     with pytest.raises(SystemExit) as e:
-        main(["seq", "frobnicate"])
+        main(argv)
     assert e.value.code == EXIT_USAGE
-    assert "usage error" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "usage error" in err and message in err
 
 
 def test_console_script_runs_as_a_process(tmp_path):
