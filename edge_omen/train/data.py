@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 from collections import OrderedDict
@@ -33,6 +34,8 @@ from ..model.losses import Targets
 from ..model.sparse_drive import FrameInput
 from ..sequence.reader import SequenceReader
 from ..sequence.records import Box3D, SequenceMeta
+
+log = logging.getLogger("edge_omen.train")
 
 KEYFRAME_PERIOD_S = 0.5  # the future steps are 0.5 s apart (2 Hz, as nuScenes)
 TIME_TOLERANCE_S = 0.1  # a keyframe further than this from where a future step should be counts as missing
@@ -114,6 +117,7 @@ def build_index(path: Path, classes: Sequence[str], label_source: LabelSource | 
     extra = label_source(path, reader.meta) if label_source else None
     wanted = set(classes)
     kf_index, times, poses, labels = [], [], [], []
+    invalid: list[str] = []  # labels with a non-finite number or a non-positive size: never trained on
     for kf in reader.keyframes(with_images=False, with_gt=False):
         kf_index.append(kf.index)
         times.append(kf.timestamp_ns)
@@ -122,11 +126,15 @@ def build_index(path: Path, classes: Sequence[str], label_source: LabelSource | 
                  if not (extra and b.label in extra.replace_classes)]
         for item in (extra.keyframes.get(kf.timestamp_ns) or ()) if extra else ():
             frame.append(_as_label(item, f"{path} keyframe {kf.index}"))
+        invalid += [f"keyframe {kf.index} track {lab.box.track_id}: {'; '.join(lab.box.problems())}"
+                    for lab in frame if lab.box.label in wanted and lab.box.problems()]
         labels.append([lab if lab.box.visibility >= min_visibility else lab._replace(box=replace(lab.box, weight=0.0))
                        for lab in frame if lab.box.label in wanted and not lab.box.problems()])
     if not times:
         raise BadInput(f"{path} has no keyframes")
     reader.warn_if_torn(len(times))
+    if invalid:
+        log.warning("event=invalid_labels_dropped path=%s count=%d first=%r", path, len(invalid), invalid[0])
     return SequenceIndex(path, reader.meta, kf_index, times, np.asarray(times, np.float64) / 1e9, np.stack(poses), labels)
 
 

@@ -63,6 +63,19 @@ def test_label_set_merge_weights_replace_and_explicit_futures(sample_dir):
     assert ds.targets(1, 0).labels.tolist() == [0, 0, 1]  # other sequences untouched
 
 
+def test_labels_with_non_finite_numbers_are_dropped_and_named(sample_dir, caplog):
+    t0 = 1_700_000_000_000_000_000
+    nan = Box3D(9, "car", (float("nan"), 1.0, 0.8), (4.0, 1.8, 1.5), 0.0)
+
+    def source(path, meta):
+        return ExtraLabels({t0: [nan]}) if path.name == "seq0.mcap" else None
+
+    ds = ClipDataset(sample_dir, ["car", "pedestrian"], HW, clip_length=4, future_steps=3, label_source=source)
+    assert ds.targets(0, 0).labels.tolist() == [0, 0, 1]  # the annotations only: the NaN box is not trained on
+    assert "event=invalid_labels_dropped" in caplog.text and "seq0.mcap count=1" in caplog.text
+    assert "track 9" in caplog.text and "non-finite" in caplog.text
+
+
 def test_label_set_with_a_foreign_record_is_refused(sample_dir):
     with pytest.raises(BadInput):
         ClipDataset(sample_dir, ["car"], HW, clip_length=4,
