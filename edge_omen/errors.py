@@ -7,6 +7,8 @@ Exit codes follow BSD sysexits where one fits, so a supervisor can tell them apa
 
 from __future__ import annotations
 
+import os
+
 EXIT_OK = 0
 EXIT_INTERNAL = 1  # a bug: the CLI prints a traceback only for this
 EXIT_USAGE = 2  # argparse's own code for bad flags
@@ -101,11 +103,9 @@ class ResourceLimit(EdgeOmenError):
     exit_code = EXIT_RESOURCE
 
 
-def require_file(path: object, what: str) -> None:
+def require_file(path: str | os.PathLike[str], what: str) -> None:
     """An input that must be a regular file: missing is InputMissing, a directory (or other) BadInput."""
-    import os
-
-    p = os.fspath(path)  # type: ignore[call-overload]
+    p = os.fspath(path)
     if not os.path.exists(p):
         raise InputMissing(path, what)
     if not os.path.isfile(p):
