@@ -76,6 +76,10 @@ def test_bad_input_gives_one_line_and_the_documented_code(capsys, argv, code, me
       "--classes", "car", "--model", "{tmp}/model.json"], EXIT_BAD_INPUT, "not a signing key file"),
     (["store", "--root", "{tmp}/store", "show", "nope"], EXIT_NO_INPUT, "`edge-omen store ls` lists"),
     (["--set", "store.root={tmp}/store", "jobs", "show", "5"], EXIT_NO_INPUT, "job not found: 5 (`edge-omen jobs ls`"),
+    (["--set", "store.root={tmp}/typo", "--set", "paths.state_dir={tmp}/state", "status"], EXIT_NO_INPUT,
+     "store not found: {tmp}/typo"),
+    (["--set", "store.root={tmp}/typo", "buffer", "ls"], EXIT_NO_INPUT, "store not found: {tmp}/typo"),
+    (["--set", "store.root={tmp}/typo", "jobs", "ls"], EXIT_NO_INPUT, "store not found: {tmp}/typo"),
 ])
 def test_bad_files_and_values_give_one_line_and_the_documented_code(tmp_path, capsys, argv, code, message):
     from edge_omen.store.store import Store
@@ -87,6 +91,7 @@ def test_bad_files_and_values_give_one_line_and_the_documented_code(tmp_path, ca
     got, out, err = run(capsys, *map(fill, argv))
     assert got == code, err
     assert fill(message) in err and err.count("\n") == 1 and "Traceback" not in err
+    assert not (tmp_path / "typo").exists()  # inspecting a mistyped store path does not create a store there
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -34,7 +34,7 @@ def _jobs(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     from ..store.store import Store
 
     cfg = load_config(args.config, overrides=args.overrides)
-    store = Store.from_config(cfg)
+    store = Store.from_config(cfg, must_exist=True)
     return store, jobs_for(cfg, store)
 
 

@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 from ..config import load_config
-from ..errors import InputMissing
 from ..store.catalog import PIN_REASONS, SequenceRow
 from ..store.reconcile import reconcile
 from ..store.retention import enforce
@@ -60,11 +59,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def open_store(args: argparse.Namespace, must_exist: bool = True) -> Store:
     cfg = load_config(args.config, overrides=args.overrides)
-    root = (args.root or cfg.store.root).expanduser()
-    if must_exist and not (root / "catalog.sqlite").exists():
-        raise InputMissing(root, "store", "pass --root, set store.root, or create one with `edge-omen store recover`")
-    s = cfg.store
-    return Store(root, quota_bytes=s.quota_bytes, free_low_bytes=s.free_low_bytes, free_high_bytes=s.free_high_bytes)
+    return Store.from_config(cfg, root=args.root, must_exist=must_exist)
 
 
 def _row(r: SequenceRow, pins: list[str]) -> dict[str, Any]:

@@ -77,9 +77,16 @@ class Store:
         self.catalog = Catalog(self.root / CATALOG_NAME)
 
     @classmethod
-    def from_config(cls, cfg: "Config", **kw: object) -> Store:  # type: ignore[name-defined]  # noqa: F821
+    def from_config(cls, cfg: "Config", *, root: Path | None = None, must_exist: bool = False,  # type: ignore[name-defined]  # noqa: F821
+                    **kw: object) -> Store:
+        """The configured store (or the one at `root`). must_exist: refuse to create one (inspection
+        commands: a mistyped path is an error, not a new empty store)."""
         s = cfg.store
-        return cls(s.root.expanduser(), quota_bytes=s.quota_bytes, free_low_bytes=s.free_low_bytes,
+        root = (root or s.root).expanduser()
+        if must_exist and not (root / CATALOG_NAME).exists():
+            raise InputMissing(root, "store", "set store.root, or pass --root to the store commands; the daemon "
+                               "creates it on its first start and `edge-omen store recover` makes an empty one")
+        return cls(root, quota_bytes=s.quota_bytes, free_low_bytes=s.free_low_bytes,
                    free_high_bytes=s.free_high_bytes, **kw)  # type: ignore[arg-type]
 
     def close(self) -> None:
