@@ -10,6 +10,7 @@ run can hold every camera of a keyframe.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import io
 import warnings
 from collections.abc import Iterator
@@ -82,11 +83,7 @@ def _without_onnx_package() -> Iterator[None]:
     finished graph. SegNet uses none (export_onnx checks that every operator is a standard one), so
     that step returns the bytes unchanged, and the package (17 MB, not a dependency) is not needed.
     """
-    try:
-        import onnx  # noqa: F401
-    except ImportError:
-        pass
-    else:
+    if importlib.util.find_spec("onnx") is not None:
         yield
         return
     from torch.onnx._internal.torchscript_exporter import onnx_proto_utils as utils

@@ -14,6 +14,7 @@ graph on whichever runtime is chosen.
 
 from __future__ import annotations
 
+import importlib
 import os
 from typing import Literal, Protocol
 
@@ -45,7 +46,7 @@ def support(runtime: Runtime, layout: Layout) -> str | None:
                     f"4.10 cannot parse TopK); end2end needs OpenCV >= {OPENCV_MIN_END2END} or onnxruntime")
         return None
     try:
-        import onnxruntime  # noqa: F401
+        importlib.import_module("onnxruntime")  # importable, not merely installed
     except ImportError:
         return "onnxruntime is not installed (pip install 'edge-omen[onnxruntime]')"
     return None

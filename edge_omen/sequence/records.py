@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import cv2
 import numpy as np
 
 from .. import geometry
+
+if TYPE_CHECKING:  # python-can is imported where frames meet a bus, not by every reader of a sequence
+    import can
 
 Source = Literal["sim", "drive", "pack", "import"]
 
@@ -131,7 +134,7 @@ class CanFrame:
         return self.dlc
 
     @classmethod
-    def from_can(cls, msg: "can.Message") -> CanFrame:  # type: ignore[name-defined]  # noqa: F821
+    def from_can(cls, msg: can.Message) -> CanFrame:
         return cls(
             timestamp_ns=round(msg.timestamp * 1e9),
             arbitration_id=msg.arbitration_id,
@@ -146,7 +149,7 @@ class CanFrame:
             channel=None if msg.channel is None else str(msg.channel),
         )
 
-    def to_can(self) -> "can.Message":  # type: ignore[name-defined]  # noqa: F821
+    def to_can(self) -> can.Message:
         import can
 
         return can.Message(

@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .. import durable
 from ..errors import BadInput, InputMissing, ResourceLimit
@@ -29,6 +30,9 @@ from ..sequence import format as fmt
 from ..sequence.info import sequence_info
 from .catalog import PIN_REASONS, Catalog, LabelSetRow, Pin, SequenceRow
 from .labels import LabelSet, read_label_set, to_json, validate
+
+if TYPE_CHECKING:
+    from ..config import Config
 
 CATALOG_NAME = "catalog.sqlite"
 HASH_CHUNK_BYTES = 1024 * 1024
@@ -77,7 +81,7 @@ class Store:
         self.catalog = Catalog(self.root / CATALOG_NAME)
 
     @classmethod
-    def from_config(cls, cfg: "Config", *, root: Path | None = None, must_exist: bool = False,  # type: ignore[name-defined]  # noqa: F821
+    def from_config(cls, cfg: Config, *, root: Path | None = None, must_exist: bool = False,
                     **kw: object) -> Store:
         """The configured store (or the one at `root`). must_exist: refuse to create one (inspection
         commands: a mistyped path is an error, not a new empty store)."""

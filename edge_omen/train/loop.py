@@ -350,7 +350,6 @@ def fit_memory_budget(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig
 
     with torch.random.fork_rng():
         probe, per_sample = measure_sample(warm_up, one_sample)
-    del clip, probe_model, opt
     plan = plan_memory(budget, cfg.batch_size, requested, probe, per_sample, clip_mb, state_mb)
     dataset.set_cache_bytes(_cache_bytes(plan.cache_mb))
     return plan
