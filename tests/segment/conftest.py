@@ -2,31 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from pathlib import Path
-
 import pytest
 import torch
 
 from edge_omen.segment.export import export_onnx
-from edge_omen.segment.runtime import RUNTIMES, support
 from edge_omen.segment.selftest import selftest_model
+from segment_helpers import IMGSZ, NAMES, Tiny
 
 torch.set_num_threads(1)  # tiny models: a second thread only waits on a busy shared machine
-
-IMGSZ = (96, 160)
-NAMES = ("car", "pedestrian", "truck")
-
-
-@dataclass
-class Tiny:
-    layout: str
-    path: Path
-    model: torch.nn.Module
-
-
-def installed_runtimes(layout: str) -> list[str]:
-    return [r for r in RUNTIMES if support(r, layout) is None]  # type: ignore[arg-type]
 
 
 @pytest.fixture(scope="session")

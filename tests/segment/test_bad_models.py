@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import IMGSZ, NAMES
+from segment_helpers import IMGSZ, NAMES
 
 from edge_omen.cli import main
 from edge_omen.errors import EXIT_BAD_INPUT, EXIT_NO_INPUT, BadInput, InputMissing

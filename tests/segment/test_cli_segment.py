@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import cv2
-from conftest import NAMES
+from segment_helpers import NAMES
 
 from edge_omen.cli import main
 from edge_omen.errors import EXIT_BAD_INPUT

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 import yolo_reference as ref
-from conftest import IMGSZ, NAMES, installed_runtimes
+from segment_helpers import IMGSZ, NAMES, installed_runtimes
 
 from edge_omen.segment import decode
 from edge_omen.segment.letterbox import Letterbox, to_input

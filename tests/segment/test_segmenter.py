@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import NAMES, installed_runtimes
+from segment_helpers import NAMES, installed_runtimes
 from test_decode import camera_images
 
 from edge_omen.errors import BadInput
