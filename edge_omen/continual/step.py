@@ -248,6 +248,9 @@ def _open(spec: StepSpec, progress: Progress | None, stop: threading.Event | Non
     ids = [m.sequence_id for m in metas.values()]
     if len(set(ids)) != len(ids):
         raise BadInput("two new sequences share a sequence id", "each sequence needs its own id")
+    if max(_keyframes(p) for p in new) < spec.clip_length:  # stage 1 trains on them alone: refuse before pseudo-labels
+        raise BadInput(f"no new sequence holds a clip of {spec.clip_length} keyframes: stage 1 would have nothing "
+                       "to train on", "use longer sequences, or a shorter clip length")
     work = durable.make_dirs(spec.workdir)
     model_sha = file_sha256(Path(spec.model))
     state = _State(work, _fingerprint(spec, method, model_sha))

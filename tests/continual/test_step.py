@@ -124,6 +124,10 @@ def test_bad_specs_are_refused(world, confident_base, masks, tmp_path):
         run_step(_spec(world, confident_base, {}, tmp_path / "d", "omen"))
     with pytest.raises(ResourceLimit, match="below what a step needs"):
         run_step(_spec(world, confident_base, masks, tmp_path / "e", "omen", memory_budget_mb=100))
+    with pytest.raises(BadInput, match="no new sequence holds a clip of 1000 keyframes"):
+        run_step(StepSpec(confident_base, world["new"], ("pedestrian",), [], None, tmp_path / "f", masks=masks,
+                          clip_length=1000))
+    assert not (tmp_path / "f" / "proposals").exists()  # refused before pseudo-labelling
 
 
 def test_an_unusable_segmenter_is_refused_before_any_phase(world, confident_base, tmp_path):
