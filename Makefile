@@ -1,7 +1,11 @@
-# The two commands of the README: `make demo` and `make test`. Both create .venv on first use.
+# The two commands of the README: `make demo` and `make test`. Both create .venv on first use (test: .venv-nuscenes too).
 PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
+# The nuScenes devkit in its own environment (it pins numpy < 2): tests/datasets and `export nuscenes --check`.
+NUSCENES_VENV := .venv-nuscenes
+NUSCENES_REQ := edge_omen/datasets/nuscenes/devkit-requirements.txt
+NUSCENES_STAMP := $(NUSCENES_VENV)/.installed-$(shell cksum $(NUSCENES_REQ) | cut -d' ' -f1)
 
 .PHONY: demo test test-slow bench clean nuscenes-env
 
@@ -13,16 +17,12 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/edge-omen demo
 
-test: $(STAMP)
+# tests/datasets compare against the nuScenes devkit, so the suite sets up its environment too
+test: $(STAMP) $(NUSCENES_STAMP)
 	$(VENV)/bin/pytest
 
-test-slow: $(STAMP)
+test-slow: $(STAMP) $(NUSCENES_STAMP)
 	$(VENV)/bin/pytest -m slow
-
-# The nuScenes devkit in its own environment (it pins numpy < 2): tests/datasets and `export nuscenes --check`.
-NUSCENES_VENV := .venv-nuscenes
-NUSCENES_REQ := edge_omen/datasets/nuscenes/devkit-requirements.txt
-NUSCENES_STAMP := $(NUSCENES_VENV)/.installed-$(shell cksum $(NUSCENES_REQ) | cut -d' ' -f1)
 
 nuscenes-env: $(NUSCENES_STAMP)
 

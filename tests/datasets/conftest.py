@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
@@ -42,15 +41,11 @@ def exported(sim_files: list[Path], tmp_path_factory: pytest.TempPathFactory) ->
 
 @pytest.fixture(scope="session")
 def devkit() -> Path:
-    """The devkit environment's Python; the test is skipped, saying why, where there is none (a configured
-    path that does not run is an error, not a skip). CI creates it (`make nuscenes-env`) and sets
-    REQUIRE_NUSCENES_DEVKIT, which turns a missing environment into a failure."""
+    """The devkit environment's Python. `make test` creates it (`make nuscenes-env`); a missing one fails
+    the tests that need it, saying how to make it: a skipped comparison would prove nothing."""
     py = devkit_python()
     if py is None:
-        if os.environ.get("REQUIRE_NUSCENES_DEVKIT"):
-            pytest.fail(f"nuScenes devkit environment missing although REQUIRE_NUSCENES_DEVKIT is set: run "
-                        f"`make nuscenes-env` or set {ENV_VAR}")
-        pytest.skip(f"nuScenes devkit environment missing: run `make nuscenes-env` (creates .venv-nuscenes) "
+        pytest.fail(f"nuScenes devkit environment missing: run `make nuscenes-env` (creates .venv-nuscenes) "
                     f"or set {ENV_VAR}")
     return py
 
