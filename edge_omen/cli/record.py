@@ -29,12 +29,10 @@ def cmd_record(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, overrides=args.overrides)
     session = open_session(cfg)
     stop = threading.Event()
-    errors: list[str] = []
-    codes: list[int] = []
+    failures: list[tuple[str, int]] = []  # what failed, and the exit code it stands for
 
     def failed(name: str, e: BaseException) -> None:
-        errors.append(f"{name}: {e}")
-        codes.append(e.exit_code if isinstance(e, EdgeOmenError) else EXIT_INTERNAL)
+        failures.append((f"{name}: {e}", e.exit_code if isinstance(e, EdgeOmenError) else EXIT_INTERNAL))
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         run_session(session, stop, args.duration, on_source_error=failed)
@@ -43,10 +41,10 @@ def cmd_record(args: argparse.Namespace) -> int:
             signal.signal(s, h)
         session.store.close()
     stats = dataclasses.asdict(session.recorder.stats)
-    result: dict[str, Any] = {"startup": dataclasses.asdict(session.startup), "stats": stats, "source_errors": errors,
+    result: dict[str, Any] = {"startup": dataclasses.asdict(session.startup), "stats": stats, "source_errors": [text for text, _ in failures],
                               "pose_source": cfg.pose.source}
     emit(args, result, _text)
-    return codes[0] if codes else EXIT_OK  # what was recorded is kept; a script still learns a source failed
+    return failures[0][1] if failures else EXIT_OK  # what was recorded is kept; a script still learns a source failed
 
 
 def _text(r: dict[str, Any]) -> str:

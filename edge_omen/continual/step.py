@@ -213,6 +213,7 @@ class _Step:
     new: list[Path]
     replay: list[Path]
     metas: dict[Path, SequenceMeta]
+    keyframes: dict[Path, int]  # per new sequence
     work: Path
     model_sha: str
     state: _State
@@ -248,14 +249,15 @@ def _open(spec: StepSpec, progress: Progress | None, stop: threading.Event | Non
     ids = [m.sequence_id for m in metas.values()]
     if len(set(ids)) != len(ids):
         raise BadInput("two new sequences share a sequence id", "each sequence needs its own id")
-    if max(_keyframes(p) for p in new) < spec.clip_length:  # stage 1 trains on them alone: refuse before pseudo-labels
+    keyframes = {p: _keyframes(p) for p in new}
+    if max(keyframes.values()) < spec.clip_length:  # stage 1 trains on them alone: refuse before pseudo-labels
         raise BadInput(f"no new sequence holds a clip of {spec.clip_length} keyframes: stage 1 would have nothing "
                        "to train on", "use longer sequences, or a shorter clip length")
     work = durable.make_dirs(spec.workdir)
     model_sha = file_sha256(Path(spec.model))
     state = _State(work, _fingerprint(spec, method, model_sha))
-    return _Step(spec, method, prev_meta, old, [*old, *spec.new_classes], new, replay, metas, work, model_sha, state,
-                 progress or (lambda phase, fraction: None), stop)
+    return _Step(spec, method, prev_meta, old, [*old, *spec.new_classes], new, replay, metas, keyframes, work,
+                 model_sha, state, progress or (lambda phase, fraction: None), stop)
 
 
 def _check_segmenter(model: Path, old: tuple[str, ...]) -> None:
@@ -461,7 +463,7 @@ def _pseudo_label(st: _Step, files: dict[Path, Path]) -> None:
     model = load_checkpoint(st.spec.model)[0]
     with st.state.timed("pseudo_label"):
         calibrating = st.spec.calibrate_theta and "theta" not in st.state.doc
-        sizes = {p: _keyframes(p) for p in st.new + (st.replay if calibrating else [])}
+        sizes = st.keyframes | ({p: _keyframes(p) for p in st.replay} if calibrating else {})
         done, total = 0, max(1, sum(sizes.values()))
 
         def tick() -> None:

@@ -126,10 +126,17 @@ def build_index(path: Path, classes: Sequence[str], label_source: LabelSource | 
                  if not (extra and b.label in extra.replace_classes)]
         for item in (extra.keyframes.get(kf.timestamp_ns) or ()) if extra else ():
             frame.append(_as_label(item, f"{path} keyframe {kf.index}"))
-        invalid += [f"keyframe {kf.index} track {lab.box.track_id}: {'; '.join(lab.box.problems())}"
-                    for lab in frame if lab.box.label in wanted and lab.box.problems()]
-        labels.append([lab if lab.box.visibility >= min_visibility else lab._replace(box=replace(lab.box, weight=0.0))
-                       for lab in frame if lab.box.label in wanted and not lab.box.problems()])
+        kept = []
+        for lab in frame:
+            if lab.box.label not in wanted:
+                continue
+            problems = lab.box.problems()
+            if problems:
+                invalid.append(f"keyframe {kf.index} track {lab.box.track_id}: {'; '.join(problems)}")
+            else:
+                kept.append(lab if lab.box.visibility >= min_visibility
+                            else lab._replace(box=replace(lab.box, weight=0.0)))
+        labels.append(kept)
     if not times:
         raise BadInput(f"{path} has no keyframes")
     reader.warn_if_torn(len(times))
