@@ -221,11 +221,33 @@ def generate_dataset(spec: DatasetSpec, jobs: int = 1, overwrite: bool = False) 
     if existing and not overwrite:
         raise OutputError(f"{existing[0]} already exists ({len(existing)} of the {spec.sequences} files do)",
                           "use another --out or pass --overwrite")
+    stale = _left_out(spec)
+    if stale and not overwrite:
+        raise OutputError(f"{spec.out} holds another dataset: {len(stale)} sequence files its {MANIFEST} lists "
+                          f"({stale[0].name}, ...) are not part of this one and would be trained on with it",
+                          "use another --out (train and eval take several folders), or pass --overwrite to "
+                          "replace that dataset (its files are deleted)")
     world_fingerprint()  # the manifest needs it: fail on an unwritable temporary directory now, not at the end
-    return _generate(spec, jobs)
+    return _generate(spec, jobs, stale)
 
 
-def _generate(spec: DatasetSpec, jobs: int) -> Iterator[SequenceSummary]:
+def _left_out(spec: DatasetSpec) -> list[Path]:
+    """Sequence files the folder's current manifest lists that `spec` does not write.
+
+    A folder holds one dataset: every reader globs it, so another seed's files left beside this one would
+    be trained and scored on as part of it while the manifest no longer describes them."""
+    try:
+        doc = json.loads((spec.out / MANIFEST).read_text())
+        listed = {spec.out / Path(str(s["path"])).name for s in doc["sequences"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        return []  # no manifest, or one nothing can be learnt from: it is simply replaced
+    ours = {_target(spec, i) for i in range(spec.sequences)}
+    return sorted(p for p in listed - ours if p.suffix == ".mcap" and p.exists())
+
+
+def _generate(spec: DatasetSpec, jobs: int, stale: list[Path]) -> Iterator[SequenceSummary]:
+    for path in stale:  # first: after a crash the old manifest still names them, so a rerun finishes the job
+        path.unlink(missing_ok=True)
     work = [(spec, i) for i in range(spec.sequences)]
     done: list[SequenceSummary] = []
     if jobs == 1:

@@ -103,3 +103,21 @@ def test_existing_files_are_kept_unless_overwrite(tmp_path, capsys):
     code, _, err = run(capsys, *args)
     assert code == EXIT_CANT_CREATE and "already exists" in err and "--overwrite" in err
     assert run(capsys, *args, "--overwrite")[0] == 0
+
+
+def test_a_folder_holds_one_dataset(tmp_path, capsys):
+    """Another seed's files would be globbed by train and eval beside the new ones while the manifest
+    described only the new: refused, and --overwrite replaces the old dataset instead of mixing them."""
+    def generate(seed, sequences, *extra):
+        return run(capsys, "sim", "generate", "--out", str(tmp_path), "--sequences", str(sequences), "--seed",
+                   str(seed), "--preset", "tiny", "--keyframes", "1", *extra)
+
+    assert generate(2, 2)[0] == 0
+    code, _, err = generate(3, 1)
+    assert code == EXIT_CANT_CREATE and "holds another dataset: 2 sequence files" in err and "--overwrite" in err
+    assert sorted(p.name for p in tmp_path.glob("*.mcap")) == ["sim-2-00000.mcap", "sim-2-00001.mcap"]
+    assert generate(3, 1, "--overwrite")[0] == 0
+    listed = [s["path"] for s in json.loads((tmp_path / "dataset.json").read_text())["sequences"]]
+    assert listed == ["sim-3-00000.mcap"] == [p.name for p in tmp_path.glob("*.mcap")]
+    assert generate(3, 2, "--overwrite")[0] == 0  # the same dataset grown: nothing to refuse
+    assert generate(3, 1, "--overwrite")[0] == 0 and not (tmp_path / "sim-3-00001.mcap").exists()
