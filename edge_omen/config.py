@@ -255,20 +255,20 @@ def load_config(
 ) -> Config:
     """Build the Config from defaults, then the TOML file, then the environment, then `--set` flags."""
     env = os.environ if env is None else env
-    layers: list[tuple[str, dict[str, dict[str, Any]]]] = []
+    layers: list[tuple[str, bool, dict[str, dict[str, Any]]]] = []  # (origin, values are text, layer)
     path = path or env.get(ENV_CONFIG_FILE) or None
     if path is not None:
-        layers.append((str(path), _read_toml(Path(path))))
-    layers.append(("environment", _env_layer(env)))
-    layers.append(("--set", _flag_layer(overrides or [])))
+        layers.append((str(path), False, _read_toml(Path(path))))
+    layers.append(("environment", True, _env_layer(env)))
+    layers.append(("--set", True, _flag_layer(overrides or [])))
 
     sections: dict[str, dict[str, Any]] = {}
-    for origin, layer in layers:
+    for origin, text, layer in layers:
         for section, values in layer.items():
             cls = _section_class(section, origin)
             for key, value in values.items():
                 f = _field(cls, section, key, origin)
-                sections.setdefault(section, {})[key] = _coerce(cls, f, value, f"{section}.{key}", origin)
+                sections.setdefault(section, {})[key] = _coerce(cls, f, value, f"{section}.{key}", origin, text)
     return Config(**{name: _section_class(name, "")(**vals) for name, vals in sections.items()})
 
 
@@ -337,7 +337,9 @@ def _field(cls: type, section: str, key: str, origin: str) -> dataclasses.Field[
     raise ConfigError(f"{origin}: unknown key {section}.{key}", f"[{section}] accepts: {known}")
 
 
-def _coerce(cls: type, f: dataclasses.Field[Any], value: Any, name: str, origin: str) -> Any:
+def _coerce(cls: type, f: dataclasses.Field[Any], value: Any, name: str, origin: str, text: bool) -> Any:
+    """`value` checked against the field's type. Only `text` layers (environment, --set) have their strings
+    parsed: TOML has types of its own, so `budget_mb = "500"` there is a mistake worth naming."""
     hint = typing.get_type_hints(cls)[f.name]
     bad = lambda accepted: ConfigError(f"{origin}: {name} = {value!r} is invalid", f"expected {accepted}")  # noqa: E731
     if typing.get_origin(hint) is Literal:
@@ -348,11 +350,11 @@ def _coerce(cls: type, f: dataclasses.Field[Any], value: Any, name: str, origin:
     if hint is bool:
         if isinstance(value, bool):
             return value
-        if isinstance(value, str) and value.lower() in ("1", "true", "yes", "on", "0", "false", "no", "off"):
+        if text and value.lower() in ("1", "true", "yes", "on", "0", "false", "no", "off"):
             return value.lower() in ("1", "true", "yes", "on")
         raise bad("true or false")
     if hint in (int, float):
-        if isinstance(value, bool):
+        if isinstance(value, bool) or (isinstance(value, str) and not text):
             raise bad(f"a number ({hint.__name__})")
         try:
             number = hint(value) if isinstance(value, str) or hint is float else value
@@ -381,7 +383,7 @@ def _coerce(cls: type, f: dataclasses.Field[Any], value: Any, name: str, origin:
             if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
                 raise bad(f"a list of tables ([[{name}]] in TOML)")
             return tuple(_build(elem, v, f"{name}[{i}]", origin) for i, v in enumerate(value))
-        items = [s.strip() for s in value.split(",") if s.strip()] if isinstance(value, str) else value
+        items = [s.strip() for s in value.split(",") if s.strip()] if isinstance(value, str) and text else value
         if not isinstance(items, list):
             raise bad(f"a list of {elem.__name__}")
         if elem is str:
@@ -389,10 +391,12 @@ def _coerce(cls: type, f: dataclasses.Field[Any], value: Any, name: str, origin:
                 raise bad("a list of strings")
             return tuple(items)
         try:
-            numbers = tuple(elem(v) if isinstance(v, str) else v for v in items)
+            numbers = tuple(elem(v) if isinstance(v, str) and text else v for v in items)
         except ValueError:
             raise bad(f"a list of numbers ({elem.__name__})") from None
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in numbers):
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in numbers):
+            raise bad(f"a list of numbers ({elem.__name__})")
+        if not all(math.isfinite(v) for v in numbers):
             raise bad(f"a list of finite numbers ({elem.__name__})")
         length = f.metadata.get("length")
         if length is not None and len(numbers) != length:
@@ -408,7 +412,7 @@ def _build(cls: type, values: dict[str, Any], name: str, origin: str) -> Any:
     for key, value in values.items():
         if key not in known:
             raise ConfigError(f"{origin}: unknown key {name}.{key}", f"accepted: {', '.join(known)}")
-        out[key] = _coerce(cls, known[key], value, f"{name}.{key}", origin)
+        out[key] = _coerce(cls, known[key], value, f"{name}.{key}", origin, text=False)
     missing = [k for k, f in known.items() if f.default is dataclasses.MISSING and k not in out]
     if missing:
         raise ConfigError(f"{origin}: {name} lacks {', '.join(missing)}", "these keys have no default")

@@ -110,6 +110,9 @@ def _write_vehicle_toml(path: Path, sets: list[str]) -> None:
 
 
 def _typed(v: str) -> Any:
+    """A --set value as the TOML type it stands for: the file's values are not parsed from text."""
+    if v in ("true", "false"):
+        return v == "true"
     for cast in (int, float):
         try:
             return cast(v)

@@ -36,6 +36,9 @@ def test_config_file_from_environment(tmp_path):
     ("[sequence]\nchunk_bytes = 1.5\n", r"sequence.chunk_bytes = 1.5 is invalid .*\(int\)"),
     ("[sequence]\ncompression = 'lz4'\n", r"compression = 'lz4' is invalid .*one of 'zstd', 'none'"),
     ("[sequence]\ncompression = true\n", r"compression = True is invalid"),
+    # TOML has types: a quoted number or flag is a mistake there, though the environment's text is parsed
+    ("[sequence]\nkeyframe_hz = '2'\n", r"sequence.keyframe_hz = '2' is invalid .*a number"),
+    ("[daemon]\nrequire_park_gear = 'true'\n", r"daemon.require_park_gear = 'true' is invalid .*true or false"),
     ("sequence = 3\n", r"must be a \[section\] table"),
     ("[sequence\n", r"is not valid TOML"),
 ])
@@ -57,6 +60,8 @@ def test_bad_environment_and_flags():
         load_config(env={}, overrides=["duration=3"])
     with pytest.raises(ConfigError, match="a finite number"):
         load_config(env={}, overrides=["sequence.duration_s=nan"])
+    assert load_config(env={"EDGE_OMEN_DAEMON__REQUIRE_PARK_GEAR": "no"}, overrides=["sequence.keyframe_hz=4"]) \
+        == load_config(env={}, overrides=["daemon.require_park_gear=false", "sequence.keyframe_hz=4.0"])
     with pytest.raises(ConfigError, match="config file not found"):
         load_config("/nonexistent.toml", env={})
     with pytest.raises(ConfigError, match="cannot read config file .*: Is a directory"):
