@@ -80,6 +80,8 @@ def test_bad_input_gives_one_line_and_the_documented_code(capsys, argv, code, me
      "store not found: {tmp}/typo"),
     (["--set", "store.root={tmp}/typo", "buffer", "ls"], EXIT_NO_INPUT, "store not found: {tmp}/typo"),
     (["--set", "store.root={tmp}/typo", "jobs", "ls"], EXIT_NO_INPUT, "store not found: {tmp}/typo"),
+    (["--set", "paths.state_dir={tmp}/typo", "model", "ls"], EXIT_NO_INPUT, "model registry not found: {tmp}/typo/models"),
+    (["--set", "paths.state_dir={tmp}/typo", "model", "rollback"], EXIT_NO_INPUT, "set paths.state_dir"),
 ])
 def test_bad_files_and_values_give_one_line_and_the_documented_code(tmp_path, capsys, argv, code, message):
     from edge_omen.store.store import Store
@@ -91,7 +93,7 @@ def test_bad_files_and_values_give_one_line_and_the_documented_code(tmp_path, ca
     got, out, err = run(capsys, *map(fill, argv))
     assert got == code, err
     assert fill(message) in err and err.count("\n") == 1 and "Traceback" not in err
-    assert not (tmp_path / "typo").exists()  # inspecting a mistyped store path does not create a store there
+    assert not (tmp_path / "typo").exists()  # inspecting a mistyped path does not create a store or registry there
 
 
 @pytest.mark.parametrize("argv, message", [

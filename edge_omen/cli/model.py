@@ -34,7 +34,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def _registry(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     from ..daemon.trainer import registry_for
 
-    return registry_for(load_config(args.config, overrides=args.overrides))
+    return registry_for(load_config(args.config, overrides=args.overrides), must_exist=True)
 
 
 def cmd_ls(args: argparse.Namespace) -> int:

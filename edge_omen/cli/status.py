@@ -29,7 +29,7 @@ def offline_status(cfg: Any) -> dict[str, Any]:
     from ..store.store import Store
 
     with Store.from_config(cfg, must_exist=True) as store:
-        active = registry_for(cfg).active()
+        active = registry_for(cfg, must_exist=True).active()
         jobs = jobs_for(cfg, store)
         running = jobs.running()
         return {"daemon": "not running", "recording": None, "vehicle": None, "parked": None,

@@ -23,7 +23,7 @@ from typing import Any
 
 from .. import durable
 from ..config import Config
-from ..errors import EXIT_INTERRUPTED, EXIT_OK, EdgeOmenError, Interrupted
+from ..errors import EXIT_INTERRUPTED, EXIT_OK, EdgeOmenError, InputMissing, Interrupted
 from ..packs.ingest import pack_dir
 from ..store import views
 from ..store.labels import LabelSet
@@ -40,8 +40,14 @@ EXIT_FAILED = 1  # the job failed for good (recorded in its row); the daemon doe
 STEP_PHASES = ("pseudo_label", "filter", "replay_selection", "stage1", "stage2")
 
 
-def registry_for(cfg: Config) -> Registry:
-    return Registry(cfg.paths.state_dir.expanduser() / "models", notify_command=cfg.daemon.notify_command)
+def registry_for(cfg: Config, must_exist: bool = False) -> Registry:
+    """The configured model registry. must_exist: refuse to create one (inspection commands: a mistyped
+    state_dir is an error, not a new empty registry)."""
+    root = cfg.paths.state_dir.expanduser() / "models"
+    if must_exist and not root.is_dir():
+        raise InputMissing(root, "model registry", "set paths.state_dir to the daemon's state directory; the "
+                           "daemon creates STATE_DIR/models when it starts")
+    return Registry(root, notify_command=cfg.daemon.notify_command)
 
 
 def jobs_for(cfg: Config, store: Store) -> Jobs:
