@@ -300,6 +300,9 @@ def os_error(e: OSError, path: object, full_hint: str = "free space on that disk
     if e.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
         return OutputError(f"cannot write {path}: {e.strerror}", "check permissions and mount")
     if e.errno in (errno.ENOENT, errno.ENOTDIR):
+        parent = Path(str(path)).parent
+        if e.errno == errno.ENOENT and parent.is_dir():  # /proc, /sys: the folder is there, new files are not allowed
+            return OutputError(f"cannot write {path}: {parent} does not allow new files", "write elsewhere")
         return OutputError(f"cannot write {path}: its directory does not exist", "create it first")
     if e.errno == errno.EISDIR:
         return OutputError(f"cannot write {path}: it is a directory", "name a file, e.g. one inside that directory")

@@ -49,6 +49,9 @@ def test_missing_directory_is_a_named_error(tmp_path):
     with pytest.raises(OutputError, match="it is a directory"):
         durable.atomic_write(tmp_path / "d", b"1")
     assert os.listdir(tmp_path / "d") == [] and sorted(os.listdir(tmp_path)) == ["d"]  # no temp file left
+    if os.path.isdir("/proc/self"):  # a folder that exists but takes no new files: not "does not exist"
+        with pytest.raises(OutputError, match="/proc/self does not allow new files"):
+            durable.atomic_write("/proc/self/edge-omen-test", b"1")
 
 
 def _state(directory):
