@@ -28,7 +28,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench.report import machine  # noqa: E402
-from edge_omen.sim.generate import current_manifest  # noqa: E402
+from edge_omen.sim.generate import DatasetSpec, current_manifest, own_dataset, write_dataset  # noqa: E402
+from edge_omen.sim.rig import preset  # noqa: E402
 
 WEIGHTS = ROOT / "edge_omen" / "model" / "weights"
 TRAIN_DATA = {"sequences": 200, "seed": 1}  # 8 000 keyframes
@@ -50,9 +51,12 @@ def edge_omen(*argv: str) -> str:
 def generate(out: Path, sequences: int, seed: int) -> list[str]:
     argv = ["sim", "generate", "--out", str(out), "--sequences", str(sequences), "--seed", str(seed),
             "--preset", "surround", "--jobs", "2"]
-    doc = current_manifest(out)  # None when another world (or nothing) wrote the folder
-    if doc is None or len(doc["sequences"]) != sequences:
-        edge_omen(*argv, "--overwrite")
+    plan = own_dataset(DatasetSpec(out, sequences, seed, preset("surround")), jobs=2)  # what that command makes
+    if plan.todo:
+        print(f"+ edge-omen {' '.join(argv)}  ({len(plan.todo)} of {sequences} sequences to write)", file=sys.stderr,
+              flush=True)
+        for _ in write_dataset(plan, jobs=2):
+            pass
     return ["edge-omen", *argv]
 
 

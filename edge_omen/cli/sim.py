@@ -22,7 +22,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(NAME, description=HELP)
     s = p.add_subparsers(dest="sim_command", required=True, metavar="SUBCOMMAND")
-    g = s.add_parser("generate", help="write N deterministic sequences (same seed and version: same bytes)")
+    g = s.add_parser("generate", help="write N deterministic sequences (same seed and version: same bytes); "
+                                    "run again after an interruption, it continues")
     g.add_argument("--out", type=Path, required=True, help="directory for the .mcap files and dataset.json")
     g.add_argument("--sequences", type=int, required=True, metavar="N")
     g.add_argument("--seed", type=int, required=True, metavar="S")
@@ -37,7 +38,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--weather", choices=WEATHERS, help="(default: sampled)")
     g.add_argument("--ego-plan", choices=PLAN_KINDS, help="what the ego does (default: sampled)")
     g.add_argument("--jobs", type=int, default=1, metavar="J", help="processes (default 1)")
-    g.add_argument("--overwrite", action="store_true", help="replace sequence files that already exist")
+    g.add_argument("--overwrite", action="store_true",
+                   help="write every sequence again and replace another dataset in --out (without it, the same "
+                        "command again continues a cut-off run)")
     add_json_flag(g)
     g.set_defaults(func=cmd_generate)
     v = s.add_parser("preview", help="PNG of one keyframe: cameras with boxes beside a bird's-eye view")
@@ -67,7 +70,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from ..sim.classes import parse_classes
-    from ..sim.generate import DatasetSpec, generate_dataset
+    from ..sim.generate import DatasetSpec, plan_dataset, write_dataset
     from ..sim.rig import preset
     from ..sim.scene import SceneOptions
 
@@ -81,13 +84,13 @@ def cmd_generate(args: argparse.Namespace) -> int:
     )
     start = time.perf_counter()
     done = []
-    work = generate_dataset(spec, jobs=args.jobs, overwrite=args.overwrite)
+    plan = plan_dataset(spec, jobs=args.jobs, overwrite=args.overwrite)
     columns = (TextColumn("sim generate"), BarColumn(), MofNCompleteColumn(), TextColumn("sequences"),
                TimeRemainingColumn())
     console = Console(stderr=True)
     with Progress(*columns, console=console, transient=True, disable=not console.is_terminal) as bar:
-        task = bar.add_task("generate", total=args.sequences)
-        for summary in work:
+        task = bar.add_task("generate", total=len(plan.todo))
+        for summary in write_dataset(plan, jobs=args.jobs):
             done.append(summary)
             bar.advance(task)
     elapsed = time.perf_counter() - start
@@ -98,17 +101,21 @@ def cmd_generate(args: argparse.Namespace) -> int:
     result = {
         "out": str(args.out), "sim_version": SIM_VERSION, "seed": args.seed, "preset": spec.preset.name,
         "classes": list(spec.classes), "only": list(spec.only), "sequences": len(done), "keyframes": keyframes,
-        "bytes": size, "bytes_per_keyframe": round(size / keyframes), "elapsed_s": round(elapsed, 3),
-        "keyframes_per_s": round(keyframes / elapsed, 2), "files": [Path(s.path).name for s in done],
+        "bytes": size, "bytes_per_keyframe": round(size / keyframes) if keyframes else None,
+        "elapsed_s": round(elapsed, 3), "keyframes_per_s": round(keyframes / elapsed, 2) if keyframes else None,
+        "files": [Path(s.path).name for s in done], "kept": [Path(s.path).name for s in plan.kept],
     }
     emit(args, result, _generate_text)
     return 0
 
 
 def _generate_text(r: dict[str, Any]) -> str:
+    kept = f"; kept {len(r['kept'])} written before" if r["kept"] else ""
+    if not r["sequences"]:
+        return f"{r['out']} already holds all {len(r['kept'])} sequences of this dataset: nothing to write"
     return (f"wrote {r['sequences']} sequences ({r['keyframes']} keyframes, {human_bytes(r['bytes'])}, "
             f"{human_bytes(r['bytes_per_keyframe'])} per keyframe) to {r['out']} in {r['elapsed_s']:.1f} s "
-            f"({r['keyframes_per_s']:.1f} keyframes/s); preset {r['preset']}, sim {r['sim_version']}, "
+            f"({r['keyframes_per_s']:.1f} keyframes/s){kept}; preset {r['preset']}, sim {r['sim_version']}, "
             f"seed {r['seed']}")
 
 

@@ -119,19 +119,12 @@ def write_split(split: Split, root: Path, joint: bool = True, jobs: int = 1,
 
 def _dataset(out: Path, step: StepData, classes: tuple[str, ...], split: Split, jobs: int,
              progress: Callable[[str], None] | None) -> list[Path]:
-    from ..sim.generate import DatasetSpec, current_manifest, generate_dataset
+    from ..sim.generate import DatasetSpec, own_dataset, write_dataset
     from ..sim.rig import preset
 
-    doc = current_manifest(out)  # None for another world's folder or an unreadable manifest: made again
-    if doc is not None:
-        try:
-            if (doc["seed"], doc["keyframes"], tuple(doc["classes"]), len(doc["sequences"])) == \
-                    (step.seed, split.keyframes, classes, step.sequences):
-                return sorted(out / s["path"] for s in doc["sequences"])
-        except (KeyError, TypeError):
-            pass
-    if progress:
-        progress(f"simulating {out.name}: {step.sequences} sequences, {split.keyframes} keyframes, "
-                 f"labelled {', '.join(classes)}")
     spec = DatasetSpec(out, step.sequences, step.seed, preset(split.preset), classes=classes, keyframes=split.keyframes)
-    return sorted(Path(s.path) for s in generate_dataset(spec, jobs=jobs, overwrite=True))
+    plan = own_dataset(spec, jobs=jobs)  # reused when finished, continued when cut off, else made again
+    if progress and plan.todo:
+        progress(f"simulating {out.name}: {len(plan.todo)} of {step.sequences} sequences, {split.keyframes} "
+                 f"keyframes, labelled {', '.join(classes)}")
+    return sorted(Path(s.path) for s in [*plan.kept, *write_dataset(plan, jobs=jobs)])

@@ -9,6 +9,7 @@ truth and the instance masks, then the keyframe marker.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import multiprocessing
@@ -204,10 +205,28 @@ def _one(args: tuple[DatasetSpec, int]) -> SequenceSummary:
     return generate_sequence(_target(spec, index), spec, index)
 
 
-def generate_dataset(spec: DatasetSpec, jobs: int = 1, overwrite: bool = False) -> Iterator[SequenceSummary]:
-    """Check everything, then write every sequence of `spec` (yielded as each finishes) and the manifest.
+@dataclass(frozen=True)
+class DatasetPlan:
+    """What generating `spec` into its folder will do, decided before anything is written."""
 
-    Bad arguments and unusable output directories raise here, before anything is written."""
+    spec: DatasetSpec
+    kept: list[SequenceSummary]  # intact sequences of this very dataset already there (an earlier, cut-off run)
+    todo: list[int]  # indices still to write
+    stale: list[Path]  # another dataset's files, deleted first (--overwrite)
+
+
+def generate_dataset(spec: DatasetSpec, jobs: int = 1, overwrite: bool = False) -> Iterator[SequenceSummary]:
+    """Every sequence of `spec`: those an interrupted run of the same dataset left intact, then the rest
+    as each is written. Bad arguments and unusable output directories raise here, before any write."""
+    plan = plan_dataset(spec, jobs, overwrite)
+    return itertools.chain(plan.kept, write_dataset(plan, jobs))
+
+
+def plan_dataset(spec: DatasetSpec, jobs: int = 1, overwrite: bool = False) -> DatasetPlan:
+    """Check everything and decide what to write. Without `overwrite`, a folder whose manifest describes
+    this same dataset (today's world, same seed, preset, classes, keyframes, options) keeps the sequences
+    it lists intact, so running the same command again after an interruption continues it; any other
+    existing file is refused. With `overwrite`, everything is written again."""
     validate(spec)
     if jobs < 1:
         raise UsageError(f"--jobs must be at least 1, got {jobs}")
@@ -217,61 +236,125 @@ def generate_dataset(spec: DatasetSpec, jobs: int = 1, overwrite: bool = False) 
         spec.out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise durable.os_error(e, spec.out) from e
-    existing = [p for p in (_target(spec, i) for i in range(spec.sequences)) if p.exists()]
-    if existing and not overwrite:
-        raise OutputError(f"{existing[0]} already exists ({len(existing)} of the {spec.sequences} files do)",
-                          "use another --out or pass --overwrite")
-    stale = _left_out(spec)
+    world_fingerprint()  # the manifest needs it: fail on an unwritable temporary directory now, not at the end
+    doc = _read_manifest(spec.out)
+    same = not overwrite and holds_dataset(spec)
+    kept = _intact(spec, doc) if same and doc is not None else []
+    done = {s.index for s in kept}
+    if not same:  # an earlier run of this dataset may leave torn files of its own behind; nothing else may
+        existing = [p for p in (_target(spec, i) for i in range(spec.sequences)) if p.exists()]
+        if existing and not overwrite:
+            raise OutputError(f"{existing[0]} already exists ({len(existing)} of the {spec.sequences} files do) "
+                              f"and {spec.out / MANIFEST} does not describe this dataset",
+                              "use another --out or pass --overwrite")
+    stale = _left_out(spec, doc)
     if stale and not overwrite:
         raise OutputError(f"{spec.out} holds another dataset: {len(stale)} sequence files its {MANIFEST} lists "
                           f"({stale[0].name}, ...) are not part of this one and would be trained on with it",
                           "use another --out (train and eval take several folders), or pass --overwrite to "
                           "replace that dataset (its files are deleted)")
-    world_fingerprint()  # the manifest needs it: fail on an unwritable temporary directory now, not at the end
-    return _generate(spec, jobs, stale)
+    return DatasetPlan(spec, kept, [i for i in range(spec.sequences) if i not in done], stale)
 
 
-def _left_out(spec: DatasetSpec) -> list[Path]:
-    """Sequence files the folder's current manifest lists that `spec` does not write.
+def own_dataset(spec: DatasetSpec, jobs: int = 1) -> DatasetPlan:
+    """The plan for a folder the caller owns (experiments, benches): this dataset, finished or cut off,
+    is reused or continued; anything else there is replaced."""
+    try:
+        return plan_dataset(spec, jobs)
+    except OutputError:
+        return plan_dataset(spec, jobs, overwrite=True)
+
+
+def holds_dataset(spec: DatasetSpec) -> bool:
+    """Whether `spec.out`'s manifest describes this dataset (finished or cut off)."""
+    doc = _read_manifest(spec.out)
+    return doc is not None and _key(doc) == dataset_key(spec)
+
+
+def dataset_key(spec: DatasetSpec) -> dict[str, Any]:
+    """What makes two runs the same dataset: with equal keys, sequence i is the same file."""
+    return json.loads(json.dumps({
+        "sim_version": SIM_VERSION, "world_fingerprint": world_fingerprint(), "seed": spec.seed,
+        "preset": spec.preset.name, "keyframes": spec.keyframes or spec.preset.keyframes,
+        "classes": list(spec.classes), "only": list(spec.only), "options": asdict(spec.options),
+        "jpeg_quality": spec.jpeg_quality}))
+
+
+def _key(doc: dict[str, Any]) -> dict[str, Any]:
+    return {k: doc.get(k) for k in ("sim_version", "world_fingerprint", "seed", "preset", "keyframes", "classes",
+                                    "only", "options", "jpeg_quality")}
+
+
+def _read_manifest(out: Path) -> dict[str, Any] | None:
+    try:
+        doc = json.loads((out / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+def _intact(spec: DatasetSpec, doc: dict[str, Any]) -> list[SequenceSummary]:
+    """The manifest's sequences of `spec` whose files are still there at the size written."""
+    out = []
+    try:
+        for entry in doc["sequences"]:
+            s = SequenceSummary(**{**entry, "path": str(spec.out / Path(str(entry["path"])).name)})
+            path = Path(s.path)
+            if s.index < spec.sequences and path == _target(spec, s.index) and path.is_file() \
+                    and path.stat().st_size == s.bytes:
+                out.append(s)
+    except (KeyError, TypeError):
+        return []  # a manifest this build did not write: nothing in it is trusted
+    return sorted(out, key=lambda s: s.index)
+
+
+def _left_out(spec: DatasetSpec, doc: dict[str, Any] | None) -> list[Path]:
+    """Sequence files the folder's manifest lists that `spec` does not write.
 
     A folder holds one dataset: every reader globs it, so another seed's files left beside this one would
     be trained and scored on as part of it while the manifest no longer describes them."""
     try:
-        doc = json.loads((spec.out / MANIFEST).read_text())
-        listed = {spec.out / Path(str(s["path"])).name for s in doc["sequences"]}
-    except (OSError, ValueError, KeyError, TypeError):
-        return []  # no manifest, or one nothing can be learnt from: it is simply replaced
+        listed = {spec.out / Path(str(s["path"])).name for s in doc["sequences"]} if doc else set()
+    except (KeyError, TypeError):
+        return []  # a manifest nothing can be learnt from: it is simply replaced
     ours = {_target(spec, i) for i in range(spec.sequences)}
     return sorted(p for p in listed - ours if p.suffix == ".mcap" and p.exists())
 
 
-def _generate(spec: DatasetSpec, jobs: int, stale: list[Path]) -> Iterator[SequenceSummary]:
-    for path in stale:  # first: after a crash the old manifest still names them, so a rerun finishes the job
+def write_dataset(plan: DatasetPlan, jobs: int = 1) -> Iterator[SequenceSummary]:
+    """Write the plan's sequences, yielding each as it is done. The manifest is rewritten after every
+    sequence ("complete": false until the last), so a cut-off run leaves a manifest that names exactly
+    the finished files, and the same command continues from them."""
+    spec = plan.spec
+    for path in plan.stale:  # first: after a crash the old manifest still names them, so a rerun finishes the job
         path.unlink(missing_ok=True)
-    work = [(spec, i) for i in range(spec.sequences)]
-    done: list[SequenceSummary] = []
-    if jobs == 1:
-        for item in work:
-            done.append(_one(item))
-            yield done[-1]
+    done = list(plan.kept)
+    if plan.todo or plan.stale or (_read_manifest(spec.out) or {}).get("complete") is not True:
+        durable.atomic_write_json(spec.out / MANIFEST, manifest(spec, done, complete=not plan.todo))
+    work = [(spec, i) for i in plan.todo]
+    if jobs == 1 or len(work) <= 1:
+        results: Iterator[SequenceSummary] = map(_one, work)
+        pool = None
     else:
         # forkserver, not fork: a child forked from a parent whose OpenCV thread pool has run (the world
         # fingerprint renders; so may the caller) waits forever on that pool's locks.
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("forkserver")) as pool:
-            for summary in pool.map(_one, work):
-                done.append(summary)
-                yield summary
-    durable.atomic_write_json(spec.out / MANIFEST, manifest(spec, done))
+        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("forkserver"))
+        results = pool.map(_one, work)
+    try:
+        for summary in results:
+            done.append(summary)
+            durable.atomic_write_json(spec.out / MANIFEST, manifest(spec, done, complete=len(done) == spec.sequences))
+            yield summary
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
 
 
-def manifest(spec: DatasetSpec, done: list[SequenceSummary]) -> dict[str, object]:
-    return {
-        "sim_version": SIM_VERSION, "world_fingerprint": world_fingerprint(), "seed": spec.seed,
-        "preset": spec.preset.name,
-        "keyframes": spec.keyframes or spec.preset.keyframes, "classes": list(spec.classes), "only": list(spec.only),
-        "sequences": [asdict(s) | {"path": Path(s.path).name} for s in done],
+def manifest(spec: DatasetSpec, done: list[SequenceSummary], complete: bool = True) -> dict[str, object]:
+    return dataset_key(spec) | {
+        "complete": complete,
+        "sequences": [asdict(s) | {"path": Path(s.path).name} for s in sorted(done, key=lambda s: s.index)],
     }
-
 
 
 def current_manifest(out: Path) -> dict[str, Any] | None:
@@ -279,11 +362,8 @@ def current_manifest(out: Path) -> dict[str, Any] | None:
 
     Code that reuses a generated folder asks this first, so data from an older world (or an unreadable
     manifest) is made again instead of being trained or scored on as if it were today's."""
-    try:
-        doc = json.loads((out / MANIFEST).read_text())
-    except (OSError, ValueError):
-        return None
-    if not isinstance(doc, dict):
+    doc = _read_manifest(out)
+    if doc is None or doc.get("complete", True) is not True:  # written before "complete" existed: at the end
         return None
     if doc.get("sim_version") != SIM_VERSION or doc.get("world_fingerprint") != world_fingerprint():
         return None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -96,13 +97,16 @@ def test_bad_input_gives_one_line_and_the_documented_code(tmp_path, capsys, sim_
     assert fill(message) in err and err.count("\n") == 1 and "Traceback" not in err
 
 
-def test_existing_files_are_kept_unless_overwrite(tmp_path, capsys):
+def test_files_of_another_run_are_kept_unless_overwrite(tmp_path, capsys):
     args = ["sim", "generate", "--out", str(tmp_path), "--sequences", "1", "--seed", "2", "--preset", "tiny",
             "--keyframes", "1"]
     assert run(capsys, *args)[0] == 0
-    code, _, err = run(capsys, *args)
-    assert code == EXIT_CANT_CREATE and "already exists" in err and "--overwrite" in err
-    assert run(capsys, *args, "--overwrite")[0] == 0
+    code, out, _ = run(capsys, *args)  # the same dataset again: already there
+    assert code == 0 and "already holds all 1 sequences of this dataset: nothing to write" in out
+    code, _, err = run(capsys, *args[:-1], "2")  # other keyframes: another dataset's file under the same name
+    assert code == EXIT_CANT_CREATE and "sim-2-00000.mcap already exists" in err and "--overwrite" in err
+    code, out, _ = run(capsys, *args[:-1], "2", "--overwrite", "--json")
+    assert code == 0 and json.loads(out)["files"] == ["sim-2-00000.mcap"] and json.loads(out)["kept"] == []
 
 
 def test_a_folder_holds_one_dataset(tmp_path, capsys):
@@ -121,3 +125,32 @@ def test_a_folder_holds_one_dataset(tmp_path, capsys):
     assert listed == ["sim-3-00000.mcap"] == [p.name for p in tmp_path.glob("*.mcap")]
     assert generate(3, 2, "--overwrite")[0] == 0  # the same dataset grown: nothing to refuse
     assert generate(3, 1, "--overwrite")[0] == 0 and not (tmp_path / "sim-3-00001.mcap").exists()
+
+
+def test_the_same_command_continues_a_cut_off_run(tmp_path, capsys):
+    """A cut-off run leaves the manifest naming its finished files ("complete": false) and a torn file;
+    running the command again keeps the finished ones and writes the rest, byte for byte what one
+    uninterrupted run writes."""
+    from edge_omen.sim.generate import current_manifest, generate_dataset, plan_dataset, write_dataset
+
+    out = tmp_path / "cut"
+    writing = write_dataset(plan_dataset(DatasetSpec(out, 3, 8, preset("tiny"), keyframes=2)))
+    first = next(writing)
+    writing.close()  # as if the process stopped here
+    doc = json.loads((out / "dataset.json").read_text())
+    assert doc["complete"] is False and [s["path"] for s in doc["sequences"]] == [Path(first.path).name]
+    assert current_manifest(out) is None  # nothing reuses a folder that is not finished
+    (out / "sim-8-00001.mcap").write_bytes(b"\x89MCAP0\r\n torn")
+    code, text, err = run(capsys, "sim", "generate", "--out", str(out), "--sequences", "3", "--seed", "8",
+                          "--preset", "tiny", "--keyframes", "2", "--json")
+    r = json.loads(text)
+    assert code == 0, err
+    assert r["kept"] == ["sim-8-00000.mcap"] and r["files"] == ["sim-8-00001.mcap", "sim-8-00002.mcap"]
+    whole = [Path(s.path) for s in generate_dataset(DatasetSpec(tmp_path / "whole", 3, 8, preset("tiny"), keyframes=2))]
+    assert [(out / p.name).read_bytes() == p.read_bytes() for p in whole] == [True, True, True]
+    assert current_manifest(out)["sequences"] == current_manifest(tmp_path / "whole")["sequences"]
+    (out / "sim-8-00002.mcap").write_bytes(b"changed")  # a listed file no longer as written: made again
+    code, text, _ = run(capsys, "sim", "generate", "--out", str(out), "--sequences", "3", "--seed", "8",
+                        "--preset", "tiny", "--keyframes", "2", "--json")
+    assert code == 0 and json.loads(text)["files"] == ["sim-8-00002.mcap"]
+    assert (out / "sim-8-00002.mcap").read_bytes() == whole[2].read_bytes()
