@@ -113,7 +113,7 @@ def _generate_text(r: dict[str, Any]) -> str:
     kept = f"; kept {len(r['kept'])} written before" if r["kept"] else ""
     if not r["sequences"]:
         return f"{r['out']} already holds all {len(r['kept'])} sequences of this dataset: nothing to write"
-    return (f"wrote {r['sequences']} sequences ({r['keyframes']} keyframes, {human_bytes(r['bytes'])}, "
+    return (f"wrote {r['sequences']} sequence{'s' if r['sequences'] != 1 else ''} ({r['keyframes']} keyframes, {human_bytes(r['bytes'])}, "
             f"{human_bytes(r['bytes_per_keyframe'])} per keyframe) to {r['out']} in {r['elapsed_s']:.1f} s "
             f"({r['keyframes_per_s']:.1f} keyframes/s){kept}; preset {r['preset']}, sim {r['sim_version']}, "
             f"seed {r['seed']}")
