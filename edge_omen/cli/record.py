@@ -10,6 +10,7 @@ from typing import Any
 
 from ..config import load_config
 from ..errors import EXIT_INTERNAL, EXIT_OK, EdgeOmenError
+from ..record.recorder import skipped_note
 from ..record.run import open_session, run_session
 from .output import add_json_flag, emit, human_bytes
 
@@ -41,8 +42,9 @@ def cmd_record(args: argparse.Namespace) -> int:
             signal.signal(s, h)
         session.store.close()
     stats = dataclasses.asdict(session.recorder.stats)
-    result: dict[str, Any] = {"startup": dataclasses.asdict(session.startup), "stats": stats, "source_errors": [text for text, _ in failures],
-                              "pose_source": cfg.pose.source}
+    result: dict[str, Any] = {"startup": dataclasses.asdict(session.startup), "stats": stats,
+                              "source_errors": [text for text, _ in failures], "pose_source": cfg.pose.source,
+                              "skipped": skipped_note(session.recorder.stats, cfg.pose.source)}
     emit(args, result, _text)
     return failures[0][1] if failures else EXIT_OK  # what was recorded is kept; a script still learns a source failed
 
@@ -53,11 +55,8 @@ def _text(r: dict[str, Any]) -> str:
              f"{s['keyframes']} keyframes, {s['frames_written']} frames, {s['can_written']} CAN frames",
              f"dropped {s['frames_dropped']} camera frames and {s['can_dropped']} CAN frames; "
              f"{s['disk_errors']} disk errors"]
-    if s["keyframes_no_pose"] or s["keyframes_incomplete"]:
-        why = {"odometry": "; odometry needs the DBC's speed and yaw-rate signals",
-               "gnss": "; GNSS needs RMC sentences with a fix"}.get(r["pose_source"], "")
-        lines.append(f"keyframes skipped: {s['keyframes_no_pose']} without a pose ({s['poses_in']} pose samples "
-                     f"in from {r['pose_source']}{why}), {s['keyframes_incomplete']} missing a camera")
+    if r["skipped"]:
+        lines.append(r["skipped"])
     if r["startup"]["recovered"]:
         lines.append("recovered at start-up: " + ", ".join(f"{x['id']} ({x['keyframes']} keyframes)"
                                                          for x in r["startup"]["recovered"]))

@@ -58,7 +58,9 @@ def _text(s: dict[str, Any]) -> str:
     if s["recording"]:
         r = s["recording"]
         lines.append(f"recording: {r['open_sequence'] or 'idle'}; {r['sequences_finished']} sequences, "
-                     f"{r['keyframes']} keyframes; dropped {r['frames_dropped']} frames, {r['can_dropped']} CAN")
+                     f"{r['keyframes']} keyframes; dropped {r['frames_dropped']} frames, {r['can_dropped']} CAN"
+                     + (f"; SKIPPED {r['keyframes_no_pose']} keyframes without a pose, {r['keyframes_incomplete']} "
+                        "missing a camera" if r["keyframes_no_pose"] or r["keyframes_incomplete"] else ""))
     if s["parked"]:
         p = s["parked"]
         lines.append("parked: " + ("yes, ready to train" if p["ready"] else ("yes" if p["parked"] else "no"))

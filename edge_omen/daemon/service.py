@@ -39,6 +39,7 @@ from ..packs.ingest import pack_dir, process, recover_interrupted
 from ..packs.keys import TrustStore
 from ..packs.manifest import PackRejected
 from ..packs.verify import Limits
+from ..record.recorder import POSE_HINTS
 from ..record.run import Session, open_session, run_session
 from ..store.store import Store
 from . import prometheus
@@ -93,6 +94,9 @@ class Daemon:
         self.tick_error: str | None = None  # the loop's current fault, until a tick succeeds again
         self._last_watchdog = 0.0
         self._last_metrics = 0.0
+        self._skipped_seen = (0, 0)  # the recorder's (no pose, camera missing) counts at the last tick
+        self._skipping = False
+        self._keyframes_seen = 0
 
     # --- start and stop ----------------------------------------------------------------------------
 
@@ -182,6 +186,7 @@ class Daemon:
         if self.reload_event.is_set():
             self.reload_event.clear()
             self._reload()
+        self._watch_recording()
         self._take_inbox()
         self._schedule_packs()
         verdict = self.rule.evaluate(self.session.vehicle_state, self.clock())
@@ -190,6 +195,23 @@ class Daemon:
         if now - self._last_metrics >= METRICS_EVERY_S:
             self._write_metrics(verdict)
             self._last_metrics = now
+
+    def _watch_recording(self) -> None:
+        """Say once when the recorder starts skipping keyframes, and once when it writes them again: a
+        drive recorded without a pose (a DBC whose signals do not match, a GNSS without a fix) holds no
+        keyframe to train on, and only a counter showed it."""
+        s = self.session.recorder.stats
+        skipped = (s.keyframes_no_pose, s.keyframes_incomplete)
+        if skipped != self._skipped_seen and not self._skipping:
+            self._skipping = True
+            pose = self.session.recorder.s.pose_source
+            hint = f' hint="{POSE_HINTS[pose]}"' if skipped[0] and pose in POSE_HINTS else ""
+            self._event(f"keyframes_skipped no_pose={skipped[0]} camera_missing={skipped[1]} pose_source={pose}"
+                        + hint, logging.WARNING)
+        elif skipped == self._skipped_seen and self._skipping and s.keyframes > self._keyframes_seen:
+            self._skipping = False
+            self._event(f"keyframes_written_again keyframes={s.keyframes}")
+        self._skipped_seen, self._keyframes_seen = skipped, s.keyframes
 
     def _take_inbox(self) -> None:
         inbox = self.cfg.packs.inbox.expanduser()
@@ -394,6 +416,9 @@ class Daemon:
             "recorder_can_frames_total": ("CAN frames received", s.can_in),
             "recorder_can_dropped_total": ("CAN frames dropped (queue full)", s.can_dropped),
             "recorder_keyframes_total": ("keyframes written", s.keyframes),
+            "recorder_keyframes_skipped_total": ("keyframes not written, by why",
+                                                 {(("why", "no_pose"),): s.keyframes_no_pose,
+                                                  (("why", "camera_missing"),): s.keyframes_incomplete}),
             "recorder_disk_errors_total": ("write failures while recording", s.disk_errors),
             "store_bytes": ("bytes held by the store", usage.bytes),
             "store_pinned_bytes": ("bytes held by pinned sequences", usage.pinned_bytes),

@@ -74,6 +74,19 @@ class RecorderStats:
     finished: list[str] = field(default_factory=list)
 
 
+POSE_HINTS = {"odometry": "odometry needs the DBC's speed and yaw-rate signals",
+              "gnss": "GNSS needs RMC sentences with a fix"}
+
+
+def skipped_note(stats: RecorderStats, pose_source: str) -> str | None:
+    """Why keyframes were not written, in words, or None when none were skipped."""
+    if not (stats.keyframes_no_pose or stats.keyframes_incomplete):
+        return None
+    hint = POSE_HINTS.get(pose_source)
+    return (f"keyframes skipped: {stats.keyframes_no_pose} without a pose ({stats.poses_in} pose samples in from "
+            f"{pose_source}{'; ' + hint if hint else ''}), {stats.keyframes_incomplete} missing a camera")
+
+
 class Recorder:
     def __init__(self, store: Store, cameras: list[CameraCalibration], settings: RecorderSettings,
                  on_finished: Callable[[SequenceRow], None] | None = None) -> None:

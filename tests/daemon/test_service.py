@@ -143,3 +143,42 @@ def test_systemd_launch_writes_a_request_and_a_stop_file(daemon_config, tmp_path
     finally:
         d.trainer = None
         d.shutdown()
+
+
+def test_keyframes_skipped_for_want_of_a_pose_are_said_once(daemon_config, tmp_path, caplog, make_video):
+    """Odometry from a DBC whose signals the CAN log does not carry: no pose, so no keyframe. The daemon
+    says so once (with the hint), counts it in its metrics and its status, and keeps recording."""
+    from edge_omen.cli.status import _text
+    from edge_omen.config import load_config
+
+    caplog.set_level("INFO", logger="edge_omen.daemon")
+    _, sets = daemon_config
+    video = make_video(tmp_path / "front.avi", frames=60, step=4)
+    can = tmp_path / "can.log"
+    can.write_text("".join(f"({1735745033 + i * 0.1:.6f}) can0 123#0011223344556677\n" for i in range(40)))
+    toml = tmp_path / "vehicle.toml"
+    toml.write_text(f'[record]\nsource = "sensors"\n[[record.cameras]]\nname = "CAM_FRONT"\nsource = "file:{video}"\n'
+                    'width = 80\nheight = 60\nK = [60.0, 0.0, 40.0, 0.0, 60.0, 30.0, 0.0, 0.0, 1.0]\n'
+                    'translation = [1.5, 0.0, 1.6]\n'
+                    f'[can]\ninterface = "replay"\nreplay_log = "{can}"\n[pose]\nsource = "odometry"\n')
+    cfg = load_config(toml, env={}, overrides=sets)
+    d = Daemon(cfg, toml, sets, notifier=Notifier({}))
+    d.start()
+    try:
+        def skipped():
+            d.tick()
+            return d.session.recorder.stats.keyframes_no_pose >= 2
+        assert wait_for(skipped, timeout=60)
+        for _ in range(5):
+            d.tick()
+        d._write_metrics(d.rule.evaluate(d.session.vehicle_state, d.clock()))
+        status = d.status()
+    finally:
+        d.shutdown()
+    warned = [r for r in caplog.records if "keyframes_skipped" in r.getMessage()]
+    assert [r.levelname for r in warned] == ["WARNING"]  # once, though every tick since saw the count grow
+    assert "pose_source=odometry" in warned[0].getMessage() and "speed and yaw-rate signals" in warned[0].getMessage()
+    assert status["recording"]["keyframes"] == 0 and "SKIPPED" in _text({"daemon": "running", **status})
+    no_pose = [line for line in cfg.daemon.metrics_file.read_text().splitlines()
+               if line.startswith('edge_omen_recorder_keyframes_skipped_total{why="no_pose"}')]
+    assert len(no_pose) == 1 and float(no_pose[0].split()[-1]) >= 2
