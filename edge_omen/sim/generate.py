@@ -301,7 +301,7 @@ def _intact(spec: DatasetSpec, doc: dict[str, Any]) -> list[SequenceSummary]:
             s = SequenceSummary(**{**entry, "path": str(spec.out / Path(str(entry["path"])).name)})
             path = Path(s.path)
             if s.index < spec.sequences and path == _target(spec, s.index) and path.is_file() \
-                    and path.stat().st_size == s.bytes:
+                    and path.stat().st_size == s.bytes and all(k.index != s.index for k in out):
                 out.append(s)
     except (KeyError, TypeError):
         return []  # a manifest this build did not write: nothing in it is trusted
@@ -358,10 +358,9 @@ def manifest(spec: DatasetSpec, done: list[SequenceSummary], complete: bool = Tr
 
 
 def current_manifest(out: Path) -> dict[str, Any] | None:
-    """`out`'s manifest when today's world wrote it (same SIM_VERSION and world fingerprint), else None.
-
-    Code that reuses a generated folder asks this first, so data from an older world (or an unreadable
-    manifest) is made again instead of being trained or scored on as if it were today's."""
+    """`out`'s manifest when today's world wrote it (same SIM_VERSION and world fingerprint) and the run
+    finished, else None: data from an older world, a cut-off run or an unreadable manifest is not
+    trained or scored on as if it were today's whole dataset."""
     doc = _read_manifest(out)
     if doc is None or doc.get("complete", True) is not True:  # written before "complete" existed: at the end
         return None
