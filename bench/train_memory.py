@@ -3,7 +3,7 @@ budget that forces accumulation (micro-batch 1). Prints ONE JSON line.
 
 Each run is `edge-omen train` in its own child process, so its peak RSS (VmHWM, the `done` record's
 `peak_rss_mb`) is the training's alone; the runs alternate (free, budget, free, budget, ...). The budget
-is chosen from the run's own measured floor (a child with `--epochs 0` only plans): halfway between the
+is chosen from the run's own measured floor (a child with `--plan-memory` only measures): halfway between the
 floor and the floor plus one sample, so micro-batch 2 does not fit and micro-batch 1 does. Step time is
 the median `step_s` over the optimiser steps after the first clip (warm-up). Data: simulated sequences of
 the default six-camera rig (generated once into --data unless it holds *.mcap files). The machine may be
@@ -61,7 +61,7 @@ def main() -> None:
                        check=True, env=env, capture_output=True)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "m.pt"
-        plan = next(r for r in _train(args.data, out, args.threads, "--memory-budget-mb", "1000000", "--epochs", "0")
+        plan = next(r for r in _train(args.data, out, args.threads, "--plan-memory")
                     if r["event"] == "memory_plan")
         budget = math.ceil((plan["floor_mb"] + plan["per_sample_mb"] / 2) / 0.95)
         runs: dict[str, list[dict[str, Any]]] = {"free": [], "budget": []}

@@ -3,17 +3,20 @@ detection/tracking, stage 2 all).
 
 Stoppable and resumable: SIGINT / SIGTERM stop after the current optimiser step, write OUT.resume.pt and
 exit 75; running the same command again continues exactly where it stopped (OUT.resume.pt is removed
-once OUT is written). `--memory-budget-mb` keeps the peak RSS under a budget (exit 79 if it cannot). Under
+once OUT is written). `--memory-budget-mb` keeps the peak RSS under a budget (exit 79 if it cannot);
+`--plan-memory` only measures what it would choose, to size a budget (e.g. the trainer unit's MemoryMax). Under
 `torchrun --nproc_per_node=N -m edge_omen train ...` it trains data-parallel; rank 0 writes and prints.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +35,7 @@ AUDIENCE = "researcher"
 HELP = "train the forecasting model (compact SparseDrive) on sequences"
 
 DEFAULTS = TrainConfig()
+UNBOUNDED_MB = 10**7  # --plan-memory without a budget: one so large that the whole batch fits
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -71,6 +75,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--memory-budget-mb", type=int, default=0, metavar="N",
                    help="keep peak RSS under N MB: micro-batch and cache chosen from a measured floor (exit 79 if "
                         "it cannot fit); per process under torchrun")
+    p.add_argument("--plan-memory", action="store_true",
+                   help="measure the memory floor and what --memory-budget-mb would choose (micro-batch, cache, "
+                        "predicted peak), then exit: nothing is trained or written (exit 79 below the floor)")
     p.add_argument("--checkpoint-every", type=int, default=200, metavar="STEPS",
                    help="write OUT.resume.pt every this many optimiser steps (and on SIGINT/SIGTERM; 0: only then)")
     p.add_argument("--assign-k", type=int, default=DEFAULTS.assign_k, metavar="K",
@@ -183,6 +190,8 @@ def _train(args: argparse.Namespace, classes: list[str], stages: list[int], cfg:
                        model=model_config_from_args(args), init=args.init, cache_mb=args.cache_mb,
                        snapshot_dir=args.out.with_name(args.out.name + ".snapshots") if args.snapshot_every else None,
                        half=args.half, nms_radius_m=args.nms_radius, command=command_line(args))
+    if args.plan_memory:
+        return _plan_memory(req, log, args)
     stop = threading.Event()
     undo = stop_on_signals(stop)
     try:
@@ -200,4 +209,21 @@ def _train(args: argparse.Namespace, classes: list[str], stages: list[int], cfg:
         emit(args, summary, lambda s: (f"wrote {args.out}: classes {','.join(s['classes'])}, stages {s['stages']}, "
                                        f"{s['steps']} steps in {s['train_minutes']:.1f} min on {s['sequences']} "
                                        f"sequences, peak RSS {s['peak_rss_mb']:.0f} MB"))
+    return 0
+
+
+def _plan_memory(req: TrainRequest, log: Callable[[dict[str, Any]], None], args: argparse.Namespace) -> int:
+    from ..train.session import plan_memory
+
+    if not req.train.memory_budget_mb:  # no budget: what the whole batch would take, and the floor
+        req = dataclasses.replace(req, train=dataclasses.replace(req.train, memory_budget_mb=UNBOUNDED_MB))
+    plan = plan_memory(req, log).to_json()
+    if args.json:
+        log({"event": "memory_plan", **plan})
+    else:
+        budget = f"{plan['budget_mb']:.0f} MB" if args.memory_budget_mb else "no budget"
+        emit(args, plan, lambda p: (f"memory plan ({budget}): floor {p['floor_mb']:.0f} MB (micro-batch 1, one clip "
+                                    f"cached); micro-batch {p['micro_batch_size']} of {p['batch_size']}, cache "
+                                    f"{p['cache_mb']:.0f} MB, predicted peak {p['predicted_mb']:.0f} MB; "
+                                    f"each further sample {p['per_sample_mb']:.0f} MB"))
     return 0

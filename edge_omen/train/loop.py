@@ -308,6 +308,17 @@ def _fingerprint(cfg: TrainConfig, stages: list[Stage], dataset: ClipDataset, wo
                       sort_keys=True)
 
 
+def check_data(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: list[Stage]) -> None:
+    """What training `model` on `dataset` needs of both, checked before any work."""
+    if list(model.classes) != list(dataset.classes):
+        raise BadInput(f"model classes {model.classes} differ from the data's {dataset.classes}")
+    if dataset.clip_length != cfg.clip_length:
+        raise ValueError(f"dataset clips have {dataset.clip_length} keyframes, the config says {cfg.clip_length}")
+    if not dataset.clips:
+        raise BadInput(f"no clip of {cfg.clip_length} keyframes in the data", "use shorter clips or longer sequences")
+    check_stages(model, cfg, stages)
+
+
 def fit_memory_budget(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: list[Stage],
                       world_size: int = 1) -> MemoryPlan:
     """Measure the floor with a one-sample probe and plan micro-batch and cache (memory.py); raises
@@ -370,13 +381,7 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
     Interrupted is raised. `dist`: this process's rank under torchrun (distributed.py); rank 0 alone logs,
     shows progress and writes the resume file. `cfg.memory_budget_mb`: see fit_memory_budget and memory.py.
     """
-    if list(model.classes) != list(dataset.classes):
-        raise BadInput(f"model classes {model.classes} differ from the data's {dataset.classes}")
-    if dataset.clip_length != cfg.clip_length:
-        raise ValueError(f"dataset clips have {dataset.clip_length} keyframes, the config says {cfg.clip_length}")
-    if not dataset.clips:
-        raise BadInput(f"no clip of {cfg.clip_length} keyframes in the data", "use shorter clips or longer sequences")
-    check_stages(model, cfg, stages)
+    check_data(model, dataset, cfg, stages)
     dist = dist or Dist()
     if not dist.is_main:
         log, progress = (lambda record: None), False

@@ -25,8 +25,8 @@ from ..model.config import ModelConfig
 from ..model.sparse_drive import SparseDrive
 from .data import ClipDataset, LabelSource
 from .distributed import Dist
-from .loop import Log, Stage, TrainConfig, build_model, train
-from .memory import peak_rss_mb
+from .loop import Log, Stage, TrainConfig, build_model, check_data, fit_memory_budget, train
+from .memory import MemoryPlan, peak_rss_mb
 
 
 @dataclass
@@ -62,20 +62,13 @@ def resume_path(out: Path) -> Path:
     return out.with_name(out.name + ".resume.pt")
 
 
-def run_training(req: TrainRequest, log: Log, progress: bool = True, stop: threading.Event | None = None,
-                 dist: Dist | None = None) -> dict[str, Any]:
-    """Train and write the checkpoint; returns a summary (also the checkpoint's `train` record).
-    Raises Interrupted when `stop` is set (the resume file is written first)."""
-    dist = dist or Dist()
-    if not req.out.parent.is_dir():
-        raise OutputError(f"cannot write {req.out}: its directory does not exist", "create it first")
-    t0 = time.monotonic()
+def _prepare(req: TrainRequest, log: Log) -> tuple[SparseDrive, ClipDataset, CheckpointMeta | None]:
+    """The model to train (new, or --init with any new classes appended) and its data."""
     torch.manual_seed(req.train.seed)  # new heads of appended classes: the same run, the same weights
     model, init_meta = _load_init(req)
     cfg = model.cfg if model is not None else req.model
     dataset = ClipDataset(req.data, req.classes, (cfg.image_height, cfg.image_width), req.train.clip_length,
                           cfg.future_steps, cfg.max_range_m, req.label_source, cache_bytes=req.cache_mb * 1024 ** 2)
-    sim_version = dataset.sim_version
     if model is None:
         model = build_model(dataset, cfg, req.train.seed)
     else:
@@ -85,11 +78,33 @@ def run_training(req: TrainRequest, log: Log, progress: bool = True, stop: threa
             anchors = np.stack([kmeans_motion_anchors(stats[c]["futures"], cfg.num_modes, cfg.future_steps)
                                 for c in new])
             model.expand_classes(new, motion_anchors=anchors)
-        if init_meta and init_meta.sim_version != sim_version:
+        if init_meta and init_meta.sim_version != dataset.sim_version:
             log({"event": "warning", "message": f"{req.init} was trained on sim {init_meta.sim_version}, "
-                                                f"the data is sim {sim_version}"})
+                                                f"the data is sim {dataset.sim_version}"})
     if req.nms_radius_m is not None:  # decode-only: no weight depends on it
         model.cfg = replace(model.cfg, nms_radius_m=req.nms_radius_m)
+    return model, dataset, init_meta
+
+
+def plan_memory(req: TrainRequest, log: Log) -> MemoryPlan:
+    """What the run would do under `req.train.memory_budget_mb` (micro-batch, cache, predicted peak) and
+    the floor no budget can go below, measured with the same one-sample probe, without training or
+    writing anything. Raises ResourceLimit when the budget is below the floor."""
+    model, dataset, _ = _prepare(req, log)
+    check_data(model, dataset, req.train, list(req.stages))
+    return fit_memory_budget(model, dataset, req.train, list(req.stages))
+
+
+def run_training(req: TrainRequest, log: Log, progress: bool = True, stop: threading.Event | None = None,
+                 dist: Dist | None = None) -> dict[str, Any]:
+    """Train and write the checkpoint; returns a summary (also the checkpoint's `train` record).
+    Raises Interrupted when `stop` is set (the resume file is written first)."""
+    dist = dist or Dist()
+    if not req.out.parent.is_dir():
+        raise OutputError(f"cannot write {req.out}: its directory does not exist", "create it first")
+    t0 = time.monotonic()
+    model, dataset, init_meta = _prepare(req, log)
+    sim_version = dataset.sim_version
     prep_s = time.monotonic() - t0
 
     def snapshot(m: SparseDrive, when: dict[str, float], history: list[dict[str, Any]]) -> None:

@@ -34,6 +34,13 @@ def test_a_budget_below_the_batch_peak_switches_to_accumulation_and_holds(sample
     assert plan["micro_batch_size"] < 4 and plan["floor_mb"] < budget
     assert held[-1]["event"] == "done" and held[-1]["steps"] == free[-1]["steps"] == 4
     assert held[-1]["peak_rss_mb"] <= budget < peak
+    # --plan-memory says beforehand what that run chose, and trains and writes nothing
+    code, planned, err = run_train(sample_dir / "seq0.mcap", tmp_path / "c.pt", *args, "--memory-budget-mb", budget,
+                                   "--plan-memory")
+    assert code == 0, err
+    assert [r["event"] for r in planned] == ["memory_plan"] and not (tmp_path / "c.pt").exists()
+    assert planned[0]["micro_batch_size"] == plan["micro_batch_size"] and planned[0]["budget_mb"] == budget
+    assert abs(planned[0]["floor_mb"] - plan["floor_mb"]) < 0.25 * plan["floor_mb"]
 
 
 def test_a_budget_below_the_floor_exits_79_in_one_line(sample_dir, tmp_path, capsys):
