@@ -6,7 +6,7 @@ own ratios (against a baseline measured in the same run) are what to compare acr
 machine (CPU, cores, memory, load before and after each bench) is recorded beside the figures.
 
     .venv/bin/python bench/report.py [--out docs/performance.md] [--json docs/performance.json]
-        [--only NAME,..] [--quick] [--model BASE.pt]
+        [--only NAME,.. [--merge]] [--quick] [--model BASE.pt]
 
 `--quick` passes smaller sizes to each bench (for a smoke run; the report says so). Benches that need a
 trained model (filter quality) use `--model`, else the shipped base model, else are skipped with the
@@ -24,6 +24,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -133,6 +134,28 @@ def flatten(d: object, prefix: str = "") -> list[tuple[str, object]]:
     return [(prefix, d)]
 
 
+def _old_report(path: Path) -> dict[str, Any]:
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        sys.exit(f"report: --merge needs the earlier report {path}: {e}")
+    if not isinstance(old, dict) or not isinstance(old.get("benches"), list):
+        sys.exit(f"report: {path} is not a report this script wrote; run without --merge")
+    return old
+
+
+def merged(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
+    """`old` with the benches `new` ran replaced; a row measured by a rerun says when, and on what machine
+    when it differs, since a report's figures are only comparable on one machine."""
+    if old.get("quick") != new["quick"]:
+        sys.exit("report: --merge mixes --quick and full sizes; run both the same way")
+    rerun = {r["bench"]: r | {"rerun": new["date"]} | ({"machine": new["machine"]}
+                                                        if new["machine"] != old.get("machine") else {})
+             for r in new["benches"]}
+    rows = [rerun.pop(r["bench"], r) for r in old["benches"]] + list(rerun.values())
+    return old | {"benches": rows, "command": f"{old['command']}; then {new['command']}"}
+
+
 def markdown(report: dict[str, object]) -> str:
     m = report["machine"]
     lines = ["# Performance report", "",
@@ -144,7 +167,10 @@ def markdown(report: dict[str, object]) -> str:
              "", "| bench | what | status | wall | load |", "|---|---|---|---:|---|"]
     for r in report["benches"]:
         what = next((b.what for b in BENCHES if b.name == r["bench"]), "")
-        lines.append(f"| {r['bench']} | {what} | {r['status']}{': ' + str(r['reason']) if r.get('reason') else ''} | "
+        status = f"{r['status']}{': ' + str(r['reason']) if r.get('reason') else ''}" + \
+            (f" (rerun {r['rerun']}" + (f" on {r['machine']['cpu']}" if r.get("machine") else "") + ")"
+             if r.get("rerun") else "")
+        lines.append(f"| {r['bench']} | {what} | {status} | "
                      f"{r.get('wall_s', '—')} s | {r.get('load_before', '—')} → {r.get('load_after', '—')} |")
     for r in report["benches"]:
         if r["status"] != "ok":
@@ -165,6 +191,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "performance.md")
     ap.add_argument("--json", type=Path, default=ROOT / "docs" / "performance.json")
     ap.add_argument("--only", help="comma-separated bench names")
+    ap.add_argument("--merge", action="store_true",
+                    help="with --only: replace those benches' rows in the existing --json report (the rest are "
+                         "kept as they were measured, each row says when) instead of writing a new report")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--model", type=Path, help="a trained model for the benches that need one")
     args = ap.parse_args()
@@ -189,10 +218,13 @@ def main() -> None:
             print(f"report: {b.name} {rows[-1]['status']}", file=sys.stderr, flush=True)
     report = {"command": " ".join(["bench/report.py", *sys.argv[1:]]), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
               "wall_s": round(time.monotonic() - t0, 1), "quick": args.quick, "machine": machine(), "benches": rows}
+    ran_s = report["wall_s"]
+    if args.merge:
+        report = merged(_old_report(args.json), report)
     durable.atomic_write(args.out, markdown(report))
     durable.atomic_write_json(args.json, report)
     print(json.dumps({"bench": "report", "benches": {r["bench"]: r["status"] for r in rows},
-                      "wall_s": report["wall_s"], "out": str(args.out)}))
+                      "wall_s": ran_s, "out": str(args.out)}))
 
 
 if __name__ == "__main__":

@@ -44,3 +44,22 @@ def test_flatten_and_last_json_line():
     assert report.flatten({"a": {"b": 1, "c": [1, 2]}, "d": [{"e": 3}]}) == [("a.b", 1), ("a.c", "1, 2"), ("d[0].e", 3)]
     assert report.last_json_line('noise\n{"x": 1}\n{"y": 2}\ntrailing') == {"y": 2}
     assert report.last_json_line("no json here") is None
+
+
+def test_merge_replaces_the_rerun_rows_and_says_when_and_where():
+    machine = {"cpu": "AMD EPYC", "cores": 2, "memory_gib": 23.5, "python": "3.11.7", "torch": "2.13.0+cpu"}
+    old = {"command": "bench/report.py", "date": "2026-12-13 22:03 UTC", "wall_s": 130.0, "quick": False,
+           "machine": machine, "benches": [{"bench": "metrics", "status": "ok", "command": "m", "result": {"x": 1}},
+                                           {"bench": "train_memory", "status": "failed", "reason": "exit 1: ..."}]}
+    new = {"command": "bench/report.py --only train_memory --merge", "date": "2026-12-18 07:40 UTC", "wall_s": 60.0,
+           "quick": False, "machine": {**machine, "cpu": "Intel Xeon"},
+           "benches": [{"bench": "train_memory", "status": "ok", "command": "t", "result": {"peak_ratio": 0.8}}]}
+    doc = report.merged(old, new)
+    assert [r["bench"] for r in doc["benches"]] == ["metrics", "train_memory"]
+    assert doc["benches"][0] == old["benches"][0] and doc["machine"] == machine and doc["date"] == old["date"]
+    tm = doc["benches"][1]
+    assert tm["status"] == "ok" and tm["rerun"] == "2026-12-18 07:40 UTC" and tm["machine"]["cpu"] == "Intel Xeon"
+    assert "| train_memory |  | ok (rerun 2026-12-18 07:40 UTC on Intel Xeon) |" in report.markdown(doc).replace(
+        "training with and without a memory budget: peak RSS and step time", "")
+    same = report.merged(old, {**new, "machine": machine})
+    assert "machine" not in same["benches"][1] and "on AMD" not in report.markdown(same)
