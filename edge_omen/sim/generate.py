@@ -357,6 +357,16 @@ def manifest(spec: DatasetSpec, done: list[SequenceSummary], complete: bool = Tr
     }
 
 
+def unfinished(folder: Path) -> str | None:
+    """Why `folder` holds only part of a generated dataset (its manifest says the run was cut off), or None."""
+    doc = _read_manifest(folder)
+    if doc is None or doc.get("complete", True) is True:
+        return None
+    listed = doc.get("sequences")
+    return (f"{folder} holds {len(listed) if isinstance(listed, list) else 'some'} finished sequences of a sim "
+            f"generate run that was cut off (seed {doc.get('seed')}): run the same command again to finish it")
+
+
 def current_manifest(out: Path) -> dict[str, Any] | None:
     """`out`'s manifest when today's world wrote it (same SIM_VERSION and world fingerprint) and the run
     finished, else None: data from an older world, a cut-off run or an unreadable manifest is not

@@ -70,6 +70,17 @@ class _Label(NamedTuple):
     future_valid: np.ndarray | None  # (T,) bool
 
 
+def _warn_if_unfinished(folders: set[Path]) -> None:
+    """A folder a cut-off `sim generate` left is usable (its finished files are whole) but not the dataset
+    asked for: say so on the log rather than train on part of it unknowingly."""
+    from ..sim.generate import MANIFEST, unfinished
+
+    for folder in sorted(folders):
+        note = unfinished(folder) if (folder / MANIFEST).exists() else None
+        if note:
+            log.warning("event=dataset_unfinished %s", note)
+
+
 def find_sequences(sources: str | os.PathLike[str] | Iterable[str | os.PathLike[str]]) -> list[Path]:
     """A directory (all *.mcap under it) or files -> sorted, de-duplicated sequence paths."""
     items = [sources] if isinstance(sources, (str, os.PathLike)) else list(sources)
@@ -77,7 +88,9 @@ def find_sequences(sources: str | os.PathLike[str] | Iterable[str | os.PathLike[
     for item in items:
         p = Path(item)
         if p.is_dir():
-            out.extend(sorted(p.rglob("*.mcap")))
+            found = sorted(p.rglob("*.mcap"))
+            _warn_if_unfinished({f.parent for f in found})
+            out.extend(found)
         elif p.is_file():
             out.append(p)
         else:

@@ -127,7 +127,7 @@ def test_a_folder_holds_one_dataset(tmp_path, capsys):
     assert generate(3, 1, "--overwrite")[0] == 0 and not (tmp_path / "sim-3-00001.mcap").exists()
 
 
-def test_the_same_command_continues_a_cut_off_run(tmp_path, capsys):
+def test_the_same_command_continues_a_cut_off_run(tmp_path, capsys, caplog):
     """A cut-off run leaves the manifest naming its finished files ("complete": false) and a torn file;
     running the command again keeps the finished ones and writes the rest, byte for byte what one
     uninterrupted run writes."""
@@ -140,6 +140,12 @@ def test_the_same_command_continues_a_cut_off_run(tmp_path, capsys):
     doc = json.loads((out / "dataset.json").read_text())
     assert doc["complete"] is False and [s["path"] for s in doc["sequences"]] == [Path(first.path).name]
     assert current_manifest(out) is None  # nothing reuses a folder that is not finished
+    from edge_omen.train.data import find_sequences
+
+    with caplog.at_level("WARNING", logger="edge_omen.train"):
+        assert find_sequences(tmp_path) == [Path(first.path)]  # training on it works, and says what it is
+    assert "event=dataset_unfinished" in caplog.text and "holds 1 finished sequences" in caplog.text \
+        and "run the same command again" in caplog.text
     (out / "sim-8-00001.mcap").write_bytes(b"\x89MCAP0\r\n torn")
     code, text, err = run(capsys, "sim", "generate", "--out", str(out), "--sequences", "3", "--seed", "8",
                           "--preset", "tiny", "--keyframes", "2", "--json")
