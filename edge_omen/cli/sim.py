@@ -69,6 +69,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+    from ..errors import Interrupted
     from ..sim.classes import parse_classes
     from ..sim.generate import DatasetSpec, plan_dataset, write_dataset
     from ..sim.rig import preset
@@ -90,9 +91,13 @@ def cmd_generate(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     with Progress(*columns, console=console, transient=True, disable=not console.is_terminal) as bar:
         task = bar.add_task("generate", total=len(plan.todo))
-        for summary in write_dataset(plan, jobs=args.jobs):
-            done.append(summary)
-            bar.advance(task)
+        try:
+            for summary in write_dataset(plan, jobs=args.jobs):
+                done.append(summary)
+                bar.advance(task)
+        except KeyboardInterrupt:
+            raise Interrupted(f"stopped after {len(plan.kept) + len(done)} of {args.sequences} sequences "
+                              f"(dataset.json lists them)", "run the same command again to write the rest") from None
     elapsed = time.perf_counter() - start
     keyframes = sum(s.keyframes for s in done)
     size = sum(s.bytes for s in done)

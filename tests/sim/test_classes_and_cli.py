@@ -160,3 +160,23 @@ def test_the_same_command_continues_a_cut_off_run(tmp_path, capsys, caplog):
                         "--preset", "tiny", "--keyframes", "2", "--json")
     assert code == 0 and json.loads(text)["files"] == ["sim-8-00002.mcap"]
     assert (out / "sim-8-00002.mcap").read_bytes() == whole[2].read_bytes()
+
+
+def test_ctrl_c_says_how_far_it_got_and_how_to_go_on(tmp_path, capsys, monkeypatch):
+    from edge_omen.errors import EXIT_INTERRUPTED
+    from edge_omen.sim import generate
+
+    real = generate.generate_sequence
+
+    def until_one(path, spec, index):
+        if index == 1:
+            raise KeyboardInterrupt
+        return real(path, spec, index)
+
+    monkeypatch.setattr(generate, "generate_sequence", until_one)
+    code, _, err = run(capsys, "sim", "generate", "--out", str(tmp_path), "--sequences", "3", "--seed", "9",
+                       "--preset", "tiny", "--keyframes", "1")
+    assert code == EXIT_INTERRUPTED == 75 and err.count("\n") == 1
+    assert "stopped after 1 of 3 sequences" in err and "run the same command again" in err
+    doc = json.loads((tmp_path / "dataset.json").read_text())
+    assert doc["complete"] is False and [s["path"] for s in doc["sequences"]] == ["sim-9-00000.mcap"]
