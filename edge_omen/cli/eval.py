@@ -65,7 +65,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         head = (f"# Evaluation of {args.model.name}\n\n{len(paths)} sequences, classes {', '.join(classes)}, "
                 f"model trained on sim {meta.sim_version}.\n\n")
         atomic_write(args.out, head + report.markdown())
-    emit(args, result, lambda r: _text(report.summary()))
+    emit(args, result, lambda r: "\n".join([_text(report.summary()), *report.notes]))
     return 0
 
 

@@ -91,6 +91,11 @@ def test_perfect_predictions_score_one_everywhere():
     assert s["All"]["AP"] == pytest.approx(1.0)
     assert s["All"]["AMOTA"] == pytest.approx(1.0)
     assert report.epa.per_class["REGULAR_VEHICLE"].gt_valid == 20 - N  # a last step 12 frames later
+    assert report.notes == []
+    with_bus = evaluate_sequences([seq], _perfect_predictions(seq), classes=["car", "bus"])
+    assert math.isnan(with_bus.summary()["bus"]["mAP_f"]) and with_bus.summary()["All"]["mAP_f"] == pytest.approx(1.0)
+    assert with_bus.notes == ["No ground truth of bus in 20 frames: its scores are undefined (–), not zero; "
+                              "check --classes and that the data is labelled for them."]
 
 
 def test_modes_in_the_wrong_frame_fail_forecasting_but_not_detection():
