@@ -292,6 +292,16 @@ def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> None:
     atomic_write(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
+def check_target(path: str | os.PathLike[str]) -> None:
+    """Refuse, before any work, an output file that cannot be written: a directory, or one whose folder
+    is missing (an hour of inference should not end in 'cannot write')."""
+    p = Path(path)
+    if p.is_dir():
+        raise OutputError(f"cannot write {p}: it is a directory", "name a file, e.g. one inside that directory")
+    if not p.parent.is_dir():
+        raise OutputError(f"cannot write {p}: its directory does not exist", "create it first")
+
+
 def os_error(e: OSError, path: object, full_hint: str = "free space on that disk, or write elsewhere"
              ) -> DiskError | OutputError:
     """Name an OSError from writing `path` as the edge-omen error a user can act on."""

@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from edge_omen.cli import main
-from edge_omen.errors import EXIT_BAD_INPUT, EXIT_CONFIG, EXIT_NO_INPUT, EXIT_USAGE
+from edge_omen.errors import EXIT_BAD_INPUT, EXIT_CANT_CREATE, EXIT_CONFIG, EXIT_NO_INPUT, EXIT_USAGE
 from edge_omen.sequence.sample import write_sample_sequence
 
 
@@ -81,6 +81,11 @@ def test_bad_input_gives_one_line_and_the_documented_code(capsys, argv, code, me
     (["--set", "store.root={tmp}/typo", "buffer", "ls"], EXIT_NO_INPUT, "store not found: {tmp}/typo"),
     (["--set", "store.root={tmp}/typo", "jobs", "ls"], EXIT_NO_INPUT, "store not found: {tmp}/typo"),
     (["--set", "paths.state_dir={tmp}/typo", "model", "ls"], EXIT_NO_INPUT, "model registry not found: {tmp}/typo/models"),
+    # an output that cannot be written is refused before the model is even read
+    (["predict", "--model", "{tmp}/model.json", "--sequence", "{tmp}/s.mcap", "--out", "{tmp}/dir"], EXIT_CANT_CREATE,
+     "cannot write {tmp}/dir: it is a directory"),
+    (["eval", "--model", "{tmp}/model.json", "--data", "{tmp}/s.mcap", "--out", "{tmp}/typo/e.md"], EXIT_CANT_CREATE,
+     "cannot write {tmp}/typo/e.md: its directory does not exist"),
     (["--set", "paths.state_dir={tmp}/typo", "model", "rollback"], EXIT_NO_INPUT, "set paths.state_dir"),
 ])
 def test_bad_files_and_values_give_one_line_and_the_documented_code(tmp_path, capsys, argv, code, message):

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ..durable import atomic_write
+from ..durable import atomic_write, check_target
 from ..errors import UsageError
 from ..model.checkpoint import load_checkpoint
 from ..model.inference import DEFAULT_MIN_SCORE
@@ -50,6 +50,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.nms_radius is not None and args.nms_radius < 0:
         raise UsageError(f"--nms-radius must be at least 0, got {args.nms_radius:g}")
     torch.set_num_threads(max(1, args.threads))
+    for target in (args.out, args.curve):
+        if target:
+            check_target(target)
     if args.snapshots:
         return _curve(args)
     model, meta, _ = load_checkpoint(args.model)

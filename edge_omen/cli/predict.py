@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from ..durable import atomic_write
+from ..durable import atomic_write, check_target
 from ..model.checkpoint import load_checkpoint
 from ..model.inference import DEFAULT_MAX_DETECTIONS, DEFAULT_MIN_SCORE
 from ..train.evaluation import predict_sequences
@@ -51,6 +51,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
     from ..metrics.evaluate import prediction_layout, read_sequence
 
     torch.set_num_threads(max(1, args.threads))
+    if args.out:
+        check_target(args.out)
     model, meta, _ = load_checkpoint(args.model)
     preds = predict_sequences(model, [args.sequence], args.min_score, args.max_detections)
     frames = read_sequence(args.sequence)

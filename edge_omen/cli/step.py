@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import durable
-from ..errors import OutputError, UsageError
+from ..errors import UsageError
 from .arguments import class_list
 from .output import add_json_flag, emit, table
 from .signals import stop_on_signals
@@ -137,8 +137,7 @@ def cmd_step(args: argparse.Namespace) -> int:
     adaptive = use_threads(args.threads)
     new_classes = args.classes
     out: Path = args.out
-    if not out.parent.is_dir():
-        raise OutputError(f"cannot write {out}: its directory does not exist", "create it first")
+    durable.check_target(out)
     e1, e2 = _epochs(args.epochs)
     theta, calibrate = _theta(args.theta, StepSpec.theta)
     old = read_meta(args.model).classes

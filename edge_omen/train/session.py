@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from .. import durable
-from ..errors import BadInput, OutputError
+from ..errors import BadInput
 from ..model.anchors import kmeans_motion_anchors
 from ..model.checkpoint import CheckpointMeta, load_checkpoint, save_checkpoint
 from ..model.config import ModelConfig
@@ -100,8 +100,7 @@ def run_training(req: TrainRequest, log: Log, progress: bool = True, stop: threa
     """Train and write the checkpoint; returns a summary (also the checkpoint's `train` record).
     Raises Interrupted when `stop` is set (the resume file is written first)."""
     dist = dist or Dist()
-    if not req.out.parent.is_dir():
-        raise OutputError(f"cannot write {req.out}: its directory does not exist", "create it first")
+    durable.check_target(req.out)
     t0 = time.monotonic()
     model, dataset, init_meta = _prepare(req, log)
     sim_version = dataset.sim_version
