@@ -296,10 +296,9 @@ def check_target(path: str | os.PathLike[str]) -> None:
     """Refuse, before any work, an output file that cannot be written: a directory, or one whose folder
     is missing (an hour of inference should not end in 'cannot write')."""
     p = Path(path)
-    if p.is_dir():
-        raise OutputError(f"cannot write {p}: it is a directory", "name a file, e.g. one inside that directory")
-    if not p.parent.is_dir():
-        raise OutputError(f"cannot write {p}: its directory does not exist", "create it first")
+    if p.is_dir() or not p.parent.is_dir():  # the errors writing it would give, named as os_error names them
+        code = errno.EISDIR if p.is_dir() else errno.ENOENT
+        raise os_error(OSError(code, os.strerror(code)), p)
 
 
 def os_error(e: OSError, path: object, full_hint: str = "free space on that disk, or write elsewhere"

@@ -213,6 +213,7 @@ class DatasetPlan:
     kept: list[SequenceSummary]  # intact sequences of this very dataset already there (an earlier, cut-off run)
     todo: list[int]  # indices still to write
     stale: list[Path]  # another dataset's files, deleted first (--overwrite)
+    manifest_current: bool = False  # the folder's manifest already says exactly this, finished: left alone
 
 
 def generate_dataset(spec: DatasetSpec, jobs: int = 1, overwrite: bool = False) -> Iterator[SequenceSummary]:
@@ -238,7 +239,7 @@ def plan_dataset(spec: DatasetSpec, jobs: int = 1, overwrite: bool = False) -> D
         raise durable.os_error(e, spec.out) from e
     world_fingerprint()  # the manifest needs it: fail on an unwritable temporary directory now, not at the end
     doc = _read_manifest(spec.out)
-    same = not overwrite and holds_dataset(spec)
+    same = not overwrite and doc is not None and _key(doc) == dataset_key(spec)
     kept = _intact(spec, doc) if same and doc is not None else []
     done = {s.index for s in kept}
     if not same:  # an earlier run of this dataset may leave torn files of its own behind; nothing else may
@@ -253,7 +254,8 @@ def plan_dataset(spec: DatasetSpec, jobs: int = 1, overwrite: bool = False) -> D
                           f"({stale[0].name}, ...) are not part of this one and would be trained on with it",
                           "use another --out (train and eval take several folders), or pass --overwrite to "
                           "replace that dataset (its files are deleted)")
-    return DatasetPlan(spec, kept, [i for i in range(spec.sequences) if i not in done], stale)
+    todo = [i for i in range(spec.sequences) if i not in done]
+    return DatasetPlan(spec, kept, todo, stale, manifest_current=same and not todo and not stale and _finished(doc))
 
 
 def own_dataset(spec: DatasetSpec, jobs: int = 1) -> DatasetPlan:
@@ -263,12 +265,6 @@ def own_dataset(spec: DatasetSpec, jobs: int = 1) -> DatasetPlan:
         return plan_dataset(spec, jobs)
     except OutputError:
         return plan_dataset(spec, jobs, overwrite=True)
-
-
-def holds_dataset(spec: DatasetSpec) -> bool:
-    """Whether `spec.out`'s manifest describes this dataset (finished or cut off)."""
-    doc = _read_manifest(spec.out)
-    return doc is not None and _key(doc) == dataset_key(spec)
 
 
 def dataset_key(spec: DatasetSpec) -> dict[str, Any]:
@@ -285,6 +281,11 @@ def _key(doc: dict[str, Any]) -> dict[str, Any]:
                                     "only", "options", "jpeg_quality")}
 
 
+def _finished(doc: dict[str, Any] | None) -> bool:
+    """Whether a manifest was written at the end of its run (one from before "complete" existed was)."""
+    return doc is not None and doc.get("complete", True) is True
+
+
 def _read_manifest(out: Path) -> dict[str, Any] | None:
     try:
         doc = json.loads((out / MANIFEST).read_text())
@@ -295,17 +296,17 @@ def _read_manifest(out: Path) -> dict[str, Any] | None:
 
 def _intact(spec: DatasetSpec, doc: dict[str, Any]) -> list[SequenceSummary]:
     """The manifest's sequences of `spec` whose files are still there at the size written."""
-    out = []
+    out: dict[int, SequenceSummary] = {}
     try:
         for entry in doc["sequences"]:
             s = SequenceSummary(**{**entry, "path": str(spec.out / Path(str(entry["path"])).name)})
             path = Path(s.path)
             if s.index < spec.sequences and path == _target(spec, s.index) and path.is_file() \
-                    and path.stat().st_size == s.bytes and all(k.index != s.index for k in out):
-                out.append(s)
+                    and path.stat().st_size == s.bytes:
+                out.setdefault(s.index, s)
     except (KeyError, TypeError):
         return []  # a manifest this build did not write: nothing in it is trusted
-    return sorted(out, key=lambda s: s.index)
+    return [out[i] for i in sorted(out)]
 
 
 def _left_out(spec: DatasetSpec, doc: dict[str, Any] | None) -> list[Path]:
@@ -329,7 +330,7 @@ def write_dataset(plan: DatasetPlan, jobs: int = 1) -> Iterator[SequenceSummary]
     for path in plan.stale:  # first: after a crash the old manifest still names them, so a rerun finishes the job
         path.unlink(missing_ok=True)
     done = list(plan.kept)
-    if plan.todo or plan.stale or (_read_manifest(spec.out) or {}).get("complete") is not True:
+    if not plan.manifest_current:
         durable.atomic_write_json(spec.out / MANIFEST, manifest(spec, done, complete=not plan.todo))
     work = [(spec, i) for i in plan.todo]
     if jobs == 1 or len(work) <= 1:
@@ -360,7 +361,7 @@ def manifest(spec: DatasetSpec, done: list[SequenceSummary], complete: bool = Tr
 def unfinished(folder: Path) -> str | None:
     """Why `folder` holds only part of a generated dataset (its manifest says the run was cut off), or None."""
     doc = _read_manifest(folder)
-    if doc is None or doc.get("complete", True) is True:
+    if doc is None or _finished(doc):
         return None
     listed = doc.get("sequences")
     return (f"{folder} holds {len(listed) if isinstance(listed, list) else 'some'} finished sequences of a sim "
@@ -372,7 +373,7 @@ def current_manifest(out: Path) -> dict[str, Any] | None:
     finished, else None: data from an older world, a cut-off run or an unreadable manifest is not
     trained or scored on as if it were today's whole dataset."""
     doc = _read_manifest(out)
-    if doc is None or doc.get("complete", True) is not True:  # written before "complete" existed: at the end
+    if doc is None or not _finished(doc):
         return None
     if doc.get("sim_version") != SIM_VERSION or doc.get("world_fingerprint") != world_fingerprint():
         return None

@@ -73,10 +73,10 @@ class _Label(NamedTuple):
 def _warn_if_unfinished(folders: set[Path]) -> None:
     """A folder a cut-off `sim generate` left is usable (its finished files are whole) but not the dataset
     asked for: say so on the log rather than train on part of it unknowingly."""
-    from ..sim.generate import MANIFEST, unfinished
+    from ..sim.generate import unfinished
 
     for folder in sorted(folders):
-        note = unfinished(folder) if (folder / MANIFEST).exists() else None
+        note = unfinished(folder)
         if note:
             log.warning("event=dataset_unfinished %s", note)
 
