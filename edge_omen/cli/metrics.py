@@ -127,6 +127,7 @@ def _forecast_text(r: dict[str, Any]) -> str:
                  + ", ".join(f"{p} {_num(v)}" for p, v in paper["per_profile"].items()) + ")")
     lines.append(f"av2 style:   mAP_F {_num(av2['mAP_F'])} %, ADE {_num(av2['ADE'], False)} m, "
                  f"FDE {_num(av2['FDE'], False)} m")
+    lines += r.get("notes", [])
     return "\n".join(lines)
 
 

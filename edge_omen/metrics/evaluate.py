@@ -204,20 +204,15 @@ def evaluate(gt_obj: Mapping[str, Any], pred_obj: Mapping[str, Any], classes: It
             else list(dict.fromkeys(canonical(c, "classes") for c in classes)))
     fs = forecast or ForecastSettings(horizon_steps=12)
     es = epa_settings or EpaSettings(horizon_steps=fs.horizon_steps)
-    notes = []
-    present = set(gt.box_cat.tolist())
-    absent = [project_name(c) for c in cats if AV2_CATEGORIES.index(c) not in present]
-    if absent:
-        notes.append(f"No ground truth of {', '.join(absent)} in {len(gt.frame_ts)} frames: "
-                     f"{'its' if len(absent) == 1 else 'their'} scores are undefined (–), not zero; "
-                     "check --classes and that the data is labelled for them.")
+    forecast_result = forecast_map(gt, preds, fs, cats)
+    notes = forecast_result.notes
     if len(preds) and not preds.has_tracks:
         track = None
         notes.append("AMOTA not computed: some predictions carry no track_id.")
     else:
         track = amota(gt, preds, tracking, cats)
-    return EvaluationReport(cats, forecast_map(gt, preds, fs, cats), epa(gt, preds, es, cats),
-                            detection_ap(gt, preds, detection, cats), track, preds.dropped_frames, notes)
+    return EvaluationReport(cats, forecast_result, epa(gt, preds, es, cats), detection_ap(gt, preds, detection, cats),
+                            track, preds.dropped_frames, notes)
 
 
 def evaluate_sequences(sequences: Iterable[SequenceFrames | str | os.PathLike[str]],

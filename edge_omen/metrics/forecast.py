@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import BadInput
 from .ap import av2_ap
-from .classes import AV2_CATEGORIES, CATEGORY_TO_VELOCITY_M_PER_S, canonical
+from .classes import AV2_CATEGORIES, CATEGORY_TO_VELOCITY_M_PER_S, canonical, project_name
 from .layout import GroundTruth, Predictions
 from .matching import greedy_match, score_order
 from .profiles import PROFILES, PredictionScalar, Scaling, classify, forecast_scalar, scalar_at
@@ -96,6 +96,11 @@ class ForecastResult:
     num_predictions: int  # predictions evaluated (at those frames, in range)
     paper: dict[str, Any] = field(default_factory=dict)
     av2: dict[str, float] = field(default_factory=dict)
+    unscored: dict[str, str] = field(default_factory=dict)  # class -> why its cells are undefined
+
+    @property
+    def notes(self) -> list[str]:
+        return list(self.unscored.values())
 
     def class_map(self, c: str) -> float:
         """Paper-style mAP_f of one class: nan-mean over the three profiles."""
@@ -121,6 +126,7 @@ class ForecastResult:
                 "mAP_f": _json(self.paper["mAP_f"]),
             },
             "av2": {k: _json(v) for k, v in self.av2.items()},
+            "notes": self.notes,
         }
 
 
@@ -269,7 +275,25 @@ def forecast_map(gt: GroundTruth, preds: Predictions, settings: ForecastSettings
     result.paper["mAP_f"] = nanmean(result.paper["per_class"].values())
     result.av2 = {k: nanmean(getattr(cells[c][pr], k) for c in cats for pr in PROFILES)
                   for k in ("mAP_F", "ADE", "FDE")}
+    result.unscored = _unscored(gt, agents, cats, s)
     return result
+
+
+def _unscored(gt: GroundTruth, agents: _Agents, cats: list[str], s: ForecastSettings) -> dict[str, str]:
+    """Why a class has no AP_f at all: a table of dashes must not read as 'zero' or go unexplained."""
+    out = {}
+    for c in cats:
+        ci = AV2_CATEGORIES.index(c)
+        if (agents.cat == ci).any():
+            continue
+        boxes = int((gt.box_cat == ci).sum())
+        if boxes == 0:
+            out[c] = (f"No ground truth of {project_name(c)} in {gt.num_frames} frames: its scores are undefined "
+                      "(–), not zero; check --classes and that the data is labelled for them.")
+        else:
+            out[c] = (f"{project_name(c)}: {boxes} ground-truth boxes, none within {s.max_range_m:g} m with a "
+                      "later frame of the same track to forecast: its AP_f is undefined (–), not zero.")
+    return out
 
 
 def _check_predictions(p: Predictions, gt: GroundTruth, s: ForecastSettings) -> None:

@@ -61,6 +61,29 @@ def test_forecast_text_and_report(tmp_path, capsys):
     assert rep["tracking"] is None and "AMOTA not computed" in rep["notes"][0]  # agents without track ids
 
 
+def test_classes_without_scores_are_explained(tmp_path, capsys):
+    _, preds = _world()
+    gt = {"log": [gt_frame(i, [(1, "car", (10 + 3 * i, 0)), (2, "pedestrian", (5, 5)), (3, "truck", (80, 0))])
+                  for i in range(8)]}  # the truck is annotated, but beyond the 50 m range
+    for agents in preds["log"].values():
+        agents.append(agent((20, 20), "bicycle", steps=6))  # predicted, never annotated
+    g, p = _write(tmp_path, gt, preds)
+    assert main(["metrics", "forecast", "--gt", g, "--pred", p, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["cells"]["BICYCLIST"]["linear"]["mAP_F"] is None and out["cells"]["TRUCK"]["linear"]["mAP_F"] is None
+    assert out["notes"] == [
+        "No ground truth of bicycle in 8 frames: its scores are undefined (–), not zero; "
+        "check --classes and that the data is labelled for them.",
+        "truck: 8 ground-truth boxes, none within 50 m with a later frame of the same track to forecast: "
+        "its AP_f is undefined (–), not zero."]
+    assert main(["metrics", "forecast", "--gt", g, "--pred", p]) == 0
+    text = capsys.readouterr().out
+    assert text.rstrip().endswith("its AP_f is undefined (–), not zero.") and "No ground truth of bicycle" in text
+    g, p = _write(tmp_path, *_world())
+    assert main(["metrics", "forecast", "--gt", g, "--pred", p, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["notes"] == []
+
+
 def test_forgetting_from_step_reports(tmp_path, capsys):
     paths = []
     for i, (car, ped) in enumerate(((0.40, None), (0.35, 0.20), (0.30, 0.25))):
