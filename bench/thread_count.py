@@ -2,14 +2,15 @@
 the machine alone, beside one process that keeps a core busy, and under a cgroup CPU quota of one core
 (systemd's CPUQuota=100%; where this machine lets the bench make a cgroup). Prints ONE JSON line.
 
-The trainer child runs as the vehicle runs it (SCHED_IDLE, nice 19: systemd/edge-omen-trainer.service)
-and trains the shipped base model at batch 2 (forward, losses, backward, AdamW) on random images; each
-setting warms up for `--settle` seconds (the adaptive count needs two 5 s windows to move), then counts
-optimiser steps for `--seconds`. Settings: 2 threads, 1 thread, 2 threads with OMP_WAIT_POLICY=PASSIVE
-(OpenMP's own answer to oversubscription), and auto, one after another in each condition, for `--rounds`
-rounds; the medians over rounds are printed.
+The trainer child runs as the vehicle runs it (SCHED_IDLE, nice 19: systemd/edge-omen-trainer.service) and
+trains the shipped base model at batch 2 (forward, losses, backward, AdamW) on random images, then counts
+optimiser steps for `--seconds`. Before counting, the auto setting trains for `--settle` seconds (the
+adaptive count needs two 5 s windows to move); a fixed count has nothing to settle and only warms up for
+`--warmup` seconds (the first steps allocate). Settings: 2 threads, 1 thread, 2 threads with
+OMP_WAIT_POLICY=PASSIVE (OpenMP's own answer to oversubscription), and auto, one after another in each
+condition, for `--rounds` rounds; the medians over rounds are printed.
 
-    .venv/bin/python bench/thread_count.py [--seconds 20] [--settle 30] [--rounds 2]   # ~22 minutes
+    .venv/bin/python bench/thread_count.py [--seconds 20] [--settle 30] [--warmup 5] [--rounds 2]  # ~14 min
         [--conditions alone,one_core_busy,quota_one_core]
 """
 
@@ -122,7 +123,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="counted training per setting")
     ap.add_argument("--rounds", type=int, default=2, help="alternations of all settings per condition")
-    ap.add_argument("--settle", type=float, default=30.0, help="training before counting starts")
+    ap.add_argument("--settle", type=float, default=30.0, help="auto: training before counting starts")
+    ap.add_argument("--warmup", type=float, default=5.0, help="a fixed count: training before counting starts")
     ap.add_argument("--conditions", default=",".join(CONDITIONS), help="comma-separated, of " + ", ".join(CONDITIONS))
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -139,12 +141,12 @@ def main() -> None:
         conditions.remove("quota_one_core")
     out: dict = {"bench": "thread_count", "model": "shipped base car model", "batch_size": 2,
                  "priority": "SCHED_IDLE, nice 19", "cpus": len(os.sched_getaffinity(0)), "rounds": args.rounds,
-                 "seconds": args.seconds, "settle_s": args.settle}
+                 "seconds": args.seconds, "settle_s": args.settle, "warmup_s": args.warmup}
     for condition in conditions:
         rates: dict[str, list[float]] = {s: [] for s in SETTINGS}
         for _ in range(args.rounds):
             for setting in SETTINGS:
-                r = run(setting, condition, args.settle, args.seconds)
+                r = run(setting, condition, args.settle if setting == "auto" else args.warmup, args.seconds)
                 rates[setting].append(r["steps_per_s"])
                 if setting == "auto":
                     out.setdefault(f"{condition}_auto_threads_at_end", []).append(r["threads_at_end"])

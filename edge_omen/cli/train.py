@@ -191,7 +191,7 @@ def _train(args: argparse.Namespace, classes: list[str], stages: list[int], cfg:
                        snapshot_dir=args.out.with_name(args.out.name + ".snapshots") if args.snapshot_every else None,
                        half=args.half, nms_radius_m=args.nms_radius, command=command_line(args))
     if args.plan_memory:
-        return _plan_memory(req, log, args)
+        return _plan_memory(req, log, args, dist)
     stop = threading.Event()
     undo = stop_on_signals(stop)
     try:
@@ -212,16 +212,22 @@ def _train(args: argparse.Namespace, classes: list[str], stages: list[int], cfg:
     return 0
 
 
-def _plan_memory(req: TrainRequest, log: Callable[[dict[str, Any]], None], args: argparse.Namespace) -> int:
+def _plan_memory(req: TrainRequest, log: Callable[[dict[str, Any]], None], args: argparse.Namespace,
+                 dist: Dist) -> int:
+    """Every rank probes (its own process is what the budget bounds); rank 0 reports."""
     from ..train.session import plan_memory
 
     if not req.train.memory_budget_mb:  # no budget: what the whole batch would take, and the floor
         req = dataclasses.replace(req, train=dataclasses.replace(req.train, memory_budget_mb=UNBOUNDED_MB))
-    plan = plan_memory(req, log).to_json()
+    plan = plan_memory(req, log, dist.world_size).to_json() | {"world_size": dist.world_size}
+    if not dist.is_main:
+        return 0
     if args.json:
         log({"event": "memory_plan", **plan})
     else:
         budget = f"{plan['budget_mb']:.0f} MB" if args.memory_budget_mb else "no budget"
+        if dist.enabled:
+            budget += f" per rank, {dist.world_size} ranks"
         emit(args, plan, lambda p: (f"memory plan ({budget}): floor {p['floor_mb']:.0f} MB (micro-batch 1, one clip "
                                     f"cached); micro-batch {p['micro_batch_size']} of {p['batch_size']}, cache "
                                     f"{p['cache_mb']:.0f} MB, predicted peak {p['predicted_mb']:.0f} MB; "

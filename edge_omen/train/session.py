@@ -86,13 +86,14 @@ def _prepare(req: TrainRequest, log: Log) -> tuple[SparseDrive, ClipDataset, Che
     return model, dataset, init_meta
 
 
-def plan_memory(req: TrainRequest, log: Log) -> MemoryPlan:
+def plan_memory(req: TrainRequest, log: Log, world_size: int = 1) -> MemoryPlan:
     """What the run would do under `req.train.memory_budget_mb` (micro-batch, cache, predicted peak) and
     the floor no budget can go below, measured with the same one-sample probe, without training or
-    writing anything. Raises ResourceLimit when the budget is below the floor."""
+    writing anything; for one rank of `world_size` (a data-parallel rank holds a gradient buffer more).
+    Raises ResourceLimit when the budget is below the floor."""
     model, dataset, _ = _prepare(req, log)
     check_data(model, dataset, req.train, list(req.stages))
-    return fit_memory_budget(model, dataset, req.train, list(req.stages))
+    return fit_memory_budget(model, dataset, req.train, list(req.stages), world_size)
 
 
 def run_training(req: TrainRequest, log: Log, progress: bool = True, stop: threading.Event | None = None,

@@ -3,10 +3,12 @@ their global batch (world 2 x batch 1 == world 1 x batch 2); `edge-omen train` u
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 import torch.distributed as tdist
 import torch.multiprocessing as mp
@@ -73,6 +75,16 @@ def test_train_under_torchrun_writes_once_from_rank_0(sample_dir, tmp_path):
     lines = [x for x in p.stdout.splitlines() if x.startswith("{")]
     assert sum('"event": "done"' in x for x in lines) == 1 and '"world_size": 2' in lines[0]
     assert not (tmp_path / "ddp.pt.resume.pt").exists()
+    # --plan-memory under torchrun plans one rank of two (a gradient buffer more than alone), reported once
+    plan = subprocess.run([*cmd, "--plan-memory"], capture_output=True, text=True, env=child_env(),
+                          timeout=300)
+    assert plan.returncode == 0, plan.stderr[-2000:]
+    plans = [json.loads(x) for x in plan.stdout.splitlines() if '"memory_plan"' in x]
+    code, records, err = run_train(files, tmp_path / "alone.pt", *args, "--plan-memory")
+    alone = next(r for r in records if r.get("event") == "memory_plan")
+    assert len(plans) == 1 and plans[0]["world_size"] == 2 and alone["world_size"] == 1
+    assert plans[0]["state_mb"] == pytest.approx(alone["state_mb"] * 1.5, abs=0.1)  # rounded to 0.1 MB
+    assert not (tmp_path / "alone.pt").exists()
     code, records, err = run_train(files, tmp_path / "one.pt", *args[:-1], "2", "--micro-batch-size", "1")
     assert code == 0, err
     assert records[-1]["steps"] == 40
