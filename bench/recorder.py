@@ -3,7 +3,8 @@
 Feeds the recorder as fast as it accepts: six cameras of pre-encoded 1600x900 JPEG at 12 Hz (every
 frame kept) plus 1000 CAN frames and 50 poses per second of drive. Reports the sustainable rate as a
 multiple of real time (headroom), CPU seconds per second of drive, drops, and the bytes per second
-written against a plain sequential write of the same number of bytes, measured in the same run.
+written against a plain sequential write of the same number of bytes with the same fsync cadence, measured
+in the same run after it (median of three, each after os.sync(); the range is printed too).
 Then times `store ls` and one eviction pass over a 100,000-sequence catalog.
 
     .venv/bin/python bench/recorder.py [--seconds 20]
@@ -16,6 +17,7 @@ import json
 import math
 import os
 import resource
+import statistics
 import sys
 import tempfile
 import threading
@@ -99,12 +101,29 @@ def bench_recorder(seconds: int, root: Path, jpegs: list[bytes], compression: st
     wall = time.perf_counter() - wall0
     cpu = cpu_s() - cpu0
     written = sum(r.bytes for r in store.catalog.sequences())
-    # the same bytes, written plainly: 1 MiB blocks, fsync once per second of drive
-    plain = root / f"plain-{compression}.bin"
+    plain = sorted(plain_write_s(root / f"plain-{compression}.bin", written, seconds) for _ in range(PLAIN_REPEATS))
+    plain_s = statistics.median(plain)
+    s = rec.stats
+    return {"compression": compression, "drive_s": seconds, "headroom_x": round(seconds / wall, 2), "cpu_s_per_drive_s": round(cpu / seconds, 3),
+            "frames_dropped": s.frames_dropped, "can_dropped": s.can_dropped, "keyframes": s.keyframes,
+            "bytes_per_drive_s": written // seconds, "write_mb_per_s": round(written / wall / 1e6, 1),
+            "plain_write_mb_per_s": round(written / plain_s / 1e6, 1),
+            "plain_write_mb_per_s_range": [round(written / t / 1e6, 1) for t in (plain[-1], plain[0])],
+            "write_ratio": round((written / wall) / (written / plain_s), 2)}
+
+
+PLAIN_REPEATS = 3
+
+
+def plain_write_s(path: Path, nbytes: int, seconds: int) -> float:
+    """Seconds to write `nbytes` plainly, in 1 MiB blocks with an fsync per second of drive, as the
+    recorder does. os.sync() first: the recorder's (or the last repeat's) dirty pages still being
+    written back would otherwise be paid for here, which made one baseline 1569 MB/s and the next 423."""
     block = os.urandom(1 << 20)
-    per_second = written // seconds
-    p0 = time.perf_counter()
-    with open(plain, "wb") as f:
+    per_second = nbytes // seconds
+    os.sync()
+    t0 = time.perf_counter()
+    with open(path, "wb") as f:
         for _ in range(seconds):
             left = per_second
             while left > 0:
@@ -113,14 +132,9 @@ def bench_recorder(seconds: int, root: Path, jpegs: list[bytes], compression: st
                 left -= n
             f.flush()
             os.fsync(f.fileno())
-    plain_s = time.perf_counter() - p0
-    plain.unlink()
-    s = rec.stats
-    return {"compression": compression, "drive_s": seconds, "headroom_x": round(seconds / wall, 2), "cpu_s_per_drive_s": round(cpu / seconds, 3),
-            "frames_dropped": s.frames_dropped, "can_dropped": s.can_dropped, "keyframes": s.keyframes,
-            "bytes_per_drive_s": written // seconds, "write_mb_per_s": round(written / wall / 1e6, 1),
-            "plain_write_mb_per_s": round(written / plain_s / 1e6, 1),
-            "write_ratio": round((written / wall) / (written / plain_s), 2)}
+    took = time.perf_counter() - t0
+    path.unlink()
+    return took
 
 
 def bench_catalog(root: Path, n: int = 100_000) -> dict:
