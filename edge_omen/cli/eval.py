@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from ..durable import atomic_write, check_target
-from ..errors import UsageError
+from ..errors import BadInput, UsageError
 from ..model.checkpoint import load_checkpoint
 from ..model.inference import DEFAULT_MIN_SCORE
 from ..train.data import build_index, find_sequences, frame_targets
@@ -59,6 +59,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     paths = find_sequences(args.data)
     classes = list(args.classes) if args.classes else list(model.classes)
     preds = predict_sequences(model, paths, args.min_score, nms_radius_m=args.nms_radius)
+    if not any(preds.values()):
+        raise BadInput(f"no keyframe to evaluate in {', '.join(map(str, args.data))} ({len(paths)} sequence "
+                       f"file{'s' if len(paths) != 1 else ''})",
+                       "the files are empty or torn before their first keyframe; `edge-omen seq info FILE` says which")
     report = evaluate_model(model, paths, classes, predictions=preds)
     pictures = _pictures(args.pictures, paths, preds, classes) if args.pictures else []
     result: dict[str, Any] = {"model": str(args.model), "sequences": len(paths), "classes": classes,

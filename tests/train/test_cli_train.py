@@ -98,6 +98,10 @@ def test_eval_reports_every_metric(trained, sample_dir, tmp_path, capsys):
     rep = json.loads(out)
     assert set(rep["summary"]["car"]) >= {"mAP_f", "AP", "EPA", "AMOTA"}
     assert "| car |" in (tmp_path / "r.md").read_text()
+    torn = tmp_path / "torn.mcap"  # cut inside its first chunk: no keyframe survives
+    torn.write_bytes((sample_dir / "seq0.mcap").read_bytes()[:3000])
+    code, _, err = run(capsys, "eval", "--model", trained, "--data", torn, "--classes", "car")
+    assert code == EXIT_BAD_INPUT and "no keyframe to evaluate in" in err and "torn.mcap" in err
 
 
 def test_pickled_checkpoint_is_refused_by_the_cli(trained, sample_dir, tmp_path, capsys):
