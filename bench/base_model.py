@@ -2,15 +2,17 @@
 
 The recipe of docs/model.md, as the commands it runs: generate the training and validation worlds,
 train 60 CPU-minutes from scratch (run 1), continue 60 more from run 1 with the decode-time NMS stored
-(run 2), score run 2 on the held-out sequences. Every step is skipped when its output exists, and an
+(run 2) and 60 more from run 2 with the learning rates halved again (run 3), score run 3 on the
+held-out sequences. Every step is skipped when its output exists, and an
 interrupted training continues from its resume file, so running it again picks up where it stopped.
-`--ship` copies run 2 to edge_omen/model/weights/base_car.pt and writes base_car.json beside it: the
+`--ship` copies run 3 to edge_omen/model/weights/base_car.pt and writes base_car.json beside it: the
 commands as they ran (from the checkpoints' own provenance), the minutes, the data and the scores that
 tests/model/test_shipped_base_model.py holds the file to. Each run's optimiser steps per CPU-minute are
 printed against the shipped card's, with a warning below 90 %: the recipe is a CPU-time budget, so a
-slower CPU trains fewer steps (an Intel Xeon here made about half the AMD EPYC's). Prints ONE JSON line.
+slower CPU, or one shared with other work (OpenMP threads spin while they wait, which counts as CPU
+time), trains fewer steps. Keep the machine to itself while it runs. Prints ONE JSON line.
 
-    .venv/bin/python bench/base_model.py --workdir DIR [--ship]    # about 3 hours here (2 cores)
+    .venv/bin/python bench/base_model.py --workdir DIR [--ship]    # about 4.5 hours here (2 cores)
 """
 
 from __future__ import annotations
@@ -115,21 +117,23 @@ def main() -> None:
     args = ap.parse_args()
     w = args.workdir.resolve()
     data = [generate(w / "train", **TRAIN_DATA), generate(w / "val", **VAL_DATA)]
-    run1, run2 = w / "run1" / "base_car.pt", w / "run2" / "base_car.pt"
+    run1, run2, run3 = (w / f"run{i}" / "base_car.pt" for i in (1, 2, 3))
     train(run1, "--data", str(w / "train"), *RUN, "--lr", "1e-3,5e-4", "--seed", "0", "--snapshot-every", "10")
     train(run2, "--data", str(w / "train"), *RUN, "--lr", "5e-4,2.5e-4", "--seed", "1", "--snapshot-every", "15",
           "--init", str(run1), "--nms-radius", NMS_RADIUS_M, "--half")
-    eval_argv = ["eval", "--model", str(run2), "--data", str(w / "val"), "--classes", "car", "--json",
+    train(run3, "--data", str(w / "train"), *RUN, "--lr", "2.5e-4,1.25e-4", "--seed", "2", "--snapshot-every", "15",
+          "--init", str(run2), "--nms-radius", NMS_RADIUS_M, "--half")
+    eval_argv = ["eval", "--model", str(run3), "--data", str(w / "val"), "--classes", "car", "--json",
                  "--out", str(w / "eval.md")]
-    paces = [pace(run1, 0), pace(run2, 1)]
+    paces = [pace(run, i) for i, run in enumerate((run1, run2, run3))]
     report = json.loads(edge_omen(*eval_argv))
-    shipped = run2
+    shipped = run3
     if args.ship:
         WEIGHTS.mkdir(exist_ok=True)
         shipped = WEIGHTS / "base_car.pt"
-        shutil.copyfile(run2, shipped)
+        shutil.copyfile(run3, shipped)
     world = current_manifest(w / "train")["world_fingerprint"]
-    info = card([run1, run2], data, ["edge-omen", *eval_argv], report, shipped, world)
+    info = card([run1, run2, run3], data, ["edge-omen", *eval_argv], report, shipped, world)
     if args.ship:
         (WEIGHTS / "base_car.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
     car = report["summary"]["car"]
