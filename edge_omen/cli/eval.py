@@ -12,6 +12,7 @@ from ..durable import atomic_write, check_target
 from ..errors import BadInput, UsageError
 from ..model.checkpoint import load_checkpoint
 from ..model.inference import DEFAULT_MIN_SCORE
+from ..sequence.reader import SequenceReader
 from ..train.data import build_index, find_sequences, frame_targets
 from ..train.evaluation import evaluate_model, predict_sequences
 from ..viz.picture import write_picture
@@ -53,16 +54,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     for target in (args.out, args.curve):
         if target:
             check_target(target)
-    if args.snapshots:
-        return _curve(args)
-    model, meta, _ = load_checkpoint(args.model)
     paths = find_sequences(args.data)
+    _require_keyframes(args.data, paths)
+    if args.snapshots:
+        return _curve(args, paths)
+    model, meta, _ = load_checkpoint(args.model)
     classes = list(args.classes) if args.classes else list(model.classes)
     preds = predict_sequences(model, paths, args.min_score, nms_radius_m=args.nms_radius)
-    if not any(preds.values()):
-        raise BadInput(f"no keyframe to evaluate in {', '.join(map(str, args.data))} ({len(paths)} sequence "
-                       f"file{'s' if len(paths) != 1 else ''})",
-                       "the files are empty or torn before their first keyframe; `edge-omen seq info FILE` says which")
     report = evaluate_model(model, paths, classes, predictions=preds)
     pictures = _pictures(args.pictures, paths, preds, classes) if args.pictures else []
     result: dict[str, Any] = {"model": str(args.model), "sequences": len(paths), "classes": classes,
@@ -76,13 +74,22 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _curve(args: argparse.Namespace) -> int:
+def _require_keyframes(data: list[str], paths: list[Path]) -> None:
+    """Scoring data without a keyframe prints a table of dashes: refuse it before any model runs."""
+    for path in paths:
+        if next(iter(SequenceReader(path).keyframes(with_images=False, with_gt=False)), None) is not None:
+            return
+    raise BadInput(f"no keyframe to evaluate in {', '.join(map(str, data))} ({len(paths)} sequence "
+                   f"file{'s' if len(paths) != 1 else ''})",
+                   "the files are empty or torn before their first keyframe; `edge-omen seq info FILE` says which")
+
+
+def _curve(args: argparse.Namespace, data: list[Path]) -> int:
     from ..model.checkpoint import read_meta
     from ..train import curve
 
     runs = [curve.snapshot_paths(d) for d in args.snapshots]
     classes = list(args.classes) if args.classes else read_meta(runs[0][0]).classes
-    data = find_sequences(args.data)
     rows = curve.continued([curve.score_snapshots(p, data, classes, nms_radius_m=args.nms_radius) for p in runs])
     if args.out:
         atomic_write(args.out, curve.markdown_table(rows, classes))

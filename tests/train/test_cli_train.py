@@ -144,6 +144,11 @@ def test_snapshots_for_learning_curves(sample_dir, tmp_path, capsys):
     end = both[len(rows) - 1]
     assert [r["minutes"] for r in both[len(rows):]] == pytest.approx([end["minutes"] + r["minutes"] for r in rows])
     assert (tmp_path / "c.md").read_text().startswith("| run | minutes |")
+    torn = tmp_path / "torn.mcap"  # no keyframe survives: refused before any snapshot is scored
+    torn.write_bytes((sample_dir / "seq0.mcap").read_bytes()[:3000])
+    code, _, err = run(capsys, "eval", "--snapshots", tmp_path / "m.pt.snapshots", "--data", torn, "--classes", "car",
+                       "--out", tmp_path / "torn.md")
+    assert code == EXIT_BAD_INPUT and "no keyframe to evaluate in" in err and not (tmp_path / "torn.md").exists()
 
 
 def test_bad_flags(sample_dir, tmp_path, capsys):
