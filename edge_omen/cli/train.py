@@ -50,7 +50,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stage0-epochs", type=int, default=DEFAULTS.epochs_stage0, metavar="N",
                    help="epochs of stage 0 (its learning rate is stage 1's)")
     p.add_argument("--stage0-share", type=float, default=DEFAULTS.stage0_time_share, metavar="F",
-                   help="with --max-minutes and --stage all: the share of the time stage 0 gets")
+                   help="with --max-minutes (or --max-steps) and --stage all: the share stage 0 gets")
     p.add_argument("--epochs", default=f"{DEFAULTS.epochs_stage1},{DEFAULTS.epochs_stage2}", metavar="N[,N2]",
                    help="epochs of stage 1 and 2 (one number: both)")
     p.add_argument("--lr", default=f"{DEFAULTS.lr_stage1:g},{DEFAULTS.lr_stage2:g}", metavar="LR[,LR2]",
@@ -59,6 +59,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--clip-length", type=int, default=DEFAULTS.clip_length, help="consecutive keyframes per clip")
     p.add_argument("--max-minutes", type=float, default=0.0,
                    help="stop after this much training; the cosine schedule then follows time (0: epochs only)")
+    p.add_argument("--max-steps", type=int, default=0, metavar="N",
+                   help="stop after N optimiser steps of all stages (split between them like --max-minutes; the "
+                        "epochs still cap it): unlike minutes, the same steps and schedule on any machine and load (0: epochs only)")
     p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                    help="what --max-minutes and --snapshot-every count: wall time, or process CPU time / threads")
     p.add_argument("--snapshot-every", type=float, default=0.0, metavar="MINUTES",
@@ -127,7 +130,7 @@ def command_line(args: argparse.Namespace) -> list[str]:
     """The run as a complete command (every option spelled out), for the checkpoint's provenance."""
     cmd = ["edge-omen", "train", "--data", *map(str, args.data), "--classes", ",".join(args.classes), "--out", str(args.out)]
     for flag in ("init", "stage", "stage0_epochs", "stage0_share", "epochs", "lr", "batch_size", "clip_length",
-                 "max_minutes", "clock", "snapshot_every", "model_preset", "model_config", "image_size", "seed", "threads", "cache_mb", "micro_batch_size",
+                 "max_minutes", "max_steps", "clock", "snapshot_every", "model_preset", "model_config", "image_size", "seed", "threads", "cache_mb", "micro_batch_size",
                  "memory_budget_mb", "checkpoint_every", "assign_k", "nms_radius"):
         value = getattr(args, flag)
         if value is not None:
@@ -140,9 +143,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     from ..train.threads import use_threads
 
     adaptive = use_threads(args.threads)
-    if args.batch_size < 1 or args.micro_batch_size < 0 or args.memory_budget_mb < 0 or args.checkpoint_every < 0:
-        raise UsageError("--batch-size must be positive; --micro-batch-size, --memory-budget-mb and "
-                         "--checkpoint-every must not be negative")
+    if args.batch_size < 1 or min(args.micro_batch_size, args.memory_budget_mb, args.checkpoint_every, args.max_steps) < 0:
+        raise UsageError("--batch-size must be positive; --micro-batch-size, --memory-budget-mb, "
+                         "--checkpoint-every and --max-steps must not be negative")
     classes = list(args.classes)
     if args.nms_radius is not None and not args.nms_radius >= 0:
         raise UsageError(f"--nms-radius must be at least 0, got {args.nms_radius:g}")
@@ -159,7 +162,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(epochs_stage0=args.stage0_epochs, stage0_time_share=args.stage0_share, epochs_stage1=e1,
                       epochs_stage2=e2, lr_stage1=lr1, lr_stage2=lr2, batch_size=args.batch_size,
                       clip_length=args.clip_length, seed=args.seed, max_minutes=args.max_minutes,
-                      snapshot_every_min=args.snapshot_every, clock=args.clock, micro_batch_size=args.micro_batch_size,
+                      max_steps=args.max_steps, snapshot_every_min=args.snapshot_every, clock=args.clock,
+                      micro_batch_size=args.micro_batch_size,
                       memory_budget_mb=args.memory_budget_mb, checkpoint_every=args.checkpoint_every,
                       log_every=max(1, args.log_every), assign_k=args.assign_k, adaptive_threads=adaptive)
     dist = init_from_env()

@@ -71,6 +71,7 @@ class TrainConfig:
     seed: int = 0
     log_every: int = 10  # steps between JSON step records
     max_minutes: float = 0.0  # 0: run the planned epochs; else stop at this wall time (schedule follows time)
+    max_steps: int = 0  # 0: run the planned epochs; else stop after this many optimiser steps of all stages
     stage0_time_share: float = 0.2  # of max_minutes, when stage 0 runs before other stages
     stage1_time_share: float = 0.75  # of what stage 0 leaves of max_minutes, when stages 1 and 2 run
     snapshot_every_min: float = 0.0  # 0: no snapshots
@@ -90,7 +91,7 @@ class TrainConfig:
         return self.lr_stage2 if stage == 2 else self.lr_stage1
 
     def time_shares(self, stages: list[Stage]) -> dict[Stage, float]:
-        """The share of max_minutes each of `stages` gets."""
+        """The share of max_minutes (or max_steps) each of `stages` gets."""
         share: dict[Stage, float] = {}
         rest = 1.0
         if 0 in stages and len(stages) > 1:
@@ -115,6 +116,19 @@ class TrainConfig:
         share = self.time_shares(stages)
         left = max(self.max_minutes * 60 - used_s, 0.0)
         return left * share[stages[index]] / sum(share[s] for s in stages[index:])
+
+
+    def stage_steps(self, stages: list[Stage], planned: dict[Stage, int]) -> dict[Stage, int]:
+        """Each stage's optimiser steps: the epochs' `planned` steps, capped under max_steps by what is left,
+        split among this and the later stages by their shares (a stage whose epochs plan fewer hands the
+        rest on). A step budget, unlike a time budget, gives the same run on any machine."""
+        if self.max_steps <= 0:
+            return dict(planned)
+        share, left, out = self.time_shares(stages), self.max_steps, {}
+        for i, s in enumerate(stages):
+            out[s] = min(planned[s], round(left * share[s] / sum(share[t] for t in stages[i:])))
+            left -= out[s]
+        return out
 
 
 def build_model(dataset: ClipDataset, model_cfg: ModelConfig, seed: int = 0) -> SparseDrive:
@@ -389,7 +403,7 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
     dist.broadcast_module(model)
     sampler = ClipSampler(dataset.clips, cfg.batch_size, cfg.seed, dist.rank, dist.world_size)
     plans = {s: [sampler.batches(e) for e in range(cfg.epochs(s))] for s in stages}
-    steps_planned = {s: sum(len(b) for b in plans[s]) * cfg.clip_length for s in stages}
+    steps_planned = cfg.stage_steps(stages, {s: sum(len(b) for b in plans[s]) * cfg.clip_length for s in stages})
     micro = cfg.micro_batch_size or cfg.batch_size
     guard = None
     if cfg.memory_budget_mb:
@@ -447,7 +461,7 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
                     states = split_bank(saved_bank, rows)
                     saved_bank = None
                     for f in range(pos.frame, cfg.clip_length):
-                        prog = pos.step / total
+                        prog = pos.step / total if total else 1.0
                         if cfg.max_minutes > 0:  # every rank follows the slowest clock; no time left: done
                             elapsed = float(dist.max_(torch.tensor([clock.seconds() - stage_t0], dtype=torch.float64))[0])
                             prog = max(prog, elapsed / budget_s) if budget_s > 0 else 1.0

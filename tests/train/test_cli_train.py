@@ -158,6 +158,9 @@ def test_bad_flags(sample_dir, tmp_path, capsys):
     code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt",
                        "--nms-radius", "-1")
     assert code == EXIT_USAGE and "--nms-radius" in err
+    code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt",
+                       "--max-steps", "-5")
+    assert code == EXIT_USAGE and "--max-steps must not be negative" in err
     for bad, why in (("many", "'many' is neither a thread count nor 'auto'"), ("-2", "give a positive count, or 'auto'")):
         with pytest.raises(SystemExit) as e:  # argparse's own exit, after one usage line
             run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt", "--threads", bad)

@@ -110,6 +110,26 @@ def test_a_stage_that_ends_early_hands_its_time_on():
     assert TrainConfig().stage_seconds([1, 2], 0, 0.0) == 0.0  # no time budget: the epochs decide
 
 
+def test_a_step_budget_is_split_like_time():
+    cfg = TrainConfig(max_steps=100, stage0_time_share=0.2, stage1_time_share=0.75)
+    assert cfg.stage_steps([1, 2], {1: 500, 2: 500}) == {1: 75, 2: 25}
+    assert cfg.stage_steps([1, 2], {1: 40, 2: 500}) == {1: 40, 2: 60}  # the epochs cap stage 1: the rest moves on
+    assert cfg.stage_steps([0, 1, 2], {0: 500, 1: 500, 2: 500}) == {0: 20, 1: 60, 2: 20}
+    assert cfg.stage_steps([2], {2: 30}) == {2: 30}
+    assert TrainConfig().stage_steps([1, 2], {1: 7, 2: 3}) == {1: 7, 2: 3}  # no budget: the epochs decide
+
+
+def test_a_step_budget_stops_each_stage_on_its_share(sample_dir):
+    ds = _dataset(sample_dir)
+    records = []
+    cfg = TrainConfig(epochs_stage1=1000, epochs_stage2=1000, clip_length=4, max_steps=8, log_every=1, warmup_steps=1)
+    train(build_model(ds, TINY), ds, cfg, [1, 2], records.append, progress=False)
+    steps = [(r["stage"], r["step"]) for r in records if r["event"] == "step"]
+    assert steps == [(1, i) for i in range(1, 7)] + [(2, 1), (2, 2)]
+    lrs = [r["lr"] for r in records if r["event"] == "step" and r["stage"] == 1]
+    assert lrs == sorted(lrs, reverse=True) and lrs[-1] < 0.3 * cfg.lr_stage1  # the cosine ran over the 6 steps
+
+
 def test_stage1_gets_what_stage0_leaves_at_its_epoch_cap(sample_dir):
     ds = _dataset(sample_dir)
     model = build_model(ds, TINY)
