@@ -11,7 +11,8 @@
 5. all three models are scored on the test set: mAP_f per class and overall, and FPP for the cars.
 
 Sizes: `tiny` (a pipeline check for tests: the tiny rig and an untrained tiny model, with the gate
-relaxed, so the numbers mean nothing), `quick` (about 5 minutes here) and `full`, the default (about 35).
+relaxed, so the numbers mean nothing), `quick` (about 5 minutes on a 2-core AMD EPYC) and `full`, the default
+(about 35 there; more than twice as long on the 2-core Intel Xeon).
 """
 
 from __future__ import annotations
@@ -55,17 +56,15 @@ class DemoSize:
     speed: float  # simulated seconds per wall-clock second
     relaxed_gate: bool = False
     fleet_masks: bool = False  # the fleet sends the old classes' masks with the pack, instead of the vehicle segmenting
-    timeout_s: float = 3600.0
+    stall_s: float = 900.0  # the step may go this long without progress (not a total: slower CPUs take longer)
     expected_minutes: int = 0  # what a person is told to expect here (measured)
 
 
 SIZES = {
     "tiny": DemoSize("tiny", "tiny", 8, 3, 2, 2, 2, 2, (1, 1), 20.0, 7200.0, 20.0, relaxed_gate=True, fleet_masks=True,
-                     timeout_s=600, expected_minutes=5),
-    "quick": DemoSize("quick", "surround", 24, 6, 4, 3, 3, 8, (2, 1), 40.0, 7200.0, 4.0, timeout_s=1500,
-                      expected_minutes=5),
-    "full": DemoSize("full", "surround", 40, 30, 10, 8, 8, 30, (4, 1), 60.0, 36000.0, 2.0, timeout_s=3000,
-                     expected_minutes=35),
+                     stall_s=600, expected_minutes=5),
+    "quick": DemoSize("quick", "surround", 24, 6, 4, 3, 3, 8, (2, 1), 40.0, 7200.0, 4.0, expected_minutes=5),
+    "full": DemoSize("full", "surround", 40, 30, 10, 8, 8, 30, (4, 1), 60.0, 36000.0, 2.0, expected_minutes=35),
 }
 
 
@@ -122,8 +121,13 @@ def _typed(v: str) -> Any:
 
 
 def _wait(what: str, cond: Callable[[], bool], timeout_s: float, tick: Callable[[], None] | None = None,
-          failed: Callable[[], str | None] | None = None) -> None:
+          failed: Callable[[], str | None] | None = None, progress: Callable[[], object] | None = None,
+          interval_s: float = 0.2) -> None:
+    """Until `cond()`. With `progress`, `timeout_s` counts from its value's last change, so work that moves
+    is waited for however slow the machine (the full step took over twice as long on an Intel Xeon as on
+    the AMD EPYC it was sized on) and only a stalled one is given up."""
     deadline = time.monotonic() + timeout_s
+    seen = progress() if progress else None
     while time.monotonic() < deadline:
         if cond():
             return
@@ -132,8 +136,12 @@ def _wait(what: str, cond: Callable[[], bool], timeout_s: float, tick: Callable[
             raise EdgeOmenError(f"the demo stopped waiting for {what}: {why}")
         if tick:
             tick()
-        time.sleep(0.2)
-    raise Unavailable(f"the demo timed out waiting for {what} after {timeout_s:.0f} s")
+        time.sleep(interval_s)
+        if progress and (now := progress()) != seen:
+            seen, deadline = now, time.monotonic() + timeout_s
+    if progress:
+        raise Unavailable(f"the demo gave up on {what}: no progress for {timeout_s:g} s (last: {seen})")
+    raise Unavailable(f"the demo timed out waiting for {what} after {timeout_s:g} s")
 
 
 def run_demo(workdir: Path, size: DemoSize, say: Callable[[str], None] = print,
@@ -226,14 +234,18 @@ def run_demo(workdir: Path, size: DemoSize, say: Callable[[str], None] = print,
         say(f"      {NEW_CLASS} pack accepted while driving; the step waits for the vehicle to park")
         last = [""]
 
-        def report_progress() -> None:
+        def step_progress() -> str:
             j = daemon.jobs.get(daemon.jobs.all()[0].id)
-            line = f"      step: {j.state} {j.phase or ''} {j.progress:.0%}"
-            if line != last[0] and j.state == "running":
+            return f"{j.state} {j.phase or ''} {j.progress:.0%}"
+
+        def report_progress() -> None:
+            line = f"      step: {step_progress()}"
+            if line != last[0] and line.startswith("      step: running"):
                 say(line)
                 last[0] = line
 
-        _wait("the step", lambda: daemon.jobs.all()[0].state in ("done", "failed"), size.timeout_s, report_progress)
+        _wait("the step", lambda: daemon.jobs.all()[0].state in ("done", "failed"), size.stall_s, report_progress,
+              progress=step_progress)
         job = daemon.jobs.all()[0]
         vehicle.next_segment()  # and the vehicle drives off again
         _wait("the next drive", lambda: daemon.session.vehicle_state is not None

@@ -23,7 +23,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workdir", type=Path, default=Path("demo-out"), help="where the demo writes (default: demo-out)")
     size = p.add_mutually_exclusive_group()
     size.add_argument("--quick", dest="size", action="store_const", const="quick",
-                      help=f"a smaller run (about {SIZES['quick'].expected_minutes} minutes here)")
+                      help=f"a smaller run (about {SIZES['quick'].expected_minutes} minutes on a 2-core AMD EPYC)")
     size.add_argument("--tiny", dest="size", action="store_const", const="tiny",
                       help="a pipeline check with an untrained tiny model (the numbers mean nothing)")
     p.set_defaults(size="full")
@@ -36,7 +36,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     size = SIZES[args.size]
     say = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
-    say(f"edge-omen demo ({size.name}, about {size.expected_minutes} minutes here); writing to {args.workdir}")
+    say(f"edge-omen demo ({size.name}, about {size.expected_minutes} minutes on a 2-core AMD EPYC, longer on slower "
+        f"CPUs); writing to {args.workdir}")
     previous = signal.signal(signal.SIGTERM, _stop)  # like Ctrl-C: the vehicle shuts down, the trainer checkpoints
     try:
         result = run_demo(args.workdir, size, say=say)

@@ -1,10 +1,15 @@
 """The demo's tiny size, end to end through the real parts (daemon, trainer, packs, registry), as a user runs it."""
 
+import itertools
 import json
+import time
 from pathlib import Path
 
+import pytest
+
 from edge_omen.cli import main
-from edge_omen.demo import SIZES, table_markdown
+from edge_omen.demo import SIZES, _wait, table_markdown
+from edge_omen.errors import Unavailable
 
 
 def test_tiny_demo_commits_a_two_class_model_and_reports_the_contrast(tmp_path, capsys):
@@ -86,3 +91,15 @@ def test_a_model_the_gate_refuses_is_reported_and_scored_and_the_vehicle_keeps_i
     assert [row["model"] for row in r["table"]] == ["before (base model)", "OMEN (refused by the vehicle)",
                                                   "plain fine-tuning"]
     assert "the vehicle refused model v0002 and drives on v0001" in out and "trial: not run" in out
+
+
+def test_the_step_is_waited_for_while_it_moves_and_given_up_when_it_stalls():
+    """A fixed timeout failed the full demo on a slower CPU with its step a third into stage 2."""
+    t0 = time.monotonic()
+    calls = itertools.count()
+    _wait("a slow step", lambda: time.monotonic() - t0 > 0.5, 0.1, progress=lambda: next(calls), interval_s=0.01)
+    assert time.monotonic() - t0 > 0.5  # five times the timeout, and still waited for: it kept moving
+    with pytest.raises(Unavailable, match=r"gave up on a stuck step: no progress for 0.1 s \(last: stage2 35%\)"):
+        _wait("a stuck step", lambda: False, 0.1, progress=lambda: "stage2 35%", interval_s=0.01)
+    with pytest.raises(Unavailable, match="timed out waiting for provisioning"):
+        _wait("provisioning", lambda: False, 0.05, interval_s=0.01)
