@@ -57,7 +57,7 @@ class DemoSize:
     relaxed_gate: bool = False
     fleet_masks: bool = False  # the fleet sends the old classes' masks with the pack, instead of the vehicle segmenting
     stall_s: float = 900.0  # the step may go this long without progress (not a total: slower CPUs take longer)
-    expected_minutes: int = 0  # what a person is told to expect here (measured)
+    expected_minutes: int = 0  # what a person is told to expect (measured on a 2-core AMD EPYC)
 
 
 SIZES = {

@@ -61,7 +61,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="stop after this much training; the cosine schedule then follows time (0: epochs only)")
     p.add_argument("--max-steps", type=int, default=0, metavar="N",
                    help="stop after N optimiser steps of all stages (split between them like --max-minutes; the "
-                        "epochs still cap it): unlike minutes, the same steps and schedule on any machine and load (0: epochs only)")
+                        "epochs still cap it): unlike minutes, the same steps and schedule on any machine and load "
+                        "(0: epochs only)")
     p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                    help="what --max-minutes and --snapshot-every count: wall time, or process CPU time / threads")
     p.add_argument("--snapshot-every", type=float, default=0.0, metavar="MINUTES",

@@ -117,11 +117,10 @@ class TrainConfig:
         left = max(self.max_minutes * 60 - used_s, 0.0)
         return left * share[stages[index]] / sum(share[s] for s in stages[index:])
 
-
     def stage_steps(self, stages: list[Stage], planned: dict[Stage, int]) -> dict[Stage, int]:
         """Each stage's optimiser steps: the epochs' `planned` steps, capped under max_steps by what is left,
         split among this and the later stages by their shares (a stage whose epochs plan fewer hands the
-        rest on). A step budget, unlike a time budget, gives the same run on any machine."""
+        rest on). A step budget, unlike a time budget, gives the same steps and schedule on any machine."""
         if self.max_steps <= 0:
             return dict(planned)
         share, left, out = self.time_shares(stages), self.max_steps, {}
