@@ -235,17 +235,15 @@ def run_demo(workdir: Path, size: DemoSize, say: Callable[[str], None] = print,
         last = [""]
 
         def step_progress() -> str:
+            """The step's state, phase and percent, said whenever it changes while running."""
             j = daemon.jobs.get(daemon.jobs.all()[0].id)
-            return f"{j.state} {j.phase or ''} {j.progress:.0%}"
+            now = f"{j.state} {j.phase or ''} {j.progress:.0%}"
+            if now != last[0] and j.state == "running":
+                say(f"      step: {now}")
+                last[0] = now
+            return now
 
-        def report_progress() -> None:
-            line = f"      step: {step_progress()}"
-            if line != last[0] and line.startswith("      step: running"):
-                say(line)
-                last[0] = line
-
-        _wait("the step", lambda: daemon.jobs.all()[0].state in ("done", "failed"), size.stall_s, report_progress,
-              progress=step_progress)
+        _wait("the step", lambda: daemon.jobs.all()[0].state in ("done", "failed"), size.stall_s, progress=step_progress)
         job = daemon.jobs.all()[0]
         vehicle.next_segment()  # and the vehicle drives off again
         _wait("the next drive", lambda: daemon.session.vehicle_state is not None
