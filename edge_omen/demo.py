@@ -243,7 +243,8 @@ def run_demo(workdir: Path, size: DemoSize, say: Callable[[str], None] = print,
                 last[0] = now
             return now
 
-        _wait("the step", lambda: daemon.jobs.all()[0].state in ("done", "failed"), size.stall_s, progress=step_progress)
+        _wait("the step", lambda: daemon.jobs.all()[0].state in ("done", "failed"), size.stall_s,
+              progress=step_progress)
         job = daemon.jobs.all()[0]
         vehicle.next_segment()  # and the vehicle drives off again
         _wait("the next drive", lambda: daemon.session.vehicle_state is not None
