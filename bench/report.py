@@ -51,6 +51,8 @@ BENCHES = (
           quick=("--rounds", "1", "--steps", "3", "--frames", "3")),
     Bench("thread_count", "training threads: fixed 2 / 1 / OMP PASSIVE against auto, alone and beside a busy core",
           quick=("--rounds", "1", "--seconds", "5", "--settle", "30")),
+    Bench("parked_training", "the step's training beside the parked vehicle's recorder: recording against paused",
+          quick=("--rounds", "1", "--seconds", "5", "--settle", "15")),
     Bench("train_memory", "training with and without a memory budget: peak RSS and step time",
           quick=("--repeats", "1", "--keyframes", "8")),
     Bench("segment_speed", "segmenter latency per six-camera keyframe, OpenCV DNN against onnxruntime",

@@ -100,6 +100,9 @@ class RecordConfig:
     can_queue_frames: int = _bounded(200_000, 1000, 10_000_000, "CAN frames buffered before CAN is dropped")
     # JPEG gains nothing from zstd, which costs the recorder half its headroom (bench/recorder.py)
     compression: Literal["zstd", "none"] = "none"
+    # Off: recording pauses while the vehicle stands in park (gear P, still) and resumes as it shifts out
+    # (record/pause.py): a parked day is one view for hours, and the step trains on the CPU meanwhile.
+    while_parked: bool = False
     cameras: tuple[CameraConfig, ...] = ()
 
 

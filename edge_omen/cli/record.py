@@ -55,6 +55,9 @@ def _text(r: dict[str, Any]) -> str:
              f"{s['keyframes']} keyframes, {s['frames_written']} frames, {s['can_written']} CAN frames",
              f"dropped {s['frames_dropped']} camera frames and {s['can_dropped']} CAN frames; "
              f"{s['disk_errors']} disk errors"]
+    if s["samples_paused"]:
+        lines.append(f"paused while the vehicle stood in park: {s['samples_paused']} samples let go "
+                     "(record.while_parked = true keeps them)")
     if r["skipped"]:
         lines.append(r["skipped"])
     if r["startup"]["recovered"]:

@@ -57,7 +57,8 @@ def _text(s: dict[str, Any]) -> str:
     lines = [f"daemon: {s['daemon']}"]
     if s["recording"]:
         r = s["recording"]
-        lines.append(f"recording: {r['open_sequence'] or 'idle'}; {r['sequences_finished']} sequences, "
+        now = f"paused ({r['paused']})" if r.get("paused") else r["open_sequence"] or "idle"
+        lines.append(f"recording: {now}; {r['sequences_finished']} sequences, "
                      f"{r['keyframes']} keyframes; dropped {r['frames_dropped']} frames, {r['can_dropped']} CAN"
                      + (f"; SKIPPED {r['keyframes_no_pose']} keyframes without a pose, {r['keyframes_incomplete']} "
                         "missing a camera" if r["keyframes_no_pose"] or r["keyframes_incomplete"] else ""))

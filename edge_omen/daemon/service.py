@@ -97,6 +97,7 @@ class Daemon:
         self._skipped_seen = (0, 0)  # the recorder's (no pose, camera missing) counts at the last tick
         self._skipping = False
         self._keyframes_seen = 0
+        self._paused_seen: str | None = None  # why the recorder was paused at the last tick
 
     # --- start and stop ----------------------------------------------------------------------------
 
@@ -199,7 +200,8 @@ class Daemon:
     def _watch_recording(self) -> None:
         """Say once when the recorder starts skipping keyframes, and once when it writes them again: a
         drive recorded without a pose (a DBC whose signals do not match, a GNSS without a fix) holds no
-        keyframe to train on, and only a counter showed it."""
+        keyframe to train on, and only a counter showed it. And say when recording pauses in park, and
+        when it resumes."""
         s = self.session.recorder.stats
         skipped = (s.keyframes_no_pose, s.keyframes_incomplete)
         if skipped != self._skipped_seen and not self._skipping:
@@ -212,6 +214,9 @@ class Daemon:
             self._skipping = False
             self._event(f"keyframes_written_again keyframes={s.keyframes}")
         self._skipped_seen, self._keyframes_seen = skipped, s.keyframes
+        if s.paused != self._paused_seen:
+            self._event(f"recording_paused why={s.paused!r}" if s.paused else "recording_resumed")
+            self._paused_seen = s.paused
 
     def _take_inbox(self) -> None:
         inbox = self.cfg.packs.inbox.expanduser()
@@ -393,8 +398,8 @@ class Daemon:
         pins = {p.sequence_id for p in self.store.catalog.pins(reason="replay")}
         active = self.registry.active() if hasattr(self, "registry") else None
         running = self.jobs.running() if hasattr(self, "jobs") else None
-        parts = [f"recording {rec.open_sequence or 'idle'}", f"buffer {len(pins)}/{self.cfg.daemon.replay_size}",
-                 f"model {active.version if active else 'none'}"]
+        parts = ["recording paused (in park)" if rec.paused else f"recording {rec.open_sequence or 'idle'}",
+                 f"buffer {len(pins)}/{self.cfg.daemon.replay_size}", f"model {active.version if active else 'none'}"]
         if running is not None:
             parts.append(f"step {running.pack_id} {running.phase or 'starting'} {running.progress:.0%}")
         elif verdict is not None and not verdict.ready and self.jobs.next_runnable() is not None:
@@ -420,6 +425,7 @@ class Daemon:
                                                  {(("why", "no_pose"),): s.keyframes_no_pose,
                                                   (("why", "camera_missing"),): s.keyframes_incomplete}),
             "recorder_disk_errors_total": ("write failures while recording", s.disk_errors),
+            "recorder_paused": ("1 while recording is paused (the vehicle stands in park)", s.paused is not None),
             "store_bytes": ("bytes held by the store", usage.bytes),
             "store_pinned_bytes": ("bytes held by pinned sequences", usage.pinned_bytes),
             "store_quota_bytes": ("the store's byte quota", usage.quota_bytes),

@@ -5,7 +5,8 @@ One writer thread (`run`) owns the open sequence: it takes CAN and pose samples 
 frames after, so when the disk is slow it is camera frames that queue up and are dropped first (the
 CAN queue is far larger). A new sequence starts every `duration_s` and after a gap in camera frames;
 before each, a retention pass keeps the store in bounds. If a write fails (disk full), the torn file
-is salvaged, eviction runs, and recording goes on in a new sequence.
+is salvaged, eviction runs, and recording goes on in a new sequence. While paused (the vehicle stands
+in park: pause.py) samples are counted and let go, and no sequence is open.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -61,6 +63,8 @@ class RecorderStats:
     can_written: int = 0
     poses_in: int = 0
     poses_dropped: int = 0
+    paused: str | None = None  # why recording is paused now (None: recording)
+    samples_paused: int = 0  # camera, CAN and pose samples let go while paused
     keyframes: int = 0
     keyframes_incomplete: int = 0
     keyframes_no_pose: int = 0
@@ -105,6 +109,7 @@ class Recorder:
         self._seq_start = 0
         self._last_frame_ns: int | None = None
         self._retry_ns = 0
+        self._paused: str | None = None
 
     # --- called by sources, from any thread; never block -------------------------------------------
 
@@ -117,7 +122,23 @@ class Recorder:
     def submit_pose(self, s: PoseSample) -> bool:
         return self._put(self._pose_q, s, "poses")
 
+    def pause(self, why: str) -> None:
+        """Let samples go from now on; the writer finishes the open sequence. Called from a source thread;
+        the daemon reports the change (`event=recording_paused`)."""
+        self._paused = self.stats.paused = why
+
+    def resume(self) -> None:
+        self._paused = self.stats.paused = None
+
+    @property
+    def paused(self) -> bool:
+        return self._paused is not None
+
     def _put(self, q: queue.Queue, item: object, kind: str) -> bool:
+        if self._paused is not None:
+            with self._lock:
+                self.stats.samples_paused += 1
+            return False
         try:
             q.put_nowait(item)
         except queue.Full:
@@ -146,6 +167,11 @@ class Recorder:
 
     def step(self, wait_s: float = 0.0) -> bool:
         """Process what is queued now. Returns whether anything was processed."""
+        if self._paused is not None:
+            busy = self._let_go()
+            if not busy and wait_s:
+                time.sleep(wait_s)  # nothing comes in while paused: do not spin
+            return busy
         busy = False
         while True:
             try:
@@ -167,6 +193,23 @@ class Recorder:
             self._on_frame(f)
             busy = True
         return busy
+
+    def _let_go(self) -> bool:
+        """Paused: finish the open sequence, and let go of what was queued before the pause (its last moments
+        of the drive, or samples a source sent as the pause began)."""
+        self.close()
+        n = 0
+        for q in (self._can_q, self._pose_q, self._cam_q):
+            while True:
+                try:
+                    q.get_nowait()
+                except queue.Empty:
+                    break
+                n += 1
+        with self._lock:
+            self.stats.samples_paused += n
+        self._last_frame_ns = None
+        return n > 0
 
     def close(self) -> None:
         """Finish the open sequence (its last, undecided keyframe tick is dropped)."""

@@ -25,6 +25,7 @@ from .camera import make_camera
 from .can_bus import make_can_source
 from .gnss import NmeaSource
 from .odometry import OdometryPose
+from .pause import ParkPause
 from .recorder import Recorder, RecorderSettings
 from .vehicle_state import VehicleState, VehicleStateDecoder
 
@@ -81,10 +82,12 @@ def open_session(cfg: Config, store: Store | None = None) -> Session:
     sources: dict[str, Source] = {c.name: make_camera(c, recorder.submit_frame) for c in cfg.record.cameras}
     decoder = VehicleStateDecoder(cfg.can)
     odometry = OdometryPose(recorder.submit_pose) if cfg.pose.source == "odometry" else None
+    pause = ParkPause(recorder, cfg.record.while_parked)
 
     def on_can(frame: CanFrame) -> None:
         recorder.submit_can(frame)
         state = decoder.feed(frame)
+        pause.feed(state)
         if state is not None and odometry is not None:
             odometry.feed(state)
 

@@ -3,7 +3,8 @@
 One thread steps a simulated world at the sim's tick, hands CAN frames and poses to the recorder as
 they happen, and renders the cameras at the recorder's frame rate. A drive lasts `segment_s` (or what
 `sim.scenario` scripts: "drive:60,parked:900,drive:60"); then a new world is sampled after a pause
-longer than the recorder's gap, so each drive is its own sequence.
+longer than the recorder's gap, so each drive is its own sequence. While the recorder is paused (in
+park) the cameras are not rendered: their frames would only be let go.
 Vehicle state reaches the daemon the way a real vehicle's does: decoded from the CAN frames.
 """
 
@@ -36,8 +37,10 @@ SEED_DOMAIN = 0x5EED  # live worlds never repeat a generated dataset's worlds
 
 class SimulatedVehicle:
     def __init__(self, cfg: Config, on_frame: Callable[[CameraFrame], object], on_can: Callable[[CanFrame], object],
-                 on_pose: Callable[[PoseSample], object], clock: Callable[[], int] = time.time_ns) -> None:
+                 on_pose: Callable[[PoseSample], object], clock: Callable[[], int] = time.time_ns,
+                 wants_frames: Callable[[], bool] = lambda: True) -> None:
         self.cfg = cfg
+        self.wants_frames = wants_frames  # False while the recorder is paused: rendering is the sim's cost
         self.preset = sim_preset(cfg.sim.preset)
         self.on_frame, self.on_can, self.on_pose = on_frame, on_can, on_pose
         self.clock = clock
@@ -92,7 +95,7 @@ class SimulatedVehicle:
                 t_ns += TICK_NS
                 self.on_pose(PoseSample(t_ns, Pose.from_xy_yaw(cur.x, cur.y, cur.yaw), "sim"))
                 prev = cur
-                if k % frame_ticks == 0:
+                if k % frame_ticks == 0 and self.wants_frames():
                     self._render(renderer, world.state(), t_ns)
                 # pace: simulated time runs `speed` times faster than the wall clock
                 ahead = (t_ns - sim0) / 1e9 / sim.speed - (time.monotonic() - wall0)
@@ -112,6 +115,7 @@ class SimulatedVehicle:
 
 
 def sim_session(cfg: Config, store: Store, startup: ReconcileReport):  # type: ignore[no-untyped-def]
+    from .pause import ParkPause
     from .run import Session, settings
     from .vehicle_state import VehicleStateDecoder
 
@@ -120,9 +124,12 @@ def sim_session(cfg: Config, store: Store, startup: ReconcileReport):  # type: i
                                               keyframe_hz=sim_preset(cfg.sim.preset).keyframe_hz))
     decoder = VehicleStateDecoder(replace(cfg.can, dbc=""))
 
+    pause = ParkPause(recorder, cfg.record.while_parked)
+
     def on_can(frame: CanFrame) -> None:
         recorder.submit_can(frame)
-        decoder.feed(frame)
+        pause.feed(decoder.feed(frame))
 
-    vehicle = SimulatedVehicle(cfg, recorder.submit_frame, on_can, recorder.submit_pose)
+    vehicle = SimulatedVehicle(cfg, recorder.submit_frame, on_can, recorder.submit_pose,
+                               wants_frames=lambda: not recorder.paused)
     return Session(store, recorder, {"sim": vehicle}, startup, decoder)

@@ -97,10 +97,15 @@ def test_drive_park_pack_step_commit_drive(tmp_path, fleet):
         assert any("trainer_preempted" in e and "no longer parked" in e for e in d.events)
         frames = d.session.recorder.stats.frames_written
         wait_for("the step to resume", lambda: d.jobs.get(1).state == "running" and d.jobs.get(1).attempts == 2)
+        # parked again: recording pauses (the drive's frames are in), the vehicle is still listened to
+        assert d.session.recorder.stats.frames_written > frames and d.session.recorder.paused
+        assert "recording paused (in park)" in d.status_line() and any("recording_paused" in e for e in d.events)
+        frames, heard = d.session.recorder.stats.frames_written, d.session.vehicle_state.t_ns
         pid = d.jobs.get(1).pid
         os.kill(pid, signal.SIGKILL)  # the trainer crashes (an OOM kill, say)
         wait_for("a resumed trainer", lambda: d.jobs.get(1).attempts == 3 or d.jobs.get(1).state == "done")
-        assert d.session.recorder.stats.frames_written > frames  # recording never stopped
+        assert d.session.vehicle_state.t_ns > heard and d.session.recorder.stats.samples_paused > 0
+        assert d.session.recorder.stats.frames_written == frames  # nothing recorded in park
         wait_for("the commit", lambda: d.jobs.get(1).state in ("done", "failed"), timeout=600)
         job = d.jobs.get(1)
         assert job.state == "done", job.result
