@@ -1,9 +1,9 @@
 """Recording pauses while the vehicle stands in park, and resumes the moment it shifts out.
 
 A parked vehicle sees the same view for hours: recording it would fill the store with one scene that
-teaches the model nothing, and take CPU from the step that trains while parked (beside the parked
-recorder, a fine-tuning step ran 1.5x slower here: docs/recording.md). `record.while_parked` keeps
-recording on.
+teaches the model nothing, and take CPU from the step that trains while parked (training ran 1.3x
+faster with the pause than beside the recording parked vehicle: docs/recording.md).
+`record.while_parked` keeps recording on.
 """
 
 from __future__ import annotations
