@@ -4,7 +4,8 @@ One thread steps a simulated world at the sim's tick, hands CAN frames and poses
 they happen, and renders the cameras at the recorder's frame rate. A drive lasts `segment_s` (or what
 `sim.scenario` scripts: "drive:60,parked:900,drive:60"); then a new world is sampled after a pause
 longer than the recorder's gap, so each drive is its own sequence. While the recorder is paused (in
-park) the cameras are not rendered: their frames would only be let go.
+park) the cameras are not rendered (their frames would only be let go) and only the ego moves: unseen
+traffic is not simulated.
 Vehicle state reaches the daemon the way a real vehicle's does: decoded from the CAN frames.
 """
 
@@ -88,7 +89,7 @@ class SimulatedVehicle:
                     return
                 if self._skip.is_set():
                     break
-                world.step(TICK_NS / 1e9)
+                world.step(TICK_NS / 1e9, traffic=self.wants_frames())
                 cur = world.ego.snapshot(world.t)
                 for f in can.frames(t_ns, t_ns + TICK_NS, prev, cur):
                     self.on_can(f)

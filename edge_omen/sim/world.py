@@ -87,16 +87,22 @@ class World:
     def signal_plan(self) -> SignalPlan | None:
         return self.scene.roadmap.signal
 
-    def step(self, dt: float) -> None:
+    def step(self, dt: float, traffic: bool = True) -> None:
+        """Advance by `dt`. With `traffic` False only the ego moves and nothing spawns: the live vehicle's
+        cameras are off in park, so the traffic around it is not seen, and a day parked beside a busy
+        junction gathers agents that would cost more CPU every hour (44 to 101 in 250 s here)."""
         if not dt > 0:
             raise ValueError(f"world.step needs dt > 0, got {dt}")
-        movers: list[Agent] = [self.ego, *self.agents]
+        movers: list[Agent] = [self.ego, *self.agents] if traffic else [self.ego]
         bodies = _Bodies(movers)
         ahead = bodies.corridors()
         ctx = StepContext(self.t, self.signal_plan, ahead, bodies.lane_free, bodies.gap_free)
         for a in movers:
             a.step(dt, ctx)
         self.t += dt
+        if not traffic:
+            self._next_inflow += dt  # the inflow resumes in its rhythm, not in a burst
+            return
         ex, ey = self.ego.x, self.ego.y
         kept = [a for a in self.agents if a.alive and math.hypot(a.x - ex, a.y - ey) < DESPAWN_M]
         if len(kept) != len(self.agents):

@@ -200,3 +200,22 @@ def test_step_refuses_a_non_positive_dt():
     with pytest.raises(ValueError, match="dt > 0"):
         world.step(0.0)
     assert math.isfinite(world.t)
+
+
+def test_without_traffic_only_the_ego_moves_and_the_inflow_resumes_in_its_rhythm():
+    world = sample_world(np.random.default_rng(3), SceneOptions(duration_s=120.0, ego_plan="park_then_drive"))
+    assert world.ego.plan.switch_t < 250.0
+    for _ in range(40):
+        world.step(DT)
+    before = [(a.track_id, a.x, a.y) for a in world.agents]
+    t0, ego_s0 = world.t, world.ego.s
+    for _ in range(int(round(300 / DT))):  # five minutes parked with the cameras off
+        world.step(DT, traffic=False)
+    assert [(a.track_id, a.x, a.y) for a in world.agents] == before  # frozen, and nothing spawned
+    assert world.t == pytest.approx(t0 + 300.0) and world.ego.s != ego_s0  # the ego drove off meanwhile
+    calls = []
+    spawn = world._spawn
+    world._spawn = lambda w: (calls.append(w.t), spawn(w))
+    for _ in range(int(round(2.0 / DT))):
+        world.step(DT)
+    assert len(calls) == 2  # once a second, as before the pause: not 300 seconds' worth at once
