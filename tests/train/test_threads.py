@@ -130,7 +130,10 @@ def test_the_real_machine_shows_a_busy_process_as_about_one_core():
                 proc.kill()
                 proc.wait()
 
-    quiet, busy = others(False), others(True)
+    quiet = others(False)
+    if quiet > 0.5:  # a hog cannot add a core to a machine whose cores other work already holds
+        pytest.skip(f"the machine is busy: other processes hold {quiet:.1f} of its 2 cores")
+    busy = others(True)
     assert busy - quiet > 0.6, (quiet, busy)
 
 
