@@ -89,14 +89,15 @@ class SimulatedVehicle:
                     return
                 if self._skip.is_set():
                     break
-                world.step(TICK_NS / 1e9, traffic=self.wants_frames())
+                seen = self.wants_frames()
+                world.step(TICK_NS / 1e9, traffic=seen)
                 cur = world.ego.snapshot(world.t)
                 for f in can.frames(t_ns, t_ns + TICK_NS, prev, cur):
                     self.on_can(f)
                 t_ns += TICK_NS
                 self.on_pose(PoseSample(t_ns, Pose.from_xy_yaw(cur.x, cur.y, cur.yaw), "sim"))
                 prev = cur
-                if k % frame_ticks == 0 and self.wants_frames():
+                if k % frame_ticks == 0 and seen:
                     self._render(renderer, world.state(), t_ns)
                 # pace: simulated time runs `speed` times faster than the wall clock
                 ahead = (t_ns - sim0) / 1e9 / sim.speed - (time.monotonic() - wall0)

@@ -130,11 +130,10 @@ def test_the_real_machine_shows_a_busy_process_as_about_one_core():
                 proc.kill()
                 proc.wait()
 
-    quiet = others(False)
-    if quiet > 0.5:  # a hog cannot add a core to a machine whose cores other work already holds
-        pytest.skip(f"the machine is busy: other processes hold {quiet:.1f} of its 2 cores")
-    busy = others(True)
-    assert busy - quiet > 0.6, (quiet, busy)
+    quiet, busy = others(False), others(True)
+    assert busy > 0.6, (quiet, busy)  # the hog's core is seen, whatever else runs
+    if quiet <= 0.5:  # a hog cannot add a core to a machine whose cores other work already holds
+        assert busy - quiet > 0.6, (quiet, busy)
 
 
 def test_the_cpu_clock_counts_each_stretch_at_its_own_thread_count():
