@@ -20,6 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from .. import durable
 from ..errors import UsageError
 from ..model.config import PRESETS, ModelConfig, preset
 from ..train.distributed import Dist
@@ -191,6 +192,7 @@ def _train(args: argparse.Namespace, classes: list[str], stages: list[int], cfg:
             log_file.write(line + "\n")
             log_file.flush()
 
+    durable.make_dirs(args.out.parent)  # now, not at the first checkpoint minutes into training
     req = TrainRequest(data=args.data, classes=classes, out=args.out, stages=stages, train=cfg,  # type: ignore[arg-type]
                        model=model_config_from_args(args), init=args.init, cache_mb=args.cache_mb,
                        snapshot_dir=args.out.with_name(args.out.name + ".snapshots") if args.snapshot_every else None,

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..durable import atomic_write
+from ..durable import atomic_write, make_dirs
 from ..errors import BadInput, InputMissing, UsageError
 from ..train.data import find_sequences
 from .data import Sample, load_samples, make_batch, sampling_weights
@@ -83,6 +83,7 @@ class TrainReport:
 
 def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> TrainReport:
     cfg.check()
+    make_dirs(cfg.out.parent)  # now, not at the first checkpoint minutes into training
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)

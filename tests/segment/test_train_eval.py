@@ -124,7 +124,7 @@ def test_a_short_training_run_exports_a_loadable_model(tmp_path, capsys):
 
     data = tmp_path / "sim"
     list(generate_dataset(DatasetSpec(data, 1, 5, preset("tiny"), keyframes=2)))
-    out = tmp_path / "m.onnx"
+    out = tmp_path / "new" / "m.onnx"  # a directory that does not exist yet is made
     code = main(["segment", "train", "--data", str(data), "--out", str(out), "--minutes", "0.02", "--imgsz", "64,160",
                  "--threads", "1", "--width", "4", "--batch", "4", "--layout", "end2end", "--json"])
     captured = capsys.readouterr()

@@ -18,7 +18,7 @@ def run(capsys, *argv):
 
 @pytest.fixture(scope="module")
 def trained(sample_dir, tmp_path_factory):
-    out = tmp_path_factory.mktemp("ckpt") / "m.pt"
+    out = tmp_path_factory.mktemp("ckpt") / "new" / "m.pt"  # a directory that does not exist yet is made
     code = main(["train", "--data", str(sample_dir), "--classes", "car,pedestrian", "--out", str(out),
                  "--model-preset", "tiny", "--epochs", "1", "--clip-length", "4", "--json"])
     assert code == 0
