@@ -7,4 +7,8 @@ docs/sim.md for the world, the presets and the version policy.
 
 # Bump whenever the same seed would produce different bytes: the world, its sampling, rendering,
 # encoding or what is written. Every sequence records it; artifacts trained on the world record it too.
-SIM_VERSION = "1.0"
+SIM_VERSION = "1.1"
+# The versions whose single camera images are drawn as this one's (renderer, looks, classes, scenes as
+# sampled): they differ only in how the agents move. A model of one image (the segmenter) trained on any
+# of them fits this world; a model of motion (the forecaster) is retrained. docs/sim.md, "Versions".
+SAME_IMAGES = ("1.0", "1.1")

@@ -28,6 +28,10 @@ PED_ACCEL = 0.9  # m/s²
 PED_DECEL = 2.0  # m/s²
 KERB_WAIT_M = 0.4  # a waiting pedestrian stands this far before the carriageway
 GAP_ACCEPT_S = 5.0  # a pedestrian crosses unsignalised when no vehicle is closer in time than this
+# A walker at the end of its pavement lingers this long, then leaves (a doorway, a bus): longer than any
+# generated sequence (23 s), so recorded sequences are unchanged; without it a parked ego beside the
+# pavement's end gathered 90 people standing on one spot in 10 minutes.
+WALKER_LINGER_S = 30.0
 NO_GAP = math.inf
 PULL_OUT_M = 12.0  # road length over which a vehicle leaves the kerb
 MIN_LATERAL_M = 15.0  # the shortest lane change
@@ -175,7 +179,7 @@ class Driver(Agent):
         v_new = max(self.v + a * dt, 0.0)
         self.s += (self.v + v_new) / 2.0 * dt
         self.v = v_new
-        if self._stop_target is not None and self.v < 0.05 and self._stop_target - self.s < 1.5:
+        if self._stop_reached(half):
             self._hold_until = t + self._hold_s
             self._stop_target = None
         self._lateral(t, ctx)
@@ -199,6 +203,12 @@ class Driver(Agent):
         if self._stop_target is None:
             return None
         return max(self._stop_target - self.s - half, 0.0)
+
+    def _stop_reached(self, half: float) -> bool:
+        """Standing at a planned stop: its hold begins. (Until 1.1 this forgot the half length and a
+        planned stop never ended: stop-and-go vehicles and buses at their stop stood for good.)"""
+        return self._stop_target is not None and self.v < 0.05 and \
+            self._stop_target - self.s - half < self.min_gap + 1.0
 
     def stop_distance(self) -> float:
         """How far ahead a planned stop is put when it begins: a comfortable braking distance."""
@@ -280,6 +290,7 @@ class Walker(Agent):
     pauses: list[tuple[float, float]] = field(default_factory=list)  # (arc length, seconds) to stand still
     start_at: float = -math.inf
     _hold_until: float = -math.inf
+    _arrived_at: float = math.inf
 
     def __post_init__(self) -> None:
         assert self.path is not None
@@ -314,6 +325,10 @@ class Walker(Agent):
             self.s = min(self.s, stop_at)
         if self.s >= path.length:
             self.v = 0.0
+            self._arrived_at = min(self._arrived_at, t)
+            if t - self._arrived_at > WALKER_LINGER_S:
+                self.alive = False
+                return
         x, y, h = path.at(self.s, self.d)
         if self.v < 0.05:
             h = self.yaw  # standing: keep facing where it faced

@@ -110,6 +110,9 @@ class Ego(Driver):
             self.stops = [(self.plan.switch_t, math.inf)]
         super().__post_init__()
 
+    def _stop_reached(self, half: float) -> bool:
+        return False  # the ego's one planned stop is parking, which it ends by its own plan below
+
     def step(self, dt: float, ctx: StepContext) -> None:
         t = ctx.t
         yaw0, v0 = self.yaw, self.v

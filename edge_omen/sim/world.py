@@ -90,7 +90,7 @@ class World:
     def step(self, dt: float, traffic: bool = True) -> None:
         """Advance by `dt`. With `traffic` False only the ego moves and nothing spawns: the live vehicle's
         cameras are off in park, so the traffic around it is not seen, and a day parked beside a busy
-        junction gathers agents that would cost more CPU every hour (44 to 101 in 250 s here)."""
+        junction gathers agents that would cost more CPU every hour (44 to 101 in 250 s in world 1.0)."""
         if not dt > 0:
             raise ValueError(f"world.step needs dt > 0, got {dt}")
         movers: list[Agent] = [self.ego, *self.agents] if traffic else [self.ego]
@@ -159,7 +159,12 @@ class _Bodies:
         ext_y = sr * self.hl[None] + cr * self.hw[None]
         bend = yr - kappa[:, None] * xr * xr / 2.0
         gap = xr - self.hl[d, None] - ext_x
-        inside = (xr > 0) & (np.abs(bend) < self.hw[d, None] + ext_y + CORRIDOR_MARGIN_M) & (gap < LOOKAHEAD_M)
+        # the margin is kept from traffic; a parked body or a pedestrian is passed as long as it is not in
+        # the way itself: a parked trailer 1 cm into the margin used to hold a queue behind it for good
+        margin = np.where(self.drives, CORRIDOR_MARGIN_M, 0.0)[None, :]
+        inside = (xr > 0) & (np.abs(bend) < self.hw[d, None] + ext_y + margin) & (gap < LOOKAHEAD_M)
+        # nor is a body waited for that is already beside the driver and only grazes the margin
+        inside &= ~((gap < 0) & (np.abs(bend) >= self.hw[d, None] + ext_y))
         inside[np.arange(len(d)), d] = False
         gap = np.where(inside, gap, np.inf)
         j = gap.argmin(axis=1)

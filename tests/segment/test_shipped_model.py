@@ -10,19 +10,22 @@ import pytest
 from edge_omen.config import SegmentConfig
 from edge_omen.segment.segmenter import OnnxSegmenter
 from edge_omen.segment.yolo import read_yolo_seg
-from edge_omen.sim import SIM_VERSION
+from edge_omen.sim import SAME_IMAGES, SIM_VERSION
 from edge_omen.sim.classes import CLASS_NAMES
 
 MODEL = SegmentConfig().model
 PROVENANCE = MODEL.with_suffix(".json")
 
 
-def test_it_was_trained_on_the_current_world():
+def test_it_was_trained_on_a_world_whose_images_are_todays():
+    """A world change that moves agents differently keeps the segmenter (SAME_IMAGES); one that draws
+    images differently retrains it."""
     meta = read_yolo_seg(MODEL).onnx.metadata
-    assert meta["sim_version"] == SIM_VERSION, (
-        f"the shipped segmenter was trained on sim {meta['sim_version']}, the world is now {SIM_VERSION}: "
-        f"regenerate the data and retrain with the command in {PROVENANCE.name}")
-    assert json.loads(PROVENANCE.read_text())["sim_version"] == SIM_VERSION
+    assert SIM_VERSION in SAME_IMAGES
+    assert meta["sim_version"] in SAME_IMAGES, (
+        f"the shipped segmenter was trained on sim {meta['sim_version']}, whose images are not those of sim "
+        f"{SIM_VERSION}: regenerate the data and retrain with the command in {PROVENANCE.name}")
+    assert json.loads(PROVENANCE.read_text())["sim_version"] == meta["sim_version"]
 
 
 def test_it_looks_like_an_ultralytics_export():

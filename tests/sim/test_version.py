@@ -22,6 +22,7 @@ from edge_omen.sim.rig import preset
 
 FINGERPRINTS = {
     "1.0": "b545922b968143e8",
+    "1.1": "f3dee37c8f5fbad4",  # planned stops end; walkers leave the pavement's end; parked bodies passed
 }
 
 

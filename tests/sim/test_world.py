@@ -8,14 +8,14 @@ import math
 import numpy as np
 import pytest
 
-from edge_omen.sim.agents import KERB_WAIT_M, Driver, Parked, Towed, Walker
+from edge_omen.sim.agents import KERB_WAIT_M, WALKER_LINGER_S, Driver, Parked, Towed, Walker
 from edge_omen.sim.classes import CLASSES, PARKED_HEIGHT
 from edge_omen.sim.ego import EGO_SIZE, Ego, EgoPlan
 from edge_omen.sim.look import sample_look
 from edge_omen.sim.roads import Crossing, SignalPlan, sample_map
 from edge_omen.sim.scene import MAX_TRACK_ID, SceneOptions, sample_world
 from edge_omen.sim.shapes import model_for
-from edge_omen.sim.world import Scene, World
+from edge_omen.sim.world import CORRIDOR_MARGIN_M, Scene, World
 
 DT = 0.05
 
@@ -76,6 +76,66 @@ def test_a_driver_stops_at_red_and_goes_on_green():
     assert max(front) < route.stop_s + 0.3 and car.v < 0.05, "it did not wait at the stop line"
     _run(world, 8.0)  # green again from 28 s
     assert car.s > route.stop_s + 10.0
+
+
+@pytest.mark.parametrize("label,size", [("car", (4.6, 1.9, 1.6)), ("bus", (12.0, 2.9, 3.4)),
+                                        ("motorcycle", (2.1, 0.8, 1.5))])
+def test_a_stop_and_go_vehicle_stands_for_its_hold_then_drives_on(label, size):
+    """World 1.0 forgot the half length when it checked that a planned stop was reached: every
+    stop-and-go vehicle and every bus at its stop stood there for good, and the queue behind it."""
+    world, rng = _world("straight", ego_s=150.0)
+    route = world.scene.roadmap.routes[0]
+    car = Driver(track_id=1, label=label, size=size, route=route, s=60.0, v=10.0, v_des=10.0, stops=[(3.0, 4.0)])
+    _add(world, car, rng)
+    trace = []
+    _run(world, 25.0, lambda: trace.append((world.t, car.v)))
+    standing = [t for t, v in trace if v < 0.05]
+    assert standing, "it never stopped"
+    assert 3.5 < standing[-1] - standing[0] < 5.5, "it should stand for about its 4 s hold"
+    assert trace[-1][1] > 9.0 and car.s > 150.0, "it should have driven on"
+
+
+def test_a_walker_at_the_end_of_its_pavement_lingers_then_leaves():
+    world, rng = _world("straight", ego_s=120.0)
+    walk = next(w for w in world.scene.roadmap.walkways if w.kind == "pavement")
+    path = min((walk.path, walk.path.reversed()),  # the direction that ends nearer the ego, within its range
+               key=lambda p: math.hypot(p.at(p.length)[0] - world.ego.x, p.at(p.length)[1] - world.ego.y))
+    ped = Walker(track_id=1, label="pedestrian", size=(0.7, 0.7, 1.75), path=path, s=path.length - 2.0,
+                 v=1.0, v_des=1.0)
+    _add(world, ped, rng)
+    _run(world, 3.0 + WALKER_LINGER_S - 1.0)
+    assert world.agents == [ped] and ped.v == 0.0 and ped.s == path.length, "it should stand at the end"
+    _run(world, 2.0)
+    assert world.agents == [] and 1 not in world.models, "it should have left"
+
+
+def test_a_driver_passes_a_parked_trailer_that_only_reaches_into_its_margin():
+    world, rng = _world("straight", ego_s=120.0)
+    route = world.scene.roadmap.routes[0]
+    size = (4.6, 1.9, 1.6)
+    for tid, into_lane in ((1, 0.2), (2, -0.2)):  # 0.2 m into the 0.35 m margin; 0.2 m into the car's own path
+        x, y, h = route.path.at(150.0, -(size[1] / 2 + 1.45 + CORRIDOR_MARGIN_M - 0.2 if into_lane > 0 else
+                                        size[1] / 2 + 1.45 - 0.2))
+        world.agents, world.models = [], {}
+        _add(world, Parked(tid, "trailer", (12.0, 2.9, 3.7), x, y, h), rng)
+        car = Driver(track_id=10, label="car", size=size, route=route, s=100.0, v=8.0, v_des=8.0)
+        _add(world, car, rng)
+        _run(world, 15.0)
+        if into_lane > 0:
+            assert car.s > 170.0, "a parked body beside the lane is no obstacle"
+        else:
+            assert car.s < 150.0 - 6.0 - 2.3 and car.v < 0.05, "a parked body in the car's path is"
+
+
+def test_a_parked_ego_beside_busy_traffic_does_not_gather_agents():
+    """Ten minutes parked (the live vehicle's days are longer): 1.0 gathered 122 agents here, 28 at the start."""
+    world = sample_world(np.random.default_rng(1), SceneOptions(ego_plan="parked", duration_s=2000.0))
+    counts = []
+    for i in range(int(600.0 / 0.1)):
+        world.step(0.1)
+        if i % 500 == 0:
+            counts.append(len(world.agents))
+    assert max(counts[-4:]) < 2.5 * counts[0], counts
 
 
 def test_a_lane_change_moves_the_car_one_lane_over_smoothly():
