@@ -28,9 +28,9 @@ PED_ACCEL = 0.9  # m/s²
 PED_DECEL = 2.0  # m/s²
 KERB_WAIT_M = 0.4  # a waiting pedestrian stands this far before the carriageway
 GAP_ACCEPT_S = 5.0  # a pedestrian crosses unsignalised when no vehicle is closer in time than this
-# A walker at the end of its pavement lingers this long, then leaves (a doorway, a bus): longer than any
-# generated sequence (23 s), so recorded sequences are unchanged; without it a parked ego beside the
-# pavement's end gathered 90 people standing on one spot in 10 minutes.
+# A walker at the end of its pavement lingers this long, then leaves (a doorway, a bus): longer than a
+# generated sequence (23 s), so none vanishes from one; without it a parked ego beside the pavement's
+# end gathered 90 people standing on one spot in 10 minutes.
 WALKER_LINGER_S = 30.0
 NO_GAP = math.inf
 PULL_OUT_M = 12.0  # road length over which a vehicle leaves the kerb
