@@ -161,10 +161,11 @@ class _Bodies:
         gap = xr - self.hl[d, None] - ext_x
         # the margin is kept from traffic; a parked body or a pedestrian is passed as long as it is not in
         # the way itself: a parked trailer 1 cm into the margin used to hold a queue behind it for good
+        lateral, touching = np.abs(bend), self.hw[d, None] + ext_y
         margin = np.where(self.drives, CORRIDOR_MARGIN_M, 0.0)[None, :]
-        inside = (xr > 0) & (np.abs(bend) < self.hw[d, None] + ext_y + margin) & (gap < LOOKAHEAD_M)
+        inside = (xr > 0) & (lateral < touching + margin) & (gap < LOOKAHEAD_M)
         # nor is a body waited for that is already beside the driver and only grazes the margin
-        inside &= ~((gap < 0) & (np.abs(bend) >= self.hw[d, None] + ext_y))
+        inside &= ~((gap < 0) & (lateral >= touching))
         inside[np.arange(len(d)), d] = False
         gap = np.where(inside, gap, np.inf)
         j = gap.argmin(axis=1)
