@@ -118,3 +118,33 @@ def test_console_script_runs_as_a_process(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "edge_omen", "seq", "info", str(tmp_path / "x.mcap")],
                           capture_output=True, text=True)
     assert proc.returncode == EXIT_NO_INPUT and proc.stderr.startswith("edge-omen: error: sequence file not found")
+
+
+def _quota(capsys, *argv):
+    code, out, err = run(capsys, *argv)
+    assert code == 0, err
+    return json.loads(out)["store"]["quota_bytes"]
+
+
+def test_config_and_set_work_after_the_command_name(tmp_path, capsys):
+    a, b = tmp_path / "a.toml", tmp_path / "b.toml"
+    a.write_text("[store]\nquota_bytes = 111\n")
+    b.write_text("[store]\nquota_bytes = 222\n")
+    assert _quota(capsys, "config", "--set", "store.quota_bytes=12345", "--json") == 12345
+    assert _quota(capsys, "--config", str(a), "config", "--json") == 111
+    assert _quota(capsys, "config", "--config", str(a), "--json") == 111
+    assert _quota(capsys, "--config", str(a), "config", "--config", str(b), "--json") == 222  # the nearer one wins
+    # --set before and after the name add up, in command-line order
+    code, out, err = run(capsys, "--set", "store.quota_bytes=1", "--set", "log.level=debug", "config",
+                         "--set", "store.quota_bytes=2", "--json")
+    assert code == 0, err
+    cfg = json.loads(out)
+    assert (cfg["store"]["quota_bytes"], cfg["log"]["level"]) == (2, "debug")
+
+
+def test_config_after_a_nested_command_is_read(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("this is [not toml\n")
+    code, _, err = run(capsys, "store", "--root", str(tmp_path / "s"), "ls", "--config", str(bad))
+    assert code == EXIT_CONFIG and f"{bad} is not valid TOML" in err
+    assert not (tmp_path / "s").exists()

@@ -34,7 +34,31 @@ AUDIENCES = (
 )
 
 
+_SUB_CONFIG, _SUB_SET = "_config_at_", "_set_at_"
+
+
 class _Parser(argparse.ArgumentParser):
+    """Every command also takes --config and --set after its name (`edge-omen record --config F`).
+
+    A subcommand's namespace replaces its parent's values on copy-back, so each level stores them under
+    its own name (by depth); main() merges them: the deepest --config wins, --set values add up in order.
+    """
+
+    def __init__(self, *args, depth: int = 0, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(*args, **kwargs)
+        self.depth = depth
+        if depth:
+            self.add_argument("--config", dest=f"{_SUB_CONFIG}{depth}", metavar="FILE", default=argparse.SUPPRESS,
+                              help="TOML configuration (as before the command)")
+            self.add_argument("--set", dest=f"{_SUB_SET}{depth}", action="append", default=argparse.SUPPRESS,
+                              metavar="SECTION.KEY=VALUE", help="override one configuration value (repeatable)")
+
+    def add_subparsers(self, **kwargs):  # type: ignore[no-untyped-def]
+        action = super().add_subparsers(**kwargs)
+        add = action.add_parser
+        action.add_parser = lambda name, **kw: add(name, depth=self.depth + 1, **kw)  # type: ignore[method-assign]
+        return action
+
     def error(self, message: str) -> None:  # type: ignore[override]
         self.print_usage(sys.stderr)
         sys.stderr.write(f"edge-omen: usage error: {message}\n")
@@ -70,6 +94,15 @@ def build_parser() -> argparse.ArgumentParser:
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s %(message)s"  # messages are "event=... key=value ..."
 
 
+def _merge_global_options(args: argparse.Namespace) -> None:
+    levels = sorted(int(k[len(_SUB_SET):]) for k in vars(args) if k.startswith(_SUB_SET))
+    for depth in levels:
+        args.overrides = args.overrides + getattr(args, f"{_SUB_SET}{depth}")
+    configs = sorted((int(k[len(_SUB_CONFIG):]), v) for k, v in vars(args).items() if k.startswith(_SUB_CONFIG))
+    if configs:
+        args.config = configs[-1][1]
+
+
 def _setup_logging(args: argparse.Namespace) -> None:
     """Log to stderr (journald on the vehicle) at the configured level; a bad config is the command's to report."""
     level = "info"
@@ -85,6 +118,7 @@ def _setup_logging(args: argparse.Namespace) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _merge_global_options(args)
     _setup_logging(args)
     try:
         return int(args.func(args) or 0)
