@@ -92,10 +92,12 @@ def test_drive_park_pack_step_commit_drive(tmp_path, fleet):
         # the vehicle parks: the trainer starts
         wait_for("the step to start", lambda: d.jobs.all()[0].state == "running" and d.jobs.all()[0].phase)
         wait_for("training", lambda: d.jobs.get(1).phase in ("stage1", "stage2"))
+        # counted before the drive, not at preemption: on a busy machine the trainer can take most of the
+        # 6-s drive to stop, and the frames after that moment may be none
+        frames = d.session.recorder.stats.frames_written
         vehicle.next_segment()  # the driver drives off mid-step
         wait_for("preemption", lambda: d.jobs.get(1).state == "preempted")
         assert any("trainer_preempted" in e and "no longer parked" in e for e in d.events)
-        frames = d.session.recorder.stats.frames_written
         wait_for("the step to resume", lambda: d.jobs.get(1).state == "running" and d.jobs.get(1).attempts == 2)
         # parked again: recording pauses (the drive's frames are in), the vehicle is still listened to
         assert d.session.recorder.stats.frames_written > frames and d.session.recorder.paused
