@@ -2,17 +2,17 @@
 
 The recipe of docs/model.md, as the commands it runs: generate the training and validation worlds,
 train 60 CPU-minutes from scratch (run 1), continue 60 more from run 1 with the decode-time NMS stored
-(run 2) and 60 more from run 2 with the learning rates halved again (run 3), score run 3 on the
-held-out sequences. Every step is skipped when its output exists, and an
+(run 2), then twice 60 more with the learning rates halved again each time (runs 3 and 4), score the
+last on the held-out sequences. Every step is skipped when its output exists, and an
 interrupted training continues from its resume file, so running it again picks up where it stopped.
-`--ship` copies run 3 to edge_omen/model/weights/base_car.pt and writes base_car.json beside it: the
+`--ship` copies it to edge_omen/model/weights/base_car.pt and writes base_car.json beside it: the
 commands as they ran (from the checkpoints' own provenance), the minutes, the data and the scores that
 tests/model/test_shipped_base_model.py holds the file to. Each run's optimiser steps per CPU-minute are
 printed against the shipped card's, with a warning below 90 %: the recipe is a CPU-time budget, so a
 slower CPU, or one shared with other work (OpenMP threads spin while they wait, which counts as CPU
 time), trains fewer steps. Keep the machine to itself while it runs. Prints ONE JSON line.
 
-    .venv/bin/python bench/base_model.py --workdir DIR [--ship]    # about 4.5 hours here (2 cores)
+    .venv/bin/python bench/base_model.py --workdir DIR [--ship]    # about 5.5 hours here (2 cores)
 """
 
 from __future__ import annotations
@@ -39,6 +39,9 @@ VAL_DATA = {"sequences": 12, "seed": 2}  # 480 held-out keyframes
 RUN = ["--classes", "car", "--stage", "both", "--epochs", "30,30", "--batch-size", "2", "--clip-length", "8",
        "--max-minutes", "60", "--clock", "cpu", "--threads", "2", "--cache-mb", "2048"]
 NMS_RADIUS_M = "2"
+# The shipped card's run that each run here repeats: the card's run 4 repeated run 3's rates on a shared
+# machine, and its run 5 is this recipe's run 4.
+SHIPPED_RUN = (0, 1, 2, 4)
 
 
 def edge_omen(*argv: str) -> str:
@@ -99,7 +102,7 @@ def pace(run: Path, index: int) -> dict[str, Any]:
     t = read_meta(run).train
     here = t["steps"] / max(t["cpu_minutes"], 1e-9)
     card = shipped.base_model_card()
-    ref = card["runs"][index]
+    ref = card["runs"][min(SHIPPED_RUN[index], len(card["runs"]) - 1)]
     there = ref["steps"] / max(ref["cpu_minutes"], 1e-9)
     ratio = here / there
     if ratio < 0.9:
@@ -117,23 +120,26 @@ def main() -> None:
     args = ap.parse_args()
     w = args.workdir.resolve()
     data = [generate(w / "train", **TRAIN_DATA), generate(w / "val", **VAL_DATA)]
-    run1, run2, run3 = (w / f"run{i}" / "base_car.pt" for i in (1, 2, 3))
+    run1, run2, run3, run4 = (w / f"run{i}" / "base_car.pt" for i in (1, 2, 3, 4))
     train(run1, "--data", str(w / "train"), *RUN, "--lr", "1e-3,5e-4", "--seed", "0", "--snapshot-every", "10")
     train(run2, "--data", str(w / "train"), *RUN, "--lr", "5e-4,2.5e-4", "--seed", "1", "--snapshot-every", "15",
           "--init", str(run1), "--nms-radius", NMS_RADIUS_M, "--half")
     train(run3, "--data", str(w / "train"), *RUN, "--lr", "2.5e-4,1.25e-4", "--seed", "2", "--snapshot-every", "15",
           "--init", str(run2), "--nms-radius", NMS_RADIUS_M, "--half")
-    eval_argv = ["eval", "--model", str(run3), "--data", str(w / "val"), "--classes", "car", "--json",
+    train(run4, "--data", str(w / "train"), *RUN, "--lr", "1.25e-4,6.25e-5", "--seed", "3", "--snapshot-every", "15",
+          "--init", str(run3), "--nms-radius", NMS_RADIUS_M, "--half")
+    runs = [run1, run2, run3, run4]
+    eval_argv = ["eval", "--model", str(run4), "--data", str(w / "val"), "--classes", "car", "--json",
                  "--out", str(w / "eval.md")]
-    paces = [pace(run, i) for i, run in enumerate((run1, run2, run3))]
+    paces = [pace(run, i) for i, run in enumerate(runs)]
     report = json.loads(edge_omen(*eval_argv))
-    shipped = run3
+    shipped = run4
     if args.ship:
         WEIGHTS.mkdir(exist_ok=True)
         shipped = WEIGHTS / "base_car.pt"
-        shutil.copyfile(run3, shipped)
+        shutil.copyfile(run4, shipped)
     world = current_manifest(w / "train")["world_fingerprint"]
-    info = card([run1, run2, run3], data, ["edge-omen", *eval_argv], report, shipped, world)
+    info = card(runs, data, ["edge-omen", *eval_argv], report, shipped, world)
     if args.ship:
         (WEIGHTS / "base_car.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
     car = report["summary"]["car"]
