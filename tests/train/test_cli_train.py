@@ -119,7 +119,7 @@ def test_pickled_checkpoint_is_refused_by_the_cli(trained, sample_dir, tmp_path,
 def test_snapshots_for_learning_curves(sample_dir, tmp_path, capsys):
     code, out, _ = run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt",
                        "--model-preset", "tiny", "--stage", "1", "--epochs", "1", "--clip-length", "4",
-                       "--snapshot-every", "0.0001", "--json")
+                       "--max-steps", "3", "--snapshot-every", "0.0001", "--json")  # a snapshot every step
     assert code == 0
     snaps = sorted((tmp_path / "m.pt.snapshots").glob("t*min-stage*.pt"))
     assert snaps and read_meta(snaps[-1]).train["cpu_minutes"] >= 0
