@@ -9,6 +9,7 @@ their documented exit code; anything else is a bug and keeps its traceback.
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import sys
 from types import ModuleType
@@ -54,10 +55,7 @@ class _Parser(argparse.ArgumentParser):
                               metavar="SECTION.KEY=VALUE", help="override one configuration value (repeatable)")
 
     def add_subparsers(self, **kwargs):  # type: ignore[no-untyped-def]
-        action = super().add_subparsers(**kwargs)
-        add = action.add_parser
-        action.add_parser = lambda name, **kw: add(name, depth=self.depth + 1, **kw)  # type: ignore[method-assign]
-        return action
+        return super().add_subparsers(**kwargs, parser_class=functools.partial(_Parser, depth=self.depth + 1))
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.print_usage(sys.stderr)
@@ -84,8 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--config", metavar="FILE", help="TOML configuration (default: $EDGE_OMEN_CONFIG)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                         help="override one configuration value (repeatable)")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser,
-                                help="one of the commands below")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", help="one of the commands below")
     for m in COMMANDS:
         m.add_parser(sub)
     return parser
@@ -94,13 +91,16 @@ def build_parser() -> argparse.ArgumentParser:
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s %(message)s"  # messages are "event=... key=value ..."
 
 
+def _by_depth(args: argparse.Namespace, prefix: str) -> list:  # type: ignore[type-arg]
+    return [v for _, v in sorted((int(k[len(prefix):]), v) for k, v in vars(args).items() if k.startswith(prefix))]
+
+
 def _merge_global_options(args: argparse.Namespace) -> None:
-    levels = sorted(int(k[len(_SUB_SET):]) for k in vars(args) if k.startswith(_SUB_SET))
-    for depth in levels:
-        args.overrides = args.overrides + getattr(args, f"{_SUB_SET}{depth}")
-    configs = sorted((int(k[len(_SUB_CONFIG):]), v) for k, v in vars(args).items() if k.startswith(_SUB_CONFIG))
+    for values in _by_depth(args, _SUB_SET):
+        args.overrides = args.overrides + values
+    configs = _by_depth(args, _SUB_CONFIG)
     if configs:
-        args.config = configs[-1][1]
+        args.config = configs[-1]
 
 
 def _setup_logging(args: argparse.Namespace) -> None:
