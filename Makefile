@@ -17,9 +17,10 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/edge-omen demo
 
-# tests/datasets compare against the nuScenes devkit, so the suite sets up its environment too
+# tests/datasets compare against the nuScenes devkit, so the suite sets up its environment too.
+# One worker per core; a module's tests stay in one worker, so its fixtures are built once.
 test: $(STAMP) $(NUSCENES_STAMP)
-	$(VENV)/bin/pytest
+	$(VENV)/bin/pytest -n auto --dist loadscope
 
 test-slow: $(STAMP) $(NUSCENES_STAMP)
 	$(VENV)/bin/pytest -m slow

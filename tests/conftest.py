@@ -1,11 +1,25 @@
 import os
 
-# Tests must not be slowed down by torch or OpenCV grabbing more threads than the machine has.
-os.environ.setdefault("OMP_NUM_THREADS", "2")
+# `make test` runs one pytest worker per core (pytest-xdist): a test process, or a process a test starts,
+# that takes more threads than its worker's share of the cores only makes every worker wait at barriers.
+WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+os.environ.setdefault("OMP_NUM_THREADS", str(max(1, min(2, (os.cpu_count() or 1) // WORKERS))))
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(1)  # for the session and module fixtures too, which run before the fixture below
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Tests build tiny models, for which a second thread only waits; a test that sets another count (the
+    thread tuner's) must not leave it to the tests after it."""
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(1)
 
 
 @pytest.fixture

@@ -3,11 +3,8 @@
 from pathlib import Path
 
 import pytest
-import torch
 
 from continual_geometry import camera
-
-torch.set_num_threads(1)  # tiny models: a second thread only waits on a busy shared machine
 
 
 @pytest.fixture

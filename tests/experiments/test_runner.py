@@ -10,7 +10,6 @@ from pathlib import Path
 
 import cv2
 import pytest
-import torch
 
 from edge_omen.continual.methods import METHODS
 from edge_omen.errors import BadInput, InputMissing, Interrupted, UsageError
@@ -27,7 +26,6 @@ cil = importlib.util.module_from_spec(spec)
 sys.modules["bench_cil"] = cil
 spec.loader.exec_module(cil)
 
-torch.set_num_threads(1)  # tiny models: a second thread only waits on a busy shared machine
 TINY = size("tiny")
 ROWS = (*METHODS, "omen:filter=off:buffer=2")
 

@@ -3,13 +3,10 @@
 from __future__ import annotations
 
 import pytest
-import torch
 
 from edge_omen.segment.export import export_onnx
 from edge_omen.segment.selftest import selftest_model
 from segment_helpers import IMGSZ, NAMES, Tiny
-
-torch.set_num_threads(1)  # tiny models: a second thread only waits on a busy shared machine
 
 
 @pytest.fixture(scope="session")
