@@ -2,8 +2,8 @@
 
 The recipe of docs/model.md, as the commands it runs: generate the training and validation worlds,
 train 60 CPU-minutes from scratch (run 1), continue 60 more from run 1 with the decode-time NMS stored
-(run 2), then twice 60 more with the learning rates halved again each time (runs 3 and 4), score the
-last on the held-out sequences. Every step is skipped when its output exists, and an
+(run 2), then three times 60 more with the learning rates halved again each time (runs 3 to 5), score
+the last on the held-out sequences. Every step is skipped when its output exists, and an
 interrupted training continues from its resume file, so running it again picks up where it stopped.
 `--ship` copies it to edge_omen/model/weights/base_car.pt and writes base_car.json beside it: the
 commands as they ran (from the checkpoints' own provenance), the minutes, the data and the scores that
@@ -12,7 +12,7 @@ printed against the shipped card's, with a warning below 90 %: the recipe is a C
 slower CPU, or one shared with other work (OpenMP threads spin while they wait, which counts as CPU
 time), trains fewer steps. Keep the machine to itself while it runs. Prints ONE JSON line.
 
-    .venv/bin/python bench/base_model.py --workdir DIR [--ship]    # about 5.5 hours here (2 cores)
+    .venv/bin/python bench/base_model.py --workdir DIR [--ship]    # about 6.5 hours here (2 cores)
 """
 
 from __future__ import annotations
@@ -39,9 +39,12 @@ VAL_DATA = {"sequences": 12, "seed": 2}  # 480 held-out keyframes
 RUN = ["--classes", "car", "--stage", "both", "--epochs", "30,30", "--batch-size", "2", "--clip-length", "8",
        "--max-minutes", "60", "--clock", "cpu", "--threads", "2", "--cache-mb", "2048"]
 NMS_RADIUS_M = "2"
+# Peak learning rates (stage 1, stage 2) of each run: run 1 from scratch, then each from the one before,
+# halved each time.
+LEARNING_RATES = ("1e-3,5e-4", "5e-4,2.5e-4", "2.5e-4,1.25e-4", "1.25e-4,6.25e-5", "6.25e-5,3.125e-5")
 # The shipped card's run that each run here repeats: the card's run 4 repeated run 3's rates on a shared
-# machine, and its run 5 is this recipe's run 4.
-SHIPPED_RUN = (0, 1, 2, 4)
+# machine, so its runs 5 and 6 are this recipe's runs 4 and 5.
+SHIPPED_RUN = (0, 1, 2, 4, 5)
 
 
 def edge_omen(*argv: str) -> str:
@@ -120,24 +123,20 @@ def main() -> None:
     args = ap.parse_args()
     w = args.workdir.resolve()
     data = [generate(w / "train", **TRAIN_DATA), generate(w / "val", **VAL_DATA)]
-    run1, run2, run3, run4 = (w / f"run{i}" / "base_car.pt" for i in (1, 2, 3, 4))
-    train(run1, "--data", str(w / "train"), *RUN, "--lr", "1e-3,5e-4", "--seed", "0", "--snapshot-every", "10")
-    train(run2, "--data", str(w / "train"), *RUN, "--lr", "5e-4,2.5e-4", "--seed", "1", "--snapshot-every", "15",
-          "--init", str(run1), "--nms-radius", NMS_RADIUS_M, "--half")
-    train(run3, "--data", str(w / "train"), *RUN, "--lr", "2.5e-4,1.25e-4", "--seed", "2", "--snapshot-every", "15",
-          "--init", str(run2), "--nms-radius", NMS_RADIUS_M, "--half")
-    train(run4, "--data", str(w / "train"), *RUN, "--lr", "1.25e-4,6.25e-5", "--seed", "3", "--snapshot-every", "15",
-          "--init", str(run3), "--nms-radius", NMS_RADIUS_M, "--half")
-    runs = [run1, run2, run3, run4]
-    eval_argv = ["eval", "--model", str(run4), "--data", str(w / "val"), "--classes", "car", "--json",
+    runs = [w / f"run{i + 1}" / "base_car.pt" for i in range(len(LEARNING_RATES))]
+    train(runs[0], "--data", str(w / "train"), *RUN, "--lr", LEARNING_RATES[0], "--seed", "0", "--snapshot-every", "10")
+    for i in range(1, len(runs)):
+        train(runs[i], "--data", str(w / "train"), *RUN, "--lr", LEARNING_RATES[i], "--seed", str(i),
+              "--snapshot-every", "15", "--init", str(runs[i - 1]), "--nms-radius", NMS_RADIUS_M, "--half")
+    eval_argv = ["eval", "--model", str(runs[-1]), "--data", str(w / "val"), "--classes", "car", "--json",
                  "--out", str(w / "eval.md")]
     paces = [pace(run, i) for i, run in enumerate(runs)]
     report = json.loads(edge_omen(*eval_argv))
-    shipped = run4
+    shipped = runs[-1]
     if args.ship:
         WEIGHTS.mkdir(exist_ok=True)
         shipped = WEIGHTS / "base_car.pt"
-        shutil.copyfile(run4, shipped)
+        shutil.copyfile(runs[-1], shipped)
     world = current_manifest(w / "train")["world_fingerprint"]
     info = card(runs, data, ["edge-omen", *eval_argv], report, shipped, world)
     if args.ship:
