@@ -151,7 +151,6 @@ def test_the_cpu_clock_counts_each_stretch_at_its_own_thread_count():
     clock.set_threads(1)
     burn(0.4)
     assert clock.cpu() == pytest.approx(first + 0.4, abs=0.05)
-    torch.set_num_threads(2)
 
 
 @TWO_CORES
@@ -190,4 +189,3 @@ def test_auto_starts_from_every_allowed_core():
     allowed = len(os.sched_getaffinity(0)) if quota is None else threads_for(len(os.sched_getaffinity(0)), 0, 99, quota)
     assert use_threads(0) is True and torch.get_num_threads() == allowed
     assert use_threads(1) is False and torch.get_num_threads() == 1
-    use_threads(2)
