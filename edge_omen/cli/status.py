@@ -7,7 +7,7 @@ import dataclasses
 from typing import Any
 
 from ..config import load_config
-from ..daemon.control import request
+from ..daemon.control import NotRunning, request
 from ..errors import Unavailable
 from .output import add_json_flag, emit, human_bytes
 
@@ -47,8 +47,10 @@ def cmd_status(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, overrides=args.overrides)
     try:
         result = {"daemon": "running", **request(cfg.paths.state_dir.expanduser() / "control.sock", "status")}
-    except Unavailable:
+    except NotRunning:
         result = offline_status(cfg)
+    except Unavailable as e:  # one runs but does not answer us: say so, and show what the store says
+        result = {**offline_status(cfg), "daemon": f"unreachable ({e})"}
     emit(args, result, _text)
     return 0
 

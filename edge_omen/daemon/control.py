@@ -24,7 +24,13 @@ from ..errors import EdgeOmenError, Unavailable
 log = logging.getLogger("edge_omen.control")
 
 MAX_REQUEST_BYTES = 64 * 1024
+REQUEST_TIMEOUT_S = 10.0
 Handler = Callable[[dict[str, Any]], Any]
+
+
+class NotRunning(Unavailable):
+    """No daemon listens: the caller reads the store directly. Other Unavailables mean one runs but
+    could not be reached, which the caller should say rather than report it as stopped."""
 
 
 def peer_credentials(sock: socket.socket) -> tuple[int, int, int]:
@@ -60,14 +66,21 @@ class ControlServer:
         outer = self
 
         class _Handle(socketserver.StreamRequestHandler):
+            timeout = REQUEST_TIMEOUT_S  # a peer that connects and never writes must not hold a thread
+
             def handle(self) -> None:
                 pid, uid, gid = peer_credentials(self.request)
+                # Read the request even from a peer we refuse: closing with it unread would make the
+                # kernel reset the connection, and the peer would see a broken pipe, not the reason.
+                try:
+                    line = self.rfile.readline(MAX_REQUEST_BYTES)
+                except OSError:
+                    return
                 if not outer.allowed(pid, uid, gid):
                     outer.refused += 1
                     log.warning("event=control_refused pid=%d uid=%d gid=%d", pid, uid, gid)
                     self._reply({"ok": False, "error": "permission denied: not the service's user or group"})
                     return
-                line = self.rfile.readline(MAX_REQUEST_BYTES)
                 try:
                     req = json.loads(line)
                     cmd = req["cmd"]
@@ -84,7 +97,10 @@ class ControlServer:
                     self._reply({"ok": False, "error": f"internal error: {e!r}"})
 
             def _reply(self, obj: dict[str, Any]) -> None:
-                self.wfile.write((json.dumps(obj, default=str) + "\n").encode())
+                try:
+                    self.wfile.write((json.dumps(obj, default=str) + "\n").encode())
+                except OSError:  # the peer left before the answer: nothing to tell it
+                    pass
 
         if self.path.exists() or self.path.is_symlink():
             self.path.unlink()  # a stale socket from a previous run
@@ -107,24 +123,40 @@ class ControlServer:
 
 
 def request(path: str | os.PathLike[str], cmd: str, timeout_s: float = 10.0, **args: Any) -> Any:
-    """Ask the daemon; Unavailable if it is not running (the caller then reads the store directly)."""
+    """Ask the daemon; NotRunning if there is none, Unavailable if it cannot be reached."""
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
         s.settimeout(timeout_s)
         try:
             s.connect(str(path))
         except (FileNotFoundError, ConnectionRefusedError) as e:
-            raise Unavailable(f"the daemon is not running (no control socket at {path}): {e.strerror}") from None
+            raise NotRunning(f"the daemon is not running (no control socket at {path}): {e.strerror}") from None
         except PermissionError:
             raise Unavailable(f"permission denied on the control socket {path}",
                               "run as the service's user or a member of its group") from None
-        s.sendall((json.dumps({"cmd": cmd, **args}) + "\n").encode())
+        except TimeoutError:
+            raise Unavailable(f"the daemon did not accept a control connection within {timeout_s:g} s",
+                              "see `journalctl -u edge-omen` for what it is doing") from None
+        try:
+            s.sendall((json.dumps({"cmd": cmd, **args}) + "\n").encode())
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # the daemon answered and closed without reading our request: its answer says why
         data = b""
-        while not data.endswith(b"\n"):
-            chunk = s.recv(65536)
-            if not chunk:
-                break
-            data += chunk
-    reply = json.loads(data)
+        try:
+            while not data.endswith(b"\n"):
+                chunk = s.recv(65536)
+                if not chunk:
+                    break
+                data += chunk
+        except TimeoutError:
+            raise Unavailable(f"the daemon did not answer {cmd!r} within {timeout_s:g} s on {path}",
+                              "see `journalctl -u edge-omen` for what it is doing") from None
+        except OSError as e:
+            raise Unavailable(f"the control connection to {path} broke: {e.strerror or e}") from None
+    try:
+        reply = json.loads(data)
+    except ValueError:
+        raise Unavailable(f"the daemon closed the control connection without a usable answer to {cmd!r}"
+                          f" ({len(data)} bytes)", "see `journalctl -u edge-omen` for why") from None
     if not reply.get("ok"):
         err = EdgeOmenError(reply.get("error", "unknown error"))
         err.exit_code = reply.get("exit_code", 1)

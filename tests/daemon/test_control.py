@@ -58,3 +58,81 @@ def test_a_peer_of_another_uid_is_refused(server):
     _, status = os.waitpid(pid, 0)
     assert os.WEXITSTATUS(status) == 0 and server.refused == 1
     assert request(server.path, "status") == {"recording": True}  # root still gets an answer
+
+
+def _one_shot_server(path, reply: bytes, read_first: bool = False):
+    """A listener that answers its first connection with `reply` and closes it."""
+    import socket
+    import threading
+    lsock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    lsock.bind(str(path))
+    lsock.listen()
+    closed = threading.Event()
+
+    def serve():
+        conn, _ = lsock.accept()
+        if read_first:
+            conn.recv(65536)
+        if reply:
+            conn.sendall(reply)
+        conn.close()
+        lsock.close()
+        closed.set()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return closed
+
+
+def test_an_answer_given_before_the_request_is_read_still_reaches_the_client(tmp_path, monkeypatch):
+    """The refusal race CI hit: the daemon replied and closed before the client had sent, so the send
+    broke with EPIPE; the reply is still in the client's queue and must be what the user sees."""
+    import socket
+    import threading
+
+    from edge_omen.daemon import control
+    closed = _one_shot_server(tmp_path / "c.sock", b'{"ok": false, "error": "permission denied: not yours"}\n')
+
+    class LateSender(socket.socket):
+        def sendall(self, data, *a):
+            if threading.current_thread() is threading.main_thread():  # the client, not the server
+                assert closed.wait(5)
+            return super().sendall(data, *a)
+
+    monkeypatch.setattr(control.socket, "socket", LateSender)
+    with pytest.raises(EdgeOmenError, match="permission denied: not yours"):
+        request(tmp_path / "c.sock", "status")
+
+
+def test_a_daemon_that_closes_without_an_answer_is_a_clear_error(tmp_path):
+    _one_shot_server(tmp_path / "a.sock", b"", read_first=True)
+    with pytest.raises(Unavailable, match="closed the control connection without a usable answer to 'status'"):
+        request(tmp_path / "a.sock", "status")
+    _one_shot_server(tmp_path / "b.sock", b"")  # closed with the request unread: reset, or EOF if before the send
+    with pytest.raises(Unavailable, match="b.sock broke: Connection reset|without a usable answer"):
+        request(tmp_path / "b.sock", "status")
+
+
+def test_a_daemon_that_never_answers_times_out_clearly(tmp_path):
+    import socket
+    lsock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    lsock.bind(str(tmp_path / "c.sock"))
+    lsock.listen()
+    try:
+        with pytest.raises(Unavailable, match="did not answer 'status' within 0.2 s"):
+            request(tmp_path / "c.sock", "status", timeout_s=0.2)
+    finally:
+        lsock.close()
+
+
+def test_status_says_unreachable_rather_than_stopped_when_the_daemon_does_not_answer(tmp_path, capsys):
+    from edge_omen.cli import main
+    from edge_omen.store.store import Store
+
+    Store(tmp_path / "store", quota_bytes=10**9).close()
+    (tmp_path / "state" / "models").mkdir(parents=True)
+    _one_shot_server(tmp_path / "state" / "control.sock", b"", read_first=True)
+    code = main(["--set", f"store.root={tmp_path}/store", "--set", f"paths.state_dir={tmp_path}/state", "status"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert out.splitlines()[0].startswith("daemon: unreachable (the daemon closed the control connection without")
+    assert "store: 0 sequences" in out
