@@ -38,6 +38,7 @@ class CanBusSource:
     def __init__(self, cfg: CanConfig, sink: Callable[[CanFrame], object]) -> None:
         self.cfg = cfg
         self.listener = _Forward(sink)
+        self.listening = threading.Event()  # frames sent on the bus before this is set are not seen
 
     @property
     def frames(self) -> int:
@@ -51,6 +52,7 @@ class CanBusSource:
             raise Unavailable(f"CAN bus {self.cfg.interface}:{self.cfg.channel} cannot be opened: {e}",
                               "check [can] interface and channel, and that the interface is up") from None
         notifier = can.Notifier(bus, [self.listener], timeout=0.1)
+        self.listening.set()
         try:
             stop.wait()
         finally:

@@ -103,7 +103,7 @@ def test_virtual_bus_frames_reach_the_sink():
     stop = threading.Event()
     t = threading.Thread(target=src.run, args=(stop,))
     t.start()
-    time.sleep(0.3)
+    assert src.listening.wait(10)
     with can.Bus(interface="virtual", channel="edge-omen-test") as tx:
         for m in FRAMES:
             tx.send(m)
