@@ -9,7 +9,7 @@ would choose it from the base data D^0 (variance of motion queries, with the bas
 
     .venv/bin/python bench/omen_step.py --model BASE.pt --base-data D0/ --new D1/ --val VAL/ [--segmenter M.onnx]
         [--new-class pedestrian] [--methods omen,forgetting] [--epochs 4,1] [--replay-size 30] [--work DIR]
-        [--oracle D1_ALL/]
+        [--oracle D1_ALL/] [--lr-scale 0.5]
 
 A method may carry its own pseudo-label threshold, `omen@0.1` (default θ = 0.3, method.md): the paper's
 θ ablation, one row per threshold, each in its own work folder; `omen@auto` calibrates θ per old class on
@@ -67,6 +67,8 @@ def main() -> None:
     p.add_argument("--replay-size", type=int, default=30)
     p.add_argument("--buffer-candidates", type=int, default=60)
     p.add_argument("--clip-length", type=int, default=8)
+    p.add_argument("--lr-scale", type=float, default=0.5,
+                   help="the steps' learning rates against the base step's (edge-omen step --lr-scale)")
     p.add_argument("--work", type=Path, required=True)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--oracle", type=Path, help="--new's worlds annotated for every class: adds the oracle row")
@@ -118,7 +120,8 @@ def main() -> None:
         if method == "oracle":
             spec = StepSpec(model=args.model, new=[args.oracle], new_classes=(args.new_class,), replay=[],
                             replay_labels=None, new_labels=_ground_truth_of(old), workdir=args.work / method,
-                            method="forgetting", epochs_stage1=e1, epochs_stage2=e2, clip_length=args.clip_length)
+                            method="forgetting", epochs_stage1=e1, epochs_stage2=e2, clip_length=args.clip_length,
+                            lr_scale=args.lr_scale)
         else:
             spec = StepSpec(model=args.model, new=[args.new], new_classes=(args.new_class,),
                             replay=[e.sequence for e in entries], replay_labels=buffer_label_source(entries, classes),
@@ -126,7 +129,8 @@ def main() -> None:
                             masks=masks_directory(args.masks) if args.masks else None, epochs_stage1=e1,
                             theta=float(theta) if theta not in ("", "auto") else StepSpec.theta,
                             calibrate_theta=theta == "auto",
-                            epochs_stage2=e2, replay_size=args.replay_size, clip_length=args.clip_length)
+                            epochs_stage2=e2, replay_size=args.replay_size, clip_length=args.clip_length,
+                            lr_scale=args.lr_scale)
         result = run_step(spec)
         step_s = time.monotonic() - t0
         eval_file = args.work / f"{row}_eval.json"
@@ -139,7 +143,7 @@ def main() -> None:
         out[row] = {"after": after, "theta": result.theta or spec.theta, "mAP_f_drop": drops, "phase_seconds": result.phase_seconds,
                        "filter_stats": result.filter_stats, "step_wall_s": round(step_s, 1),
                        "buffer": {c: sum(b.cls == c for b in result.buffer) for c in classes},
-                       "peak_rss_mb": result.peak_rss_mb}
+                       "peak_rss_mb": result.peak_rss_mb, "lr": read_meta(result.checkpoint).train["lr"]}
     out["load_avg_1m"] = round(os.getloadavg()[0], 2)
     out["sequence_ids_new"] = [SequenceReader(s).meta.sequence_id for s in find_sequences(args.new)][:3]
     print(json.dumps(out))
