@@ -190,13 +190,17 @@ def _validate(spec: StepSpec) -> None:
 
 
 def _base_lrs(meta: CheckpointMeta) -> tuple[float, float]:
-    """The base step's learning rates: recorded by an earlier step, or the base training's, or the spec's."""
+    """The base step's learning rates, which a step scales: the ones the checkpoint records (an earlier
+    step, or whoever built the base, wrote `train.base_lr`), else the spec's base step (2e-4 / 1e-4).
+
+    Not the rates of the base model's last training run: a base continued with annealed restarts (the
+    shipped one's last run trained at 6.25e-5 / 3.125e-5) would make every step crawl, and the step's
+    behaviour would change with each retraining of the base (docs/continual.md, "The step from run 6")."""
     t = meta.train or {}
     if "base_lr" in t:
         return float(t["base_lr"][0]), float(t["base_lr"][1])
-    cfg = t.get("config") or {}
     d = TrainConfig()
-    return float(cfg.get("lr_stage1", d.lr_stage1)), float(cfg.get("lr_stage2", d.lr_stage2))
+    return d.lr_stage1, d.lr_stage2
 
 
 # --- the step ---------------------------------------------------------------------------------------

@@ -51,7 +51,8 @@ def test_two_chained_steps(world, confident_base, mask_dir, tmp_path, capsys):
     assert "classes car,pedestrian,truck (omen)" in out and "replay buffer (3 sequences" in out
     meta = read_meta(out2)
     assert meta.classes == ["car", "pedestrian", "truck"] and meta.stages == [1, 2, 1, 2]
-    assert meta.train["base_lr"] == [1e-3, 5e-4] and meta.train["lr"] == [5e-4, 2.5e-4]  # the base's halved, once
+    # the spec's base-step rates halved, once, whatever rates the base model itself last trained at (1e-3 here)
+    assert meta.train["base_lr"] == [2e-4, 1e-4] and meta.train["lr"] == [1e-4, 5e-5]
     for path in json.loads((tmp_path / "s2.step.json").read_text())["label_sets"].values():
         assert read_label_set(tmp_path / path).classes == ("car", "pedestrian")
     second = read_manifest(tmp_path / "s2.buffer.json")

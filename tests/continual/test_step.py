@@ -41,7 +41,7 @@ def test_every_method_gives_a_consistent_step(first_step, world, confident_base,
     m = METHODS[method]
     meta = read_meta(r.checkpoint)
     assert meta.classes == r.classes == ["car", "pedestrian"] and meta.train["method"] == method
-    assert meta.train["lr"] == ([1e-3, 5e-4] if m.fresh else [5e-4, 2.5e-4])  # halved against the base's
+    assert meta.train["lr"] == ([2e-4, 1e-4] if m.fresh else [1e-4, 5e-5])  # the spec's, halved in a step
     assert set(r.phase_seconds) == set(PHASES) and r.phase_seconds["stage1"] > 0 and r.phase_seconds["stage2"] > 0
     new_ids = [SequenceReader(p).meta.sequence_id for p in world["new"]]
     if m.pseudo_labels == "none":
