@@ -3,7 +3,9 @@
 Sources call `submit_*` from their own threads; each call only puts the sample in a bounded queue.
 One writer thread (`run`) owns the open sequence: it takes CAN and pose samples first and camera
 frames after, so when the disk is slow it is camera frames that queue up and are dropped first (the
-CAN queue is far larger). A new sequence starts every `duration_s` and after a gap in camera frames;
+CAN queue is far larger). CAN and pose wait in deques (append and popleft are atomic, and a thousand
+frames a second through queue.Queue's locks cost more than encoding them); camera frames in a Queue,
+which the idle writer blocks on. A new sequence starts every `duration_s` and after a gap in camera frames;
 before each, a retention pass keeps the store in bounds. If a write fails (disk full), the torn file
 is salvaged, eviction runs, and recording goes on in a new sequence. While paused (the vehicle stands
 in park: pause.py) samples are counted and let go, and no sequence is open.
@@ -15,6 +17,7 @@ import logging
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -100,8 +103,8 @@ class Recorder:
         self.on_finished = on_finished
         self.stats = RecorderStats()
         self._cam_q: queue.Queue[CameraFrame] = queue.Queue(settings.camera_queue_frames)
-        self._can_q: queue.Queue[CanFrame] = queue.Queue(settings.can_queue_frames)
-        self._pose_q: queue.Queue[PoseSample] = queue.Queue(settings.can_queue_frames)
+        self._can_q: deque[CanFrame] = deque()
+        self._pose_q: deque[PoseSample] = deque()
         self._lock = threading.Lock()  # guards the counters sources bump
         self._writer: SequenceWriter | None = None
         self._selector: KeyframeSelector | None = None
@@ -117,10 +120,10 @@ class Recorder:
         return self._put(self._cam_q, f, "frames")
 
     def submit_can(self, f: CanFrame) -> bool:
-        return self._put(self._can_q, f, "can")
+        return self._append(self._can_q, f, "can")
 
     def submit_pose(self, s: PoseSample) -> bool:
-        return self._put(self._pose_q, s, "poses")
+        return self._append(self._pose_q, s, "poses")
 
     def pause(self, why: str) -> None:
         """Let samples go from now on; the writer finishes the open sequence. Called from a source thread;
@@ -136,18 +139,27 @@ class Recorder:
 
     def _put(self, q: queue.Queue, item: object, kind: str) -> bool:
         if self._paused is not None:
-            with self._lock:
-                self.stats.samples_paused += 1
-            return False
+            return self._count("samples_paused", False)
         try:
             q.put_nowait(item)
         except queue.Full:
-            with self._lock:
-                setattr(self.stats, f"{kind}_dropped", getattr(self.stats, f"{kind}_dropped") + 1)
-            return False
+            return self._count(f"{kind}_dropped", False)
+        return self._count(f"{kind}_in", True)
+
+    def _append(self, q: deque, item: object, kind: str) -> bool:
+        """_put for a deque: bounded by can_queue_frames (sources racing past the check by a frame or two
+        is harmless)."""
+        if self._paused is not None:
+            return self._count("samples_paused", False)
+        if len(q) >= self.s.can_queue_frames:
+            return self._count(f"{kind}_dropped", False)
+        q.append(item)
+        return self._count(f"{kind}_in", True)
+
+    def _count(self, counter: str, result: bool) -> bool:
         with self._lock:
-            setattr(self.stats, f"{kind}_in", getattr(self.stats, f"{kind}_in") + 1)
-        return True
+            setattr(self.stats, counter, getattr(self.stats, counter) + 1)
+        return result
 
     # --- the writer thread -------------------------------------------------------------------------
 
@@ -172,19 +184,11 @@ class Recorder:
             if not busy and wait_s:
                 time.sleep(wait_s)  # nothing comes in while paused: do not spin
             return busy
-        busy = False
-        while True:
-            try:
-                self._on_can(self._can_q.get_nowait())
-                busy = True
-            except queue.Empty:
-                break
-        while True:
-            try:
-                self._on_pose(self._pose_q.get_nowait())
-                busy = True
-            except queue.Empty:
-                break
+        busy = bool(self._can_q or self._pose_q)
+        while self._can_q:  # this thread is the only one taking, so a non-empty deque stays non-empty
+            self._on_can(self._can_q.popleft())
+        while self._pose_q:
+            self._on_pose(self._pose_q.popleft())
         for i in range(CAMERA_FRAMES_PER_STEP):
             try:
                 f = self._cam_q.get(timeout=wait_s) if (i == 0 and not busy and wait_s) else self._cam_q.get_nowait()
@@ -199,13 +203,16 @@ class Recorder:
         of the drive, or samples a source sent as the pause began)."""
         self.close()
         n = 0
-        for q in (self._can_q, self._pose_q, self._cam_q):
-            while True:
-                try:
-                    q.get_nowait()
-                except queue.Empty:
-                    break
+        for dq in (self._can_q, self._pose_q):
+            while dq:
+                dq.popleft()
                 n += 1
+        while True:
+            try:
+                self._cam_q.get_nowait()
+            except queue.Empty:
+                break
+            n += 1
         with self._lock:
             self.stats.samples_paused += n
         self._last_frame_ns = None

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from importlib import resources
 from typing import Any
 
@@ -176,14 +177,23 @@ def decode_transforms(data: bytes) -> list[tuple[int, str, str, Pose]]:
     return out
 
 
+_JSON_BOOL = ("false", "true")
+
+
+@lru_cache(maxsize=64)
+def _json_str(s: str | None) -> str:
+    return json.dumps(s)
+
+
 def encode_can(f: CanFrame) -> bytes:
-    return _json({
-        "timestamp_ns": f.timestamp_ns, "arbitration_id": f.arbitration_id,
-        "is_extended_id": f.is_extended_id, "is_remote_frame": f.is_remote_frame,
-        "is_error_frame": f.is_error_frame, "is_fd": f.is_fd, "bitrate_switch": f.bitrate_switch,
-        "error_state_indicator": f.error_state_indicator, "dlc": f.length, "data": f.data.hex(),
-        "channel": f.channel,
-    })
+    """The bytes json.dumps gives for the frame's fields (a test holds them equal), from an f-string: CAN
+    is a thousand messages per second of drive, and the general encoder cost 2.5 times as much."""
+    b = _JSON_BOOL
+    return (f'{{"timestamp_ns":{int(f.timestamp_ns)},"arbitration_id":{int(f.arbitration_id)},'
+            f'"is_extended_id":{b[bool(f.is_extended_id)]},"is_remote_frame":{b[bool(f.is_remote_frame)]},'
+            f'"is_error_frame":{b[bool(f.is_error_frame)]},"is_fd":{b[bool(f.is_fd)]},'
+            f'"bitrate_switch":{b[bool(f.bitrate_switch)]},"error_state_indicator":{b[bool(f.error_state_indicator)]},'
+            f'"dlc":{int(f.length)},"data":"{f.data.hex()}","channel":{_json_str(f.channel)}}}').encode()
 
 
 def decode_can(data: bytes) -> CanFrame:

@@ -110,6 +110,19 @@ def test_full_camera_queue_drops_frames_before_can(tmp_path):
     rec.close()
 
 
+def test_full_can_queue_drops_and_counts_the_rest_is_written_in_order(tmp_path):
+    store = Store(tmp_path / "s", quota_bytes=10**9)
+    rec = Recorder(store, CAMS, RecorderSettings(can_queue_frames=1000))
+    sent = [rec.submit_can(CanFrame(T0 + k, k % 2048, k.to_bytes(2, "little"))) for k in range(1005)]
+    assert sent == [True] * 1000 + [False] * 5
+    assert (rec.stats.can_in, rec.stats.can_dropped) == (1000, 5)
+    assert rec.step() and not rec.step()  # the first step takes them all, the second finds nothing
+    rec.close()
+    (row,) = store.catalog.sequences()
+    back = [fmt.decode_can(m.data) for m in SequenceReader(store.path_of(row)).messages({"/can"})]
+    assert [f.timestamp_ns - T0 for f in back] == list(range(1000)) and rec.stats.can_written == 1000
+
+
 def test_disk_full_keeps_recording_alive_evicts_and_reports(tmp_path):
     store = Store(tmp_path / "s", quota_bytes=10**9)
     rec = Recorder(store, CAMS, RecorderSettings(duration_s=5.0))

@@ -91,6 +91,25 @@ def test_can_frames_round_trip_through_python_can(tmp_path):
     assert isinstance(msgs[0], can.Message)
 
 
+def test_can_encoding_is_what_json_dumps_gives():
+    """encode_can builds its JSON by hand, for speed: it must be the general encoder's bytes, flags,
+    CAN-FD, no channel and a channel that needs escaping included."""
+    frames = list(CAN_FRAMES) + [
+        CanFrame(2**63 - 1, 0x1FFFFFFF, bytes(range(64)), is_extended_id=True, is_fd=True, bitrate_switch=True,
+                 error_state_indicator=True, channel=None),
+        CanFrame(0, 0, b"", is_remote_frame=True, dlc=8, channel='can"0\\ü'),
+        CanFrame(5, 7, b"\x01", is_error_frame=True, channel="vcan1"),
+    ]
+    for f in frames:
+        want = json.dumps({"timestamp_ns": f.timestamp_ns, "arbitration_id": f.arbitration_id,
+                           "is_extended_id": f.is_extended_id, "is_remote_frame": f.is_remote_frame,
+                           "is_error_frame": f.is_error_frame, "is_fd": f.is_fd, "bitrate_switch": f.bitrate_switch,
+                           "error_state_indicator": f.error_state_indicator, "dlc": f.length,
+                           "data": f.data.hex(), "channel": f.channel}, separators=(",", ":")).encode()
+        assert fmt.encode_can(f) == want
+        assert fmt.decode_can(want) == f
+
+
 def test_stock_reader_validates_crcs_and_foxglove_classes_decode(tmp_path):
     path = tmp_path / "rt.mcap"
     _write(path, np.random.default_rng(1))
