@@ -2,19 +2,21 @@
 
 Rules that make a sequence survive a crash (storage/sequence.md):
 - every channel is registered before the first message, so any complete chunk is self-describing;
-- the writer flushes the open chunk and fsyncs every `flush_interval_s` of recorded time;
+- a power cut loses at most `flush_interval_s` of recorded time: every half of it the writer closes the
+  open chunk and hands it to disk, and each hand-off waits until the one before it is fsynced (the
+  fsync, on the file's own thread, overlaps the next half interval: write_behind.py);
 - the file is written as NAME.mcap.part and renamed to NAME.mcap (directory fsynced) when finished;
 - a keyframe's marker is written after its data, so a surviving marker means a complete keyframe.
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any
+from typing import Any
 
 import cv2
 import numpy as np
@@ -24,21 +26,7 @@ from .. import __version__, durable
 from ..errors import BadInput, OutputError
 from . import format as fmt
 from .records import Box3D, CameraCalibration, CanFrame, Pose, SequenceMeta
-
-
-class _HashingFile:
-    """Hashes every byte on its way to the file, so finishing a sequence needs no second read."""
-
-    def __init__(self, f: IO[bytes]) -> None:
-        self._f = f
-        self.sha256 = hashlib.sha256()
-
-    def write(self, data: bytes) -> int:
-        self.sha256.update(data)
-        return self._f.write(data)
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._f, name)
+from .write_behind import WriteBehindFile
 
 
 class SequenceWriter:
@@ -62,32 +50,39 @@ class SequenceWriter:
             raise BadInput(f"calibrations {names} do not match the sequence's cameras {list(meta.cameras)}")
         self.meta = meta
         self.part_path = self.path.with_name(self.path.name + fmt.PART_SUFFIX)
-        self._flush_ns = int(flush_interval_s * 1e9)
+        self._hand_off_ns = int(flush_interval_s * 1e9) // 2
         self._last_flush_ns: int | None = None
         self._keyframes = 0
         self._closed = False
-        self._file = _HashingFile(durable.create_file(self.part_path))
         self._first_ns: int | None = None
         self._last_ns: int | None = None
         self._labels: Counter[str] = Counter()
         self._size = 0
+        part = durable.create_file(self.part_path)
         durable.fsync_dir(self.part_path.parent)  # so the .part file itself survives a power cut
+        self._file = WriteBehindFile(part)
         self._mcap = Writer(self._file, chunk_size=chunk_bytes,
                             compression=CompressionType.ZSTD if compression == "zstd" else CompressionType.NONE)
-        try:
-            self._mcap.start(profile="", library=f"edge-omen {__version__}")
-            self._mcap.add_metadata(fmt.METADATA_NAME, fmt.meta_to_record(meta))
-        except OSError as e:
-            self._file.close()
-            raise durable.os_error(e, self.part_path) from e
-        schema_ids: dict[str, int] = {}
         self._channels: dict[str, int] = {}
+        self._cameras = {c.name: c for c in cameras}
+        try:
+            self._start(meta, cameras)
+        except BaseException as e:
+            self._file.close()
+            if isinstance(e, OSError):
+                raise durable.os_error(e, self.part_path) from e
+            raise
+
+    def _start(self, meta: SequenceMeta, cameras: list[CameraCalibration]) -> None:
+        self._mcap.start(profile="", library=f"edge-omen {__version__}")
+        self._mcap.add_metadata(fmt.METADATA_NAME, fmt.meta_to_record(meta))
+        self._file.sync()  # a disk that cannot take the header fails the sequence here, at its start
+        schema_ids: dict[str, int] = {}
         for topic, spec in fmt.topic_names(meta.cameras):
             if spec.schema not in schema_ids:
                 enc, data = fmt.schema_data(spec.schema)
                 schema_ids[spec.schema] = self._mcap.register_schema(spec.schema, enc, data)
             self._channels[topic] = self._mcap.register_channel(topic, spec.encoding, schema_ids[spec.schema])
-        self._cameras = {c.name: c for c in cameras}
         t0 = meta.start_ns
         for cam in cameras:
             self._add(f"/calibration/{cam.name}", t0, fmt.encode_calibration(cam, t0))
@@ -157,9 +152,12 @@ class SequenceWriter:
 
     def flush(self) -> None:
         """Close the open chunk and make everything written so far durable."""
+        self._flush(self._file.sync)
+
+    def _flush(self, then: Callable[[], None]) -> None:
         try:
             self._mcap.flush()
-            durable.fsync_file(self._file)
+            then()
         except OSError as e:
             raise durable.os_error(e, self.part_path) from e
 
@@ -169,7 +167,7 @@ class SequenceWriter:
             return self.path
         try:
             self._mcap.finish()
-            durable.fsync_file(self._file)  # type: ignore[arg-type]
+            self._file.sync()
             self._size = self._file.tell()
             self._file.close()
             durable.durable_replace(self.part_path, self.path)
@@ -184,7 +182,7 @@ class SequenceWriter:
             self._closed = True
             try:
                 self._mcap.flush()
-                durable.fsync_file(self._file)
+                self._file.sync()
             except (OSError, ValueError):
                 pass
             self._file.close()
@@ -228,6 +226,6 @@ class SequenceWriter:
         self._last_ns = t_ns if self._last_ns is None else max(self._last_ns, t_ns)
         if self._last_flush_ns is None:
             self._last_flush_ns = t_ns
-        elif t_ns - self._last_flush_ns >= self._flush_ns:
-            self.flush()
+        elif t_ns - self._last_flush_ns >= self._hand_off_ns:
+            self._flush(self._file.hand_off)
             self._last_flush_ns = t_ns

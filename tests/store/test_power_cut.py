@@ -79,7 +79,11 @@ def test_power_cut_while_recording(tmp_path):
             _record(store, "rec")
             raise durable.PowerCut("after the end")  # the last cut lands after everything finished
         written = Probe.keyframes_done
-        durable_kfs = max([k for op, k in faults.synced_at if op < cut], default=0)
+        # An fsync makes durable what was handed off before it, and the writer cannot get past the next
+        # hand-off until that fsync is done: so each fsync keeps at least the keyframes the writer had
+        # finished when the fsync before it ran.
+        synced = sorted(k for op, k in faults.synced_at if op < cut)
+        durable_kfs = synced[-2] if len(synced) >= 2 else 0
         faults.cut()
         store = _restart(tmp_path, store)
         row = store.catalog.sequence("rec")
