@@ -8,7 +8,7 @@ would choose it from the base data D^0 (variance of motion queries, with the bas
 `--buffer-candidates` sequences of `--base-data`.
 
     .venv/bin/python bench/omen_step.py --model BASE.pt --base-data D0/ --new D1/ --val VAL/ [--segmenter M.onnx]
-        [--new-class pedestrian] [--methods omen,forgetting] [--epochs 4,1] [--replay-size 30] [--work DIR]
+        [--new-class pedestrian] [--methods omen,forgetting] [--epochs 4,1] [--replay-size 30] [--replay-fraction 0.25] [--work DIR]
         [--oracle D1_ALL/] [--lr-scale 0.5]
 
 A method may carry its own pseudo-label threshold, `omen@0.1` (default θ = 0.3, method.md): the paper's
@@ -66,6 +66,7 @@ def main() -> None:
     p.add_argument("--epochs", default="4,1")
     p.add_argument("--replay-size", type=int, default=30)
     p.add_argument("--buffer-candidates", type=int, default=60)
+    p.add_argument("--replay-fraction", type=float, default=0.25, help="replay's share of each stage-2 batch")
     p.add_argument("--clip-length", type=int, default=8)
     p.add_argument("--lr-scale", type=float, default=0.5,
                    help="the steps' learning rates against the base step's (edge-omen step --lr-scale)")
@@ -91,7 +92,7 @@ def main() -> None:
     val = find_sequences(args.val)
     e1, e2 = (int(v) for v in args.epochs.split(","))
     out: dict = {"bench": "omen_step", "model": str(args.model), "old_classes": old, "new_class": args.new_class,
-                 "epochs": [e1, e2], "clip_length": args.clip_length, "val_sequences": len(val), "new_sequences": len(find_sequences(args.new))}
+                 "epochs": [e1, e2], "replay_fraction": args.replay_fraction, "clip_length": args.clip_length, "val_sequences": len(val), "new_sequences": len(find_sequences(args.new))}
 
     t0 = time.monotonic()
     before_file = args.work / "base_eval.json"
@@ -130,7 +131,7 @@ def main() -> None:
                             theta=float(theta) if theta not in ("", "auto") else StepSpec.theta,
                             calibrate_theta=theta == "auto",
                             epochs_stage2=e2, replay_size=args.replay_size, clip_length=args.clip_length,
-                            lr_scale=args.lr_scale)
+                            lr_scale=args.lr_scale, replay_fraction=args.replay_fraction)
         result = run_step(spec)
         step_s = time.monotonic() - t0
         eval_file = args.work / f"{row}_eval.json"
