@@ -12,7 +12,7 @@
 
 Sizes: `tiny` (a pipeline check for tests: the tiny rig and an untrained tiny model, with the gate
 relaxed, so the numbers mean nothing), `quick` (about 5 minutes on a 2-core AMD EPYC) and `full`, the default
-(about 35 there; more than twice as long on the 2-core Intel Xeon).
+(about 50 there, 50.9 measured on 2026-12-22; longer on the 2-core Intel Xeon).
 """
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ SIZES = {
     "tiny": DemoSize("tiny", "tiny", 8, 3, 2, 2, 2, 2, (1, 1), 20.0, 7200.0, 20.0, relaxed_gate=True, fleet_masks=True,
                      stall_s=600, expected_minutes=5),
     "quick": DemoSize("quick", "surround", 24, 6, 4, 3, 3, 8, (2, 1), 40.0, 7200.0, 4.0, expected_minutes=5),
-    "full": DemoSize("full", "surround", 40, 30, 10, 8, 8, 30, (4, 1), 60.0, 36000.0, 2.0, expected_minutes=35),
+    "full": DemoSize("full", "surround", 40, 30, 10, 8, 8, 30, (4, 1), 60.0, 36000.0, 2.0, expected_minutes=50),
 }
 
 
