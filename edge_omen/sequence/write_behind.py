@@ -67,38 +67,38 @@ class WriteBehindFile:
         with self._cv:
             self._check()
             previous, self._last_hand_off = self._last_hand_off, self._hand_over(_SYNC, 0)
-            self._cv.wait_for(lambda: self._done >= previous or self._failure is not None)
+            self._wait(previous)
             self._check()
 
     def sync(self) -> None:
         """Return once everything written so far is on disk (written and fsynced)."""
-        self._wait_for(_SYNC)
+        with self._cv:
+            self._check()
+            self._wait(self._hand_over(_SYNC, 0))
+            self._check()
 
     def close(self) -> None:
         """Write what is pending (no fsync), end the thread and close the file. A failure is not raised
         here: `sync` raises it, and a writer that met one only closes to let go."""
         try:
-            if self._thread.is_alive():
-                self._wait_for(_CLOSE, check=False)
+            with self._cv:
+                if self._thread.is_alive():  # not after a failure, nor a second close
+                    self._wait(self._hand_over(_CLOSE, 0))
             self._thread.join()
         finally:
             self._f.close()
 
     def _hand_over(self, item: object, n: int) -> int:
+        """Queue `item` (the caller holds the lock); returns its ticket."""
         self._items.append((item, n))
         self._pending += n
         self._queued += 1
         self._cv.notify_all()
         return self._queued
 
-    def _wait_for(self, marker: object, check: bool = True) -> None:
-        with self._cv:
-            if check:
-                self._check()
-            ticket = self._hand_over(marker, 0)
-            self._cv.wait_for(lambda: self._done >= ticket or self._failure is not None)
-            if check:
-                self._check()
+    def _wait(self, ticket: int) -> None:
+        """Until the thread has finished item `ticket`, or failed (the caller holds the lock)."""
+        self._cv.wait_for(lambda: self._done >= ticket or self._failure is not None)
 
     def _check(self) -> None:
         if self._failure is not None:

@@ -51,7 +51,7 @@ class SequenceWriter:
         self.meta = meta
         self.part_path = self.path.with_name(self.path.name + fmt.PART_SUFFIX)
         self._hand_off_ns = int(flush_interval_s * 1e9) // 2
-        self._last_flush_ns: int | None = None
+        self._last_hand_off_ns: int | None = None
         self._keyframes = 0
         self._closed = False
         self._first_ns: int | None = None
@@ -224,8 +224,8 @@ class SequenceWriter:
             raise durable.os_error(e, self.part_path) from e
         self._first_ns = t_ns if self._first_ns is None else min(self._first_ns, t_ns)
         self._last_ns = t_ns if self._last_ns is None else max(self._last_ns, t_ns)
-        if self._last_flush_ns is None:
-            self._last_flush_ns = t_ns
-        elif t_ns - self._last_flush_ns >= self._hand_off_ns:
+        if self._last_hand_off_ns is None:
+            self._last_hand_off_ns = t_ns
+        elif t_ns - self._last_hand_off_ns >= self._hand_off_ns:
             self._flush(self._file.hand_off)
-            self._last_flush_ns = t_ns
+            self._last_hand_off_ns = t_ns

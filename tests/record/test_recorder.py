@@ -130,7 +130,8 @@ def test_disk_full_keeps_recording_alive_evicts_and_reports(tmp_path):
     first = store.catalog.sequences()[0]
     # the filesystem is now nearly full: below the low watermark, and writes fail; once the oldest is
     # evicted there is room for one sequence more (half a sequence of slack: sizes differ by a few bytes)
-    store.statvfs = FakeDisk(store.root, capacity=store.catalog.total_bytes() + 2 * first.bytes + first.bytes // 2)
+    slack = first.bytes // 2
+    store.statvfs = FakeDisk(store.root, capacity=store.catalog.total_bytes() + 2 * first.bytes + slack)
     store.free_low_bytes = store.free_high_bytes = 3 * first.bytes
     with durable.simulate(durable.Faults(enospc_after_bytes=3_000)):
         drive(rec, 6.0, start=T0 + 12 * 10**9, seed=2)
@@ -141,7 +142,8 @@ def test_disk_full_keeps_recording_alive_evicts_and_reports(tmp_path):
     rows = store.catalog.sequences()
     assert all(r.state == "complete" for r in rows), [(r.id, r.state, r.integrity) for r in rows]
     assert rec.stats.sequences_salvaged >= 1
-    assert sum(r.keyframes for r in rows if r.start_ns >= T0 + 18 * 10**9) >= 10, [(r.id, r.start_ns - T0, r.keyframes) for r in rows]  # recording resumed
+    resumed = [r for r in rows if r.start_ns >= T0 + 18 * 10**9]
+    assert sum(r.keyframes for r in resumed) >= 10, [(r.id, r.start_ns - T0, r.keyframes) for r in rows]
 
 
 def test_selector_skips_a_tick_without_a_near_frame():
