@@ -3,7 +3,8 @@
 * inference: ms per six-camera keyframe (batch 1, eval mode, instance bank carried, motion head on),
   median over `--frames` after warm-up;
 * training: seconds per optimiser step at the default batch (forward of one keyframe per clip, losses
-  with ~20 labels per keyframe, backward, clipping, AdamW step), median over `--steps`;
+  with ~20 labels per keyframe, backward, clipping, AdamW step), median over `--steps`; the same for a
+  stage-3 step (the motion head alone on the frozen detector) and its ratio to the full step;
 * peak RSS (VmHWM) of a process that only trains at the default batch.
 Each part runs in its own child process so the peak RSS is the training's alone. Inputs are random
 images at the model's input size with the sim's 6-camera rig; timings do not depend on the pixels.
@@ -94,16 +95,33 @@ def child_infer(frames: int) -> dict:
             "cameras": 6, "image": f"{cfg.image_height}x{cfg.image_width}"}
 
 
-def child_train(steps: int, batch: int) -> dict:
+def child_train(steps: int, batch: int, stage: int = 2) -> dict:
+    """Stage 2 (everything) or stage 3 (the motion head alone, the rest frozen as training freezes it)."""
     import torch
 
-    from edge_omen.model import ModelConfig, SparseDrive, total_loss
+    from edge_omen.model import ModelConfig, SparseDrive
+    from edge_omen.train.loop import frozen_except, stage_parameters
 
-    cfg = ModelConfig()
     torch.manual_seed(0)
-    model = SparseDrive(cfg, ["car"]).train()
-    opt = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=1e-3, fused=True)
-    times, state = [], None
+    model = SparseDrive(ModelConfig(), ["car"]).train()
+    params = stage_parameters(model, stage)  # type: ignore[arg-type]
+    opt = torch.optim.AdamW(params, lr=2e-4, weight_decay=1e-3, fused=True)
+    times: list[float] = []
+    with frozen_except(model, params, stage == 3):
+        _train_steps(model, opt, params, batch, steps, times)
+    key = "train_step" if stage == 2 else "motion_step"
+    return {f"{key}_s": round(statistics.median(times), 3), f"{key}_p90_s": round(sorted(times)[int(0.9 * len(times))], 3),
+            **({"train_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+                "batch_size": batch} if stage == 2 else {})}
+
+
+def _train_steps(model, opt, params, batch: int, steps: int, times: list) -> None:  # noqa: ANN001
+    import torch
+
+    from edge_omen.model import total_loss
+
+    state = None
+    cfg = model.cfg
     for i in range(steps + 3):
         frame = _inputs(cfg, batch, 0.5 * i)
         targets = [_targets(cfg, 20, 10 * i + b) for b in range(batch)]
@@ -111,14 +129,12 @@ def child_train(steps: int, batch: int) -> dict:
         out, state = model(frame, state)
         loss, _ = total_loss(out, targets, with_motion=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        torch.nn.utils.clip_grad_norm_(params, 10.0)
         opt.step()
         opt.zero_grad(set_to_none=True)
         del out, loss
         if i >= 3:
             times.append(time.perf_counter() - t)
-    return {"train_step_s": round(statistics.median(times), 3), "train_step_p90_s": round(sorted(times)[int(0.9 * len(times))], 3),
-            "train_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1), "batch_size": batch}
 
 
 def main() -> None:
@@ -127,22 +143,24 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--batch", type=int, default=2)
-    ap.add_argument("--child", choices=("infer", "train"), help=argparse.SUPPRESS)
+    ap.add_argument("--child", choices=("infer", "train", "motion"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         import torch
 
         torch.set_num_threads(args.threads)
-        result = child_infer(args.frames) if args.child == "infer" else child_train(args.steps, args.batch)
+        result = child_infer(args.frames) if args.child == "infer" else \
+            child_train(args.steps, args.batch, 3 if args.child == "motion" else 2)
         print(json.dumps(result))
         return
     out = {"bench": "model_speed", "threads": args.threads}
-    for part in ("infer", "train"):
+    for part in ("infer", "train", "motion"):
         cmd = [sys.executable, __file__, "--child", part, "--threads", str(args.threads), "--frames", str(args.frames),
                "--steps", str(args.steps), "--batch", str(args.batch)]
         env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
         res = subprocess.run(cmd, capture_output=True, text=True, env=env, check=True)
         out.update(json.loads(res.stdout.strip().splitlines()[-1]))
+    out["motion_step_ratio"] = round(out["motion_step_s"] / out["train_step_s"], 3)
     out["load_avg_1m"] = round(os.getloadavg()[0], 2)
     out["note"] = "2 cores may be shared with other work: compare load_avg_1m"
     print(json.dumps(out))

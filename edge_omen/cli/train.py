@@ -1,5 +1,5 @@
 """`edge-omen train`: train the forecasting model on sequences (stage 0 the image encoder alone, stage 1
-detection/tracking, stage 2 all).
+detection/tracking, stage 2 all, stage 3 the motion head alone on a trained detector).
 
 Stoppable and resumable: SIGINT / SIGTERM stop after the current optimiser step, write OUT.resume.pt and
 exit 75; running the same command again continues exactly where it stopped (OUT.resume.pt is removed
@@ -45,9 +45,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--classes", required=True, type=class_list, help="comma-separated, in model order (e.g. car,pedestrian)")
     p.add_argument("--out", type=Path, required=True, metavar="CKPT", help="checkpoint to write")
     p.add_argument("--init", type=Path, metavar="CKPT", help="start from this checkpoint (new classes are appended)")
-    p.add_argument("--stage", choices=("0", "1", "2", "both", "all"), default="both",
+    p.add_argument("--stage", choices=("0", "1", "2", "3", "both", "all"), default="both",
                    help="0: the image encoder alone, on the dense heatmap + depth targets (cheap steps); "
-                        "1: detection + tracking; 2: everything incl. the motion head; both: 1 then 2; all: 0, 1, 2")
+                        "1: detection + tracking; 2: everything incl. the motion head; 3: the motion head alone on "
+                        "the --init model's frozen detector (stage 2's epochs and rate, cheaper steps); "
+                        "both: 1 then 2; all: 0, 1, 2")
     p.add_argument("--stage0-epochs", type=int, default=DEFAULTS.epochs_stage0, metavar="N",
                    help="epochs of stage 0 (its learning rate is stage 1's)")
     p.add_argument("--stage0-share", type=float, default=DEFAULTS.stage0_time_share, metavar="F",
@@ -160,7 +162,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     lr1, lr2 = _pair(args.lr, float, "lr", second=lambda v: v / 2)
     if min(e1, e2) < 1 or not (math.isfinite(lr1) and math.isfinite(lr2) and lr1 > 0 and lr2 > 0):
         raise UsageError(f"--epochs must be at least 1 and --lr positive, got {args.epochs} and {args.lr}")
-    stages = {"0": [0], "1": [1], "2": [2], "both": [1, 2], "all": [0, 1, 2]}[args.stage]
+    if args.stage == "3" and args.init is None:
+        raise UsageError("--stage 3 trains the motion head of a trained detector, and a new model has none",
+                         "give the trained model with --init CKPT")
+    stages = {"0": [0], "1": [1], "2": [2], "3": [3], "both": [1, 2], "all": [0, 1, 2]}[args.stage]
     cfg = TrainConfig(epochs_stage0=args.stage0_epochs, stage0_time_share=args.stage0_share, epochs_stage1=e1,
                       epochs_stage2=e2, lr_stage1=lr1, lr_stage2=lr2, batch_size=args.batch_size,
                       clip_length=args.clip_length, seed=args.seed, max_minutes=args.max_minutes,

@@ -1,5 +1,5 @@
 """The training loop: stage 0 (the image encoder alone, densely supervised), stage 1 (detection + tracking),
-stage 2 (everything); AdamW + warm-up + cosine decay.
+stage 2 (everything), stage 3 (the motion head alone on a frozen detector); AdamW + warm-up + cosine decay.
 
 One optimiser step per keyframe: a batch is B clips of consecutive keyframes; frame f of every clip goes
 through the model with the instance-bank state the clip's frame f-1 left (detached), so the temporal
@@ -22,9 +22,10 @@ import math
 import threading
 import time
 from collections import defaultdict
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Any, Callable, Iterator, Literal
 
 import numpy as np
 import torch
@@ -46,7 +47,7 @@ from .sampler import ClipSampler
 from .state import bank_from_dict, bank_to_dict, merge_banks, rng_state, set_rng_state, split_bank
 from .threads import adaptive_threads
 
-Stage = Literal[0, 1, 2]
+Stage = Literal[0, 1, 2, 3]
 MIN_LR_RATIO = 1e-3
 MAX_BAD_STEPS = 20  # consecutive non-finite losses before giving up
 
@@ -84,11 +85,12 @@ class TrainConfig:
     adaptive_threads: bool = False  # follow the cores other processes leave free (threads.py); not bit-repeatable
 
     def epochs(self, stage: Stage) -> int:
-        return (self.epochs_stage0, self.epochs_stage1, self.epochs_stage2)[stage]
+        """Stage 3 runs stage 2's epochs."""
+        return (self.epochs_stage0, self.epochs_stage1, self.epochs_stage2, self.epochs_stage2)[stage]
 
     def lr(self, stage: Stage) -> float:
-        """Stage 0 trains at stage 1's peak learning rate."""
-        return self.lr_stage2 if stage == 2 else self.lr_stage1
+        """Stage 0 trains at stage 1's peak learning rate, stage 3 at stage 2's."""
+        return self.lr_stage2 if stage >= 2 else self.lr_stage1
 
     def time_shares(self, stages: list[Stage]) -> dict[Stage, float]:
         """The share of max_minutes (or max_steps) each of `stages` gets."""
@@ -146,16 +148,36 @@ def build_model(dataset: ClipDataset, model_cfg: ModelConfig, seed: int = 0) -> 
 
 def stage_parameters(model: SparseDrive, stage: Stage) -> list[torch.nn.Parameter]:
     """Stage 0 trains the image encoder and the dense head; stage 1 everything but the motion head; stage 2
-    everything."""
+    everything; stage 3 the motion head alone."""
     if stage == 0:
         return [p for name, p in model.named_parameters() if name.startswith(("encoder.", "dense."))]
+    if stage == 3:
+        return [p for name, p in model.named_parameters() if name.startswith("motion.")]
     return [p for name, p in model.named_parameters() if stage == 2 or not name.startswith("motion.")]
+
+
+@contextmanager
+def frozen_except(model: SparseDrive, params: list[torch.nn.Parameter], freeze: bool) -> Iterator[None]:
+    """With `freeze`, every parameter but `params` stops requiring gradients for the block, so autograd
+    keeps no activations of the frozen parts and the backward pass runs through `params`' modules only."""
+    keep = {id(p) for p in params}
+    frozen = [p for p in model.parameters() if freeze and id(p) not in keep and p.requires_grad]
+    for p in frozen:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in frozen:
+            p.requires_grad_(True)
 
 
 def check_stages(model: SparseDrive, cfg: TrainConfig, stages: list[Stage]) -> None:
     if 0 in stages and (model.dense is None or not cfg.dense_aux):
         raise BadInput("stage 0 trains the image encoder through the dense auxiliary head, which this model or "
                        "run does not have (dense_aux is off)", "train stages 1 and 2 only")
+    if 3 in stages and len(stages) > 1:
+        raise BadInput("stage 3 trains the motion head of a detector that is already trained, so it runs alone",
+                       "train stages 1 and 2 first, then stage 3 with --init on their checkpoint")
 
 
 def lr_factor(progress: float, step: int, warmup_steps: int) -> float:
@@ -245,10 +267,10 @@ def forward_backward(model: SparseDrive, frame: FrameInput, targets: list[Target
             d, dp = extra(out, rows, sub)
             loss = loss + d
             p.update(dp)
-        if torch.isfinite(loss):
-            loss.backward()
-        else:  # the whole optimiser step is skipped by the caller
+        if not torch.isfinite(loss):  # the whole optimiser step is skipped by the caller
             finite = False
+        elif loss.requires_grad:  # stage 3 on a keyframe whose labels no query matched: nothing to learn
+            loss.backward()
         for k, v in p.items():
             parts[k] += v
         del out, loss
@@ -350,7 +372,7 @@ def fit_memory_budget(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig
     requested = dataset.cache_bytes / MB
     dataset.set_cache_bytes(_cache_bytes(clip_mb))  # the probe reads one clip, not a cache full
     clip = dataset.load_clip(*dataset.clips[0])
-    with_motion, dense = 2 in stages, cfg.dense_aux and (0 in stages or 1 in stages)  # the full model: an upper bound
+    with_motion, dense = max(stages) >= 2, cfg.dense_aux and (0 in stages or 1 in stages)  # the full model: an upper bound
     dn_groups = cfg.denoising_groups if 1 in stages else 0
     probe_model = copy.deepcopy(model)  # the probe trains a copy: the model, its RNG and buffers stay as they are
     probe_model.train()
@@ -434,11 +456,12 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
             save_checkpoint(resume, model, CheckpointMeta([], {}, stages=list(stages)), extra=extra)
         dist.barrier()
 
-    with bar, adaptive_threads(cfg.adaptive_threads) as tuner:
+    with bar, adaptive_threads(cfg.adaptive_threads) as tuner, \
+            frozen_except(model, stage_parameters(model, 3), 3 in stages):  # stage 3 runs alone (check_stages)
         for si in range(pos.stage_index, len(stages)):
             stage = stages[si]
             pos.stage_index = si
-            with_motion = stage == 2
+            with_motion = stage >= 2
             dn_groups = cfg.denoising_groups if stage == 1 else 0
             params = stage_parameters(model, stage)
             opt = torch.optim.AdamW(params, lr=cfg.lr(stage), weight_decay=cfg.weight_decay, fused=True)  # ~3x faster on CPU

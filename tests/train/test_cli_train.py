@@ -65,6 +65,20 @@ def test_stage_all_warms_the_encoder_up_first(sample_dir, tmp_path, capsys):
     assert code == EXIT_USAGE and "--stage0-share" in err
 
 
+def test_stage3_trains_the_motion_head_of_the_init_model(trained, sample_dir, tmp_path, capsys):
+    code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "car,pedestrian", "--out", tmp_path / "m.pt",
+                       "--stage", "3")
+    assert code == EXIT_USAGE and "--init" in err and not (tmp_path / "m.pt").exists()
+    code, _, _ = run(capsys, "train", "--data", sample_dir, "--classes", "car,pedestrian", "--init", trained,
+                     "--out", tmp_path / "m.pt", "--stage", "3", "--epochs", "1", "--clip-length", "4", "--json")
+    assert code == 0
+    meta = read_meta(tmp_path / "m.pt")
+    assert meta.stages == [1, 2, 3] and [h["stage"] for h in meta.history] == [1, 2, 3]
+    before, after = torch.load(trained, weights_only=True), torch.load(tmp_path / "m.pt", weights_only=True)
+    changed = {k.split(".")[0] for k in before["state_dict"] if not torch.equal(before["state_dict"][k], after["state_dict"][k])}
+    assert changed == {"motion"}
+
+
 def test_init_appends_new_classes(trained, sample_dir, tmp_path, capsys):
     code, _, _ = run(capsys, "train", "--data", sample_dir, "--classes", "car,pedestrian,truck", "--init", trained,
                      "--out", tmp_path / "x.pt", "--stage", "2", "--epochs", "1", "--clip-length", "4", "--json",

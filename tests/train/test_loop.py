@@ -67,6 +67,9 @@ def test_schedule_and_stage_parameters(sample_dir):
     assert lr_factor(1.0, 100, 10) == pytest.approx(1e-3)
     model = build_model(_dataset(sample_dir), TINY)
     assert len(stage_parameters(model, 2)) > len(stage_parameters(model, 1)) > len(stage_parameters(model, 0))
+    motion = {id(p) for p in model.motion.parameters()}
+    assert {id(p) for p in stage_parameters(model, 3)} == motion
+    assert not motion & {id(p) for p in stage_parameters(model, 1)}
 
 
 def test_stage0_trains_the_encoder_alone_and_lowers_the_dense_loss(sample_dir):
@@ -90,6 +93,29 @@ def test_stage0_needs_the_dense_head(sample_dir):
     model = build_model(ds, TINY)
     with pytest.raises(BadInput, match="stage 0"):
         train(model, ds, TrainConfig(clip_length=4, dense_aux=False), [0, 1], lambda r: None, progress=False)
+
+
+def test_stage3_trains_the_motion_head_alone_and_lowers_its_loss(sample_dir):
+    ds = _dataset(sample_dir)
+    torch.manual_seed(0)
+    model = build_model(ds, TINY)
+    train(model, ds, TrainConfig(epochs_stage1=2, clip_length=4, warmup_steps=2), [1], lambda r: None, progress=False)
+    before = copy.deepcopy(model.state_dict())
+    cfg = TrainConfig(epochs_stage2=8, clip_length=4, lr_stage2=3e-3, warmup_steps=5)
+    history = train(model, ds, cfg, [3], lambda r: None, progress=False)
+    after = model.state_dict()
+    changed = {k.split(".")[0] for k in before if not torch.equal(before[k], after[k])}
+    assert changed == {"motion"}  # the detector, bank and dense head are frozen
+    assert [h["stage"] for h in history] == [3] * 8
+    assert history[-1]["motion_reg"] < 0.8 * history[0]["motion_reg"]
+    assert all(p.requires_grad for p in model.parameters())  # frozen for the stage only
+
+
+def test_stage3_runs_alone(sample_dir):
+    ds = _dataset(sample_dir)
+    model = build_model(ds, TINY)
+    with pytest.raises(BadInput, match="stage 3"):
+        train(model, ds, TrainConfig(clip_length=4), [1, 3], lambda r: None, progress=False)
 
 
 def test_time_shares_of_the_stages():
