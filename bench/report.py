@@ -61,6 +61,8 @@ BENCHES = (
           quick=("--sequences", "2"), needs_model=True, timeout_s=3600),
     Bench("replay_speed", "replay selection (motion queries, image features) against plain inference per keyframe",
           quick=("--sequences", "1", "--keyframes", "8"), needs_model=True),
+    Bench("forecast_ceiling", "mAP_f of the model's detections with its forecasts, constant velocity, and labelled futures",
+          quick=("--sequences", "1"), needs_model=True),
     Bench("nuscenes_import", "nuScenes import at nuScenes image size", quick=("--scenes", "1", "--keyframes", "10")),
 )
 

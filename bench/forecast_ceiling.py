@@ -1,0 +1,157 @@
+"""How much of mAP_f the motion head loses, at the detector's present quality. Prints one JSON line.
+
+The model's detections are kept as they are (so detection AP is the same in every row) and only their
+forecasts change:
+* `model`: the motion head's K modes, as `edge-omen eval` scores them;
+* `constant_velocity`: every mode the box's own velocity carried forward (what the detector alone says);
+* `stationary`: every mode standing still (the static profile's free share);
+* `labelled_velocity`: constant velocity, with the velocity of the nearest labelled box of the detection's
+  class within `--radius` m (what a perfect velocity estimate alone would give);
+* `labelled_future`: every mode the labelled future of the nearest labelled box of the detection's class
+  within `--radius` m (offset to the detection's centre; past the labels' end the last labelled position
+  holds): about the ceiling a perfect motion head would reach on these detections. Not a strict one:
+  near a sequence's end a GT future is cut short and av2 gives it a profile from the short part, while a
+  prediction's profile comes from its whole horizon (metrics.md), so some of those agents miss whatever
+  is forecast.
+The gap between `model` and `labelled_future` is the motion head's; the gap between `labelled_future`
+and detection AP is the detector's (boxes too far off, or moving objects missed).
+
+    .venv/bin/python bench/forecast_ceiling.py [--model CKPT] [--data VAL | --sequences 12] [--classes car] [--radius 2]
+
+Without --data it generates the base model's held-out folder (12 sequences of seed 2, bench/base_model.py;
+`--sequences` fewer of them) in a temporary directory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from base_model import VAL_DATA, generate  # noqa: E402
+from edge_omen.metrics.evaluate import SequenceFrames, read_sequence  # noqa: E402
+from edge_omen.prediction import Prediction  # noqa: E402
+
+KEYFRAME_S = 0.5
+
+
+def constant_velocity(p: Prediction) -> Prediction:
+    steps = KEYFRAME_S * np.arange(1, p.modes.shape[1] + 1)[:, None]  # (T, 1)
+    path = np.asarray(p.center[:2]) + steps * np.asarray(p.velocity)  # (T, 2)
+    return dataclasses.replace(p, modes=np.repeat(path[None], len(p.modes), 0).astype(np.float32))
+
+
+def stationary(p: Prediction) -> Prediction:
+    return dataclasses.replace(p, modes=np.broadcast_to(np.asarray(p.center[:2], np.float32), p.modes.shape).copy())
+
+
+def _nearest_label(p: Prediction, boxes: list, radius_m: float):  # noqa: ANN001, ANN202
+    """The labelled box of p's class nearest to it within radius_m, or None."""
+    near = [(float(np.hypot(*(np.asarray(b.center[:2]) - p.center[:2]))), i) for i, b in enumerate(boxes)
+            if b.label == p.label]
+    dist, i = min(near, default=(np.inf, -1))
+    return boxes[i] if dist <= radius_m else None
+
+
+def labelled_velocities(seq: SequenceFrames, frames: dict[int, list[Prediction]], radius_m: float
+                        ) -> dict[int, list[Prediction]]:
+    """Constant velocity with the nearest labelled box's velocity instead of the detected one (what a
+    perfect velocity estimate alone would give); detections with no label near keep theirs."""
+    boxes_at = dict(zip(seq.timestamps_ns, seq.boxes))
+    return {t: [constant_velocity(p if (b := _nearest_label(p, list(boxes_at[t] or ()), radius_m)) is None
+                                  else dataclasses.replace(p, velocity=b.velocity)) for p in preds]
+            for t, preds in frames.items()}
+
+
+def labelled_futures(seq: SequenceFrames, frames: dict[int, list[Prediction]], radius_m: float
+                     ) -> dict[int, list[Prediction]]:
+    """`frames` (keyframe timestamp -> predictions) with every detection that has a labelled box of its
+    class within radius_m given that box's labelled future as all its modes; the others unchanged."""
+    index = {t: i for i, t in enumerate(seq.timestamps_ns)}
+    tracks: dict[int, dict[int, np.ndarray]] = {}  # track id -> keyframe index -> map xyz
+    for i, (pose, boxes) in enumerate(zip(seq.ego_poses, seq.boxes)):
+        for b in boxes or ():
+            tracks.setdefault(b.track_id, {})[i] = pose[:3, :3] @ np.asarray(b.center, float) + pose[:3, 3]
+    out = {}
+    for t, preds in frames.items():
+        i = index[t]
+        to_ego = np.linalg.inv(seq.ego_poses[i])
+        boxes = list(seq.boxes[i] or ())
+        new = []
+        for p in preds:
+            box = _nearest_label(p, boxes, radius_m)
+            if box is None:
+                new.append(p)
+                continue
+            track, last = tracks[box.track_id], np.asarray(box.center, float)
+            path = []
+            for s in range(1, p.modes.shape[1] + 1):
+                if i + s in track:
+                    last = to_ego[:3, :3] @ track[i + s] + to_ego[:3, 3]
+                path.append(last[:2])
+            path_xy = np.asarray(path) - np.asarray(box.center[:2]) + np.asarray(p.center[:2])  # (T, 2)
+            new.append(dataclasses.replace(p, modes=np.repeat(path_xy[None], len(p.modes), 0).astype(np.float32)))
+        out[t] = new
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", type=Path, help="default: the shipped base model")
+    ap.add_argument("--data", type=Path, help="held-out sequences; default: generate the base model's")
+    ap.add_argument("--sequences", type=int, default=VAL_DATA["sequences"], help="without --data: how many to generate")
+    ap.add_argument("--classes", default="car")
+    ap.add_argument("--radius", type=float, default=2.0, help="metres from a detection to its labelled box")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+
+    import torch
+
+    from edge_omen.model.checkpoint import load_checkpoint
+    from edge_omen.model.shipped import base_model_path
+    from edge_omen.train.evaluation import evaluate_model, predict_sequences
+
+    torch.set_num_threads(args.threads)
+    classes = args.classes.split(",")
+    model_path = args.model or base_model_path()
+    model = load_checkpoint(model_path)[0]
+    with tempfile.TemporaryDirectory() as tmp:
+        data = args.data
+        if data is None:
+            data = Path(tmp) / "val"
+            generate(data, args.sequences, VAL_DATA["seed"])
+        paths = sorted(data.glob("*.mcap"))
+        t0 = time.monotonic()
+        preds = predict_sequences(model, paths)
+        predict_s = time.monotonic() - t0
+        seqs = {s.sequence_id: s for s in map(read_sequence, paths)}
+        variants = {
+            "model": preds,
+            "constant_velocity": {s: {t: [constant_velocity(p) for p in ps] for t, ps in f.items()} for s, f in preds.items()},
+            "stationary": {s: {t: [stationary(p) for p in ps] for t, ps in f.items()} for s, f in preds.items()},
+            "labelled_velocity": {s: labelled_velocities(seqs[s], f, args.radius) for s, f in preds.items()},
+            "labelled_future": {s: labelled_futures(seqs[s], f, args.radius) for s, f in preds.items()},
+        }
+        out: dict[str, object] = {"bench": "forecast_ceiling", "checkpoint": str(model_path), "data": str(args.data or
+                                  f"generated: {args.sequences} sequences of seed {VAL_DATA['seed']}"), "classes": classes}
+        for name, variant in variants.items():
+            summary = evaluate_model(model, paths, classes, predictions=variant).summary()
+            row = summary["All"] if len(classes) > 1 else summary[classes[0]]
+            out[name] = {k: round(v, 4) for k, v in row.items()}
+    out["detection_AP"] = out["model"]["AP"]  # type: ignore[index]
+    out["motion_head_share_of_ceiling"] = round(out["model"]["mAP_f"] / max(out["labelled_future"]["mAP_f"], 1e-9), 3)  # type: ignore[index]
+    out["predict_s"] = round(predict_s, 1)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,57 @@
+"""bench/forecast_ceiling.py: the same detections with other forecasts; labelled futures score highest."""
+
+import dataclasses
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from edge_omen.metrics.evaluate import evaluate_sequences, read_sequence
+from edge_omen.prediction import Prediction
+
+ROOT = Path(__file__).resolve().parents[2]
+spec = importlib.util.spec_from_file_location("bench_forecast_ceiling", ROOT / "bench" / "forecast_ceiling.py")
+ceiling = importlib.util.module_from_spec(spec)
+sys.modules["bench_forecast_ceiling"] = ceiling
+spec.loader.exec_module(ceiling)
+
+
+def _labels_as_detections(seq, shift=(0.0, 0.0)):
+    """Every labelled car as a detection (score 1, moved by `shift`), with forecasts standing still."""
+    frames = {}
+    for t, boxes in zip(seq.timestamps_ns, seq.boxes):
+        frames[t] = []
+        for b in boxes or ():
+            if b.label != "car":
+                continue
+            c = (b.center[0] + shift[0], b.center[1] + shift[1], b.center[2])
+            frames[t].append(Prediction(track_id=b.track_id, label="car", score=1.0, center=c, size=b.size, yaw=b.yaw,
+                                        velocity=b.velocity, modes=np.tile(np.float32(c[:2]), (6, 12, 1)),
+                                        mode_scores=np.full(6, 1 / 6, np.float32)))
+    return frames
+
+
+def test_labelled_futures_turn_perfect_detections_into_perfect_forecasts(tmp_path):
+    from edge_omen.sim.generate import DatasetSpec, generate_dataset
+    from edge_omen.sim.rig import preset
+
+    list(generate_dataset(DatasetSpec(tmp_path / "data", 1, 3, preset("tiny"), keyframes=40)))
+    (path,) = sorted((tmp_path / "data").glob("*.mcap"))
+    seq = read_sequence(path)
+    frames = _labels_as_detections(seq, shift=(0.3, -0.2))  # inside every threshold, off the labelled centre
+
+    def score(variant):
+        return evaluate_sequences([path], {seq.sequence_id: variant}, classes=["car"]).summary()["car"]
+
+    still = score(frames)
+    oracle = score(ceiling.labelled_futures(seq, frames, 2.0))
+    velocity = score({t: [ceiling.constant_velocity(p) for p in ps] for t, ps in frames.items()})
+    assert still["AP"] > 0.9 and oracle["AP"] == still["AP"]  # the detections are the same
+    assert oracle["AP_f_linear"] > 0.95  # a labelled future passes wherever the profiles agree
+    assert oracle["mAP_f"] > velocity["mAP_f"] + 0.1 > still["mAP_f"] + 0.2  # near a sequence's end they need not
+    assert still["AP_f_linear"] < 0.1 < 0.8 < velocity["AP_f_linear"]  # moving cars need a forecast; velocity gives one
+    slow = {t: [dataclasses.replace(p, velocity=(0.0, 0.0)) for p in ps] for t, ps in frames.items()}
+    assert score(ceiling.labelled_velocities(seq, slow, 2.0))["AP_f_linear"] == velocity["AP_f_linear"]  # labels' own
+    moved = ceiling.labelled_futures(seq, _labels_as_detections(seq, shift=(0.0, 300.0)), 2.0)
+    assert all(np.allclose(p.modes, p.center[:2]) for ps in moved.values() for p in ps)  # none within 2 m: unchanged
