@@ -3,6 +3,8 @@
 The model's detections are kept as they are (so detection AP is the same in every row) and only their
 forecasts change:
 * `model`: the motion head's K modes, as `edge-omen eval` scores them;
+* `model_without_history`: the same model with every agent's history hidden from the motion head (its
+  history attention sees the current frame only): how much the head uses the frames before;
 * `constant_velocity`: every mode the box's own velocity carried forward (what the detector alone says);
 * `stationary`: every mode standing still (the static profile's free share);
 * `labelled_velocity`: constant velocity, with the velocity of the nearest labelled box of the detection's
@@ -30,6 +32,7 @@ import json
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -104,6 +107,26 @@ def labelled_futures(seq: SequenceFrames, frames: dict[int, list[Prediction]], r
     return out
 
 
+@contextmanager
+def history_hidden(model):  # noqa: ANN001, ANN201
+    """The model's motion head sees no earlier frames: the instance bank reports every history slot empty.
+    Yields a list that gets, per keyframe, the share of carried slots that had some history to hide."""
+    import torch
+
+    history, nt, shares = model.bank.history, model.cfg.num_temporal, []
+
+    def empty(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        feature, anchor, valid = history(*args, **kwargs)
+        shares.append(float(valid[:, :nt].any(dim=2).float().mean()))
+        return feature, anchor, torch.zeros_like(valid)
+
+    model.bank.history = empty
+    try:
+        yield shares
+    finally:
+        del model.bank.history  # the bound method again
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, help="default: the shipped base model")
@@ -133,9 +156,12 @@ def main() -> None:
         t0 = time.monotonic()
         preds = predict_sequences(model, paths)
         predict_s = time.monotonic() - t0
+        with history_hidden(model) as shares:
+            without_history = predict_sequences(model, paths)
         seqs = {s.sequence_id: s for s in map(read_sequence, paths)}
         variants = {
             "model": preds,
+            "model_without_history": without_history,
             "constant_velocity": {s: {t: [constant_velocity(p) for p in ps] for t, ps in f.items()} for s, f in preds.items()},
             "stationary": {s: {t: [stationary(p) for p in ps] for t, ps in f.items()} for s, f in preds.items()},
             "labelled_velocity": {s: labelled_velocities(seqs[s], f, args.radius) for s, f in preds.items()},
@@ -149,6 +175,7 @@ def main() -> None:
             out[name] = {k: round(v, 4) for k, v in row.items()}
     out["detection_AP"] = out["model"]["AP"]  # type: ignore[index]
     out["motion_head_share_of_ceiling"] = round(out["model"]["mAP_f"] / max(out["labelled_future"]["mAP_f"], 1e-9), 3)  # type: ignore[index]
+    out["carried_slots_with_history"] = round(sum(shares) / max(len(shares), 1), 3)
     out["predict_s"] = round(predict_s, 1)
     print(json.dumps(out))
 

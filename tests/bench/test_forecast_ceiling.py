@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from edge_omen.metrics.evaluate import evaluate_sequences, read_sequence
 from edge_omen.prediction import Prediction
@@ -15,6 +16,17 @@ spec = importlib.util.spec_from_file_location("bench_forecast_ceiling", ROOT / "
 ceiling = importlib.util.module_from_spec(spec)
 sys.modules["bench_forecast_ceiling"] = ceiling
 spec.loader.exec_module(ceiling)
+
+
+@pytest.fixture(scope="module")
+def sim_sequence(tmp_path_factory):
+    from edge_omen.sim.generate import DatasetSpec, generate_dataset
+    from edge_omen.sim.rig import preset
+
+    d = tmp_path_factory.mktemp("data")
+    list(generate_dataset(DatasetSpec(d, 1, 3, preset("tiny"), keyframes=40)))
+    (path,) = sorted(d.glob("*.mcap"))
+    return path
 
 
 def _labels_as_detections(seq, shift=(0.0, 0.0)):
@@ -32,12 +44,8 @@ def _labels_as_detections(seq, shift=(0.0, 0.0)):
     return frames
 
 
-def test_labelled_futures_turn_perfect_detections_into_perfect_forecasts(tmp_path):
-    from edge_omen.sim.generate import DatasetSpec, generate_dataset
-    from edge_omen.sim.rig import preset
-
-    list(generate_dataset(DatasetSpec(tmp_path / "data", 1, 3, preset("tiny"), keyframes=40)))
-    (path,) = sorted((tmp_path / "data").glob("*.mcap"))
+def test_labelled_futures_turn_perfect_detections_into_perfect_forecasts(sim_sequence):
+    path = sim_sequence
     seq = read_sequence(path)
     frames = _labels_as_detections(seq, shift=(0.3, -0.2))  # inside every threshold, off the labelled centre
 
@@ -55,3 +63,23 @@ def test_labelled_futures_turn_perfect_detections_into_perfect_forecasts(tmp_pat
     assert score(ceiling.labelled_velocities(seq, slow, 2.0))["AP_f_linear"] == velocity["AP_f_linear"]  # labels' own
     moved = ceiling.labelled_futures(seq, _labels_as_detections(seq, shift=(0.0, 300.0)), 2.0)
     assert all(np.allclose(p.modes, p.center[:2]) for ps in moved.values() for p in ps)  # none within 2 m: unchanged
+
+
+def test_hiding_the_history_changes_the_forecasts_only_and_only_inside(sim_sequence, tmp_path):
+    from edge_omen.model.checkpoint import load_checkpoint
+    from edge_omen.model.inference import predict_sequence
+    from tiny_models import confident_car_checkpoint
+
+    model = load_checkpoint(confident_car_checkpoint(tmp_path / "m.pt"))[0]
+
+    def run():
+        return [p for _, ps in predict_sequence(model, sim_sequence) for p in ps][:400]
+
+    before = run()
+    with ceiling.history_hidden(model) as shares:
+        hidden = run()
+    assert len(shares) == 40 and shares[0] == 0.0 and max(shares) > 0.5  # the first keyframe has no history
+    after = run()
+    assert [p.center for p in hidden] == [p.center for p in before]  # the detections are the same
+    assert max(float(np.abs(h.modes - b.modes).max()) for h, b in zip(hidden, before)) > 1e-4
+    assert all(np.array_equal(a.modes, b.modes) for a, b in zip(after, before))  # restored on the way out
