@@ -141,6 +141,7 @@ def main() -> None:
 
     from edge_omen.model.checkpoint import load_checkpoint
     from edge_omen.model.shipped import base_model_path
+    from edge_omen.train.data import find_sequences
     from edge_omen.train.evaluation import evaluate_model, predict_sequences
 
     torch.set_num_threads(args.threads)
@@ -152,7 +153,7 @@ def main() -> None:
         if data is None:
             data = Path(tmp) / "val"
             generate(data, args.sequences, VAL_DATA["seed"])
-        paths = sorted(data.glob("*.mcap"))
+        paths = find_sequences(data)
         t0 = time.monotonic()
         preds = predict_sequences(model, paths)
         predict_s = time.monotonic() - t0
@@ -181,4 +182,10 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from edge_omen.errors import EdgeOmenError
+
+    try:
+        main()
+    except EdgeOmenError as e:  # a missing or damaged model or sequence: one line, edge-omen's exit code
+        print(f"forecast_ceiling: error: {e}", file=sys.stderr)
+        sys.exit(e.exit_code)

@@ -83,3 +83,15 @@ def test_hiding_the_history_changes_the_forecasts_only_and_only_inside(sim_seque
     assert [p.center for p in hidden] == [p.center for p in before]  # the detections are the same
     assert max(float(np.abs(h.modes - b.modes).max()) for h, b in zip(hidden, before)) > 1e-4
     assert all(np.array_equal(a.modes, b.modes) for a, b in zip(after, before))  # restored on the way out
+
+
+def test_a_folder_without_sequences_is_one_line_and_the_bad_input_exit(tmp_path):
+    import subprocess
+
+    from edge_omen.errors import EXIT_BAD_INPUT
+
+    (tmp_path / "empty").mkdir()
+    p = subprocess.run([sys.executable, str(ROOT / "bench" / "forecast_ceiling.py"), "--data", str(tmp_path / "empty"),
+                        "--threads", "1"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == EXIT_BAD_INPUT and p.stdout == ""
+    assert p.stderr.strip().splitlines() == [f"forecast_ceiling: error: no sequence files (*.mcap) in {tmp_path / 'empty'}"]
