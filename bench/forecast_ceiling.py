@@ -34,6 +34,7 @@ import tempfile
 import time
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -57,6 +58,11 @@ def stationary(p: Prediction) -> Prediction:
     return dataclasses.replace(p, modes=np.broadcast_to(np.asarray(p.center[:2], np.float32), p.modes.shape).copy())
 
 
+def _each(frames: dict[int, list[Prediction]], forecast: Callable[[Prediction], Prediction]
+          ) -> dict[int, list[Prediction]]:
+    return {t: [forecast(p) for p in preds] for t, preds in frames.items()}
+
+
 def _nearest_label(p: Prediction, boxes: list, radius_m: float):  # noqa: ANN001, ANN202
     """The labelled box of p's class nearest to it within radius_m, or None."""
     near = [(float(np.hypot(*(np.asarray(b.center[:2]) - p.center[:2]))), i) for i, b in enumerate(boxes)
@@ -70,9 +76,13 @@ def labelled_velocities(seq: SequenceFrames, frames: dict[int, list[Prediction]]
     """Constant velocity with the nearest labelled box's velocity instead of the detected one (what a
     perfect velocity estimate alone would give); detections with no label near keep theirs."""
     boxes_at = dict(zip(seq.timestamps_ns, seq.boxes))
-    return {t: [constant_velocity(p if (b := _nearest_label(p, list(boxes_at[t] or ()), radius_m)) is None
-                                  else dataclasses.replace(p, velocity=b.velocity)) for p in preds]
-            for t, preds in frames.items()}
+    out = {}
+    for t, preds in frames.items():
+        boxes = list(boxes_at[t] or ())
+        labels = [_nearest_label(p, boxes, radius_m) for p in preds]
+        out[t] = [constant_velocity(p if b is None else dataclasses.replace(p, velocity=b.velocity))
+                  for p, b in zip(preds, labels)]
+    return out
 
 
 def labelled_futures(seq: SequenceFrames, frames: dict[int, list[Prediction]], radius_m: float
@@ -163,8 +173,8 @@ def main() -> None:
         variants = {
             "model": preds,
             "model_without_history": without_history,
-            "constant_velocity": {s: {t: [constant_velocity(p) for p in ps] for t, ps in f.items()} for s, f in preds.items()},
-            "stationary": {s: {t: [stationary(p) for p in ps] for t, ps in f.items()} for s, f in preds.items()},
+            "constant_velocity": {s: _each(f, constant_velocity) for s, f in preds.items()},
+            "stationary": {s: _each(f, stationary) for s, f in preds.items()},
             "labelled_velocity": {s: labelled_velocities(seqs[s], f, args.radius) for s, f in preds.items()},
             "labelled_future": {s: labelled_futures(seqs[s], f, args.radius) for s, f in preds.items()},
         }
@@ -182,10 +192,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    from edge_omen.errors import EdgeOmenError
+    from one_line_errors import run_main  # bench/, beside this script
 
-    try:
-        main()
-    except EdgeOmenError as e:  # a missing or damaged model or sequence: one line, edge-omen's exit code
-        print(f"forecast_ceiling: error: {e}", file=sys.stderr)
-        sys.exit(e.exit_code)
+    run_main("forecast_ceiling", main)

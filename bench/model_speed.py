@@ -106,21 +106,22 @@ def child_train(steps: int, batch: int, stage: int = 2) -> dict:
     model = SparseDrive(ModelConfig(), ["car"]).train()
     params = stage_parameters(model, stage)  # type: ignore[arg-type]
     opt = torch.optim.AdamW(params, lr=2e-4, weight_decay=1e-3, fused=True)
-    times: list[float] = []
     with frozen_except(model, params, stage == 3):
-        _train_steps(model, opt, params, batch, steps, times)
+        times = _train_steps(model, opt, params, batch, steps)
     key = "train_step" if stage == 2 else "motion_step"
-    return {f"{key}_s": round(statistics.median(times), 3), f"{key}_p90_s": round(sorted(times)[int(0.9 * len(times))], 3),
-            **({"train_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-                "batch_size": batch} if stage == 2 else {})}
+    out = {f"{key}_s": round(statistics.median(times), 3), f"{key}_p90_s": round(sorted(times)[int(0.9 * len(times))], 3)}
+    if stage == 2:
+        out.update(train_peak_rss_mb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1), batch_size=batch)
+    return out
 
 
-def _train_steps(model, opt, params, batch: int, steps: int, times: list) -> None:  # noqa: ANN001
+def _train_steps(model, opt, params, batch: int, steps: int) -> list[float]:  # noqa: ANN001
+    """Seconds of each optimiser step after three of warm-up."""
     import torch
 
     from edge_omen.model import total_loss
 
-    state = None
+    state, times = None, []
     cfg = model.cfg
     for i in range(steps + 3):
         frame = _inputs(cfg, batch, 0.5 * i)
@@ -135,6 +136,7 @@ def _train_steps(model, opt, params, batch: int, steps: int, times: list) -> Non
         del out, loss
         if i >= 3:
             times.append(time.perf_counter() - t)
+    return times
 
 
 def main() -> None:

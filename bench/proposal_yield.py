@@ -67,10 +67,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    from edge_omen.errors import EdgeOmenError
+    from one_line_errors import run_main  # bench/, beside this script
 
-    try:
-        main()
-    except EdgeOmenError as e:  # a missing or damaged model or sequence: one line, edge-omen's exit code
-        print(f"proposal_yield: error: {e}", file=sys.stderr)
-        sys.exit(e.exit_code)
+    run_main("proposal_yield", main)
