@@ -1,10 +1,12 @@
 """Recorder throughput and store operations at scale. Prints one JSON line.
 
 Feeds the recorder as fast as it accepts: six cameras of pre-encoded 1600x900 JPEG at 12 Hz (every
-frame kept) plus 1000 CAN frames and 50 poses per second of drive. Reports the sustainable rate as a
+frame kept) plus 1000 CAN frames and 50 poses per second of drive, all built before the clock starts
+(a source's own cost is not the recorder's; `submit_*` is timed). Reports the sustainable rate as a
 multiple of real time (headroom), CPU seconds per second of drive, drops, and the bytes per second
-written against a plain sequential write of the same number of bytes with the same fsync cadence, measured
-in the same run after it (median of three, each after os.sync(); the range is printed too).
+written against a plain sequential write of the same number of bytes with the recorder's fsync cadence
+(one per hand-off: HAND_OFFS_PER_FLUSH per flush interval of drive), measured in the same run after it
+(median of three, each after os.sync(); the range is printed too).
 Then times `store ls` and one eviction pass over a 100,000-sequence catalog.
 
     .venv/bin/python bench/recorder.py [--seconds 20]
@@ -31,6 +33,7 @@ from edge_omen.geometry import camera_rotation, make_transform
 from edge_omen.record.recorder import Recorder, RecorderSettings
 from edge_omen.record.samples import CameraFrame, PoseSample
 from edge_omen.sequence.records import CameraCalibration, CanFrame, Pose
+from edge_omen.sequence.writer import HAND_OFFS_PER_FLUSH
 from edge_omen.store.catalog import SequenceRow
 from edge_omen.store.retention import enforce
 from edge_omen.store.store import Store
@@ -71,42 +74,54 @@ def rig() -> list[CameraCalibration]:
             for i, c in enumerate(CAMERAS)]
 
 
+def drive_feed(seconds: int, jpegs: list[bytes]) -> list[tuple[list[CanFrame], list[PoseSample], list[CameraFrame]]]:
+    """Per camera tick: the CAN frames, poses and camera frames a rig delivers in it, in that order."""
+    t0_ns = 1_800_000_000_000_000_000
+    can_per_frame = CAN_HZ // FPS
+    feed = []
+    for k in range(seconds * FPS):
+        t = t0_ns + k * 10**9 // FPS
+        can = [CanFrame(t + j * 10**9 // CAN_HZ, 0x100 + j % 16, (j & 0xFFFF).to_bytes(2, "little") + b"\x00" * 6,
+                        channel="can0") for j in range(can_per_frame)]
+        poses = [PoseSample(tp, Pose.from_xy_yaw(tp / 1e9 % 1000, 0.0, 0.0), "odometry")
+                 for tp in (t + j * 10**9 // POSE_HZ for j in range(POSE_HZ // 4))] if k % (FPS // 4 or 1) == 0 else []
+        images = [CameraFrame(c, t + i * 2_000_000, jpegs[(k % VARIANTS) * len(CAMERAS) + i])
+                  for i, c in enumerate(CAMERAS)]
+        feed.append((can, poses, images))
+    return feed
+
+
 def bench_recorder(seconds: int, root: Path, jpegs: list[bytes], compression: str) -> dict:
     store = Store(root / f"store-{compression}", quota_bytes=10**12)
     rec = Recorder(store, rig(), RecorderSettings(frame_hz=FPS, duration_s=20.0, camera_queue_frames=256,
                                                   compression=compression))
     stop = threading.Event()
     writer = threading.Thread(target=rec.run, args=(stop,))
-    t0_ns = 1_800_000_000_000_000_000
+    feed = drive_feed(seconds, jpegs)  # built before the clock starts, as the JPEGs are: a source's cost is not the recorder's
     cpu0, wall0 = cpu_s(), time.perf_counter()
     writer.start()
-    can_per_frame = CAN_HZ // FPS
-    for k in range(seconds * FPS):
-        t = t0_ns + k * 10**9 // FPS
+    for can_frames, poses, images in feed:
         while rec._cam_q.qsize() > 200:  # accept as fast as the recorder takes, no faster
             time.sleep(0.0005)
-        for j in range(can_per_frame):
-            tc = t + j * 10**9 // CAN_HZ
-            rec.submit_can(CanFrame(tc, 0x100 + j % 16, (j & 0xFFFF).to_bytes(2, "little") + b"\x00" * 6,
-                                    channel="can0"))
-        if k % (FPS // 4 or 1) == 0:
-            for j in range(POSE_HZ // 4):
-                tp = t + j * 10**9 // POSE_HZ
-                rec.submit_pose(PoseSample(tp, Pose.from_xy_yaw(tp / 1e9 % 1000, 0.0, 0.0), "odometry"))
-        for i, c in enumerate(CAMERAS):
-            data = jpegs[(k % VARIANTS) * len(CAMERAS) + i]
-            rec.submit_frame(CameraFrame(c, t + i * 2_000_000, data))
+        for f in can_frames:
+            rec.submit_can(f)
+        for p in poses:
+            rec.submit_pose(p)
+        for im in images:
+            rec.submit_frame(im)
     stop.set()
     writer.join()
     wall = time.perf_counter() - wall0
     cpu = cpu_s() - cpu0
     written = sum(r.bytes for r in store.catalog.sequences())
-    plain = sorted(plain_write_s(root / f"plain-{compression}.bin", written, seconds) for _ in range(PLAIN_REPEATS))
+    fsyncs = round(seconds / rec.s.flush_interval_s * HAND_OFFS_PER_FLUSH)
+    plain = sorted(plain_write_s(root / f"plain-{compression}.bin", written, fsyncs) for _ in range(PLAIN_REPEATS))
     plain_s = statistics.median(plain)
     s = rec.stats
     return {"compression": compression, "drive_s": seconds, "headroom_x": round(seconds / wall, 2), "cpu_s_per_drive_s": round(cpu / seconds, 3),
             "frames_dropped": s.frames_dropped, "can_dropped": s.can_dropped, "keyframes": s.keyframes,
             "bytes_per_drive_s": written // seconds, "write_mb_per_s": round(written / wall / 1e6, 1),
+            "plain_write_fsyncs": fsyncs,
             "plain_write_mb_per_s": round(written / plain_s / 1e6, 1),
             "plain_write_mb_per_s_range": [round(written / t / 1e6, 1) for t in (plain[-1], plain[0])],
             "write_ratio": round((written / wall) / (written / plain_s), 2)}
@@ -115,17 +130,17 @@ def bench_recorder(seconds: int, root: Path, jpegs: list[bytes], compression: st
 PLAIN_REPEATS = 3
 
 
-def plain_write_s(path: Path, nbytes: int, seconds: int) -> float:
-    """Seconds to write `nbytes` plainly, in 1 MiB blocks with an fsync per second of drive, as the
-    recorder does. os.sync() first: the recorder's (or the last repeat's) dirty pages still being
+def plain_write_s(path: Path, nbytes: int, fsyncs: int) -> float:
+    """Seconds to write `nbytes` plainly, in 1 MiB blocks with `fsyncs` evenly spaced fsyncs, as the
+    recorder hands off. os.sync() first: the recorder's (or the last repeat's) dirty pages still being
     written back would otherwise be paid for here, which made one baseline 1569 MB/s and the next 423."""
     block = os.urandom(1 << 20)
-    per_second = nbytes // seconds
+    per_sync = nbytes // fsyncs
     os.sync()
     t0 = time.perf_counter()
     with open(path, "wb") as f:
-        for _ in range(seconds):
-            left = per_second
+        for _ in range(fsyncs):
+            left = per_sync
             while left > 0:
                 n = min(left, len(block))
                 f.write(block[:n])

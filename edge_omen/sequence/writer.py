@@ -28,6 +28,8 @@ from . import format as fmt
 from .records import Box3D, CameraCalibration, CanFrame, Pose, SequenceMeta
 from .write_behind import WriteBehindFile
 
+HAND_OFFS_PER_FLUSH = 2  # chunks handed to disk (each fsynced) per flush interval: see the module docstring
+
 
 class SequenceWriter:
     """Writes a sequence file. Use as a context manager; `close()` finishes and renames it."""
@@ -50,7 +52,7 @@ class SequenceWriter:
             raise BadInput(f"calibrations {names} do not match the sequence's cameras {list(meta.cameras)}")
         self.meta = meta
         self.part_path = self.path.with_name(self.path.name + fmt.PART_SUFFIX)
-        self._hand_off_ns = int(flush_interval_s * 1e9) // 2
+        self._hand_off_ns = int(flush_interval_s * 1e9) // HAND_OFFS_PER_FLUSH
         self._last_hand_off_ns: int | None = None
         self._keyframes = 0
         self._closed = False
