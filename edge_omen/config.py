@@ -134,6 +134,7 @@ class SimVehicleConfig:
     preset: str = "surround"  # camera rig (edge_omen/sim/rig.py)
     seed: int = _bounded(0, 0, None, "worlds are sampled from (seed, segment index)")
     speed: float = _bounded(1.0, 0.01, 1000.0, "simulated seconds per wall-clock second")
+    parked_speed: float = _bounded(0.0, 0.0, 1000.0, "the same while recording is paused in park; 0: as speed")
     segment_s: float = _bounded(60.0, 5.0, 3600.0, "length of one simulated drive before a new world")
     plan: Literal["sampled", "drive", "parked", "park_then_drive", "drive_then_park"] = "sampled"
     # A scripted day instead: "drive:60,parked:900,drive:60" (plan:seconds, in order; the last repeats).

@@ -88,6 +88,7 @@ def vehicle_overrides(state: Path, trust: Path, size: DemoSize) -> list[str]:
     sets = [f"paths.state_dir={state}", f"store.root={state}/store", f"packs.inbox={state}/inbox",
             f"packs.trust_dir={trust}", f"packs.quarantine_dir={state}/quarantine", f"packs.outbox={state}/outbox",
             f"daemon.metrics_file={state}/edge_omen.prom", f"sim.preset={size.sim_preset}", f"sim.speed={size.speed}",
+            "sim.parked_speed=1",
             f"sim.scenario=drive:{size.drive_s:g},parked:{size.parked_s:g},drive:3600", "sequence.duration_s=10",
             "daemon.hold_s=2", "daemon.power=any", "daemon.tick_s=0.2", f"daemon.replay_size={size.buffer}",
             "daemon.trial_sequences=2"]

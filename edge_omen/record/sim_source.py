@@ -5,7 +5,9 @@ they happen, and renders the cameras at the recorder's frame rate. A drive lasts
 `sim.scenario` scripts: "drive:60,parked:900,drive:60"); then a new world is sampled after a pause
 longer than the recorder's gap, so each drive is its own sequence. While the recorder is paused (in
 park) the cameras are not rendered (their frames would only be let go) and only the ego moves: unseen
-traffic is not simulated.
+traffic is not simulated; and time may run at `sim.parked_speed` instead of `sim.speed`. The bus of a
+parked car still talks at its own rate, so at 20 times real time the parked sim decoded 20 times the
+CAN a parked car sends, and took most of a core from the step it was parked for.
 Vehicle state reaches the daemon the way a real vehicle's does: decoded from the CAN frames.
 """
 
@@ -68,7 +70,7 @@ class SimulatedVehicle:
         sim = self.cfg.sim
         frame_ticks = max(1, round(1e9 / self.cfg.record.frame_hz / TICK_NS))
         t_ns = self.clock()
-        wall0, sim0 = time.monotonic(), t_ns
+        wall0, sim0, speed = time.monotonic(), t_ns, sim.speed
         for index, (plan, seconds) in enumerate(self._segments()):
             if stop.is_set():
                 return
@@ -100,7 +102,10 @@ class SimulatedVehicle:
                 if k % frame_ticks == 0 and seen:
                     self._render(renderer, world.state(), t_ns)
                 # pace: simulated time runs `speed` times faster than the wall clock
-                ahead = (t_ns - sim0) / 1e9 / sim.speed - (time.monotonic() - wall0)
+                now_speed = sim.speed if seen or not sim.parked_speed else sim.parked_speed
+                if now_speed != speed:  # the clock's pace changes from here on
+                    wall0, sim0, speed = time.monotonic(), t_ns, now_speed
+                ahead = (t_ns - sim0) / 1e9 / speed - (time.monotonic() - wall0)
                 if ahead > 0:
                     stop.wait(ahead)
             self.segments += 1

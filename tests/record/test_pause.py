@@ -80,3 +80,29 @@ def test_the_simulated_vehicle_records_its_drive_and_renders_nothing_in_park(tmp
     assert 15 <= recorded_s <= 22  # the first drive (and a moment of the second); not the parked minute
     assert sum(r.keyframes for r in kept_rows) / 2.0 >= 60  # kept on: the parked minute is in the store
     assert vehicle.frames < kept.frames / 2
+
+
+def test_the_parked_sim_keeps_its_own_pace_only_while_recording_is_paused():
+    """A parked car's bus talks at its own rate: at sim.speed the parked sim decoded that many times more CAN
+    than a parked car sends, and took the core the step was parked for (docs/training.md, CPU threads)."""
+    from edge_omen.record.sim_source import SimulatedVehicle
+
+    def spell_s(paused):
+        cfg = load_config(env={}, overrides=["sim.preset=tiny", "sim.speed=1000", "sim.parked_speed=5",
+                                             "sim.scenario=parked:10"])
+        vehicle = SimulatedVehicle(cfg, lambda f: None, lambda f: None, lambda p: None, wants_frames=lambda: not paused)
+        stop = threading.Event()
+        t = threading.Thread(target=vehicle.run, args=(stop,))
+        t0 = time.monotonic()
+        t.start()
+        try:
+            while vehicle.segments < 1:  # the ten parked seconds are over
+                assert time.monotonic() - t0 < 60 and t.is_alive()
+                time.sleep(0.01)
+            return time.monotonic() - t0
+        finally:
+            stop.set()
+            t.join()
+
+    assert spell_s(paused=True) >= 10 / 5 * 0.95  # two wall seconds at the parked pace
+    assert spell_s(paused=False) < 1.5  # recording: sim.speed holds (ten seconds would take 0.01 s of waiting)
