@@ -45,6 +45,7 @@ from ..train.data import DEFAULT_MIN_VISIBILITY, ClipDataset, ExtraLabels, Label
 from ..train.loop import TrainConfig, build_model
 from ..train.memory import peak_rss_mb, reset_peak_rss
 from ..train.sampler import ClipSampler
+from ..train.threads import phase_threads
 from . import proposals as props
 from .buffer import BufferEntry, entry_from_json
 from .calibration import calibrate, thresholds
@@ -414,7 +415,7 @@ def _buffer(st: _Step, label_sets: dict[Path, LabelSet]) -> list[BufferEntry]:
         return []
     path = st.work / "buffer.json"
     if not st.state.done("replay_selection"):
-        with st.state.timed("replay_selection"):
+        with st.state.timed("replay_selection"), phase_threads(st.spec.adaptive_threads):
             choices = choose_buffer(st.work / "model.pt", st.replay + st.new, _label_source(st, label_sets), st.classes,
                                     st.spec.new_classes, st.spec.replay_size, st.method.replay, st.spec.seed,
                                     lambda f: st.report("replay_selection", f), lambda: st.check_stop("replay selection"))
@@ -465,7 +466,7 @@ def _merge(given: Any, pseudo: Any) -> dict[int, tuple[Any, ...]]:
 
 def _pseudo_label(st: _Step, files: dict[Path, Path]) -> None:
     model = load_checkpoint(st.spec.model)[0]
-    with st.state.timed("pseudo_label"):
+    with st.state.timed("pseudo_label"), phase_threads(st.spec.adaptive_threads):
         calibrating = st.spec.calibrate_theta and "theta" not in st.state.doc
         sizes = st.keyframes | ({p: _keyframes(p) for p in st.replay} if calibrating else {})
         done, total = 0, max(1, sum(sizes.values()))
@@ -529,7 +530,7 @@ def _mask_source(spec: StepSpec, path: Path, sequence_id: str, old: tuple[str, .
 def _filter(st: _Step, prop_files: dict[Path, Path], label_files: dict[Path, Path]) -> None:
     spec, method = st.spec, st.method
     cache: dict[str, Any] = {}
-    with st.state.timed("filter"):
+    with st.state.timed("filter"), phase_threads(st.spec.adaptive_threads):
         for n, p in enumerate(st.new):
             if label_files[p].exists():
                 continue

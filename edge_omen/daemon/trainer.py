@@ -74,7 +74,9 @@ def _segmenter(store: Store) -> Path | None:
 def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
     from ..continual.masks import masks_directory
     from ..continual.step import StepSpec, run_step
+    from ..train.threads import phase_threads
 
+    adaptive = cfg.daemon.trainer_threads == 0  # follow the cores the vehicle's other processes leave free
     store = Store.from_config(cfg)
     registry = registry_for(cfg)
     jobs = jobs_for(cfg, store)
@@ -107,7 +109,7 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
                             epochs_stage2=t.get("epochs_stage2"), lr_scale=0.5 * t.get("lr_scale", 1.0),
                             memory_budget_mb=cfg.daemon.memory_budget_mb,
                             new_labels=views.label_source(store, labelled) if labelled else None,
-                            adaptive_threads=cfg.daemon.trainer_threads == 0)
+                            adaptive_threads=adaptive)
             progress = _Progress(jobs, job.id)
             result = run_step(spec, progress=progress, stop=stop)
             for ls in result.label_sets:
@@ -125,7 +127,8 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
         summary = dict(job.result or {})
         if job.phase == "gate":
             validation = [i.path for i in views.select(store, pinned="validation")]
-            g = gate(registry.model_path(active.version), registry.model_path(version), validation, cfg.daemon)
+            with phase_threads(adaptive):
+                g = gate(registry.model_path(active.version), registry.model_path(version), validation, cfg.daemon)
             summary["gate"] = g.to_dict()
             if not g.passed:
                 registry.rollback("gate: " + "; ".join(g.reasons), version)
@@ -135,7 +138,8 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
         if job.phase == "trial":
             recent = [i.path for i in views.select(store, source="drive")[-cfg.daemon.trial_sequences:]] or \
                      [i.path for i in views.select(store, source="sim")[-cfg.daemon.trial_sequences:]]
-            tr = trial(registry.model_path(active.version), registry.model_path(version), recent, cfg.daemon)
+            with phase_threads(adaptive):
+                tr = trial(registry.model_path(active.version), registry.model_path(version), recent, cfg.daemon)
             summary["trial"] = tr.to_dict()
             if not tr.passed:
                 registry.rollback("trial: " + "; ".join(tr.reasons), version)

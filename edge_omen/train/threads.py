@@ -12,6 +12,11 @@ others' load; the count is the number of cores it leaves at least 65 % free (one
 at most), changed once readings covering two windows in a row ask for it, so a short burst does not make
 it flap (a single step longer than that, as at 2 threads beside a busy core, is evidence enough).
 
+Passes without optimiser steps (pseudo-labelling, replay selection, the gate, the trial) have no tuner to
+poll: `phase_threads` sets their count once, from the load over a short sample as they start, and a tuner
+starts at that count too, not at the most. Without it the tiny demo's step beside one busy core (`yes`)
+took 10.5 minutes instead of 15 s: every inference pass and every stage's first windows ran two threads.
+
 A CPU bandwidth limit on the trainer's cgroup (systemd's CPUQuota=, cpu_quota.py) caps the free cores the
 same way: a quota of 1.5 cores leaves at most 1.5 of them, whatever /proc/stat says.
 
@@ -36,6 +41,7 @@ from .cpu_quota import cpu_quota_cores
 
 FREE_FRACTION = 0.65  # a core counts as free when at least this share of it is idle (the measured crossover)
 WINDOW_S = 5.0
+SAMPLE_S = 0.5  # the load reading a phase starts from (/proc/stat counts in 10 ms ticks: 1 % of a core here)
 AGREE_WINDOWS = 2  # a new count needs this many windows' worth of consecutive readings asking for it
 
 
@@ -83,25 +89,31 @@ class ThreadTuner:
                  stat: Path = Path("/proc/stat"), clock: Callable[[], float] = time.monotonic,
                  process_cpu: Callable[[], float] = time.process_time,
                  set_threads: Callable[[int], None] = torch.set_num_threads,
-                 quota: Callable[[], float | None] = cpu_quota_cores) -> None:
+                 quota: Callable[[], float | None] = cpu_quota_cores, others_cores: float | None = None) -> None:
+        """`others_cores`: the other processes' load as it starts (None: unknown, start at the most)."""
         self.cpus = cpus if cpus is not None else os.sched_getaffinity(0)
         self.quota_cores = quota()
         self.max_threads = threads_for(len(self.cpus), 0.0, max_threads, self.quota_cores)
         self.window_s, self.stat = window_s, stat
         self.clock, self.process_cpu, self.set_threads = clock, process_cpu, set_threads
-        self.threads = self.max_threads
+        self.threads = threads_for(len(self.cpus), others_cores or 0.0, self.max_threads, self.quota_cores)
         self.set_threads(self.threads)
         self.start = self.clock()
         self.changes: list[ThreadChange] = []
         self._asked, self._agreed_s = self.threads, 0.0
-        self.others_cores: float | None = None  # the last window's reading
+        self.others_cores = others_cores  # the last reading
+        self._start_change: ThreadChange | None = None  # poll() reports a start below the most first
+        if self.threads < self.max_threads:
+            self._start_change = ThreadChange(self.threads, round(others_cores or 0.0, 3), 0.0)
+            self.changes.append(self._start_change)
         self._mark = self._sample()
 
     @classmethod
     def start_if_possible(cls, max_threads: int, stat: Path = Path("/proc/stat")) -> ThreadTuner | None:
-        """A tuner, or None where the machine has no /proc/stat to read (the count stays as it is)."""
+        """A tuner at the count the load now leaves free, or None where the machine has no /proc/stat to
+        read (the count stays as it is)."""
         try:
-            return cls(max_threads, WINDOW_S, stat=stat)
+            return cls(max_threads, WINDOW_S, stat=stat, others_cores=others_cores_now(stat=stat))
         except (OSError, ValueError, AttributeError):  # AttributeError: no sched_getaffinity (not Linux)
             return None
 
@@ -109,6 +121,9 @@ class ThreadTuner:
         return self.clock(), busy_seconds(self.cpus, self.stat), self.process_cpu()
 
     def poll(self) -> ThreadChange | None:
+        if self._start_change is not None:
+            change, self._start_change = self._start_change, None
+            return change
         if self.clock() - self._mark[0] < self.window_s:
             return None
         try:
@@ -132,6 +147,37 @@ class ThreadTuner:
         change = ThreadChange(want, round(others, 3), round(t1 - self.start, 3))
         self.changes.append(change)
         return change
+
+
+def others_cores_now(sample_s: float = SAMPLE_S, stat: Path = Path("/proc/stat")) -> float:
+    """The other processes' load on this process's cores, in cores, over the next `sample_s` (it sleeps)."""
+    cpus = os.sched_getaffinity(0)
+    t0, busy0, own0 = time.monotonic(), busy_seconds(cpus, stat), time.process_time()
+    time.sleep(sample_s)
+    t1, busy1, own1 = time.monotonic(), busy_seconds(cpus, stat), time.process_time()
+    return max(0.0, (busy1 - busy0) - (own1 - own0)) / max(t1 - t0, 1e-9)
+
+
+def free_threads(max_threads: int, sample_s: float = SAMPLE_S, stat: Path = Path("/proc/stat")) -> int:
+    """The thread count the other processes' load now leaves free, at most `max_threads`."""
+    cpus = len(os.sched_getaffinity(0))
+    return threads_for(cpus, others_cores_now(sample_s, stat), max_threads, cpu_quota_cores())
+
+
+@contextlib.contextmanager
+def phase_threads(enabled: bool) -> Iterator[int]:
+    """For a pass without a tuner: torch's thread count set once, to what the load as it starts leaves free
+    (when `enabled` and the machine can be read); afterwards it is what it was before. Yields the count."""
+    before = torch.get_num_threads()
+    if enabled:
+        try:
+            torch.set_num_threads(free_threads(before))
+        except (OSError, ValueError, AttributeError):  # no /proc/stat or sched_getaffinity: the count stays
+            pass
+    try:
+        yield torch.get_num_threads()
+    finally:
+        torch.set_num_threads(before)
 
 
 def use_threads(threads: int) -> bool:

@@ -13,7 +13,8 @@ from edge_omen.train import ClipDataset, TrainConfig, build_model, train
 from edge_omen.train import threads as threads_mod
 from edge_omen.train.cpu_quota import cpu_quota_cores
 from edge_omen.train.loop import _Clock
-from edge_omen.train.threads import ThreadTuner, adaptive_threads, busy_seconds, threads_for, use_threads
+from edge_omen.train.threads import (ThreadTuner, adaptive_threads, busy_seconds, phase_threads, threads_for,
+                                     use_threads)
 
 TINY = preset("tiny")
 HOG = "import time\nt = time.monotonic()\nwhile time.monotonic() - t < 60: pass\n"
@@ -49,9 +50,10 @@ class _Machine:
         self.own += own_cores * seconds
         _stat(self.path, self.ticks)
 
-    def tuner(self, window_s=5.0):
+    def tuner(self, window_s=5.0, others_cores=None):
         return ThreadTuner(2, window_s, cpus={0, 1}, stat=self.path, clock=lambda: self.t,
-                           process_cpu=lambda: self.own, set_threads=self.calls.append, quota=lambda: None)
+                           process_cpu=lambda: self.own, set_threads=self.calls.append, quota=lambda: None,
+                           others_cores=others_cores)
 
 
 def test_the_tuner_drops_to_one_thread_beside_a_busy_process_and_comes_back(tmp_path):
@@ -72,6 +74,21 @@ def test_the_tuner_drops_to_one_thread_beside_a_busy_process_and_comes_back(tmp_
     assert tuner.poll() is None
     m.run(5.0, 1.0, 0.05)
     assert tuner.poll().threads == 2 and m.calls == [2, 1, 2] and len(tuner.changes) == 2
+
+
+def test_a_tuner_started_beside_a_busy_process_starts_at_one_thread_and_reports_it_first(tmp_path):
+    m = _Machine(tmp_path / "stat")
+    tuner = m.tuner(others_cores=1.0)
+    assert m.calls == [1] and tuner.threads == 1
+    first = tuner.poll()  # the start is the first change a training loop hears of (to log it, and to time it)
+    assert first is not None and (first.threads, first.others_cores, first.at_s) == (1, 1.0, 0.0)
+    assert tuner.poll() is None and tuner.changes == [first]
+    m.run(5.0, 1.0, 0.0)  # the load goes away: two windows later it is back at two
+    assert tuner.poll() is None
+    m.run(5.0, 1.0, 0.0)
+    assert tuner.poll().threads == 2 and m.calls == [1, 2]
+    quiet = _Machine(tmp_path / "quiet").tuner(others_cores=0.2)  # the recorder's few percent: every core
+    assert quiet.threads == 2 and quiet.poll() is None and quiet.changes == []
 
 
 def test_one_step_longer_than_two_windows_is_evidence_enough(tmp_path):
@@ -174,12 +191,29 @@ def test_training_beside_a_busy_process_drops_to_one_thread_and_restores_the_cou
     assert torch.get_num_threads() == 2
 
 
+@TWO_CORES
+def test_a_phase_beside_a_busy_process_runs_one_thread_and_restores_the_count():
+    torch.set_num_threads(2)
+    hog = subprocess.Popen([sys.executable, "-c", HOG])
+    try:
+        time.sleep(0.3)  # the hog is up and busy
+        with phase_threads(True) as beside:
+            assert beside == 1 and torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+        with phase_threads(False) as off:  # a fixed count stays fixed
+            assert off == 2
+    finally:
+        hog.kill()
+        hog.wait()
+
+
 def test_the_context_restores_the_count_and_gives_none_when_off():
     torch.set_num_threads(2)
     with adaptive_threads(False) as tuner:
         assert tuner is None
-    with adaptive_threads(True) as tuner:
-        assert tuner is not None and tuner.threads == min(2, len(os.sched_getaffinity(0)))
+    with adaptive_threads(True) as tuner:  # at the count the load as it started left free (another test's, here)
+        assert tuner is not None and tuner.others_cores is not None
+        assert tuner.threads == threads_for(len(os.sched_getaffinity(0)), tuner.others_cores, 2, cpu_quota_cores())
         torch.set_num_threads(1)
     assert torch.get_num_threads() == 2
 
