@@ -4,9 +4,10 @@ Feeds the recorder as fast as it accepts: six cameras of pre-encoded 1600x900 JP
 frame kept) plus 1000 CAN frames and 50 poses per second of drive, all built before the clock starts
 (a source's own cost is not the recorder's; `submit_*` is timed). Reports the sustainable rate as a
 multiple of real time (headroom), CPU seconds per second of drive, drops, and the bytes per second
-written against a plain sequential write of the same number of bytes with the recorder's fsync cadence
-(one per hand-off: HAND_OFFS_PER_FLUSH per flush interval of drive), measured in the same run after it
-(median of three, each after os.sync(); the range is printed too).
+written against a plain sequential write of the same bytes (the recorded files, read back into memory)
+in 1 MiB pieces with the recorder's fsync cadence (one per hand-off: HAND_OFFS_PER_FLUSH per flush
+interval of drive), measured in the same run after it (median of three, each after os.sync(); the range
+is printed too).
 Then times `store ls` and one eviction pass over a 100,000-sequence catalog.
 
     .venv/bin/python bench/recorder.py [--seconds 20]
@@ -115,8 +116,10 @@ def bench_recorder(seconds: int, root: Path, jpegs: list[bytes], compression: st
     cpu = cpu_s() - cpu0
     written = sum(r.bytes for r in store.catalog.sequences())
     fsyncs = round(seconds / rec.s.flush_interval_s * HAND_OFFS_PER_FLUSH)
-    plain = sorted(plain_write_s(root / f"plain-{compression}.bin", written, fsyncs) for _ in range(PLAIN_REPEATS))
+    recorded = b"".join(store.path_of(r).read_bytes() for r in store.catalog.sequences())
+    plain = sorted(plain_write_s(root / f"plain-{compression}.bin", recorded, fsyncs) for _ in range(PLAIN_REPEATS))
     plain_s = statistics.median(plain)
+    del recorded
     s = rec.stats
     return {"compression": compression, "drive_s": seconds, "headroom_x": round(seconds / wall, 2), "cpu_s_per_drive_s": round(cpu / seconds, 3),
             "frames_dropped": s.frames_dropped, "can_dropped": s.can_dropped, "keyframes": s.keyframes,
@@ -130,23 +133,21 @@ def bench_recorder(seconds: int, root: Path, jpegs: list[bytes], compression: st
 PLAIN_REPEATS = 3
 
 
-def plain_write_s(path: Path, nbytes: int, fsyncs: int) -> float:
-    """Seconds to write `nbytes` plainly, in 1 MiB blocks with `fsyncs` evenly spaced fsyncs, as the
+def plain_write_s(path: Path, data: bytes, fsyncs: int) -> float:
+    """Seconds to write `data` plainly, in 1 MiB pieces with `fsyncs` evenly spaced fsyncs, as the
     recorder hands off. os.sync() first: the recorder's (or the last repeat's) dirty pages still being
     written back would otherwise be paid for here, which made one baseline 1569 MB/s and the next 423."""
-    block = os.urandom(1 << 20)
-    per_sync = nbytes // fsyncs
+    view, piece = memoryview(data), 1 << 20
+    starts = range(0, len(data), piece)
+    per_sync = max(1, math.ceil(len(starts) / fsyncs))
     os.sync()
     t0 = time.perf_counter()
     with open(path, "wb") as f:
-        for _ in range(fsyncs):
-            left = per_sync
-            while left > 0:
-                n = min(left, len(block))
-                f.write(block[:n])
-                left -= n
-            f.flush()
-            os.fsync(f.fileno())
+        for i, at in enumerate(starts):
+            f.write(view[at:at + piece])
+            if (i + 1) % per_sync == 0 or i + 1 == len(starts):
+                f.flush()
+                os.fsync(f.fileno())
     took = time.perf_counter() - t0
     path.unlink()
     return took

@@ -157,7 +157,8 @@ def merged(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
                                                         if new["machine"] != old.get("machine") else {})
              for r in new["benches"]}
     rows = [rerun.pop(r["bench"], r) for r in old["benches"]] + list(rerun.values())
-    return old | {"benches": rows, "command": f"{old['command']}; then {new['command']}"}
+    steps = [c for c in old["command"].split("; then ") if c != new["command"]]  # a rerun is said once, last
+    return old | {"benches": rows, "command": "; then ".join([*steps, new["command"]])}
 
 
 def markdown(report: dict[str, object]) -> str:

@@ -15,7 +15,7 @@ it flap (a single step longer than that, as at 2 threads beside a busy core, is 
 Passes without optimiser steps (pseudo-labelling, replay selection, the gate, the trial) have no tuner to
 poll: `phase_threads` sets their count once, from the load over a short sample as they start, and a tuner
 starts at that count too, not at the most. Without it the tiny demo's step beside one busy core (`yes`)
-took 10.5 minutes instead of 15 s: every inference pass and every stage's first windows ran two threads.
+took 10.5 minutes (14 s alone): every inference pass and every stage's first windows ran two threads.
 
 A CPU bandwidth limit on the trainer's cgroup (systemd's CPUQuota=, cpu_quota.py) caps the free cores the
 same way: a quota of 1.5 cores leaves at most 1.5 of them, whatever /proc/stat says.

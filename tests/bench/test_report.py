@@ -63,3 +63,6 @@ def test_merge_replaces_the_rerun_rows_and_says_when_and_where():
         "training with and without a memory budget: peak RSS and step time", "")
     same = report.merged(old, {**new, "machine": machine})
     assert "machine" not in same["benches"][1] and "on AMD" not in report.markdown(same)
+    assert doc["command"] == "bench/report.py; then bench/report.py --only train_memory --merge"
+    again = report.merged(doc, {**new, "date": "2026-12-19 08:00 UTC"})  # the same rerun once more: said once
+    assert again["command"] == doc["command"] and again["benches"][1]["rerun"] == "2026-12-19 08:00 UTC"
