@@ -114,9 +114,9 @@ def bench_recorder(seconds: int, root: Path, jpegs: list[bytes], compression: st
     writer.join()
     wall = time.perf_counter() - wall0
     cpu = cpu_s() - cpu0
-    written = sum(r.bytes for r in store.catalog.sequences())
-    fsyncs = round(seconds / rec.s.flush_interval_s * HAND_OFFS_PER_FLUSH)
     recorded = b"".join(store.path_of(r).read_bytes() for r in store.catalog.sequences())
+    written = len(recorded)
+    fsyncs = round(seconds / rec.s.flush_interval_s * HAND_OFFS_PER_FLUSH)
     plain = sorted(plain_write_s(root / f"plain-{compression}.bin", recorded, fsyncs) for _ in range(PLAIN_REPEATS))
     plain_s = statistics.median(plain)
     del recorded

@@ -130,10 +130,9 @@ class ThreadTuner:
             now = self._sample()
         except (OSError, ValueError):
             return None  # an unreadable sample skips a window; the count stays
-        (t0, busy0, own0), (t1, busy1, own1) = self._mark, now
-        self._mark = now
-        others = max(0.0, (busy1 - busy0) - (own1 - own0)) / max(t1 - t0, 1e-9)
-        self.others_cores = others
+        mark, self._mark = self._mark, now
+        t0, t1 = mark[0], now[0]
+        others = self.others_cores = _others_cores(mark, now)
         want = threads_for(len(self.cpus), others, self.max_threads, self.quota_cores)
         if want == self.threads:
             self._agreed_s = 0.0
@@ -152,9 +151,14 @@ class ThreadTuner:
 def others_cores_now(sample_s: float = SAMPLE_S, stat: Path = Path("/proc/stat")) -> float:
     """The other processes' load on this process's cores, in cores, over the next `sample_s` (it sleeps)."""
     cpus = os.sched_getaffinity(0)
-    t0, busy0, own0 = time.monotonic(), busy_seconds(cpus, stat), time.process_time()
+    start = time.monotonic(), busy_seconds(cpus, stat), time.process_time()
     time.sleep(sample_s)
-    t1, busy1, own1 = time.monotonic(), busy_seconds(cpus, stat), time.process_time()
+    return _others_cores(start, (time.monotonic(), busy_seconds(cpus, stat), time.process_time()))
+
+
+def _others_cores(start: tuple[float, float, float], end: tuple[float, float, float]) -> float:
+    """Cores of load other than this process's between two (clock, busy CPU s of the cores, own CPU s) samples."""
+    (t0, busy0, own0), (t1, busy1, own1) = start, end
     return max(0.0, (busy1 - busy0) - (own1 - own0)) / max(t1 - t0, 1e-9)
 
 
