@@ -254,7 +254,7 @@ def _open(spec: StepSpec, progress: Progress | None, stop: threading.Event | Non
     ids = [m.sequence_id for m in metas.values()]
     if len(set(ids)) != len(ids):
         raise BadInput("two new sequences share a sequence id", "each sequence needs its own id")
-    keyframes = {p: _keyframes(p) for p in new}
+    keyframes = {p: SequenceReader(p).keyframe_count() for p in new}
     if max(keyframes.values()) < spec.clip_length:  # stage 1 trains on them alone: refuse before pseudo-labels
         raise BadInput(f"no new sequence holds a clip of {spec.clip_length} keyframes: stage 1 would have nothing "
                        "to train on", "use longer sequences, or a shorter clip length")
@@ -468,7 +468,7 @@ def _pseudo_label(st: _Step, files: dict[Path, Path]) -> None:
     model = load_checkpoint(st.spec.model)[0]
     with st.state.timed("pseudo_label"), phase_threads(st.spec.adaptive_threads):
         calibrating = st.spec.calibrate_theta and "theta" not in st.state.doc
-        sizes = st.keyframes | ({p: _keyframes(p) for p in st.replay} if calibrating else {})
+        sizes = st.keyframes | ({p: SequenceReader(p).keyframe_count() for p in st.replay} if calibrating else {})
         done, total = 0, max(1, sum(sizes.values()))
 
         def tick() -> None:
@@ -500,10 +500,6 @@ def _thresholds(st: _Step, model: SparseDrive, tick: Callable[[], None]) -> dict
             st.state.doc["theta"] = props.class_thresholds(st.spec.theta, st.old)
         st.state.save()
     return dict(st.state.doc["theta"])
-
-
-def _keyframes(path: Path) -> int:
-    return sum(1 for _ in SequenceReader(path).keyframes(with_images=False, with_gt=False))
 
 
 def _mask_source(spec: StepSpec, path: Path, sequence_id: str, old: tuple[str, ...],

@@ -19,7 +19,7 @@ import os
 import signal
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from .. import durable
 from ..config import Config
@@ -92,6 +92,16 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
     new_classes = tuple(c["name"] for c in manifest["new_classes"])
     work = Path(job.workdir)
     work.mkdir(parents=True, exist_ok=True)
+    progress = _Progress(jobs, job.id)
+
+    def checked(phase: str) -> Callable[[float], None]:
+        """The gate's and the trial's progress, which is also where they stop when told."""
+        def tick(fraction: float) -> None:
+            progress(phase, fraction)
+            if stop.is_set():
+                raise Interrupted(f"stopped during the {phase}; it starts over when the job resumes")
+        return tick
+
     try:
         if job.phase in (None, *STEP_PHASES):
             train = views.select(store, pinned="pack", pin_ref=job.pack_id)
@@ -110,7 +120,6 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
                             memory_budget_mb=cfg.daemon.memory_budget_mb,
                             new_labels=views.label_source(store, labelled) if labelled else None,
                             adaptive_threads=adaptive)
-            progress = _Progress(jobs, job.id)
             result = run_step(spec, progress=progress, stop=stop)
             for ls in result.label_sets:
                 seq = store.get(ls.sequence_id)
@@ -128,7 +137,8 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
         if job.phase == "gate":
             validation = [i.path for i in views.select(store, pinned="validation")]
             with phase_threads(adaptive):
-                g = gate(registry.model_path(active.version), registry.model_path(version), validation, cfg.daemon)
+                g = gate(registry.model_path(active.version), registry.model_path(version), validation, cfg.daemon,
+                         checked("gate"))
             summary["gate"] = g.to_dict()
             if not g.passed:
                 registry.rollback("gate: " + "; ".join(g.reasons), version)
@@ -139,7 +149,8 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
             recent = [i.path for i in views.select(store, source="drive")[-cfg.daemon.trial_sequences:]] or \
                      [i.path for i in views.select(store, source="sim")[-cfg.daemon.trial_sequences:]]
             with phase_threads(adaptive):
-                tr = trial(registry.model_path(active.version), registry.model_path(version), recent, cfg.daemon)
+                tr = trial(registry.model_path(active.version), registry.model_path(version), recent, cfg.daemon,
+                           checked("trial"))
             summary["trial"] = tr.to_dict()
             if not tr.passed:
                 registry.rollback("trial: " + "; ".join(tr.reasons), version)

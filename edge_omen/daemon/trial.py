@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -20,6 +20,7 @@ from ..config import DaemonConfig
 from ..model.checkpoint import load_checkpoint
 from ..model.inference import predict_sequence
 from ..prediction import Prediction
+from ..sequence.reader import SequenceReader
 
 MATCH_M = 2.0
 CONFIDENT = 0.3
@@ -34,16 +35,19 @@ class TrialResult:
     new_ms: float = 0.0
     agreement: float = 1.0
     compared: int = 0  # confident old-class detections of the active model
+    seconds: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
 
 
-def _run(model: Any, paths: list[Path]) -> tuple[list[list[Prediction]], float]:
+def _run(model: Any, paths: list[Path], tick: Callable[[], None]) -> tuple[list[list[Prediction]], float]:
     frames: list[list[Prediction]] = []
     t0 = time.perf_counter()
     for p in paths:
-        frames.extend(preds for _, preds in predict_sequence(model, p))
+        for _, preds in predict_sequence(model, p):
+            frames.append(preds)
+            tick()
     return frames, (time.perf_counter() - t0) * 1000.0 / max(1, len(frames))
 
 
@@ -63,17 +67,29 @@ def agreement(active: list[list[Prediction]], new: list[list[Prediction]], class
     return (hits / total if total else 1.0), total
 
 
-def trial(active: Path, staged: Path, recent: list[Path], cfg: DaemonConfig) -> TrialResult:
+def trial(active: Path, staged: Path, recent: list[Path], cfg: DaemonConfig,
+          progress: Callable[[float], None] | None = None) -> TrialResult:
+    """`progress(fraction)` after each keyframe (it may raise to stop; a stopped trial starts over)."""
+    t0 = time.perf_counter()
     old_model, old_meta, _ = load_checkpoint(active)
     new_model, _, _ = load_checkpoint(staged)
     res = TrialResult(passed=True)
     if not recent:
         res.reasons.append("no recent drives recorded: trial skipped")
         return res
-    _run(old_model, recent[:1])  # warm both up, so the first keyframe's allocations are not timed
-    _run(new_model, recent[:1])
-    a_frames, res.active_ms = _run(old_model, recent)
-    n_frames, res.new_ms = _run(new_model, recent)
+    counts = [SequenceReader(p).keyframe_count() for p in recent]
+    done, total = 0, max(1, 2 * (counts[0] + sum(counts)))
+
+    def tick() -> None:
+        nonlocal done
+        done += 1
+        if progress:
+            progress(min(done / total, 1.0))
+
+    _run(old_model, recent[:1], tick)  # warm both up, so the first keyframe's allocations are not timed
+    _run(new_model, recent[:1], tick)
+    a_frames, res.active_ms = _run(old_model, recent, tick)
+    n_frames, res.new_ms = _run(new_model, recent, tick)
     res.keyframes = len(a_frames)
     res.agreement, res.compared = agreement(a_frames, n_frames, tuple(old_meta.classes))
     if res.new_ms > cfg.trial_max_latency_ratio * res.active_ms:
@@ -86,4 +102,5 @@ def trial(active: Path, staged: Path, recent: list[Path], cfg: DaemonConfig) -> 
                            f"detections (needs {cfg.trial_min_agreement:.0%})")
     if res.compared == 0:
         res.reasons.append("the active model detected no old-class object on the recent drives: agreement not measured")
+    res.seconds = time.perf_counter() - t0
     return res

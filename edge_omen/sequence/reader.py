@@ -100,6 +100,10 @@ class SequenceReader:
 
     # --- keyframes -------------------------------------------------------------------------------
 
+    def keyframe_count(self) -> int:
+        """How many keyframes `keyframes()` will give, from their markers alone (a progress bar's total)."""
+        return sum(1 for _ in self.messages({"/keyframe"}))
+
     def keyframes(self, *, with_images: bool = True, with_gt: bool = True) -> Iterator[Keyframe]:
         """Keyframes in order, each with everything it refers to."""
         cams = self.meta.cameras

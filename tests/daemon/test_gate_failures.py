@@ -8,6 +8,7 @@ import threading
 import pytest
 
 from edge_omen.config import load_config
+from edge_omen.errors import EXIT_INTERRUPTED
 from edge_omen.daemon.jobs import Jobs
 from edge_omen.daemon.registry import Registry
 from edge_omen.cli.status import offline_status as offline_snapshot
@@ -94,3 +95,37 @@ def test_trial_failure_rolls_back(vehicle, tmp_path):
     assert job.state == "failed" and job.result["reason"].startswith("trial: the new model agrees on 0%")
     assert reg.active_version() == seeing.version and reg.slot(staged.version).state == "ROLLED_BACK"
     assert json.loads((cfg.packs.outbox / "ped-1.json").read_text())["trial"]["keyframes"] == 6
+
+
+class StopAfter(threading.Event):
+    """A stop request that arrives after `n` looks at it: in the middle of a pass, deterministically."""
+
+    def __init__(self, n):
+        super().__init__()
+        self.n = n
+
+    def is_set(self):
+        self.n -= 1
+        return self.n < 0 or super().is_set()
+
+
+@pytest.mark.parametrize("phase", ["gate", "trial"])
+def test_a_stop_request_during_the_gate_or_trial_preempts_it_and_the_job_starts_it_over(vehicle, phase):
+    """The vehicle starts to drive mid-gate: the trainer must stop within a keyframe, not run the gate to
+    its end (and be killed at daemon.preempt_timeout_s); resumed, the phase runs again whole."""
+    cfg, store, reg, jobs, job, staged = vehicle
+    if phase == "trial":
+        reg.mark(staged.version, "TRIAL")
+    jobs.update(job.id, phase=phase, model=staged.version, result={"step": {"buffer": []}})
+    assert run_job(cfg, job.id, StopAfter(3)) == EXIT_INTERRUPTED
+    stopped = jobs.get(job.id)
+    assert (stopped.state, stopped.phase, stopped.pid) == ("preempted", phase, None)
+    assert 0 < stopped.progress < 1
+    assert reg.active_version() == "v0001" and reg.slot(staged.version).state == ("STAGED" if phase == "gate" else "TRIAL")
+    assert not (cfg.packs.outbox / "ped-1.json").exists()
+    code = run_job(cfg, job.id, threading.Event())
+    job = jobs.get(job.id)
+    if phase == "gate":  # the tiny new model fails its gate, as above, after the whole of it
+        assert code == 1 and job.result["gate"]["keyframes"] == 6 + 12  # active: the car set; new: car + pedestrian
+    else:  # the relaxed trial of one recorded sequence passes
+        assert code == 0 and job.state == "done" and job.result["trial"]["keyframes"] == 6

@@ -14,3 +14,26 @@ def test_agreement_counts_one_to_one_matches_within_two_metres_of_the_same_class
     # confident old-class detections: 3 cars + 1 pedestrian; matched: only the car at 0 (one-to-one)
     assert (share, n) == (0.25, 4)
     assert agreement([[]], [[P(0, 0)]], ("car",)) == (1.0, 0)
+
+
+def test_the_gate_scores_each_class_as_eval_does_from_one_pass_per_model(tmp_path):
+    """Both old-class scores come from one prediction pass per model; they must be what `evaluate_model`
+    gives for that class alone, and a model against itself loses nothing."""
+    from edge_omen.config import load_config
+    from edge_omen.daemon.gate import gate
+    from edge_omen.model import shipped
+    from edge_omen.model.checkpoint import load_checkpoint
+    from edge_omen.sim.generate import DatasetSpec, generate_dataset
+    from edge_omen.sim.rig import preset
+    from edge_omen.train.evaluation import evaluate_model
+
+    paths = [s.path for s in generate_dataset(DatasetSpec(tmp_path / "val", 2, 51, preset("surround"),
+                                                          classes=("car",), keyframes=6))]
+    model = shipped.base_model_path()
+    fractions = []
+    g = gate(model, model, paths, load_config(env={}, overrides=[]).daemon, fractions.append)
+    expected = evaluate_model(load_checkpoint(model)[0], paths, classes=["car"]).summary()["car"]["mAP_f"]
+    assert expected > 0.1  # a score that could differ, not two zeros
+    assert g.passed and g.old == {"car": {"before": expected, "after": expected}} and g.fpp == 0.0
+    assert g.keyframes == 2 * 12 and len(fractions) == 24  # 2 models x 2 sequences x 6 keyframes
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
