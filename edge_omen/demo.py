@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 
@@ -33,6 +33,9 @@ from . import durable
 from .config import load_config
 from .errors import EdgeOmenError, Unavailable
 from .viz.picture import write_picture
+
+if TYPE_CHECKING:
+    from .daemon.jobs import Job
 
 log = logging.getLogger("edge_omen.demo")
 
@@ -145,6 +148,16 @@ def _wait(what: str, cond: Callable[[], bool], timeout_s: float, tick: Callable[
     raise Unavailable(f"the demo timed out waiting for {what} after {timeout_s:g} s")
 
 
+def drove_off(job: Job, size: DemoSize, workdir: Path) -> str | None:
+    """Why waiting for the step is over, when it is: the scenario parks once, so a step the next drive
+    preempted would wait for ever."""
+    if job.state != "preempted":
+        return None
+    return (f"the vehicle drove off after its {size.parked_s / 60:g}-minute parked spell with the step still at "
+            f"{job.phase} {job.progress:.0%} (this machine is slower than the demo's size allows); the job resumes "
+            f"when the vehicle parks: `edge-omen --config {workdir / 'vehicle.toml'} jobs show {job.id}`")
+
+
 def run_demo(workdir: Path, size: DemoSize, say: Callable[[str], None] = print,
              base_model: Path | None = None, segmenter: Path | None = None) -> dict[str, Any]:
     from .continual.step import StepSpec, choose_buffer, run_step
@@ -245,7 +258,7 @@ def run_demo(workdir: Path, size: DemoSize, say: Callable[[str], None] = print,
             return now
 
         _wait("the step", lambda: daemon.jobs.all()[0].state in ("done", "failed"), size.stall_s,
-              progress=step_progress)
+              failed=lambda: drove_off(daemon.jobs.all()[0], size, workdir), progress=step_progress)
         job = daemon.jobs.all()[0]
         vehicle.next_segment()  # and the vehicle drives off again
         _wait("the next drive", lambda: daemon.session.vehicle_state is not None

@@ -103,3 +103,15 @@ def test_the_step_is_waited_for_while_it_moves_and_given_up_when_it_stalls():
         _wait("a stuck step", lambda: False, 0.1, progress=lambda: "stage2 35%", interval_s=0.01)
     with pytest.raises(Unavailable, match="timed out waiting for provisioning"):
         _wait("provisioning", lambda: False, 0.05, interval_s=0.01)
+
+
+def test_a_step_the_next_drive_preempted_ends_the_wait_with_what_to_do(tmp_path):
+    """The demo's vehicle parks once: waiting on a preempted step would only end at stall_s, unexplained."""
+    from edge_omen.daemon.jobs import Job
+    from edge_omen.demo import drove_off
+
+    job = Job(3, "pedestrian-1", "running", "stage1", 0.4, 1, 123, "", None, 0, 0, None)
+    assert drove_off(job, SIZES["full"], tmp_path) is None
+    why = drove_off(Job(**{**job.__dict__, "state": "preempted", "pid": None}), SIZES["full"], tmp_path)
+    assert why.startswith("the vehicle drove off after its 600-minute parked spell with the step still at stage1 40%")
+    assert why.endswith(f"`edge-omen --config {tmp_path / 'vehicle.toml'} jobs show 3`")
