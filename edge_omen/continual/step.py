@@ -225,7 +225,21 @@ class _Step:
     report: Progress
     stop: threading.Event | None
 
-    def check_stop(self, phase: str) -> None:
+    between: Callable[[], None] = lambda: None  # the running phase's thread count follows the load
+
+    @contextmanager
+    def phase(self, name: str) -> Iterator[None]:
+        """An inference phase: timed into the state, with its own thread tuner (train/threads.py)."""
+        with self.state.timed(name), phase_threads(self.spec.adaptive_threads, name) as between:
+            self.between = between
+            try:
+                yield
+            finally:
+                self.between = lambda: None
+
+    def between_keyframes(self, phase: str) -> None:
+        """Where an inference phase may change its thread count, and stops when told."""
+        self.between()
         if self.stop is not None and self.stop.is_set():
             raise Interrupted(f"stopped during {phase}; finished work is kept in {self.work}",
                               "run the same step again to continue")
@@ -415,10 +429,10 @@ def _buffer(st: _Step, label_sets: dict[Path, LabelSet]) -> list[BufferEntry]:
         return []
     path = st.work / "buffer.json"
     if not st.state.done("replay_selection"):
-        with st.state.timed("replay_selection"), phase_threads(st.spec.adaptive_threads):
+        with st.phase("replay_selection"):
             choices = choose_buffer(st.work / "model.pt", st.replay + st.new, _label_source(st, label_sets), st.classes,
                                     st.spec.new_classes, st.spec.replay_size, st.method.replay, st.spec.seed,
-                                    lambda f: st.report("replay_selection", f), lambda: st.check_stop("replay selection"))
+                                    lambda f: st.report("replay_selection", f), lambda: st.between_keyframes("replay selection"))
             new_set = {p.resolve() for p in st.new}
             entries = [BufferEntry(Path(c.sequence), c.sequence_id, c.cls, c.score,
                                    tuple(st.spec.new_classes) if Path(c.sequence).resolve() in new_set else (), None,
@@ -466,7 +480,7 @@ def _merge(given: Any, pseudo: Any) -> dict[int, tuple[Any, ...]]:
 
 def _pseudo_label(st: _Step, files: dict[Path, Path]) -> None:
     model = load_checkpoint(st.spec.model)[0]
-    with st.state.timed("pseudo_label"), phase_threads(st.spec.adaptive_threads):
+    with st.phase("pseudo_label"):
         calibrating = st.spec.calibrate_theta and "theta" not in st.state.doc
         sizes = st.keyframes | ({p: SequenceReader(p).keyframe_count() for p in st.replay} if calibrating else {})
         done, total = 0, max(1, sum(sizes.values()))
@@ -475,7 +489,7 @@ def _pseudo_label(st: _Step, files: dict[Path, Path]) -> None:
             nonlocal done
             done += 1
             st.report("pseudo_label", min(done / total, 1.0))
-            st.check_stop("pseudo-labelling")
+            st.between_keyframes("pseudo-labelling")
 
         thetas = _thresholds(st, model, tick)
         for p in st.new:
@@ -526,7 +540,7 @@ def _mask_source(spec: StepSpec, path: Path, sequence_id: str, old: tuple[str, .
 def _filter(st: _Step, prop_files: dict[Path, Path], label_files: dict[Path, Path]) -> None:
     spec, method = st.spec, st.method
     cache: dict[str, Any] = {}
-    with st.state.timed("filter"), phase_threads(st.spec.adaptive_threads):
+    with st.phase("filter"):
         for n, p in enumerate(st.new):
             if label_files[p].exists():
                 continue
@@ -550,7 +564,7 @@ def _filter(st: _Step, prop_files: dict[Path, Path], label_files: dict[Path, Pat
                                            "rerun in a new work directory")
                         yield fp.proposals, source(kf) if fp.proposals else {}, kf.cameras  # no proposal: no masks needed
                         st.report("filter", min((n + (k + 1) / len(sp.frames)) / len(st.new), 1.0))
-                        st.check_stop("filtering")
+                        st.between_keyframes("filtering")
 
                 votes = list(filter_sequence(stream()))
                 if len(votes) != len(sp.frames):

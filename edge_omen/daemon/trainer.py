@@ -94,10 +94,12 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
     work.mkdir(parents=True, exist_ok=True)
     progress = _Progress(jobs, job.id)
 
-    def checked(phase: str) -> Callable[[float], None]:
-        """The gate's and the trial's progress, which is also where they stop when told."""
+    def checked(phase: str, between: Callable[[], None]) -> Callable[[float], None]:
+        """The gate's and the trial's progress, which is also where they stop when told (and where the
+        gate's thread count follows the load)."""
         def tick(fraction: float) -> None:
             progress(phase, fraction)
+            between()
             if stop.is_set():
                 raise Interrupted(f"stopped during the {phase}; it starts over when the job resumes")
         return tick
@@ -136,9 +138,9 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
         summary = dict(job.result or {})
         if job.phase == "gate":
             validation = [i.path for i in views.select(store, pinned="validation")]
-            with phase_threads(adaptive):
+            with phase_threads(adaptive, "gate") as between:
                 g = gate(registry.model_path(active.version), registry.model_path(version), validation, cfg.daemon,
-                         checked("gate"))
+                         checked("gate", between))
             summary["gate"] = g.to_dict()
             if not g.passed:
                 registry.rollback("gate: " + "; ".join(g.reasons), version)
@@ -148,9 +150,9 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
         if job.phase == "trial":
             recent = [i.path for i in views.select(store, source="drive")[-cfg.daemon.trial_sequences:]] or \
                      [i.path for i in views.select(store, source="sim")[-cfg.daemon.trial_sequences:]]
-            with phase_threads(adaptive):
+            with phase_threads(adaptive, "trial"):  # one count all through: both models' latencies compare fairly
                 tr = trial(registry.model_path(active.version), registry.model_path(version), recent, cfg.daemon,
-                           checked("trial"))
+                           checked("trial", lambda: None))
             summary["trial"] = tr.to_dict()
             if not tr.passed:
                 registry.rollback("trial: " + "; ".join(tr.reasons), version)

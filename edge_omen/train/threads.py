@@ -12,9 +12,9 @@ others' load; the count is the number of cores it leaves at least 65 % free (one
 at most), changed once readings covering two windows in a row ask for it, so a short burst does not make
 it flap (a single step longer than that, as at 2 threads beside a busy core, is evidence enough).
 
-Passes without optimiser steps (pseudo-labelling, replay selection, the gate, the trial) have no tuner to
-poll: `phase_threads` sets their count once, from the load over a short sample as they start, and a tuner
-starts at that count too, not at the most. Without it the tiny demo's step beside one busy core (`yes`)
+A tuner starts at the count the load over a short sample leaves free, not at the most; passes without
+optimiser steps (pseudo-labelling, the filter, replay selection, the gate) poll one between keyframes
+(`phase_threads`; the trial keeps its start count, so its two models' latencies compare fairly). Without the start reading the tiny demo's step beside one busy core (`yes`)
 took 10.5 minutes (14 s alone): every inference pass and every stage's first windows ran two threads.
 
 A CPU bandwidth limit on the trainer's cgroup (systemd's CPUQuota=, cpu_quota.py) caps the free cores the
@@ -27,6 +27,7 @@ repeatable; runs that must be (tests of exact resume, recipes measured in CPU mi
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 import os
 import time
@@ -38,6 +39,8 @@ from typing import Callable
 import torch
 
 from .cpu_quota import cpu_quota_cores
+
+log = logging.getLogger("edge_omen.threads")
 
 FREE_FRACTION = 0.65  # a core counts as free when at least this share of it is idle (the measured crossover)
 WINDOW_S = 5.0
@@ -162,28 +165,6 @@ def _others_cores(start: tuple[float, float, float], end: tuple[float, float, fl
     return max(0.0, (busy1 - busy0) - (own1 - own0)) / max(t1 - t0, 1e-9)
 
 
-def free_threads(max_threads: int, sample_s: float = SAMPLE_S, stat: Path = Path("/proc/stat")) -> int:
-    """The thread count the other processes' load now leaves free, at most `max_threads`."""
-    cpus = len(os.sched_getaffinity(0))
-    return threads_for(cpus, others_cores_now(sample_s, stat), max_threads, cpu_quota_cores())
-
-
-@contextlib.contextmanager
-def phase_threads(enabled: bool) -> Iterator[int]:
-    """For a pass without a tuner: torch's thread count set once, to what the load as it starts leaves free
-    (when `enabled` and the machine can be read); afterwards it is what it was before. Yields the count."""
-    before = torch.get_num_threads()
-    if enabled:
-        try:
-            torch.set_num_threads(free_threads(before))
-        except (OSError, ValueError, AttributeError):  # no /proc/stat or sched_getaffinity: the count stays
-            pass
-    try:
-        yield torch.get_num_threads()
-    finally:
-        torch.set_num_threads(before)
-
-
 def use_threads(threads: int) -> bool:
     """Set torch's thread count to `threads`, or for 0 to every core this process may use (its affinity
     mask, capped by its cgroup's CPU quota); True for 0, when training should then follow the free cores
@@ -204,3 +185,18 @@ def adaptive_threads(enabled: bool) -> Iterator[ThreadTuner | None]:
     finally:
         if tuner is not None:
             torch.set_num_threads(before)
+
+
+@contextlib.contextmanager
+def phase_threads(enabled: bool, phase: str) -> Iterator[Callable[[], None]]:
+    """For a pass without optimiser steps: a tuner as training has (when `enabled` and the machine can be
+    read), starting at the count the load as it starts leaves free. Yields `between()`, which the pass
+    calls between its units of work (keyframes) in place of an optimiser step's poll; afterwards the
+    count is what it was before."""
+    with adaptive_threads(enabled) as tuner:
+        def between() -> None:
+            if tuner is not None and (change := tuner.poll()) is not None:
+                log.info("event=threads phase=%s threads=%d others_cores=%.2f at_s=%.1f", phase, change.threads,
+                         change.others_cores, change.at_s)
+
+        yield between

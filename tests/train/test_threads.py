@@ -192,19 +192,30 @@ def test_training_beside_a_busy_process_drops_to_one_thread_and_restores_the_cou
 
 
 @TWO_CORES
-def test_a_phase_beside_a_busy_process_runs_one_thread_and_restores_the_count():
+def test_a_phase_follows_load_that_arrives_after_it_started_and_restores_the_count(monkeypatch, caplog):
+    """An inference pass started alone runs two threads; a busy process arriving mid-pass takes it to one
+    between two keyframes (`between()`), as an optimiser step's poll would; afterwards the count is back."""
+    monkeypatch.setattr(threads_mod, "WINDOW_S", 0.25)
     torch.set_num_threads(2)
-    hog = subprocess.Popen([sys.executable, "-c", HOG])
-    try:
-        time.sleep(0.3)  # the hog is up and busy
-        with phase_threads(True) as beside:
-            assert beside == 1 and torch.get_num_threads() == 1
+    x = torch.randn(256, 256)
+    with caplog.at_level("INFO", logger="edge_omen.threads"), phase_threads(True, "pseudo_label") as between:
+        started = torch.get_num_threads()
+        hog = subprocess.Popen([sys.executable, "-c", HOG])
+        try:
+            deadline = time.monotonic() + 10
+            while torch.get_num_threads() == 2 and time.monotonic() < deadline:
+                for _ in range(20):  # a "keyframe" of work
+                    x = torch.tanh(x @ x)
+                between()
+            during = torch.get_num_threads()
+        finally:
+            hog.kill()
+            hog.wait()
+    assert (started, during, torch.get_num_threads()) == (2, 1, 2)
+    assert any("event=threads phase=pseudo_label threads=1" in r.getMessage() for r in caplog.records)
+    with phase_threads(False, "gate") as between:  # a fixed count stays fixed
+        between()
         assert torch.get_num_threads() == 2
-        with phase_threads(False) as off:  # a fixed count stays fixed
-            assert off == 2
-    finally:
-        hog.kill()
-        hog.wait()
 
 
 def test_the_context_restores_the_count_and_gives_none_when_off():
