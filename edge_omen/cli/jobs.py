@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+from typing import Any
 
 from ..config import load_config
 from .output import add_json_flag, emit, table
@@ -53,8 +54,51 @@ def cmd_show(args: argparse.Namespace) -> int:
     store, jobs = _jobs(args)
     with store:
         d = dataclasses.asdict(jobs.get(args.job))
-    emit(args, d, lambda d: "\n".join(f"{k}: {v}" for k, v in d.items()))
+    emit(args, d, job_text)
     return 0
+
+
+def job_text(d: dict[str, Any]) -> str:
+    """One job for a person: where it is, what each phase cost, what the filter, the gate and the trial
+    found (`--json` gives every field as stored)."""
+    import time
+
+    r = d.get("result") or {}
+    step, gate, trial = r.get("step") or {}, r.get("gate"), r.get("trial")
+    when = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(d["updated_ns"] / 1e9))
+    lines = [f"job {d['id']} for pack {d['pack_id']}: {d['state']}"
+             + (f" at {d['phase']} {d['progress']:.0%}" if d["state"] not in ("done", "failed", "cancelled") and d["phase"]
+                else "") + (f", model {d['model']}" if d["model"] else ""),
+             f"attempts {d['attempts']}; last change {when}; work directory {d['workdir']}"]
+    if r.get("reason"):
+        lines.append(f"reason: {r['reason']}")
+    seconds = {**(step.get("phase_seconds") or {}), **{k: v["seconds"] for k, v in (("gate", gate), ("trial", trial))
+                                                      if v and "seconds" in v}}
+    if seconds:
+        lines += ["", table([[k, f"{v:.1f}"] for k, v in seconds.items()], ["phase", "seconds"])]
+    if step.get("peak_rss_mb"):
+        lines.append(f"peak RSS of the step: {step['peak_rss_mb']:.0f} MB")
+    if step.get("filter"):
+        keys = list(next(iter(step["filter"].values())))
+        lines += ["", "pseudo-labels of the old classes (the filter):",
+                  table([[c, *(v.get(k, 0) for k in keys)] for c, v in step["filter"].items()], ["class", *keys])]
+    if gate:
+        lines += ["", f"gate: {'passed' if gate['passed'] else 'failed'}, old classes lost {gate['fpp']:.1f} points"
+                  " of mAP_f on the held-out validation sets"]
+        rows = [[c, f"{v['before']:.3f}", f"{v['after']:.3f}"] for c, v in gate["old"].items()]
+        rows += [[f"{c} (new)", "-", f"{v:.3f}"] for c, v in gate["new"].items()]
+        if rows:
+            lines.append(table(rows, ["class", "mAP_f before", "mAP_f after"]))
+        lines += [f"  - {why}" for why in gate["reasons"]]
+    if trial:
+        lines += ["", f"trial: {'passed' if trial['passed'] else 'failed'} on {trial['keyframes']} recent keyframes",
+                  f"  {trial['new_ms']:.0f} ms per keyframe against the active model's {trial['active_ms']:.0f}; "
+                  f"agrees on {trial['agreement']:.0%} of its {trial['compared']} confident old-class detections"]
+        lines += [f"  - {why}" for why in trial["reasons"]]
+    if step.get("buffer"):
+        new = sum(1 for b in step["buffer"] if b.get("origin") == "new")
+        lines += ["", f"replay buffer chosen: {len(step['buffer'])} sequences, {new} of them from this pack"]
+    return "\n".join(lines)
 
 
 def cmd_cancel(args: argparse.Namespace) -> int:

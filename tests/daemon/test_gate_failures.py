@@ -2,6 +2,7 @@
 reason is in the job, the registry, the status and the outbox. The step itself is not rerun: the job
 is set at the gate (or trial) with a staged model, as a trainer restarted at that phase finds it."""
 
+import dataclasses
 import json
 import threading
 
@@ -11,6 +12,7 @@ from edge_omen.config import load_config
 from edge_omen.errors import EXIT_INTERRUPTED
 from edge_omen.daemon.jobs import Jobs
 from edge_omen.daemon.registry import Registry
+from edge_omen.cli.jobs import job_text
 from edge_omen.cli.status import offline_status as offline_snapshot
 from edge_omen.daemon.trainer import run_job
 from edge_omen.sim.generate import DatasetSpec, generate_dataset
@@ -58,6 +60,14 @@ def test_gate_failure_rolls_back(vehicle):
     snap = offline_snapshot(cfg)
     assert snap["model"]["version"] == "v0001" and snap["last_job"]["state"] == "failed"
     assert snap["last_job"]["reason"].startswith("gate:")
+    # and an operator reads it without parsing a dict: the reason, the gate's table, its seconds
+    shown = job_text(dataclasses.asdict(job))
+    g = job.result["gate"]
+    assert shown.startswith(f"job {job.id} for pack ped-1: failed, model {staged.version}\n")
+    assert f"reason: {job.result['reason']}" in shown and "gate: failed" in shown
+    assert f"car               {g['old']['car']['before']:.3f}         {g['old']['car']['after']:.3f}" in shown
+    assert f"pedestrian (new)  -             {g['new']['pedestrian']:.3f}" in shown
+    assert f"gate   {g['seconds']:.1f}" in shown and "trial" not in shown
 
 
 def _biased(path, classes, bias):
@@ -95,6 +105,10 @@ def test_trial_failure_rolls_back(vehicle, tmp_path):
     assert job.state == "failed" and job.result["reason"].startswith("trial: the new model agrees on 0%")
     assert reg.active_version() == seeing.version and reg.slot(staged.version).state == "ROLLED_BACK"
     assert json.loads((cfg.packs.outbox / "ped-1.json").read_text())["trial"]["keyframes"] == 6
+    tr = job.result["trial"]
+    shown = job_text(dataclasses.asdict(job))
+    assert "trial: failed on 6 recent keyframes\n" in shown and f"agrees on 0% of its {tr['compared']} confident" in shown
+    assert f"  - {tr['reasons'][0]}" in shown and "gate:" not in shown
 
 
 class StopAfter(threading.Event):
