@@ -95,8 +95,8 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
     progress = _Progress(jobs, job.id)
 
     def checked(phase: str, between: Callable[[], None]) -> Callable[[float], None]:
-        """The gate's and the trial's progress, which is also where they stop when told (and where the
-        gate's thread count follows the load)."""
+        """The gate's and the trial's progress, which is also where their thread count follows the load
+        and where they stop when told."""
         def tick(fraction: float) -> None:
             progress(phase, fraction)
             between()
@@ -150,9 +150,9 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
         if job.phase == "trial":
             recent = [i.path for i in views.select(store, source="drive")[-cfg.daemon.trial_sequences:]] or \
                      [i.path for i in views.select(store, source="sim")[-cfg.daemon.trial_sequences:]]
-            with phase_threads(adaptive, "trial"):  # one count all through: both models' latencies compare fairly
+            with phase_threads(adaptive, "trial") as between:
                 tr = trial(registry.model_path(active.version), registry.model_path(version), recent, cfg.daemon,
-                           checked("trial", lambda: None))
+                           checked("trial", between))
             summary["trial"] = tr.to_dict()
             if not tr.passed:
                 registry.rollback("trial: " + "; ".join(tr.reasons), version)

@@ -1,9 +1,9 @@
 """The trial: the new model rides along in shadow on recent drives before it is committed.
 
-No labels are needed: both models run over the same recorded keyframes; the new one must be about as
-fast (`trial_max_latency_ratio`) and must still see the old classes where the active model sees them
-(`trial_min_agreement`: the share of the active model's confident old-class detections the new model
-matches within 2 m with the same class) — a label-free check of forgetting on this vehicle's roads.
+No labels are needed: both models run over the same recorded keyframes, in turn; the new one must be
+about as fast (`trial_max_latency_ratio`) and must still see the old classes where the active model sees
+them (`trial_min_agreement`: the share of the active model's confident old-class detections the new
+model matches within 2 m with the same class) — a label-free check of forgetting on this vehicle's roads.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from scipy.optimize import linear_sum_assignment
 
 from ..config import DaemonConfig
 from ..model.checkpoint import load_checkpoint
-from ..model.inference import predict_sequence
+from ..model.inference import Tracker
 from ..prediction import Prediction
 from ..sequence.reader import SequenceReader
 
@@ -31,7 +31,7 @@ class TrialResult:
     passed: bool
     reasons: list[str] = field(default_factory=list)
     keyframes: int = 0
-    active_ms: float = 0.0  # mean inference time per keyframe
+    active_ms: float = 0.0  # mean inference time per keyframe (each sequence's first one not counted)
     new_ms: float = 0.0
     agreement: float = 1.0
     compared: int = 0  # confident old-class detections of the active model
@@ -41,14 +41,30 @@ class TrialResult:
         return dict(self.__dict__)
 
 
-def _run(model: Any, paths: list[Path], tick: Callable[[], None]) -> tuple[list[list[Prediction]], float]:
-    frames: list[list[Prediction]] = []
-    t0 = time.perf_counter()
+def _ride_along(old: Any, new: Any, paths: list[Path], tick: Callable[[], None]
+                ) -> tuple[list[list[Prediction]], list[list[Prediction]], float, float]:
+    """Both models over the same keyframes, one keyframe each in turn, so a change of the machine's load
+    or thread count during the trial falls on both alike. -> (active's, new's detections per keyframe,
+    their mean ms per keyframe; the first keyframe of each sequence, where a tracker starts, not timed)."""
+    a_frames: list[list[Prediction]] = []
+    n_frames: list[list[Prediction]] = []
+    spent = [0.0, 0.0]
+    timed = 0
     for p in paths:
-        for _, preds in predict_sequence(model, p):
-            frames.append(preds)
+        reader = SequenceReader(p)
+        trackers = [Tracker(m, tuple(reader.meta.cameras)) for m in (old, new)]
+        for k, kf in enumerate(reader.keyframes(with_gt=False)):
+            out: list[list[Prediction]] = [[], []]
+            for i in ((0, 1) if k % 2 == 0 else (1, 0)):  # who goes first alternates: the first wakes the threads
+                t0 = time.perf_counter()
+                out[i] = trackers[i].step(kf, str(p))[0]
+                if k:
+                    spent[i] += time.perf_counter() - t0
+            a_frames.append(out[0])
+            n_frames.append(out[1])
+            timed += k > 0
             tick()
-    return frames, (time.perf_counter() - t0) * 1000.0 / max(1, len(frames))
+    return a_frames, n_frames, spent[0] * 1000.0 / max(1, timed), spent[1] * 1000.0 / max(1, timed)
 
 
 def agreement(active: list[list[Prediction]], new: list[list[Prediction]], classes: tuple[str, ...]) -> tuple[float, int]:
@@ -77,8 +93,7 @@ def trial(active: Path, staged: Path, recent: list[Path], cfg: DaemonConfig,
     if not recent:
         res.reasons.append("no recent drives recorded: trial skipped")
         return res
-    counts = [SequenceReader(p).keyframe_count() for p in recent]
-    done, total = 0, max(1, 2 * (counts[0] + sum(counts)))
+    done, total = 0, max(1, sum(SequenceReader(p).keyframe_count() for p in recent))
 
     def tick() -> None:
         nonlocal done
@@ -86,10 +101,7 @@ def trial(active: Path, staged: Path, recent: list[Path], cfg: DaemonConfig,
         if progress:
             progress(min(done / total, 1.0))
 
-    _run(old_model, recent[:1], tick)  # warm both up, so the first keyframe's allocations are not timed
-    _run(new_model, recent[:1], tick)
-    a_frames, res.active_ms = _run(old_model, recent, tick)
-    n_frames, res.new_ms = _run(new_model, recent, tick)
+    a_frames, n_frames, res.active_ms, res.new_ms = _ride_along(old_model, new_model, recent, tick)
     res.keyframes = len(a_frames)
     res.agreement, res.compared = agreement(a_frames, n_frames, tuple(old_meta.classes))
     if res.new_ms > cfg.trial_max_latency_ratio * res.active_ms:

@@ -37,3 +37,33 @@ def test_the_gate_scores_each_class_as_eval_does_from_one_pass_per_model(tmp_pat
     assert g.passed and g.old == {"car": {"before": expected, "after": expected}} and g.fpp == 0.0
     assert g.keyframes == 2 * 12 and len(fractions) == 24  # 2 models x 2 sequences x 6 keyframes
     assert fractions == sorted(fractions) and fractions[-1] == 1.0
+
+
+def test_the_trial_times_both_models_alike_when_the_machine_slows_down_halfway(tmp_path, monkeypatch):
+    """Two equally fast models and a machine that turns three times slower halfway through the trial
+    (another process starts): run one after the other, the second would look three times slower;
+    ridden along in turn, keyframe by keyframe, they compare as equal."""
+    import time
+
+    from edge_omen.daemon import trial as trial_mod
+    from edge_omen.sim.generate import DatasetSpec, generate_dataset
+    from edge_omen.sim.rig import preset
+
+    paths = [s.path for s in generate_dataset(DatasetSpec(tmp_path / "recent", 2, 53, preset("tiny"), keyframes=6))]
+    calls = []
+
+    class SlowingDown:
+        def __init__(self, model, cameras):
+            self.model = model
+
+        def step(self, kf, where=""):
+            calls.append(self.model)
+            time.sleep(0.004 if len(calls) <= 12 else 0.012)
+            return [P(0, 0)], None
+
+    monkeypatch.setattr(trial_mod, "Tracker", SlowingDown)
+    ticks = []
+    active, new, active_ms, new_ms = trial_mod._ride_along("active", "new", paths, lambda: ticks.append(1))
+    assert len(active) == len(new) == len(ticks) == 12 and calls[:4] == ["active", "new", "new", "active"]
+    assert 0.75 < new_ms / active_ms < 1.33, (active_ms, new_ms)
+    assert active_ms > 4.0  # each sequence's first keyframe (a tracker's start) is left out, the rest timed
