@@ -196,6 +196,7 @@ def test_a_phase_follows_load_that_arrives_after_it_started_and_restores_the_cou
     """An inference pass started alone runs two threads; a busy process arriving mid-pass takes it to one
     between two keyframes (`between()`), as an optimiser step's poll would; afterwards the count is back."""
     monkeypatch.setattr(threads_mod, "WINDOW_S", 0.25)
+    monkeypatch.setattr(threads_mod, "others_cores_now", lambda **kw: 0.0)  # it starts alone, whatever else runs
     torch.set_num_threads(2)
     x = torch.randn(256, 256)
     with caplog.at_level("INFO", logger="edge_omen.threads"), phase_threads(True, "pseudo_label") as between:
