@@ -22,10 +22,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from .. import durable
-from ..errors import BadInput, InputMissing
+from ..errors import BadInput, InputMissing, VerificationError
 from ..store.store import file_sha256
 
 log = logging.getLogger("edge_omen.registry")
@@ -60,9 +60,20 @@ class Registry:
 
     # --- reading ---------------------------------------------------------------------------------
 
-    def slots(self) -> list[Slot]:
-        return [self.slot(p.name) for p in sorted(self.root.glob("v[0-9]*")) if (p / META_FILE).exists()
-                and not p.name.endswith(durable.TEMP_SUFFIX)]
+    def slots(self, readable_only: bool = False) -> list[Slot]:
+        """Every version, oldest first. readable_only: skip (and log) a version whose meta.json is damaged,
+        where one bad slot must not stop a rollback to another."""
+        out = []
+        for p in sorted(self.root.glob("v[0-9]*")):
+            if not (p / META_FILE).exists() or p.name.endswith(durable.TEMP_SUFFIX):
+                continue
+            try:
+                out.append(self.slot(p.name))
+            except BadInput as e:
+                if not readable_only:
+                    raise
+                log.error("event=model_slot_unreadable version=%s error=%s", p.name, e)
+        return out
 
     def slot(self, version: str) -> Slot:
         path = self.root / version / META_FILE
@@ -71,10 +82,21 @@ class Registry:
         except FileNotFoundError:
             raise InputMissing(version, "model version", "`edge-omen model ls` lists them") from None
         except ValueError as e:
-            raise BadInput(f"{path} is not valid JSON: {e}") from None
-        d["classes"] = tuple(d["classes"])
-        d["history"] = tuple(tuple(h) for h in d.get("history", ()))
-        return Slot(**d)
+            raise BadInput(f"{path} is not valid JSON: {e}", _REPAIR) from None
+        except OSError as e:
+            raise BadInput(f"{path} cannot be read: {e.strerror}", _REPAIR) from None
+        return _from_json(d, path)
+
+    def problem(self, version: str) -> str | None:
+        """Why `version`'s model must not be made active (its file missing, or not the bytes it was staged
+        with), or None. The driving stack loads whatever `active` points at: nothing unchecked goes there."""
+        path = self.model_path(version)
+        if not path.is_file():
+            return f"{path} is missing"
+        expected, actual = self.slot(version).sha256, file_sha256(path)
+        if actual != expected:
+            return f"{path} is not the file staged as {version} (SHA-256 {actual[:12]}…, staged {expected[:12]}…)"
+        return None
 
     def model_path(self, version: str) -> Path:
         return self.root / version / MODEL_FILE
@@ -154,15 +176,22 @@ class Registry:
         """The newest older version that was in use once (its parent first)."""
         slot = self.slot(version)
         candidates = [slot.parent] if slot.parent else []
-        candidates += [s.version for s in reversed(self.slots()) if s.version < version
+        candidates += [s.version for s in reversed(self.slots(readable_only=True)) if s.version < version
                        and any(h[0] == "COMMITTED" for h in s.history)]
         for v in candidates:
-            if v and self.model_path(v).exists():
-                return v
+            try:
+                if v and self.problem(v) is None:
+                    return v
+            except BadInput:  # the parent's own meta.json is damaged
+                continue
         return None
 
     def _switch(self, version: str) -> None:
         slot = self.slot(version)
+        why = self.problem(version)
+        if why:
+            raise VerificationError(f"model {version} cannot be made active: {why}",
+                                    "stage it again from its checkpoint, or make another version active")
         durable.durable_symlink(version, self.root / ACTIVE)
         durable.atomic_write_json(self.root / ACTIVE_JSON, {
             "version": version, "path": str(self.model_path(version)), "classes": list(slot.classes),
@@ -184,9 +213,10 @@ class Registry:
             shutil.rmtree(tmp, ignore_errors=True)
             notes.append(f"removed half-staged {tmp.name}")
         v = self.active_version()
-        if v is not None and not self.model_path(v).exists():
+        why = None if v is None else self.problem(v)
+        if v is not None and why:
             back = self._previous_good(v)
-            notes.append(f"active {v} has no model; back to {back}")
+            notes.append(f"active {v}: {why}; back to {back}")
             if back is None:
                 (self.root / ACTIVE).unlink()
                 v = None
@@ -204,6 +234,32 @@ class Registry:
             if self.slot(v).state != "COMMITTED":
                 self.mark(v, "COMMITTED")
         return notes
+
+
+_REPAIR = "restore the version's directory from a backup, or remove it (`edge-omen model ls` shows the rest)"
+_FIELDS: dict[str, Any] = {"version": str, "state": str, "classes": list, "source": dict, "created_ns": int,
+                           "sha256": str, "parent": (str, type(None)), "scores": dict, "reason": (str, type(None)),
+                           "history": list}
+_OPTIONAL = ("scores", "reason", "history")
+
+
+def _from_json(d: Any, path: Path) -> Slot:
+    """A slot from its meta.json, each field checked (unknown fields, from a newer edge-omen, are ignored)."""
+    if not isinstance(d, dict):
+        raise BadInput(f"{path} is malformed: a JSON object is needed, not {type(d).__name__}", _REPAIR)
+    for name, kind in _FIELDS.items():
+        if name not in d and name not in _OPTIONAL:
+            raise BadInput(f"{path} is malformed: field {name!r} is missing", _REPAIR)
+        if name in d and (not isinstance(d[name], kind) or isinstance(d[name], bool)):
+            raise BadInput(f"{path} is malformed: field {name!r} is {d[name]!r}", _REPAIR)
+    if d["state"] not in get_args(State):
+        raise BadInput(f"{path} is malformed: state {d['state']!r} is none of {', '.join(get_args(State))}", _REPAIR)
+    if not all(isinstance(c, str) for c in d["classes"]) or not all(
+            isinstance(h, list) and len(h) == 2 and isinstance(h[0], str) and isinstance(h[1], int)
+            for h in d.get("history", [])):
+        raise BadInput(f"{path} is malformed: its classes or history are not what edge-omen writes", _REPAIR)
+    fields = {k: d[k] for k in _FIELDS if k in d}
+    return Slot(**{**fields, "classes": tuple(d["classes"]), "history": tuple(tuple(h) for h in d.get("history", []))})
 
 
 def _to_json(slot: Slot) -> dict[str, Any]:

@@ -83,3 +83,62 @@ def test_power_cut_anywhere_between_staging_and_commit_leaves_a_loadable_active_
         assert on_disk["version"] == v and on_disk["classes"] == meta.classes
         assert not [p for p in root.iterdir() if p.name.endswith(durable.TEMP_SUFFIX)]
         assert reg.slot(v).state == "COMMITTED"
+
+
+def test_a_model_file_that_is_not_what_was_staged_is_never_made_active(tmp_path, ckpts, capsys):
+    """The driving stack loads whatever `active` points at: a promote (no gate) still checks the bytes,
+    and a daemon start finds a damaged active model and goes back to the last good one."""
+    from edge_omen.cli import main
+    from edge_omen.errors import VerificationError
+
+    reg = Registry(tmp_path / "state" / "models")
+    reg.commit(reg.stage(ckpts[0], source={}).version)
+    b = reg.stage(ckpts[1], source={}, parent="v0001")
+    path = reg.model_path(b.version)
+    path.write_bytes(path.read_bytes()[:5000])  # a torn copy
+    with pytest.raises(VerificationError, match="v0002 cannot be made active: .* is not the file staged as v0002"):
+        reg.commit(b.version)
+    assert reg.active_version() == "v0001" and reg.slot(b.version).state == "STAGED"
+    assert main(["--set", f"paths.state_dir={tmp_path / 'state'}", "model", "promote", b.version]) == 77
+    assert "is not the file staged as v0002" in capsys.readouterr().err
+    path.unlink()
+    assert reg.problem(b.version) == f"{path} is missing"
+    # the active one damaged on disk: the start-up repair goes back to the last good model
+    reg.commit(reg.stage(ckpts[1], source={}, parent="v0001").version)
+    assert reg.active_version() == "v0003"
+    with open(reg.model_path("v0003"), "r+b") as f:
+        f.seek(100)
+        f.write(b"\x00" * 8)
+    notes = reg.reconcile()
+    assert reg.active_version() == "v0001" and any(n.startswith("active v0003: ") and n.endswith("back to v0001")
+                                                  for n in notes)
+    assert json.loads((tmp_path / "state" / "models" / "active.json").read_text())["version"] == "v0001"
+
+
+@pytest.mark.parametrize("meta, problem", [
+    ("[1, 2]", "a JSON object is needed, not list"),
+    ({"drop": "classes"}, "field 'classes' is missing"),
+    ({"classes": 5}, "field 'classes' is 5"),
+    ({"state": "HAPPY"}, "state 'HAPPY' is none of STAGED"),
+    ({"history": [["STAGED"]]}, "its classes or history"),
+    ({"extra": 1}, None),  # a newer edge-omen's field: ignored
+])
+def test_a_malformed_version_file_is_named_not_a_traceback(tmp_path, ckpts, meta, problem):
+    reg = Registry(tmp_path / "models")
+    v = reg.stage(ckpts[0], source={}).version
+    f = tmp_path / "models" / v / "meta.json"
+    if isinstance(meta, str):
+        f.write_text(meta)
+    else:
+        d = json.loads(f.read_text())
+        d.pop(meta.pop("drop", None), None)
+        f.write_text(json.dumps({**d, **meta}))
+    if problem is None:
+        assert reg.slot(v).classes == ("car",)
+        return
+    with pytest.raises(BadInput, match=f"{f} is malformed: {problem}"):
+        reg.slot(v)
+    f.unlink()
+    f.mkdir()
+    with pytest.raises(BadInput, match="cannot be read: Is a directory"):
+        reg.slot(v)
