@@ -146,7 +146,8 @@ def cmd_gc(args: argparse.Namespace) -> int:
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
-    with open_store(args, must_exist=False) as store:
+    cfg = load_config(args.config, overrides=args.overrides)
+    with Store.from_config(cfg, root=args.root, rebuild_damaged_catalog=True) as store:
         rep = reconcile(store)
     result = dataclasses.asdict(rep)
     emit(args, result, lambda d: "\n".join(f"{k}: {v}" for k, v in d.items() if v) or "catalog and files agree")

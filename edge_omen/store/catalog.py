@@ -6,6 +6,7 @@ catalog is the store's journal. Files on disk change only in the order the store
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import sqlite3
@@ -96,6 +97,18 @@ class LabelSetRow:
         d["producer"] = json.loads(d["producer"])
         d["classes"] = tuple(json.loads(d["classes"]))
         return cls(**d)
+
+
+def holds_schema(path: Path) -> bool:
+    """Whether an existing catalog file is one (a `meta` table in SQLite), read without writing to it:
+    an empty or foreign file must not be taken for an empty store and initialised over."""
+    if path.stat().st_size == 0:
+        return False
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as conn:
+            return conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'meta'").fetchone() is not None
+    except sqlite3.DatabaseError:
+        return True  # not SQLite at all: opening it says so (unreadable)
 
 
 class Catalog:

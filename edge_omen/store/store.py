@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import logging
 import os
 import shutil
 import time
@@ -25,15 +26,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from .. import durable
-from ..errors import BadInput, InputMissing, ResourceLimit
+from ..errors import BadInput, InputMissing, OutputError, ResourceLimit
 from ..sequence import format as fmt
 from ..sequence.info import sequence_info
-from .catalog import PIN_REASONS, Catalog, LabelSetRow, Pin, SequenceRow
+from .catalog import PIN_REASONS, Catalog, LabelSetRow, Pin, SequenceRow, holds_schema
 from .labels import LabelSet, read_label_set, to_json, validate
 
 if TYPE_CHECKING:
     from ..config import Config
 
+log = logging.getLogger("edge_omen.store")
 CATALOG_NAME = "catalog.sqlite"
 HASH_CHUNK_BYTES = 1024 * 1024
 
@@ -68,7 +70,10 @@ def free_bytes(statvfs: Callable[[str], os.statvfs_result], root: Path) -> int:
 class Store:
     def __init__(self, root: str | os.PathLike[str], *, quota_bytes: int, free_low_bytes: int = 0,
                  free_high_bytes: int = 0, statvfs: Callable[[str], os.statvfs_result] = os.statvfs,
-                 clock: Callable[[], int] = time.time_ns) -> None:
+                 clock: Callable[[], int] = time.time_ns, rebuild_damaged_catalog: bool = False) -> None:
+        """rebuild_damaged_catalog: a catalog file that holds no catalog (empty, or another SQLite file) is
+        moved into quarantine/ and a new one started, for `store recover` to fill from the files; without
+        it such a store is refused, since its pins (replay buffer, packs, validation) would be lost."""
         self.root = durable.make_dirs(root)
         self.sequences_dir = durable.make_dirs(self.root / "sequences")
         self.labels_dir = durable.make_dirs(self.root / "labels")
@@ -78,7 +83,26 @@ class Store:
         self.free_high_bytes = max(free_high_bytes, free_low_bytes)
         self.statvfs = statvfs
         self.clock = clock
+        self._check_catalog(self.root / CATALOG_NAME, rebuild_damaged_catalog)
         self.catalog = Catalog(self.root / CATALOG_NAME)
+
+    def _check_catalog(self, path: Path, rebuild: bool) -> None:
+        if not path.exists() or holds_schema(path):
+            return
+        files = sum(1 for _ in self.sequences_dir.glob("*.mcap"))
+        what = "is empty (0 bytes)" if path.stat().st_size == 0 else "is an SQLite file without the store's tables"
+        if not rebuild:
+            raise BadInput(f"store catalog {path} {what}, beside {files} sequence files: its pins and labels are "
+                           "gone, and it is not taken for an empty store",
+                           f"`edge-omen store --root {self.root} recover` moves it to quarantine/ and rebuilds the "
+                           "catalog from the files; pins (replay buffer, packs, validation) must then be set again "
+                           "(`edge-omen store pin`)")
+        aside = self.quarantine_dir / f"{CATALOG_NAME}.damaged-{self.clock()}"
+        for suffix in ("", "-wal", "-shm"):
+            if Path(f"{path}{suffix}").exists():
+                os.replace(f"{path}{suffix}", f"{aside}{suffix}")
+        durable.fsync_dir(self.root)
+        log.error("event=catalog_damaged path=%s problem=%r moved_to=%s sequence_files=%d", path, what, aside, files)
 
     @classmethod
     def from_config(cls, cfg: Config, *, root: Path | None = None, must_exist: bool = False,
@@ -90,6 +114,13 @@ class Store:
         if must_exist and not (root / CATALOG_NAME).exists():
             raise InputMissing(root, "store", "set store.root, or pass --root to the store commands; the daemon "
                                "creates it on its first start and `edge-omen store recover` makes an empty one")
+        if root.exists() and not root.is_dir():
+            raise OutputError(f"store root {root} is a file, not a folder", "set store.root (or --root) to a folder")
+        if root.is_dir() and not (root / CATALOG_NAME).exists() and not (root / "sequences").is_dir() \
+                and any(root.iterdir()):
+            raise BadInput(f"{root} is not a store (no {CATALOG_NAME}, no sequences/) and is not empty: a mistyped "
+                           "root would be turned into a store", "set store.root (or --root) to the store's folder; "
+                           "a new store needs a new or empty one")
         return cls(root, quota_bytes=s.quota_bytes, free_low_bytes=s.free_low_bytes,
                    free_high_bytes=s.free_high_bytes, **kw)  # type: ignore[arg-type]
 

@@ -59,3 +59,42 @@ def test_errors_are_one_line(root, tmp_path, capsys):
     assert code == EXIT_NO_INPUT and "sequence not found: nope" in err
     code, _, err = run(capsys, "--set", "store.quota_bytes=10", "store", "--root", str(root), "pin", "seq-0")
     assert code == EXIT_RESOURCE and "exceed the quota" in err
+
+
+@pytest.mark.parametrize("damage", ["empty", "foreign"])
+def test_a_catalog_that_holds_no_catalog_is_refused_not_taken_for_an_empty_store(root, capsys, damage):
+    """A 0-byte catalog.sqlite (or another SQLite file) beside sequence files: inspection must not read
+    it as an empty, healthy store and write a fresh schema over it; `recover` keeps it, rebuilds from the files."""
+    import sqlite3
+
+    cat = root / "catalog.sqlite"
+    cat.unlink()
+    if damage == "empty":
+        cat.write_bytes(b"")
+    else:
+        with sqlite3.connect(cat) as conn:
+            conn.execute("CREATE TABLE notes (x)")
+    before = cat.read_bytes()
+    for argv in (["ls"], ["verify"], ["du"]):
+        code, _, err = run(capsys, "store", "--root", str(root), *argv)
+        assert code == EXIT_BAD_INPUT and f"store catalog {cat} is" in err and "beside 3 sequence files" in err
+        assert "store --root" in err and "recover" in err and "Traceback" not in err
+    assert cat.read_bytes() == before  # untouched
+    code, rep, _ = run(capsys, "store", "--root", str(root), "recover", "--json")
+    assert code == 0 and sorted(rep["adopted"]) == ["seq-0", "seq-1", "seq-2"]
+    kept = list((root / "quarantine").glob("catalog.sqlite.damaged-*"))
+    assert len(kept) == 1 and kept[0].read_bytes() == before
+    code, rows, _ = run(capsys, "store", "--root", str(root), "ls", "--json")
+    assert code == 0 and [r["id"] for r in rows] == ["seq-0", "seq-1", "seq-2"]
+
+
+def test_recover_does_not_turn_a_mistyped_folder_or_a_file_into_a_store(tmp_path, capsys):
+    folder = tmp_path / "notes"
+    folder.mkdir()
+    (folder / "readme.txt").write_text("mine")
+    code, _, err = run(capsys, "store", "--root", str(folder), "recover")
+    assert code == EXIT_BAD_INPUT and f"{folder} is not a store" in err and sorted(p.name for p in folder.iterdir()) == ["readme.txt"]
+    code, _, err = run(capsys, "store", "--root", str(folder / "readme.txt"), "recover")
+    assert code == 73 and "is a file, not a folder" in err
+    code, _, _ = run(capsys, "store", "--root", str(tmp_path / "new"), "recover")  # a new folder: a new, empty store
+    assert code == 0 and (tmp_path / "new" / "catalog.sqlite").exists()
