@@ -256,6 +256,10 @@ def make_dirs(path: str | os.PathLike[str]) -> Path:
     while not p.exists():
         missing.append(p)
         p = p.parent
+    if not p.is_dir():
+        raise OutputError(f"{path} is a file, not a folder" if p == path else
+                          f"cannot create the folder {path}: {p} is a file, not a folder",
+                          "name a folder (new or existing) there instead")
     for d in reversed(missing):
         if _faults is not None:
             _faults.op("mkdir")

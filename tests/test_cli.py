@@ -148,3 +148,29 @@ def test_config_after_a_nested_command_is_read(tmp_path, capsys):
     code, _, err = run(capsys, "store", "--root", str(tmp_path / "s"), "ls", "--config", str(bad))
     assert code == EXIT_CONFIG and f"{bad} is not valid TOML" in err
     assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["sim", "generate", "--out", "x", "--sequences", "0", "--seed", "1"], "argument --sequences: must be at least 1, not 0"),
+    (["predict", "--model", "m.pt", "--sequence", "s.mcap", "--min-score", "nan"],
+     "argument --min-score: must be a finite number, not nan"),
+    (["predict", "--model", "m.pt", "--sequence", "s.mcap", "--max-detections", "-1"],
+     "argument --max-detections: must be at least 1, not -1"),
+    (["eval", "--model", "m.pt", "--data", "d", "--threads", "0"], "argument --threads: must be at least 1, not 0"),
+    (["metrics", "report", "--gt", "g", "--pred", "p", "--epa-score-threshold", "nan"],
+     "argument --epa-score-threshold: must be a finite number, not nan"),
+    (["metrics", "report", "--gt", "g", "--pred", "p", "--detection-range", "-1"],
+     "argument --detection-range: must be greater than 0, not -1"),
+    (["pack", "build", "--kind", "base", "--key", "k", "--out", "o", "--id", "b", "--version", "1", "--valid-days", "1e300"],
+     "argument --valid-days: must be at most 36500, not 1e300"),
+    (["pack", "build", "--kind", "base", "--key", "k", "--out", "o", "--id", "b", "--version", "1", "--valid-days", "inf"],
+     "argument --valid-days: must be a finite number, not inf"),
+    (["step", "--model", "m", "--new", "d", "--classes", "bus", "--out", "o.pt", "--replay-fraction", "1.5"],
+     "argument --replay-fraction: must be at most 1, not 1.5"),
+])
+def test_numeric_flags_refuse_nan_infinity_and_out_of_range_values_before_any_work(argv, message, capsys):
+    """NaN passes every `<` check, so a NaN score threshold used to score everything 0 with exit 0."""
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == EXIT_USAGE and message in err and "Traceback" not in err

@@ -106,3 +106,14 @@ def test_enospc_is_injected_and_named(tmp_path):
         with pytest.raises(DiskError, match="disk full"):
             durable.atomic_write(tmp_path / "x", b"0123456789abcdef")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_make_dirs_names_a_file_in_the_way_instead_of_a_missing_directory(tmp_path):
+    from edge_omen.errors import OutputError
+
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(OutputError, match=f"{tmp_path / 'f'} is a file, not a folder"):
+        durable.make_dirs(tmp_path / "f")
+    with pytest.raises(OutputError, match=f"cannot create the folder {tmp_path / 'f' / 'a' / 'b'}: {tmp_path / 'f'} is a file"):
+        durable.make_dirs(tmp_path / "f" / "a" / "b")
+    assert (tmp_path / "f").read_text() == "x" and durable.make_dirs(tmp_path / "d" / "e").is_dir()

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import math
+from typing import Any, Callable
 
 
 def class_list(text: str) -> tuple[str, ...]:
@@ -14,3 +16,29 @@ def class_list(text: str) -> tuple[str, ...]:
     if twice:
         raise argparse.ArgumentTypeError(f"names {', '.join(twice)} more than once")
     return names
+
+
+def number(kind: type = float, *, least: float | None = None, above: float | None = None,
+           most: float | None = None) -> Callable[[str], Any]:
+    """A numeric flag's type: finite (NaN and inf would pass every `<` check and then poison the run),
+    at least `least` / greater than `above` / at most `most`."""
+    def parse(text: str) -> Any:
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {'an integer' if kind is int else 'a number'}, not {text!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"must be a finite number, not {text}")
+        if least is not None and v < least:
+            raise argparse.ArgumentTypeError(f"must be at least {least:g}, not {text}")
+        if above is not None and v <= above:
+            raise argparse.ArgumentTypeError(f"must be greater than {above:g}, not {text}")
+        if most is not None and v > most:
+            raise argparse.ArgumentTypeError(f"must be at most {most:g}, not {text}")
+        return v
+    return parse
+
+
+count = number(int, least=1)  # how many of something: 1 or more
+fraction = number(float, least=0.0, most=1.0)
+positive = number(float, above=0.0)

@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from .. import durable
 from ..config import load_config
 from ..errors import InputMissing
 from .output import add_json_flag, emit, human_bytes, table
@@ -100,7 +101,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     from ..viz.preview import write_preview
 
     r = _one(args)
-    args.out.mkdir(parents=True, exist_ok=True)
+    durable.make_dirs(args.out)
     dst = args.out / Path(r["path"]).name
     shutil.copyfile(r["path"], dst)
     n = sum(1 for _ in SequenceReader(dst).keyframes(with_images=False, with_gt=False))

@@ -16,7 +16,7 @@ from ..sequence.reader import SequenceReader
 from ..train.data import build_index, find_sequences, frame_targets
 from ..train.evaluation import evaluate_model, predict_sequences
 from ..viz.picture import write_picture
-from .arguments import class_list
+from .arguments import class_list, count, fraction, number
 from .output import add_json_flag, emit, table
 
 NAME = "eval"
@@ -36,11 +36,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--classes", type=class_list, help="comma-separated classes to score (default: the model's)")
     p.add_argument("--out", type=Path, metavar="REPORT.md", help="write a Markdown report")
     p.add_argument("--pictures", type=Path, metavar="DIR", help="write a few bird's-eye-view PNGs here")
-    p.add_argument("--min-score", type=float, default=DEFAULT_MIN_SCORE, help="lowest detection score scored")
-    p.add_argument("--nms-radius", type=float, metavar="M",
+    p.add_argument("--min-score", type=fraction, default=DEFAULT_MIN_SCORE, help="lowest detection score scored")
+    p.add_argument("--nms-radius", type=number(least=0.0), metavar="M",
                    help="drop a detection within M metres (bird's-eye) of a better one of its class "
                         "(default: the model's own, train --nms-radius; 0: off)")
-    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--threads", type=count, default=2, help="torch threads")
     add_json_flag(p)
     p.set_defaults(func=cmd_eval)
 

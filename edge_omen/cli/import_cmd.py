@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from .arguments import number
 from .output import add_json_flag, emit, table
 
 NAME = "import"
@@ -32,7 +33,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         f"known: {', '.join(IMPORTABLE_CLASSES)})")
     n.add_argument("--image-size", default=DEFAULT_SIZE, metavar="WxH|native",
                    help=f"camera images are scaled and cropped to this (default {DEFAULT_SIZE}, the paper's input)")
-    n.add_argument("--jpeg-quality", type=int, default=JPEG_QUALITY, metavar="Q")
+    n.add_argument("--jpeg-quality", type=number(int, least=1, most=100), default=JPEG_QUALITY, metavar="Q")
     n.add_argument("--keep-empty-boxes", action="store_true",
                    help="keep boxes without lidar or radar points (the devkit does not evaluate them)")
     n.add_argument("--overwrite", action="store_true", help="redo scenes that are already imported")

@@ -20,6 +20,7 @@ from ..metrics.layout import load_ground_truth, load_json, load_predictions, to_
 from ..metrics.profiles import PROFILES
 from ..metrics.tables import accuracy_matrix_table, percent
 from ..metrics.tracking import TrackingSettings
+from .arguments import count, fraction, positive
 from .output import add_json_flag, emit, table
 
 NAME = "metrics"
@@ -37,7 +38,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                  "both in a world-fixed frame (docs/metrics.md).")
     _io_flags(f)
     f.add_argument("--top-k", type=int, choices=(1, 5), default=5, help="modes considered (default 5)")
-    f.add_argument("--horizon-steps", type=int, default=6, metavar="N",
+    f.add_argument("--horizon-steps", type=count, default=6, metavar="N",
                    help="future steps, 0.5 s apart (default 6 as av2; the paper's nuScenes setting is 12)")
     _forecast_flags(f)
     add_json_flag(f)
@@ -48,11 +49,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                  "a track_id for AMOTA.")
     _io_flags(r)
     r.add_argument("--classes", nargs="+", metavar="CLASS", help="the evaluated classes (default: all in the GT)")
-    r.add_argument("--horizon-steps", type=int, default=12, metavar="N", help="forecast / EPA horizon (default 12)")
+    r.add_argument("--horizon-steps", type=count, default=12, metavar="N", help="forecast / EPA horizon (default 12)")
     _forecast_flags(r)
-    r.add_argument("--epa-score-threshold", type=float, default=EpaSettings.score_threshold, metavar="S",
+    r.add_argument("--epa-score-threshold", type=fraction, default=EpaSettings.score_threshold, metavar="S",
                    help=f"predictions with a score below S do not count for EPA (default {EpaSettings.score_threshold})")
-    r.add_argument("--detection-range", type=float, metavar="M",
+    r.add_argument("--detection-range", type=positive, metavar="M",
                    help="one range for detection AP and AMOTA (default: the nuScenes range of each class)")
     add_json_flag(r)
     r.set_defaults(func=cmd_report)
@@ -84,7 +85,7 @@ def _io_flags(p: argparse.ArgumentParser) -> None:
 def _forecast_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scaling", choices=("horizon", "time"), default="horizon",
                    help="tolerance growth: j / N (default, av2's rule with N changed) or t_j / 3 s")
-    p.add_argument("--max-range", type=float, default=50.0, metavar="M", help="evaluation range (default 50 m)")
+    p.add_argument("--max-range", type=positive, default=50.0, metavar="M", help="evaluation range (default 50 m)")
     p.add_argument("--prediction-profile-scalar", choices=("modes", "steps"), default="modes",
                    help="av2 classifies a prediction's profile with FORECAST_SCALAR[number of modes] "
                         "(default, av2's quirk) or at its number of steps")

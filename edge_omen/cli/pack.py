@@ -18,7 +18,7 @@ from ..packs.keys import TrustStore
 from ..packs.manifest import NewClass
 from ..packs.verify import Limits, verify_pack
 from ..sequence.reader import SequenceReader
-from .arguments import class_list
+from .arguments import class_list, number
 from .output import add_json_flag, emit
 
 NAME = "pack"
@@ -46,9 +46,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         b.add_argument(f"--{role}", nargs="+", type=Path, default=[], metavar="FILE_OR_DIR", help=what)
     b.add_argument("--labels", nargs="+", type=Path, default=[], metavar="SEQ_SHA256=FILE",
                    help="labels: label-set files for sequences the vehicle has, by content hash")
-    b.add_argument("--valid-days", type=float, default=30.0)
-    b.add_argument("--epochs-stage1", type=int)
-    b.add_argument("--epochs-stage2", type=int)
+    b.add_argument("--valid-days", type=number(above=0.0, most=36500.0), default=30.0)
+    b.add_argument("--epochs-stage1", type=number(int, least=0))
+    b.add_argument("--epochs-stage2", type=number(int, least=0))
     b.add_argument("--no-compress", action="store_true", help="plain tar instead of tar.zst")
     b.set_defaults(func=cmd_build)
     v = s.add_parser("verify", help="check a pack's signature, hashes, members and contents against a trust store, as a vehicle would")

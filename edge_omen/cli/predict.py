@@ -13,6 +13,7 @@ from ..durable import atomic_write, check_target
 from ..model.checkpoint import load_checkpoint
 from ..model.inference import DEFAULT_MAX_DETECTIONS, DEFAULT_MIN_SCORE
 from ..train.evaluation import predict_sequences
+from .arguments import count, fraction
 from .output import add_json_flag, emit
 
 NAME = "predict"
@@ -26,9 +27,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sequence", type=Path, required=True, metavar="FILE")
     p.add_argument("--out", type=Path, metavar="PRED.json",
                    help="predictions as {log_id: {timestamp_ns: [agent, ...]}} in the map frame (av2 layout)")
-    p.add_argument("--min-score", type=float, default=DEFAULT_MIN_SCORE, help="lowest detection score written")
-    p.add_argument("--max-detections", type=int, default=DEFAULT_MAX_DETECTIONS, help="per keyframe")
-    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--min-score", type=fraction, default=DEFAULT_MIN_SCORE, help="lowest detection score written")
+    p.add_argument("--max-detections", type=count, default=DEFAULT_MAX_DETECTIONS, help="per keyframe")
+    p.add_argument("--threads", type=count, default=2, help="torch threads")
     add_json_flag(p)
     p.set_defaults(func=cmd_predict)
 

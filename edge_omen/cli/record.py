@@ -12,6 +12,7 @@ from ..config import load_config
 from ..errors import EXIT_INTERNAL, EXIT_OK, EdgeOmenError
 from ..record.recorder import skipped_note
 from ..record.run import open_session, run_session
+from .arguments import positive
 from .output import add_json_flag, emit, human_bytes
 
 NAME = "record"
@@ -21,7 +22,7 @@ HELP = "record drives (cameras, CAN, pose) into the bounded store"
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(NAME, description=HELP + "; SIGTERM or Ctrl-C finishes the open sequence and exits")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until stopped)")
+    p.add_argument("--duration", type=positive, metavar="S", help="stop after S seconds (default: until stopped)")
     add_json_flag(p)
     p.set_defaults(func=cmd_record)
 

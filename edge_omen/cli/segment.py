@@ -11,7 +11,7 @@ from typing import Any
 from ..config import load_config
 from ..durable import atomic_write
 from ..errors import BadInput, OutputError, UsageError
-from .arguments import class_list
+from .arguments import class_list, count, number, positive
 from .output import add_json_flag, emit, table
 
 NAME = "segment"
@@ -34,7 +34,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--classes", type=class_list, help="comma-separated class names to return (default: all the model knows)")
     run.add_argument("--out", type=Path, metavar="DIR", help="write one overlay PNG per keyframe and camera here")
     run.add_argument("--runtime", choices=("opencv", "onnxruntime"), help="default: segment.runtime")
-    run.add_argument("--keyframes", type=int, metavar="N", help="only the first N keyframes")
+    run.add_argument("--keyframes", type=count, metavar="N", help="only the first N keyframes")
     add_json_flag(run)
     run.set_defaults(func=cmd_run)
 
@@ -43,14 +43,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     help="simulated sequences (.mcap files or directories of them)")
     tr.add_argument("--out", type=Path, required=True, metavar="M.onnx")
     tr.add_argument("--layout", choices=("v8", "end2end"), default="v8", help="output layout (default: v8)")
-    tr.add_argument("--minutes", type=float, default=30.0,
+    tr.add_argument("--minutes", type=positive, default=30.0,
                     help="compute budget: minutes of the process's CPU time per thread (default: 30)")
     tr.add_argument("--imgsz", default="128,352", metavar="H,W", help="model input size (default: 128,352)")
-    tr.add_argument("--width", type=int, default=16, help="network width (channels at stride 2; default: 16)")
-    tr.add_argument("--batch", type=int, default=16)
-    tr.add_argument("--every", type=int, default=1, metavar="N", help="use every N-th keyframe (default: 1)")
+    tr.add_argument("--width", type=count, default=16, help="network width (channels at stride 2; default: 16)")
+    tr.add_argument("--batch", type=count, default=16)
+    tr.add_argument("--every", type=count, default=1, metavar="N", help="use every N-th keyframe (default: 1)")
     tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--threads", type=int, default=2, help="torch CPU threads (default: 2; on a busy shared "
+    tr.add_argument("--threads", type=count, default=2, help="torch CPU threads (default: 2; on a busy shared "
                                                           "machine 1 is often faster)")
     tr.add_argument("--init", type=Path, metavar="W.pt", help="start from the weights of an earlier run "
                                                            "(written beside its --out as M.pt; any --imgsz)")
@@ -63,8 +63,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--model", type=Path, help="ONNX file (default: segment.model)")
     ev.add_argument("--data", type=Path, nargs="+", required=True, metavar="PATH")
     ev.add_argument("--runtime", choices=("opencv", "onnxruntime"), help="default: segment.runtime")
-    ev.add_argument("--every", type=int, default=1, metavar="N", help="every N-th keyframe (default: 1)")
-    ev.add_argument("--min-pixels", type=int, default=None, metavar="P",
+    ev.add_argument("--every", type=count, default=1, metavar="N", help="every N-th keyframe (default: 1)")
+    ev.add_argument("--min-pixels", type=number(int, least=0), default=None, metavar="P",
                     help="ignore ground-truth instances with fewer visible pixels (default: 30)")
     add_json_flag(ev)
     ev.set_defaults(func=cmd_eval)

@@ -27,6 +27,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     rec.add_argument("file", type=Path)
     rec.add_argument("--out", type=Path, help="output file (default: NAME.mcap for NAME.mcap.part, "
                                              "else NAME.recovered.mcap)")
+    rec.add_argument("--overwrite", action="store_true", help="replace the output file if it exists")
     add_json_flag(rec)
     rec.set_defaults(func=cmd_recover)
 
@@ -54,7 +55,7 @@ def _info_text(i: dict[str, Any]) -> str:
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
-    report = recover(args.file, args.out)
+    report = recover(args.file, args.out, overwrite=args.overwrite)
     result = asdict(report) | {"lost_anything": report.lost_anything}
     emit(args, result, _recover_text)
     return 0

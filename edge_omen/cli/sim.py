@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from .arguments import count, number, positive
 from .output import add_json_flag, emit, human_bytes, table
 
 NAME = "sim"
@@ -25,19 +26,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     g = s.add_parser("generate", help="write N deterministic sequences (same seed and version: same bytes); "
                                     "run again after an interruption, it continues")
     g.add_argument("--out", type=Path, required=True, help="directory for the .mcap files and dataset.json")
-    g.add_argument("--sequences", type=int, required=True, metavar="N")
+    g.add_argument("--sequences", type=count, required=True, metavar="N")
     g.add_argument("--seed", type=int, required=True, metavar="S")
     g.add_argument("--preset", default=DEFAULT_PRESET, metavar="NAME",
                    help=f"camera rig and length: {', '.join(PRESETS)} (default {DEFAULT_PRESET})")
     g.add_argument("--classes", nargs="+", metavar="CLASS",
                    help="classes to annotate (default: all); others still appear, unlabelled")
     g.add_argument("--only", nargs="+", metavar="CLASS", help="classes that appear at all (default: all)")
-    g.add_argument("--keyframes", type=int, metavar="K", help="keyframes per sequence (default: the preset's)")
+    g.add_argument("--keyframes", type=count, metavar="K", help="keyframes per sequence (default: the preset's)")
     g.add_argument("--layout", choices=LAYOUTS, help="road layout of every sequence (default: sampled)")
     g.add_argument("--time-of-day", choices=TIMES, help="(default: sampled)")
     g.add_argument("--weather", choices=WEATHERS, help="(default: sampled)")
     g.add_argument("--ego-plan", choices=PLAN_KINDS, help="what the ego does (default: sampled)")
-    g.add_argument("--jobs", type=int, default=1, metavar="J", help="processes (default 1)")
+    g.add_argument("--jobs", type=count, default=1, metavar="J", help="processes (default 1)")
     g.add_argument("--overwrite", action="store_true",
                    help="write every sequence again and replace another dataset in --out (without it, the same "
                         "command again continues a cut-off run)")
@@ -46,8 +47,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     v = s.add_parser("preview", help="PNG of one keyframe: cameras with boxes beside a bird's-eye view")
     v.add_argument("file", type=Path)
     v.add_argument("--out", type=Path, required=True, metavar="PNG")
-    v.add_argument("--keyframe", type=int, default=0, metavar="I")
-    v.add_argument("--scale", type=float, default=2.0, help="camera image enlargement (default 2)")
+    v.add_argument("--keyframe", type=number(int, least=0), default=0, metavar="I")
+    v.add_argument("--scale", type=positive, default=2.0, help="camera image enlargement (default 2)")
     add_json_flag(v)
     v.set_defaults(func=cmd_preview)
     m = s.add_parser("mix", help="class mix and motion-profile mix (static/linear/non-linear) of sequences")

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from .arguments import count
 from .output import add_json_flag, emit, table
 
 NAME = "splits"
@@ -29,7 +30,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     n.add_argument("--from-split", metavar="SPLIT",
                    help=f"official split the training scenes come from (default: train, mini_train for v1.0-mini; "
                         f"{ALL}: every scene given)")
-    n.add_argument("--scenes-per-class", type=int, default=SCENES_PER_CLASS, metavar="N",
+    n.add_argument("--scenes-per-class", type=count, default=SCENES_PER_CLASS, metavar="N",
                    help=f"per-class: scenes sampled per class (default {SCENES_PER_CLASS})")
     n.add_argument("--group-sizes", default=",".join(map(str, GROUP_SIZES)), metavar="A,B,C",
                    help="group: scenes per step for 700 training scenes (default %(default)s; scaled to the count)")

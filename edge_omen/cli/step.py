@@ -18,7 +18,7 @@ from typing import Any
 
 from .. import durable
 from ..errors import UsageError
-from .arguments import class_list
+from .arguments import class_list, count, fraction, positive
 from .output import add_json_flag, emit, table
 from .signals import stop_on_signals
 from .threads import add_threads_flag
@@ -49,16 +49,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--theta", default="0.3", metavar="T|auto",
                    help="proposal score threshold; auto: per old class, the one that separates the old model's "
                         "detections on the replay buffer best (0.3 for a class the buffer has no labels of)")
-    p.add_argument("--replay-size", type=int, default=30, help="sequences in the new buffer")
+    p.add_argument("--replay-size", type=count, default=30, help="sequences in the new buffer")
     p.add_argument("--replay-strategy", choices=STRATEGIES, help="ablation: buffer selection (default: the method's)")
     p.add_argument("--filter", action=argparse.BooleanOptionalAction, default=None,
                    help="ablation: segmenter filter on or off (default: the method's)")
     p.add_argument("--epochs", metavar="N[,N2]", help="epochs of stage 1 and 2 (default 10,2)")
-    p.add_argument("--lr-scale", type=float, default=0.5, help="learning rates against the base step's")
-    p.add_argument("--replay-fraction", type=float, default=0.25, help="share of stage-2 samples from the buffer")
-    p.add_argument("--batch-size", type=int, default=2)
-    p.add_argument("--clip-length", type=int, default=8, help="consecutive keyframes per clip")
-    p.add_argument("--memory-budget-mb", type=int, metavar="N", help="train with micro-batches and a smaller cache")
+    p.add_argument("--lr-scale", type=positive, default=0.5, help="learning rates against the base step's")
+    p.add_argument("--replay-fraction", type=fraction, default=0.25, help="share of stage-2 samples from the buffer")
+    p.add_argument("--batch-size", type=count, default=2)
+    p.add_argument("--clip-length", type=count, default=8, help="consecutive keyframes per clip")
+    p.add_argument("--memory-budget-mb", type=count, metavar="N", help="train with micro-batches and a smaller cache")
     p.add_argument("--workdir", type=Path, metavar="DIR", help="intermediate state (default OUT.work/)")
     p.add_argument("--seed", type=int, default=0)
     add_threads_flag(p)

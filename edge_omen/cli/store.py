@@ -13,6 +13,7 @@ from ..store.reconcile import reconcile
 from ..store.retention import enforce
 from ..store.store import Store
 from ..store.verify import verify
+from .arguments import number
 from .output import add_json_flag, emit, human_bytes, table
 
 NAME = "store"
@@ -29,7 +30,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     ls.add_argument("--source", choices=("sim", "drive", "pack", "import"))
     ls.add_argument("--class", dest="cls", metavar="CLASS", help="only sequences with annotations of CLASS")
     ls.add_argument("--pinned", action="store_true", help="only pinned sequences")
-    ls.add_argument("--limit", type=int, default=None)
+    ls.add_argument("--limit", type=number(int, least=0), default=None)
     ls.set_defaults(func=cmd_ls)
     du = s.add_parser("du", help="bytes used, pinned, quota and free space; alarms")
     du.set_defaults(func=cmd_du)

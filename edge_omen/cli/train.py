@@ -26,7 +26,7 @@ from ..model.config import PRESETS, ModelConfig, preset
 from ..train.distributed import Dist
 from ..train.loop import TrainConfig
 from ..train.session import TrainRequest, run_training
-from .arguments import class_list
+from .arguments import class_list, count, fraction, number
 from .output import add_json_flag, emit
 from .signals import stop_on_signals
 from .threads import add_threads_flag
@@ -50,25 +50,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "1: detection + tracking; 2: everything incl. the motion head; 3: the motion head alone on "
                         "the --init model's frozen detector (stage 2's epochs and rate, cheaper steps); "
                         "both: 1 then 2; all: 0, 1, 2")
-    p.add_argument("--stage0-epochs", type=int, default=DEFAULTS.epochs_stage0, metavar="N",
+    p.add_argument("--stage0-epochs", type=number(int, least=0), default=DEFAULTS.epochs_stage0, metavar="N",
                    help="epochs of stage 0 (its learning rate is stage 1's)")
-    p.add_argument("--stage0-share", type=float, default=DEFAULTS.stage0_time_share, metavar="F",
+    p.add_argument("--stage0-share", type=fraction, default=DEFAULTS.stage0_time_share, metavar="F",
                    help="with --max-minutes (or --max-steps) and --stage all: the share stage 0 gets")
     p.add_argument("--epochs", default=f"{DEFAULTS.epochs_stage1},{DEFAULTS.epochs_stage2}", metavar="N[,N2]",
                    help="epochs of stage 1 and 2 (one number: both)")
     p.add_argument("--lr", default=f"{DEFAULTS.lr_stage1:g},{DEFAULTS.lr_stage2:g}", metavar="LR[,LR2]",
                    help="peak learning rates of stage 1 and 2 (one number: stage 2 gets half)")
-    p.add_argument("--batch-size", type=int, default=DEFAULTS.batch_size)
-    p.add_argument("--clip-length", type=int, default=DEFAULTS.clip_length, help="consecutive keyframes per clip")
-    p.add_argument("--max-minutes", type=float, default=0.0,
+    p.add_argument("--batch-size", type=count, default=DEFAULTS.batch_size)
+    p.add_argument("--clip-length", type=count, default=DEFAULTS.clip_length, help="consecutive keyframes per clip")
+    p.add_argument("--max-minutes", type=number(least=0.0), default=0.0,
                    help="stop after this much training; the cosine schedule then follows time (0: epochs only)")
-    p.add_argument("--max-steps", type=int, default=0, metavar="N",
+    p.add_argument("--max-steps", type=number(int, least=0), default=0, metavar="N",
                    help="stop after N optimiser steps of all stages (split between them like --max-minutes; the "
                         "epochs still cap it): unlike minutes, the same steps and schedule on any machine and load "
                         "(0: epochs only)")
     p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                    help="what --max-minutes and --snapshot-every count: wall time, or process CPU time / threads")
-    p.add_argument("--snapshot-every", type=float, default=0.0, metavar="MINUTES",
+    p.add_argument("--snapshot-every", type=number(least=0.0), default=0.0, metavar="MINUTES",
                    help="also write CKPT.snapshots/tMMM.MMmin-stageS-stepN.pt this often (learning curves)")
     p.add_argument("--model-preset", choices=sorted(PRESETS), default="default", help="model size (fresh models)")
     p.add_argument("--model-config", type=Path, metavar="JSON", help="model config fields overriding the preset")
@@ -76,25 +76,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--half", action="store_true", help="store float16 weights (half the size, for shipping)")
     p.add_argument("--seed", type=int, default=0)
     add_threads_flag(p)
-    p.add_argument("--cache-mb", type=int, default=256, help="decoded-image cache (a memory budget may lower it)")
-    p.add_argument("--micro-batch-size", type=int, default=0, metavar="N",
+    p.add_argument("--cache-mb", type=number(int, least=0), default=256, help="decoded-image cache (a memory budget may lower it)")
+    p.add_argument("--micro-batch-size", type=number(int, least=0), default=0, metavar="N",
                    help="gradient accumulation: forward N clips at a time (same result; 0: the whole batch)")
-    p.add_argument("--memory-budget-mb", type=int, default=0, metavar="N",
+    p.add_argument("--memory-budget-mb", type=number(int, least=0), default=0, metavar="N",
                    help="keep peak RSS under N MB: micro-batch and cache chosen from a measured floor (exit 79 if "
                         "it cannot fit); per process under torchrun")
     p.add_argument("--plan-memory", action="store_true",
                    help="measure the memory floor and what --memory-budget-mb would choose (micro-batch, cache, "
                         "predicted peak), then exit: nothing is trained or written (exit 79 below the floor)")
-    p.add_argument("--checkpoint-every", type=int, default=200, metavar="STEPS",
+    p.add_argument("--checkpoint-every", type=number(int, least=0), default=200, metavar="STEPS",
                    help="write OUT.resume.pt every this many optimiser steps (and on SIGINT/SIGTERM; 0: only then)")
-    p.add_argument("--assign-k", type=int, default=DEFAULTS.assign_k, metavar="K",
+    p.add_argument("--assign-k", type=count, default=DEFAULTS.assign_k, metavar="K",
                    help="match up to K predictions per label (one-to-many, DETA-style; score it with eval "
                         "--nms-radius); default 1: one-to-one, as SparseDrive")
-    p.add_argument("--nms-radius", type=float, metavar="M",
+    p.add_argument("--nms-radius", type=number(least=0.0), metavar="M",
                    help="store this decode-time bird's-eye NMS radius in the checkpoint (eval, predict, steps and "
                         "the daemon use it; 0: off; default: the --init model's, else off)")
     p.add_argument("--log", type=Path, metavar="FILE", help="also append the JSON-line records to FILE")
-    p.add_argument("--log-every", type=int, default=DEFAULTS.log_every, metavar="STEPS", help="steps between step records")
+    p.add_argument("--log-every", type=count, default=DEFAULTS.log_every, metavar="STEPS", help="steps between step records")
     add_json_flag(p)
     p.set_defaults(func=cmd_train)
 

@@ -69,6 +69,9 @@ def load_public(path: str | os.PathLike[str]) -> Ed25519PublicKey:
     path = Path(path)
     try:
         key = serialization.load_pem_public_key(path.read_bytes())
+    except OSError as e:
+        raise BadInput(f"{path} cannot be read: {e.strerror}", "a trusted key is a .pub file that "
+                       "`edge-omen keygen` wrote") from None
     except (ValueError, TypeError) as e:
         first = str(e).split(". ")[0]  # cryptography appends a link to its FAQ
         raise BadInput(f"{path} is not a PEM public key: {first}", "copy the .pub that `edge-omen keygen` wrote") from None
@@ -85,6 +88,9 @@ class TrustStore:
 
     def __init__(self, directory: str | os.PathLike[str]) -> None:
         self.dir = Path(directory)
+        if self.dir.exists() and not self.dir.is_dir():
+            raise BadInput(f"trust store {self.dir} is a file, not a folder", "point it at the folder of the "
+                           "fleet's public keys (*.pub)")
         if not self.dir.is_dir():
             raise InputMissing(self.dir, "trust store", "create it and add the fleet's public keys (*.pub)")
         self.keys: dict[str, Ed25519PublicKey] = {}

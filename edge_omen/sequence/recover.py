@@ -45,8 +45,10 @@ def default_output(src: Path) -> Path:
     return src.with_name(src.stem + ".recovered.mcap")
 
 
-def recover(src: str | os.PathLike[str], out: str | os.PathLike[str] | None = None) -> RecoveryReport:
-    """Salvage every complete chunk of `src` into `out` (written atomically; `src` is left as it is)."""
+def recover(src: str | os.PathLike[str], out: str | os.PathLike[str] | None = None, *,
+            overwrite: bool = False) -> RecoveryReport:
+    """Salvage every complete chunk of `src` into `out` (written atomically; `src` is left as it is;
+    an existing `out` only with `overwrite`)."""
     src = Path(src)
     if not src.exists():
         raise InputMissing(src, "sequence file")
@@ -54,6 +56,8 @@ def recover(src: str | os.PathLike[str], out: str | os.PathLike[str] | None = No
     dst = Path(out) if out is not None else default_output(src)
     if dst.resolve() == src.resolve():
         raise OutputError(f"recovery output {dst} is the input itself", "choose another --out")
+    if dst.exists() and not overwrite:
+        raise OutputError(f"recovery output {dst} already exists", "choose another --out, or pass --overwrite")
     tmp = dst.with_name(f".{dst.name}.recovering")
     size = src.stat().st_size
     state = ScanState(size)

@@ -79,7 +79,7 @@ def recover_recording(store: Store, part: Path, rep: ReconcileReport | None = No
     final = part.with_name(f"{sequence_id}.mcap")
     row = store.catalog.sequence(sequence_id)
     try:
-        report = recover(part, final)
+        report = recover(part, final, overwrite=True)  # the catalogue row is the .part's: its final name is ours
     except TruncatedInput:  # torn before anything usable was written: nothing to keep
         durable.durable_unlink(part)
         if row is not None and row.state == "open":

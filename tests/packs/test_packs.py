@@ -169,8 +169,10 @@ def test_a_damaged_trust_entry_is_skipped_not_fatal(vehicle, world, tmp_path, ca
     trust = tmp_path / "trust"
     shutil.copytree(world["trust"], trust)
     (trust / "zz.pub").write_text("not a key\n")
+    (trust / "dir.pub").mkdir()  # not even a file: skipped the same way, not an IsADirectoryError
     store = TrustStore(trust)
-    assert set(store.keys) == set(vehicle["trust"].keys) and list(store.unreadable) == [trust / "zz.pub"]
+    assert set(store.keys) == set(vehicle["trust"].keys) and list(store.unreadable) == [trust / "dir.pub", trust / "zz.pub"]
+    assert "Is a directory" in store.unreadable[trust / "dir.pub"]
     assert "event=trust_key_unreadable" in caplog.text and "cryptography.io" not in caplog.text
     vehicle["trust"] = store
     assert provision(vehicle, world, tmp_path).kind == "base"  # packs by the readable keys still go in

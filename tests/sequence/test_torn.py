@@ -61,7 +61,7 @@ def test_recover_rewrites_a_complete_indexed_file(original, tmp_path):
     for cut in _cuts(len(data), chunks)[::7]:
         torn.write_bytes(data[:cut])
         try:
-            report = recover(torn)
+            report = recover(torn, overwrite=True)
         except TruncatedInput:
             continue
         out = tmp_path / "s.mcap"
@@ -84,3 +84,17 @@ def test_recover_of_a_complete_file_loses_nothing(original, tmp_path):
     path, kfs, _ = original
     report = recover(path, tmp_path / "copy.mcap")
     assert report.was_complete and not report.lost_anything and report.keyframes == len(kfs)
+
+
+def test_recover_does_not_replace_an_existing_file_unasked(original, tmp_path, capsys):
+    from edge_omen.cli import main
+
+    path, _, _ = original
+    torn = tmp_path / "t.mcap.part"
+    torn.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    victim = tmp_path / "notes.json"
+    victim.write_text("{}")
+    assert main(["seq", "recover", str(torn), "--out", str(victim)]) == 73
+    assert f"recovery output {victim} already exists" in capsys.readouterr().err and victim.read_text() == "{}"
+    assert main(["seq", "recover", str(torn), "--out", str(victim), "--overwrite"]) == 0
+    assert victim.read_bytes()[:8] == b"\x89MCAP0\r\n"

@@ -72,8 +72,6 @@ def test_generate_preview_and_mix_from_the_command_line(tmp_path, capsys):
      "unknown sim preset 'huge'"),
     (["sim", "generate", "--out", "{tmp}/x", "--sequences", "1", "--seed", "1", "--classes", "unicorn"], EXIT_USAGE,
      "--classes: unknown class unicorn"),
-    (["sim", "generate", "--out", "{tmp}/x", "--sequences", "0", "--seed", "1"], EXIT_USAGE,
-     "--sequences must be at least 1"),
     (["sim", "generate", "--out", "{tmp}/x", "--sequences", "1", "--seed", "-3"], EXIT_USAGE,
      "--seed must be a non-negative integer"),
     (["sim", "generate", "--out", "{tmp}/x", "--sequences", "1", "--seed", "1", "--classes", "bus", "--only", "car"],

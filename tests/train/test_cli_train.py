@@ -60,9 +60,10 @@ def test_stage_all_warms_the_encoder_up_first(sample_dir, tmp_path, capsys):
     assert "dense_heat" in meta.history[0] and "motion_reg" not in meta.history[0]
     cmd = meta.train["command"]
     assert cmd[cmd.index("--stage0-epochs") + 1] == "2" and meta.train["config"]["epochs_stage0"] == 2
-    code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "t.pt",
-                       "--stage", "all", "--stage0-share", "1.5")
-    assert code == EXIT_USAGE and "--stage0-share" in err
+    with pytest.raises(SystemExit) as e:  # argparse's own exit, after one usage line
+        run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "t.pt",
+            "--stage", "all", "--stage0-share", "1.5")
+    assert e.value.code == EXIT_USAGE and "argument --stage0-share: must be at most 1, not 1.5" in capsys.readouterr().err
 
 
 def test_stage3_trains_the_motion_head_of_the_init_model(trained, sample_dir, tmp_path, capsys):
@@ -169,12 +170,13 @@ def test_bad_flags(sample_dir, tmp_path, capsys):
     code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt",
                        "--epochs", "a,b")
     assert code == EXIT_USAGE
-    code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt",
-                       "--nms-radius", "-1")
-    assert code == EXIT_USAGE and "--nms-radius" in err
-    code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt",
-                       "--max-steps", "-5")
-    assert code == EXIT_USAGE and "--max-steps must not be negative" in err
+    for flag, bad, why in (("--nms-radius", "-1", "must be at least 0, not -1"),
+                           ("--max-steps", "-5", "must be at least 0, not -5"),
+                           ("--max-minutes", "nan", "must be a finite number, not nan"),
+                           ("--batch-size", "0", "must be at least 1, not 0")):
+        with pytest.raises(SystemExit) as e:
+            run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt", flag, bad)
+        assert e.value.code == EXIT_USAGE and f"argument {flag}: {why}" in capsys.readouterr().err
     for bad, why in (("many", "'many' is neither a thread count nor 'auto'"), ("-2", "give a positive count, or 'auto'")):
         with pytest.raises(SystemExit) as e:  # argparse's own exit, after one usage line
             run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt", "--threads", bad)
