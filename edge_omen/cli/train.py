@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import durable
-from ..errors import UsageError
+from ..errors import BadInput, UsageError
 from ..model.config import PRESETS, ModelConfig, preset
 from ..train.distributed import Dist
 from ..train.loop import TrainConfig
@@ -116,9 +116,13 @@ def model_config_from_args(args: argparse.Namespace) -> ModelConfig:
     fields = preset(args.model_preset).to_dict()
     if args.model_config:
         try:
-            fields.update(json.loads(args.model_config.read_text()))
+            given = json.loads(args.model_config.read_text())
         except (OSError, ValueError) as e:
             raise UsageError(f"--model-config {args.model_config}: {e}") from None
+        if not isinstance(given, dict):
+            raise BadInput(f"--model-config {args.model_config}: a model config is a JSON object of fields, not "
+                           f"{type(given).__name__}")
+        fields.update(given)
     if args.image_size:
         try:
             h, w = (int(v) for v in args.image_size.lower().split("x"))

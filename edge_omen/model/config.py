@@ -7,6 +7,7 @@ the config: it lives in the checkpoint beside it and grows with `expand_classes`
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -65,17 +66,47 @@ class ModelConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
-        known = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - set(known))
+    def from_dict(cls, d: Any) -> ModelConfig:
+        """From JSON (a checkpoint's, or --model-config's), each value checked against its field's type."""
+        if not isinstance(d, dict):
+            raise BadInput(f"a model config is a JSON object of fields, not {type(d).__name__}")
+        defaults = cls()
+        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
         if unknown:
             raise BadInput(f"model config has unknown keys {unknown}", "written by a newer edge-omen?")
-        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        kw = {}
+        for k, v in d.items():
+            want = type(getattr(defaults, k))
+            if want is tuple:
+                ok = isinstance(v, (list, tuple)) and all(isinstance(x, int) and not isinstance(x, bool) for x in v)
+                v = tuple(v) if ok else v
+            elif want is float:
+                ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            else:
+                ok = isinstance(v, want) and (want is bool or not isinstance(v, bool))
+            if not ok:
+                kind = {tuple: "a list of integers", float: "a finite number", int: "an integer", bool: "true or false"}
+                raise BadInput(f"model config field {k} is {v!r}: it must be {kind[want]}")
+            kw[k] = v
         return cls(**kw)
 
     def validate(self) -> None:
-        if self.image_height < 1 or self.image_width < 1:
-            raise BadInput(f"the image size must be positive, got {self.image_height}x{self.image_width}")
+        at_least = {"image_height": 1, "image_width": 1, "fpn_channels": 1, "norm_groups": 1, "embed_dim": 1,
+                    "num_heads": 1, "num_anchors": 1, "ffn_ratio": 1, "num_learnable_points": 0, "num_groups": 1,
+                    "history_length": 1, "num_modes": 1, "future_steps": 1, "motion_layers": 1,
+                    "motion_interaction_agents": 1}
+        for name, least in at_least.items():
+            if getattr(self, name) < least:
+                raise BadInput(f"model config {name} must be at least {least}, got {getattr(self, name)}")
+        if not self.encoder_channels or min(self.encoder_channels) < 1 or not self.fpn_levels or min(self.fpn_levels) < 0:
+            raise BadInput(f"encoder_channels {self.encoder_channels} and fpn_levels {self.fpn_levels} must be "
+                           "non-empty, channels positive, levels indices from 0")
+        for name, lo, hi in (("dropout", 0.0, 0.999), ("confidence_decay", 0.0, 1.0), ("track_threshold", 0.0, 1.0)):
+            if not lo <= getattr(self, name) <= hi:
+                raise BadInput(f"model config {name} must be in [{lo:g}, {hi:g}], got {getattr(self, name)}")
+        for name in ("fixed_point_scale", "max_time_gap_s", "default_time_interval_s", "max_range_m"):
+            if not getattr(self, name) > 0:
+                raise BadInput(f"model config {name} must be greater than 0, got {getattr(self, name)}")
         if self.embed_dim % self.num_heads:
             raise BadInput(f"embed_dim {self.embed_dim} must be divisible by num_heads {self.num_heads}")
         if self.fpn_channels % self.num_groups:

@@ -181,3 +181,22 @@ def test_bad_flags(sample_dir, tmp_path, capsys):
         with pytest.raises(SystemExit) as e:  # argparse's own exit, after one usage line
             run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt", "--threads", bad)
         assert e.value.code == EXIT_USAGE and why in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("fields, why", [
+    ([1], "a model config is a JSON object of fields, not list"),
+    ({"embed_dim": "x"}, "model config field embed_dim is 'x': it must be an integer"),
+    ({"dropout": float("nan")}, "model config field dropout is nan: it must be a finite number"),
+    ({"num_heads": -2}, "model config num_heads must be at least 1, got -2"),
+    ({"encoder_channels": 5}, "model config field encoder_channels is 5: it must be a list of integers"),
+    ({"dense_aux": 1}, "model config field dense_aux is 1: it must be true or false"),
+    ({"track_threshold": 2.0}, "model config track_threshold must be in [0, 1], got 2.0"),
+])
+def test_a_model_config_file_is_checked_field_by_field(sample_dir, tmp_path, capsys, fields, why):
+    """Wrong types and values were tracebacks from deep inside torch (or a TypeError in the CLI)."""
+    f = tmp_path / "model.json"
+    f.write_text(json.dumps(fields))
+    code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt",
+                       "--model-preset", "tiny", "--model-config", f)
+    assert code == EXIT_BAD_INPUT and why in err and "Traceback" not in err
+    assert not (tmp_path / "m.pt").exists()
