@@ -44,7 +44,9 @@ def test_seq_recover_json(tmp_path, capsys):
     r = json.loads(out)
     assert code == 0 and r["output"] == str(tmp_path / "t.recovered.mcap")
     assert r["lost_anything"] and 0 < r["keyframes"] < 8 and r["bytes_lost"] > 0 and r["torn_record"]
-    code, out, _ = run(capsys, "seq", "recover", str(torn))
+    code, out, err = run(capsys, "seq", "recover", str(torn))
+    assert code == EXIT_CANT_CREATE and "already exists" in err and "--overwrite" in err
+    code, out, _ = run(capsys, "seq", "recover", str(torn), "--overwrite")
     assert f"recovered {r['messages']} messages ({r['keyframes']} keyframes)" in out
     assert "the file ends without its summary" in out
 

@@ -161,7 +161,12 @@ def cmd_forgetting(args: argparse.Namespace) -> int:
         except (KeyError, TypeError, AttributeError):
             raise BadInput(f"{path}: not an `edge-omen metrics report --json` output (needs summary.*.mAP_f "
                            "and classes)") from None
-        per_step.append(summary)
+        bad = {c: v for c, v in summary.items()
+               if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)))}
+        if bad:
+            raise BadInput(f"{path}: mAP_f of {', '.join(bad)} is {next(iter(bad.values()))!r}, not a number",
+                           "give reports written by `edge-omen metrics report --json`")
+        per_step.append({c: math.nan if v is None else float(v) for c, v in summary.items()})
     m = AccuracyMatrix.from_steps(per_step, [p.stem for p in args.reports], learned)
     fpp = m.fpp(args.base)
     if args.plot:

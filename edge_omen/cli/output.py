@@ -4,16 +4,29 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from typing import Any, Callable
 
 
 def emit(args: argparse.Namespace, result: Any, text: Callable[[Any], str]) -> None:
     if getattr(args, "json", False):
-        json.dump(result, sys.stdout, indent=2, sort_keys=False, default=str)
+        json.dump(json_safe(result), sys.stdout, indent=2, sort_keys=False, default=str, allow_nan=False)
         sys.stdout.write("\n")
     else:
         sys.stdout.write(text(result).rstrip("\n") + "\n")
+
+
+def json_safe(x: Any) -> Any:
+    """NaN and infinity (a metric not measured) as null: Python writes them as bare NaN, which is not
+    JSON and which strict parsers (jq, JavaScript, Go) refuse."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    return x
 
 
 def add_json_flag(p: argparse.ArgumentParser) -> None:

@@ -66,5 +66,7 @@ def accuracy_matrix_table(m: AccuracyMatrix, base_classes: Sequence[str] | None 
     for c, row in zip(m.classes, m.values):
         lines.append(_row(c, [percent(v) for v in row]))
     if base_classes:
-        lines += ["", f"FPP on {', '.join(base_classes)}: {m.fpp(base_classes):.2f} percentage points"]
+        fpp = m.fpp(base_classes)
+        lines += ["", f"FPP on {', '.join(base_classes)}: " + (f"{fpp:.2f} percentage points" if fpp == fpp else
+                                                               "not measured (a score it needs is missing)")]
     return "\n".join(lines) + "\n"

@@ -100,6 +100,24 @@ def test_forgetting_from_step_reports(tmp_path, capsys):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_forgetting_says_what_it_cannot_measure_and_writes_strict_json(tmp_path, capsys):
+    """A step without the base class's score: FPP is not measured, said in words and as null (Python's bare
+    NaN is not JSON: jq and browsers refuse it); a score that is no number is refused."""
+    paths = []
+    for i, car in enumerate((0.40, None)):
+        path = tmp_path / f"step{i}.json"
+        path.write_text(json.dumps({"classes": ["car"], "summary": {"car": {"mAP_f": car}}}))
+        paths.append(str(path))
+    assert main(["metrics", "forgetting", *paths, "--base", "car", "--json"]) == 0
+    out = capsys.readouterr().out
+    assert "NaN" not in out and json.loads(out)["FPP"] is None
+    assert main(["metrics", "forgetting", *paths, "--base", "car"]) == 0
+    assert "FPP on car: not measured" in capsys.readouterr().out
+    (tmp_path / "step1.json").write_text(json.dumps({"classes": ["car"], "summary": {"car": {"mAP_f": "high"}}}))
+    assert main(["metrics", "forgetting", *paths, "--base", "car"]) == 65
+    assert "mAP_f of car is 'high', not a number" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("mutate, message", [
     (lambda gt, pr: gt["log"][2].pop("translation_m"), "log 'log' frame 2: missing field 'translation_m'"),
     (lambda gt, pr: gt["log"][1]["translation_m"][0].__setitem__(0, float("nan")),
