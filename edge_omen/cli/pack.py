@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from ..config import load_config
+from ..errors import UsageError
 from ..metrics.classes import PROJECT_TO_AV2
 from ..packs.build import PayloadFile, build_pack, push
 from ..packs.content import check_content
@@ -67,10 +68,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         add_json_flag(sp)
 
 
-def _sequences(items: list[Path]) -> list[Path]:
+def _sequences(items: list[Path], flag: str) -> list[Path]:
+    """Each item a sequence file, or a folder of them: a folder without one is a mistake, not an empty set."""
     out: list[Path] = []
     for it in items:
-        out += sorted(it.glob("*.mcap")) if it.is_dir() else [it]
+        found = sorted(it.glob("*.mcap")) if it.is_dir() else [it]
+        if not found:
+            raise UsageError(f"--{flag} {it}: the folder holds no .mcap sequence file", "name the folder of sequences")
+        out += found
     return out
 
 
@@ -79,7 +84,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     if args.segmenter:
         files.append(PayloadFile(args.segmenter, "segmenter"))
     for role in ("train", "replay", "validation"):
-        files += [PayloadFile(p, role) for p in _sequences(getattr(args, role))]
+        files += [PayloadFile(p, role) for p in _sequences(getattr(args, role), role)]
     for item in args.labels:
         sha, _, path = str(item).partition("=")
         files.append(PayloadFile(Path(path), "labels", sequence_sha256=sha))

@@ -19,7 +19,7 @@ from pathlib import Path
 import zstandard
 
 from .. import durable
-from ..errors import BadInput, InputMissing, require_file
+from ..errors import BadInput, require_file
 from ..store.store import file_sha256
 from .content import check_content
 from .keys import key_id, load_private
@@ -50,8 +50,7 @@ def build_pack(out: str | os.PathLike[str], *, kind: str, pack_id: str, version:
     created = time.time_ns() if created_ns is None else created_ns
     entries, names = [], set()
     for f in files:
-        if not f.src.is_file():
-            raise InputMissing(f.src, f"{f.role} file")
+        require_file(f.src, f.role)
         name = f"payload/{ROLE_DIRS[f.role]}/{f.src.name}"
         if name in names:
             raise BadInput(f"two {f.role} files are both named {f.src.name}")
