@@ -260,9 +260,10 @@ def load_config(
     """Build the Config from defaults, then the TOML file, then the environment, then `--set` flags."""
     env = os.environ if env is None else env
     layers: list[tuple[str, bool, dict[str, dict[str, Any]]]] = []  # (origin, values are text, layer)
+    given_by = "--config" if path else f"${ENV_CONFIG_FILE}"
     path = path or env.get(ENV_CONFIG_FILE) or None
     if path is not None:
-        layers.append((str(path), False, _read_toml(Path(path))))
+        layers.append((str(path), False, _read_toml(Path(path), given_by)))
     layers.append(("environment", True, _env_layer(env)))
     layers.append(("--set", True, _flag_layer(overrides or [])))
 
@@ -284,11 +285,14 @@ def config_to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _read_toml(path: Path) -> dict[str, dict[str, Any]]:
+def _read_toml(path: Path, given_by: str = "--config") -> dict[str, dict[str, Any]]:
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
-        raise ConfigError(f"config file not found: {path}", "pass an existing file with --config") from None
+        if given_by == "--config":
+            raise ConfigError(f"config file not found: {path}", "pass an existing file with --config") from None
+        raise ConfigError(f"config file not found: {path} (from {given_by})",
+                          f"set {given_by} to an existing file, or unset it") from None
     except OSError as e:  # a directory, no permission, an I/O error
         raise ConfigError(f"cannot read config file {path}: {e.strerror}", "pass a readable TOML file") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:

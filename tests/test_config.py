@@ -64,6 +64,9 @@ def test_bad_environment_and_flags():
         == load_config(env={}, overrides=["daemon.require_park_gear=false", "sequence.keyframe_hz=4.0"])
     with pytest.raises(ConfigError, match="config file not found"):
         load_config("/nonexistent.toml", env={})
+    with pytest.raises(ConfigError, match=r"/nonexistent.toml \(from \$EDGE_OMEN_CONFIG\)") as e:
+        load_config(env={"EDGE_OMEN_CONFIG": "/nonexistent.toml"})
+    assert e.value.hint == "set $EDGE_OMEN_CONFIG to an existing file, or unset it"
     with pytest.raises(ConfigError, match="cannot read config file .*: Is a directory"):
         load_config(Path(__file__).parent, env={})
 
