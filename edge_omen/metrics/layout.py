@@ -324,6 +324,11 @@ def load_predictions(obj: object, gt: GroundTruth, source: str = "predictions") 
             if f in by_frame:
                 raise BadInput(f"{where} appears twice")
             by_frame[f] = (where, list(agents))
+    if dropped and not by_frame:  # scored, this would be a silent 0: wrong files, not a bad model
+        some = next(iter(obj))
+        raise BadInput(f"{source}: none of its {dropped} frames is a GT frame (log {str(some)!r} and its "
+                       f"timestamps are not in the ground truth, whose logs are {gt.logs[:3]})",
+                       "give the predictions of the same sequences the ground truth was made from")
     frame, cat, score, xy, modes, mscores, track, pos = [], [], [], [], [], [], [], []
     tracks: dict[tuple[int, str], int] = {}
     all_tracked = True

@@ -179,6 +179,18 @@ def test_empty_inputs_give_nan_or_zero(tmp_path, capsys):
     assert np.isfinite(out["av2"]["ADE"])
 
 
+def test_predictions_of_other_sequences_are_refused_not_scored_zero(tmp_path, capsys):
+    gt, pred = _world()
+    g, p = _write(tmp_path, gt, {"other-log": pred["log"]})
+    for cmd in ("forecast", "report"):
+        assert main(["metrics", cmd, "--gt", g, "--pred", p]) == 65
+        err = capsys.readouterr().err
+        assert "none of its 8 frames is a GT frame (log 'other-log'" in err and "['log']" in err
+    g, p = _write(tmp_path, gt, {"log": {**pred["log"], "5": []}})  # one stray frame among matching ones: ignored
+    assert main(["metrics", "forecast", "--gt", g, "--pred", p, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["prediction_frames_ignored"] == 1
+
+
 def test_gt_from_sequences_then_report(tmp_path, capsys):
     from edge_omen.metrics.evaluate import prediction_layout, read_sequence
     from edge_omen.metrics.layout import to_jsonable
