@@ -57,7 +57,9 @@ def load_private(path: str | os.PathLike[str]) -> Ed25519PrivateKey:
     try:
         key = serialization.load_pem_private_key(path.read_bytes(), password=None)
     except (ValueError, TypeError) as e:
-        raise BadInput(f"{path} is not an unencrypted PEM private key: {e}") from None
+        first = str(e).split(". ")[0]  # cryptography appends a link to its FAQ and an error code
+        raise BadInput(f"{path} is not an unencrypted PEM private key: {first}",
+                       "use the .key that `edge-omen keygen` wrote") from None
     if not isinstance(key, Ed25519PrivateKey):
         raise BadInput(f"{path} is not an Ed25519 key", "make one with `edge-omen keygen`")
     if path.stat().st_mode & 0o077:

@@ -96,7 +96,8 @@ def verify_pack(path: str | os.PathLike[str], trust: TrustStore, staging: Path, 
             while raw.read(COPY_BLOCK):
                 pass  # hash the rest (tar padding) so file_sha256 covers the whole file
         except (tarfile.ReadError, EOFError, zstandard.ZstdError) as e:
-            raise PackRejected("truncated_pack", f"pack file is truncated or not a (zstd) tar: {e}") from None
+            raise PackRejected("truncated_pack", f"pack file ({size} bytes) is truncated or not a (zstd) tar: "
+                               f"{'it ends before its first record' if str(e) == 'empty file' else e}") from None
     return VerifiedPack(manifest, manifest_bytes, staged, file_hash.hexdigest())
 
 

@@ -38,7 +38,8 @@ class SequenceReader:
         if not self.path.exists():
             raise InputMissing(self.path, "sequence file")
         if not self.path.is_file():
-            raise BadInput(f"{self.path} is not a file")
+            raise BadInput(f"{self.path} is not a file", "name a sequence file (.mcap); commands that take a "
+                           "folder of them say so in their --help")
         self.scan_state: ScanState | None = None
         self.meta = self._read_meta()
 

@@ -397,3 +397,13 @@ def test_a_sequence_id_held_with_other_content_is_a_conflict(vehicle, world, tmp
                                                   keyframes=4))))
     assert SequenceReader(twin.path).meta.sequence_id == held
     refused(vehicle, class_pack(world, tmp_path / "x.pack", files=[PayloadFile(Path(twin.path), "train")]), "conflict")
+
+
+def test_a_signing_key_that_is_no_key_is_named_without_the_library_s_faq_link(tmp_path):
+    bad = tmp_path / "rand.key"
+    bad.write_bytes(bytes(range(256)) * 4)
+    bad.chmod(0o600)
+    with pytest.raises(BadInput) as e:
+        load_private(bad)
+    assert str(e.value) == (f"{bad} is not an unencrypted PEM private key: Unable to load PEM file "
+                            "(use the .key that `edge-omen keygen` wrote)")
