@@ -48,8 +48,10 @@ def cmd_ls(args: argparse.Namespace) -> int:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    slot = _registry(args).slot(args.version)
-    emit(args, dataclasses.asdict(slot), lambda d: "\n".join(f"{k}: {v}" for k, v in d.items()))
+    reg = _registry(args)
+    slot = reg.slot(args.version)
+    d = dataclasses.asdict(slot) | {"file": reg.problem(args.version) or "the file staged (SHA-256 matches)"}
+    emit(args, d, lambda d: "\n".join(f"{k}: {v}" for k, v in d.items()))
     return 0
 
 

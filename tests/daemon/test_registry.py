@@ -101,6 +101,10 @@ def test_a_model_file_that_is_not_what_was_staged_is_never_made_active(tmp_path,
     assert reg.active_version() == "v0001" and reg.slot(b.version).state == "STAGED"
     assert main(["--set", f"paths.state_dir={tmp_path / 'state'}", "model", "promote", b.version]) == 77
     assert "is not the file staged as v0002" in capsys.readouterr().err
+    assert main(["--set", f"paths.state_dir={tmp_path / 'state'}", "model", "show", b.version, "--json"]) == 0
+    assert "is not the file staged as v0002" in json.loads(capsys.readouterr().out)["file"]
+    assert main(["--set", f"paths.state_dir={tmp_path / 'state'}", "model", "show", "v0001", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["file"] == "the file staged (SHA-256 matches)"
     path.unlink()
     assert reg.problem(b.version) == f"{path} is missing"
     # the active one damaged on disk: the start-up repair goes back to the last good model
