@@ -136,29 +136,28 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
         version = job.model
         assert version is not None
         summary = dict(job.result or {})
-        if job.phase == "gate":
-            validation = [i.path for i in views.select(store, pinned="validation")]
-            with phase_threads(adaptive, "gate") as between:
-                g = gate(registry.model_path(active.version), registry.model_path(version), validation, cfg.daemon,
-                         checked("gate", between))
-            summary["gate"] = g.to_dict()
-            if not g.passed:
-                registry.rollback("gate: " + "; ".join(g.reasons), version)
-                return _fail(cfg, jobs, job, "gate: " + "; ".join(g.reasons), summary, version)
-            registry.mark(version, "TRIAL", scores={"gate": g.to_dict()})
-            job = jobs.update(job.id, phase="trial", result=summary)
-        if job.phase == "trial":
-            recent = [i.path for i in views.select(store, source="drive")[-cfg.daemon.trial_sequences:]] or \
-                     [i.path for i in views.select(store, source="sim")[-cfg.daemon.trial_sequences:]]
-            with phase_threads(adaptive, "trial") as between:
-                tr = trial(registry.model_path(active.version), registry.model_path(version), recent, cfg.daemon,
-                           checked("trial", between))
-            summary["trial"] = tr.to_dict()
-            if not tr.passed:
-                registry.rollback("trial: " + "; ".join(tr.reasons), version)
-                return _fail(cfg, jobs, job, "trial: " + "; ".join(tr.reasons), summary, version)
-            registry.mark(version, "TRIAL", scores={"trial": tr.to_dict()})
-            job = jobs.update(job.id, phase="commit", result=summary)
+        def validation() -> list[Path]:
+            return [i.path for i in views.select(store, pinned="validation")]
+
+        def recent() -> list[Path]:
+            n = cfg.daemon.trial_sequences
+            return [i.path for i in views.select(store, source="drive")[-n:]] or \
+                   [i.path for i in views.select(store, source="sim")[-n:]]
+
+        checks = (("gate", validation, gate, "trial"), ("trial", recent, trial, "commit"))
+        for phase, inputs, check, then in checks:  # each on the active model beside the new one
+            if job.phase != phase:
+                continue
+            with phase_threads(adaptive, phase) as between:
+                res = check(registry.model_path(active.version), registry.model_path(version), inputs(), cfg.daemon,
+                            checked(phase, between))
+            summary[phase] = res.to_dict()
+            if not res.passed:
+                why = f"{phase}: " + "; ".join(res.reasons)
+                registry.rollback(why, version)
+                return _fail(cfg, jobs, job, why, summary, version)
+            registry.mark(version, "TRIAL", scores={phase: summary[phase]})
+            job = jobs.update(job.id, phase=then, result=summary)
         if job.phase == "commit":
             registry.commit(version)
             _pin_buffer(store, summary["step"]["buffer"], version)
