@@ -136,6 +136,7 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
         version = job.model
         assert version is not None
         summary = dict(job.result or {})
+
         def validation() -> list[Path]:
             return [i.path for i in views.select(store, pinned="validation")]
 

@@ -73,7 +73,8 @@ class Store:
                  clock: Callable[[], int] = time.time_ns, rebuild_damaged_catalog: bool = False) -> None:
         """rebuild_damaged_catalog: a catalog file that holds no catalog (empty, or another SQLite file) is
         moved into quarantine/ and a new one started, for `store recover` to fill from the files; without
-        it such a store is refused, since its pins (replay buffer, packs, validation) would be lost."""
+        it such a store is refused when it holds sequences or labels, since their pins (replay buffer,
+        packs, validation) would be lost."""
         self.root = durable.make_dirs(root)
         self.sequences_dir = durable.make_dirs(self.root / "sequences")
         self.labels_dir = durable.make_dirs(self.root / "labels")
@@ -90,8 +91,9 @@ class Store:
         if not path.exists() or holds_schema(path):
             return
         files = sum(1 for _ in self.sequences_dir.glob("*.mcap"))
+        labels = any(p.is_file() for p in self.labels_dir.rglob("*"))
         what = "is empty (0 bytes)" if path.stat().st_size == 0 else "is an SQLite file without the store's tables"
-        if not rebuild:
+        if not rebuild and (files or labels):  # with nothing beside it (a crash as the store was made), start anew
             raise BadInput(f"store catalog {path} {what}, beside {files} sequence files: its pins and labels are "
                            "gone, and it is not taken for an empty store",
                            f"`edge-omen store --root {self.root} recover` moves it to quarantine/ and rebuilds the "

@@ -88,6 +88,16 @@ def test_a_catalog_that_holds_no_catalog_is_refused_not_taken_for_an_empty_store
     assert code == 0 and [r["id"] for r in rows] == ["seq-0", "seq-1", "seq-2"]
 
 
+def test_an_empty_catalog_with_nothing_beside_it_starts_a_new_store(tmp_path):
+    """A crash as the store was first made leaves a 0-byte catalog and no data: nothing to lose, no refusal."""
+    (tmp_path / "st" / "sequences").mkdir(parents=True)
+    (tmp_path / "st" / "catalog.sqlite").write_bytes(b"")
+    with Store(tmp_path / "st", quota_bytes=10**9) as s:
+        record(s, "seq-0")
+        assert [r.id for r in s.catalog.sequences()] == ["seq-0"]
+    assert len(list((tmp_path / "st" / "quarantine").glob("catalog.sqlite.damaged-*"))) == 1
+
+
 def test_recover_does_not_turn_a_mistyped_folder_or_a_file_into_a_store(tmp_path, capsys):
     folder = tmp_path / "notes"
     folder.mkdir()
