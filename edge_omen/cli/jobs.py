@@ -66,9 +66,9 @@ def job_text(d: dict[str, Any]) -> str:
     r = d.get("result") or {}
     step, gate, trial = r.get("step") or {}, r.get("gate"), r.get("trial")
     when = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(d["updated_ns"] / 1e9))
+    running = d["state"] not in ("done", "failed", "cancelled") and d["phase"]
     lines = [f"job {d['id']} for pack {d['pack_id']}: {d['state']}"
-             + (f" at {d['phase']} {d['progress']:.0%}" if d["state"] not in ("done", "failed", "cancelled") and d["phase"]
-                else "") + (f", model {d['model']}" if d["model"] else ""),
+             + (f" at {d['phase']} {d['progress']:.0%}" if running else "") + (f", model {d['model']}" if d["model"] else ""),
              f"attempts {d['attempts']}; last change {when}; work directory {d['workdir']}"]
     if r.get("reason"):
         lines.append(f"reason: {r['reason']}")

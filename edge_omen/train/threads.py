@@ -14,8 +14,9 @@ it flap (a single step longer than that, as at 2 threads beside a busy core, is 
 
 A tuner starts at the count the load over a short sample leaves free, not at the most; passes without
 optimiser steps (pseudo-labelling, the filter, replay selection, the gate, the trial) poll one between
-keyframes (`phase_threads`; the trial runs its two models in turn, so a change falls on both). Without the start reading the tiny demo's step beside one busy core (`yes`)
-took 10.5 minutes (14 s alone): every inference pass and every stage's first windows ran two threads.
+keyframes (`phase_threads`; the trial runs its two models in turn, so a change falls on both). Without
+the start reading the tiny demo's step beside one busy core (`yes`) took 10.5 minutes (14 s alone): every
+inference pass and every stage's first windows ran two threads.
 
 A CPU bandwidth limit on the trainer's cgroup (systemd's CPUQuota=, cpu_quota.py) caps the free cores the
 same way: a quota of 1.5 cores leaves at most 1.5 of them, whatever /proc/stat says.
