@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import time
 from typing import Any
 
 from ..config import load_config
@@ -61,8 +62,6 @@ def cmd_show(args: argparse.Namespace) -> int:
 def job_text(d: dict[str, Any]) -> str:
     """One job for a person: where it is, what each phase cost, what the filter, the gate and the trial
     found (`--json` gives every field as stored)."""
-    import time
-
     r = d.get("result") or {}
     step, gate, trial = r.get("step") or {}, r.get("gate"), r.get("trial")
     when = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(d["updated_ns"] / 1e9))

@@ -58,9 +58,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         add_json_flag(sp)
 
 
-def open_store(args: argparse.Namespace, must_exist: bool = True) -> Store:
+def open_store(args: argparse.Namespace, must_exist: bool = True, **kw: object) -> Store:
     cfg = load_config(args.config, overrides=args.overrides)
-    return Store.from_config(cfg, root=args.root, must_exist=must_exist)
+    return Store.from_config(cfg, root=args.root, must_exist=must_exist, **kw)
 
 
 def _row(r: SequenceRow, pins: list[str]) -> dict[str, Any]:
@@ -147,8 +147,7 @@ def cmd_gc(args: argparse.Namespace) -> int:
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config, overrides=args.overrides)
-    with Store.from_config(cfg, root=args.root, rebuild_damaged_catalog=True) as store:
+    with open_store(args, must_exist=False, rebuild_damaged_catalog=True) as store:
         rep = reconcile(store)
     result = dataclasses.asdict(rep)
     emit(args, result, lambda d: "\n".join(f"{k}: {v}" for k, v in d.items() if v) or "catalog and files agree")

@@ -8,10 +8,13 @@ from __future__ import annotations
 
 import logging
 import os
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Iterator
 
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata, Schema
 
 from ..errors import BadInput, InputMissing, TruncatedInput
@@ -102,7 +105,16 @@ class SequenceReader:
     # --- keyframes -------------------------------------------------------------------------------
 
     def keyframe_count(self) -> int:
-        """How many keyframes `keyframes()` will give, from their markers alone (a progress bar's total)."""
+        """How many keyframes `keyframes()` will give (a progress bar's total): from the summary's message
+        counts of a finished file, without reading its chunks; a torn one is scanned for its markers."""
+        try:
+            with open(self.path, "rb") as f:
+                summary = make_reader(f).get_summary()
+        except (McapError, OSError, ValueError, StopIteration, struct.error):
+            summary = None
+        if summary is not None and summary.statistics is not None:
+            counts = summary.statistics.channel_message_counts
+            return sum(counts.get(i, 0) for i, ch in summary.channels.items() if ch.topic == "/keyframe")
         return sum(1 for _ in self.messages({"/keyframe"}))
 
     def keyframes(self, *, with_images: bool = True, with_gt: bool = True) -> Iterator[Keyframe]:

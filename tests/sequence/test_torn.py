@@ -98,3 +98,18 @@ def test_recover_does_not_replace_an_existing_file_unasked(original, tmp_path, c
     assert f"recovery output {victim} already exists" in capsys.readouterr().err and victim.read_text() == "{}"
     assert main(["seq", "recover", str(torn), "--out", str(victim), "--overwrite"]) == 0
     assert victim.read_bytes()[:8] == b"\x89MCAP0\r\n"
+
+
+def test_keyframe_count_agrees_with_the_keyframes_of_whole_and_torn_files(original, tmp_path):
+    """A finished file is counted from its summary, a torn one by scanning: both as `keyframes()` gives them."""
+    path, kfs, chunks = original
+    assert SequenceReader(path).keyframe_count() == len(kfs)
+    data = path.read_bytes()
+    torn = tmp_path / "t.mcap.part"
+    for cut in _cuts(len(data), chunks)[::9]:
+        torn.write_bytes(data[:cut])
+        try:
+            reader = SequenceReader(torn)
+        except TruncatedInput:
+            continue
+        assert reader.keyframe_count() == sum(1 for _ in reader.keyframes(with_images=False, with_gt=False))
