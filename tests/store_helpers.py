@@ -1,8 +1,12 @@
-"""Shared by the store tests: a fake disk, recording through the store, the consistency check."""
+"""Shared by the store tests: a fake disk, recording through the store, the consistency check, power cuts."""
 
 import os
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import pytest
+
+from edge_omen import durable
 from edge_omen.sequence.sample import SAMPLE_START_NS, write_sample_sequence
 from edge_omen.store.store import Store
 
@@ -41,3 +45,22 @@ def assert_consistent(store: Store) -> None:
     assert labels == {ls.file for ls in store.label_sets()}
     leftovers = [p for p in store.root.rglob("*") if p.name.endswith((".tmp", ".part", ".recovering"))]
     assert not [p for p in leftovers if p.parent != store.quarantine_dir], leftovers
+
+
+def power_cuts(tmp_path: Path, setup: Callable[[Path], Store], action: Callable[[Store], object]
+               ) -> Iterator[tuple[int, Store]]:
+    """Cut the power at each durable operation `action` makes on a store from `setup` (and once after
+    its end), each time on a new store; yields the cut and the store the cut left, for a restart."""
+    s = setup(tmp_path / "probe")
+    with durable.simulate(durable.Faults()) as probe:
+        action(s)
+    s.close()
+    assert probe.ops > 0
+    for cut in range(1, probe.ops + 1):
+        s = setup(tmp_path / f"s{cut}")
+        faults = durable.Faults(cut_at_op=cut)
+        with pytest.raises(durable.PowerCut), durable.simulate(faults):
+            action(s)
+            raise durable.PowerCut("after the end")
+        faults.cut()
+        yield cut, s

@@ -179,11 +179,14 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
 
 def _pin_buffer(store: Store, buffer: list[dict[str, Any]], version: str) -> None:
     """The new buffer pinned under the model that chose it; sequences that left it are unpinned."""
-    for entry in buffer:
-        store.pin(entry["sequence_id"], "replay", version)
-    for pin in store.catalog.pins(reason="replay"):
-        if pin.ref != version:
-            store.unpin(pin.sequence_id, "replay", pin.ref)
+    try:
+        for entry in buffer:
+            store.pin(entry["sequence_id"], "replay", version, mirrored=False)
+        for pin in store.catalog.pins(reason="replay"):
+            if pin.ref != version:
+                store.unpin(pin.sequence_id, "replay", pin.ref, mirrored=False)
+    finally:
+        store.write_mirror()
 
 
 def _fail(cfg: Config, jobs: Jobs, job: Job, reason: str, summary: dict[str, Any] | None = None,

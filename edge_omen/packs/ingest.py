@@ -141,7 +141,7 @@ def _ingest(vp: VerifiedPack, store: Store, classes: tuple[str, ...], now: int) 
         src = vp.staged[f.path]
         if f.role in PIN_FOR_ROLE:
             row = store.add_file(src, source="pack")
-            store.pin(row.id, PIN_FOR_ROLE[f.role], m.pack_id)
+            store.pin(row.id, PIN_FOR_ROLE[f.role], m.pack_id, mirrored=False)
             sequences.append(row.id)
         elif f.role in ("model", "segmenter"):
             folder = durable.make_dirs(pack_dir(store, m.pack_id))
@@ -163,6 +163,7 @@ def _ingest(vp: VerifiedPack, store: Store, classes: tuple[str, ...], now: int) 
                        "last_version = excluded.last_version, "
                        "last_trusted_ns = MAX(issuers.last_trusted_ns, excluded.last_trusted_ns)",
                        (m.issuer, m.version, m.created_ns))
+    store.write_mirror()
     return Accepted(m.pack_id, m.kind, m.version, sequences, label_sets, classes)
 
 
@@ -182,7 +183,7 @@ def _roll_back(store: Store, pack_id: str) -> None:
     row = cat.db.execute("SELECT received_ns FROM packs WHERE pack_id = ?", (pack_id,)).fetchone()
     since = row[0] if row else 0
     for pin in [p for p in cat.pins() if p.ref == pack_id]:
-        store.unpin(pin.sequence_id, pin.reason, pack_id)
+        store.unpin(pin.sequence_id, pin.reason, pack_id, mirrored=False)
         seq = cat.sequence(pin.sequence_id)
         if seq is not None and not cat.pins(seq.id) and seq.source == "pack" and seq.added_ns >= since:
             store.delete(seq.id)
@@ -193,6 +194,7 @@ def _roll_back(store: Store, pack_id: str) -> None:
     shutil.rmtree(pack_dir(store, pack_id), ignore_errors=True)
     with cat.transaction():
         cat.db.execute("DELETE FROM packs WHERE pack_id = ?", (pack_id,))
+    store.write_mirror()
     log.warning("event=pack_ingest_rolled_back id=%s", pack_id)
 
 

@@ -3,7 +3,8 @@
 Finishes journalled deletions, recovers torn recordings (`NAME.mcap.part`), completes recordings
 whose rename happened but whose catalog update did not, adopts complete files the catalog does not
 know, marks catalogued files that are gone, quarantines files that cannot be read, and removes
-temporary files left by interrupted atomic writes.
+temporary files left by interrupted atomic writes. On a catalog made new (lost or damaged), the pins
+come back from the mirror once the files are adopted; then the mirror is brought up to date.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from .. import durable
 from ..errors import BadInput, TruncatedInput
 from ..sequence import format as fmt
 from ..sequence.recover import recover
+from . import mirror
 from .catalog import LabelSetRow
 from .labels import read_label_set
 from .store import Store, _describe
@@ -32,6 +34,9 @@ class ReconcileReport:
     label_sets_adopted: list[str] = field(default_factory=list)
     label_sets_dropped: list[str] = field(default_factory=list)
     temp_files_removed: int = 0
+    pins_restored: int = 0
+    pins_not_restored: list[str] = field(default_factory=list)  # pinned sequences gone from the store
+    issuers_restored: list[str] = field(default_factory=list)
 
     @property
     def changed(self) -> bool:
@@ -69,7 +74,23 @@ def reconcile(store: Store) -> ReconcileReport:
             rep.missing.append(row.id)
 
     _reconcile_label_sets(store, rep)
+    _restore_pins(store, rep)
+    store.write_mirror()
     return rep
+
+
+def _restore_pins(store: Store, rep: ReconcileReport) -> None:
+    rep.issuers_restored = list(store.issuers_restored)
+    try:
+        restored = mirror.finish_restore(store.root, store.catalog)
+    except BadInput as e:
+        store.quarantine_mirror(str(e))
+        restored = None
+    if store.mirror_quarantined:
+        rep.quarantined.append({"file": mirror.MIRROR_NAME, "reason": store.mirror_quarantined})
+    if restored is not None:
+        rep.pins_restored = restored.pins
+        rep.pins_not_restored = list(restored.not_restored)
 
 
 def recover_recording(store: Store, part: Path, rep: ReconcileReport | None = None) -> None:

@@ -2,6 +2,7 @@
 
 Layout under the root:
     catalog.sqlite            the catalog (WAL)
+    catalog-mirror.json       its pins and issuer versions, which the files cannot give back (mirror.py)
     sequences/<id>.mcap       finished sequences (<id>.mcap.part while recording)
     labels/<id>/<name>.v<N>.json  label sets
     quarantine/               files that could not be read, each with a .reason.txt
@@ -29,6 +30,7 @@ from .. import durable
 from ..errors import BadInput, InputMissing, OutputError, ResourceLimit
 from ..sequence import format as fmt
 from ..sequence.info import sequence_info
+from . import mirror
 from .catalog import PIN_REASONS, Catalog, LabelSetRow, Pin, SequenceRow, holds_schema
 from .labels import LabelSet, read_label_set, to_json, validate
 
@@ -72,9 +74,8 @@ class Store:
                  free_high_bytes: int = 0, statvfs: Callable[[str], os.statvfs_result] = os.statvfs,
                  clock: Callable[[], int] = time.time_ns, rebuild_damaged_catalog: bool = False) -> None:
         """rebuild_damaged_catalog: a catalog file that holds no catalog (empty, or another SQLite file) is
-        moved into quarantine/ and a new one started, for `store recover` to fill from the files; without
-        it such a store is refused when it holds sequences or labels, since their pins (replay buffer,
-        packs, validation) would be lost."""
+        moved into quarantine/ and a new one started, for `store recover` to fill from the files and the
+        mirror; without it such a store is refused when it holds sequences or labels."""
         self.root = durable.make_dirs(root)
         self.sequences_dir = durable.make_dirs(self.root / "sequences")
         self.labels_dir = durable.make_dirs(self.root / "labels")
@@ -86,6 +87,27 @@ class Store:
         self.clock = clock
         self._check_catalog(self.root / CATALOG_NAME, rebuild_damaged_catalog)
         self.catalog = Catalog(self.root / CATALOG_NAME)
+        self.issuers_restored: tuple[str, ...] = ()
+        self.mirror_quarantined: str | None = None  # why an unreadable mirror was moved aside at open
+        self._begin_restore()
+
+    def _begin_restore(self) -> None:
+        try:
+            m = mirror.begin_restore(self.root, self.catalog)
+        except BadInput as e:
+            self.quarantine_mirror(str(e))
+            return
+        self.issuers_restored = tuple(sorted(m.issuers)) if m else ()
+
+    def quarantine_mirror(self, reason: str) -> None:
+        self.quarantine(self.root / mirror.MIRROR_NAME, reason)
+        mirror.give_up(self.catalog)
+        self.mirror_quarantined = reason
+        log.error("event=catalog_mirror_unreadable problem=%r", reason)
+
+    def write_mirror(self) -> None:
+        """Called after pins or issuer versions change (mirror.py says why)."""
+        mirror.write(self.root, self.catalog)
 
     def _check_catalog(self, path: Path, rebuild: bool) -> None:
         if not path.exists() or holds_schema(path):
@@ -97,8 +119,7 @@ class Store:
             raise BadInput(f"store catalog {path} {what}, beside {files} sequence files: its pins and labels are "
                            "gone, and it is not taken for an empty store",
                            f"`edge-omen store --root {self.root} recover` moves it to quarantine/ and rebuilds the "
-                           "catalog from the files; pins (replay buffer, packs, validation) must then be set again "
-                           "(`edge-omen store pin`)")
+                           f"catalog from the files, its pins and issuer versions from {mirror.MIRROR_NAME}")
         aside = self.quarantine_dir / f"{CATALOG_NAME}.damaged-{self.clock()}"
         for suffix in ("", "-wal", "-shm"):
             if Path(f"{path}{suffix}").exists():
@@ -231,8 +252,9 @@ class Store:
 
     # --- pins ------------------------------------------------------------------------------------
 
-    def pin(self, sequence_id: str, reason: str, ref: str = "") -> None:
-        """Protect a sequence from eviction. Refused (PinRefused) if pinned data would exceed the quota."""
+    def pin(self, sequence_id: str, reason: str, ref: str = "", *, mirrored: bool = True) -> None:
+        """Protect a sequence from eviction. Refused (PinRefused) if pinned data would exceed the quota.
+        mirrored=False: the caller pins many and calls write_mirror() once after."""
         if reason not in PIN_REASONS:
             raise BadInput(f"pin reason {reason!r} is not one of {', '.join(PIN_REASONS)}")
         row = self._row(sequence_id)
@@ -250,13 +272,18 @@ class Store:
                 self.catalog.add_pin(Pin(sequence_id, reason, ref, self.clock()))
         if refused:
             raise PinRefused(msg, "raise store.quota_bytes or unpin something")
+        if mirrored:
+            self.write_mirror()
 
-    def unpin(self, sequence_id: str, reason: str | None = None, ref: str | None = None) -> int:
+    def unpin(self, sequence_id: str, reason: str | None = None, ref: str | None = None, *,
+              mirrored: bool = True) -> int:
         self._row(sequence_id)
         with self.catalog.transaction():
             n = self.catalog.remove_pins(sequence_id, reason, ref)
             if self.catalog.pinned_bytes() <= self.quota_bytes:
                 self.catalog.clear_alarm("pins_exceed_quota")
+        if n and mirrored:
+            self.write_mirror()
         return n
 
     # --- label sets ------------------------------------------------------------------------------
@@ -304,6 +331,7 @@ class Store:
         return row.bytes
 
     def _remove_files(self, row: SequenceRow) -> None:
+        pinned = bool(self.catalog.pins(row.id))
         for ls in self.catalog.label_sets(row.id):
             durable.durable_unlink(self.root / ls.file)
         folder = self.labels_dir / row.id
@@ -314,6 +342,8 @@ class Store:
             durable.fsync_dir(self.labels_dir)
         with self.catalog.transaction():
             self.catalog.delete_sequence_rows(row.id)
+        if pinned:
+            self.write_mirror()
 
     def quarantine(self, path: Path, reason: str) -> Path:
         """Move an unreadable file out of the way, with a note saying why."""

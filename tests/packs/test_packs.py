@@ -21,6 +21,7 @@ from edge_omen.sequence.records import Box3D
 from edge_omen.sequence.writer import SequenceWriter
 from edge_omen.sequence.reader import SequenceReader
 from edge_omen.store.labels import Label, LabelSet, to_json
+from edge_omen.store.reconcile import reconcile
 from edge_omen.store.store import Store
 
 SCOOTER = (NewClass("scooter", "WHEELED_RIDER", ("vehicle.scooter",)),)
@@ -240,6 +241,21 @@ def test_rollback_older_version(vehicle, world, tmp_path):
     refused(vehicle, class_pack(world, tmp_path / "old.pack", version=3), "rollback")
 
 
+def test_rollback_is_still_refused_after_the_catalog_is_lost(vehicle, world, tmp_path):
+    """The issuer's last version is mirrored beside the catalog (store/mirror.py), so a rebuilt catalog
+    still refuses an old pack, and the pack's pins come back with it."""
+    ingest(vehicle, base_pack(world, tmp_path / "b5.pack", version=5))
+    store = vehicle["store"]
+    had = sorted((p.sequence_id, p.reason, p.ref) for p in store.catalog.pins())
+    store.close()
+    for suffix in ("", "-wal", "-shm"):
+        Path(f"{store.root / 'catalog.sqlite'}{suffix}").unlink(missing_ok=True)
+    vehicle["store"] = store = Store(store.root, quota_bytes=10**10)
+    assert reconcile(store).pins_restored == len(had) > 0
+    assert sorted((p.sequence_id, p.reason, p.ref) for p in store.catalog.pins()) == had
+    refused(vehicle, class_pack(world, tmp_path / "old.pack", version=3), "rollback")
+
+
 def test_expired(vehicle, world, tmp_path):
     refused(vehicle, base_pack(world, tmp_path / "x.pack", valid_days=1, created_ns=time.time_ns() - 2 * 86400 * 10**9),
             "expired")
@@ -358,8 +374,6 @@ def test_crash_in_the_middle_of_ingest_leaves_nothing_half_ingested(vehicle, wor
         faults.cut()
         v.close()
         v = Store(tmp_path / f"s{cut}", quota_bytes=10**10)
-        from edge_omen.store.reconcile import reconcile
-
         reconcile(v)
         recover_interrupted(v)
         state = snapshot(v)

@@ -19,7 +19,7 @@ from edge_omen.store.reconcile import reconcile
 from edge_omen.store.retention import enforce
 from edge_omen.store.store import Store
 
-from store_helpers import assert_consistent, record
+from store_helpers import assert_consistent, power_cuts, record
 
 KEYFRAMES = 10
 FLUSH_S = 1.0  # two keyframes at 2 Hz
@@ -102,16 +102,10 @@ def test_power_cut_while_evicting(tmp_path):
         s.quota_bytes = s.get("seq-0").bytes * 5 // 2
         return s
 
-    s = setup(tmp_path / "probe")
-    with durable.simulate(durable.Faults()) as probe:
-        assert enforce(s).evicted == ["seq-0", "seq-2", "seq-3"]
-    for cut in range(1, probe.ops + 1):
-        s = setup(tmp_path / f"s{cut}")
-        faults = durable.Faults(cut_at_op=cut)
-        with pytest.raises(durable.PowerCut), durable.simulate(faults):
-            enforce(s)
-            raise durable.PowerCut("after the end")
-        faults.cut()
+    s = setup(tmp_path / "first")
+    assert enforce(s).evicted == ["seq-0", "seq-2", "seq-3"]
+    s.close()
+    for cut, s in power_cuts(tmp_path, setup, enforce):
         s = _restart(tmp_path, s)
         left = sorted(r.id for r in s.catalog.sequences())
         assert "seq-1" in left and "seq-4" in left  # pinned and newest are never touched
@@ -128,16 +122,7 @@ def test_power_cut_while_writing_a_label_set(tmp_path):
 
     ls = LabelSet("a", "pseudo", ("car",), {"kind": "pseudo"},
                   {0: (Label(Box3D(3, "car", (1.0, 2.0, 0.5), (4, 2, 1.5), 0.1, weight=0.0), score=0.4),)})
-    s = setup(tmp_path / "probe")
-    with durable.simulate(durable.Faults()) as probe:
-        s.write_label_set(ls)
-    for cut in range(1, probe.ops + 1):
-        s = setup(tmp_path / f"s{cut}")
-        faults = durable.Faults(cut_at_op=cut)
-        with pytest.raises(durable.PowerCut), durable.simulate(faults):
-            s.write_label_set(ls)
-            raise durable.PowerCut("after the end")
-        faults.cut()
+    for cut, s in power_cuts(tmp_path, setup, lambda s: s.write_label_set(ls)):
         s = _restart(tmp_path, s)
         rows = s.label_sets("a", "pseudo")
         assert len(rows) <= 1

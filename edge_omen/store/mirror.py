@@ -1,0 +1,131 @@
+"""What a catalog rebuilt from the files could not learn from them, kept beside it.
+
+The sequence files describe themselves, so `store recover` can rebuild their rows after the catalog is
+lost or damaged. Two things live only in the catalog: which sequences are pinned (the replay buffer,
+pack data, validation sets: the store must never evict them) and each pack issuer's last accepted
+version (what refuses an old pack replayed). ROOT/catalog-mirror.json holds a copy of both, rewritten
+atomically after they change. A catalog made new beside a mirror takes the issuers back at once and
+marks the pins pending; reconciliation puts them back once the files are adopted, and only then is the
+mirror rewritten from the catalog.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+from .. import durable
+from ..errors import BadInput
+from .catalog import PIN_REASONS, Catalog, Pin
+
+log = logging.getLogger("edge_omen.store")
+MIRROR_NAME = "catalog-mirror.json"
+FORMAT = 1
+_PENDING_KEY = "mirror_restore"
+
+
+@dataclass(frozen=True)
+class Mirror:
+    pins: tuple[Pin, ...]
+    pinned_sha256: dict[str, str | None]  # sequence id -> its content hash when it was pinned
+    issuers: dict[str, tuple[int, int]]  # issuer -> (last_version, last_trusted_ns)
+
+
+@dataclass(frozen=True)
+class Restored:
+    pins: int
+    not_restored: tuple[str, ...]  # pinned sequences whose file is gone or holds other content
+
+
+def snapshot(catalog: Catalog) -> dict:
+    pins = catalog.pins()
+    ids = sorted({p.sequence_id for p in pins})
+    hashes = {i: row.content_sha256 for i in ids if (row := catalog.sequence(i)) is not None}
+    issuers = {r[0]: [r[1], r[2]] for r in catalog.db.execute("SELECT * FROM issuers ORDER BY issuer")}
+    return {"format": FORMAT, "pins": [[p.sequence_id, p.reason, p.ref, p.created_ns] for p in pins],
+            "pinned_sha256": hashes, "issuers": issuers}
+
+
+def write(root: Path, catalog: Catalog) -> None:
+    """Mirror the catalog's pins and issuers, unless a restore from the mirror is still pending."""
+    with catalog.transaction():  # the write lock: two processes cannot put an older snapshot over a newer one
+        if restore_pending(catalog):
+            return
+        text = json.dumps(snapshot(catalog), indent=1, sort_keys=True) + "\n"
+        path = root / MIRROR_NAME
+        try:
+            if path.read_text() == text:
+                return
+        except (OSError, UnicodeDecodeError):
+            pass
+        durable.atomic_write(path, text)
+
+
+def read(path: Path) -> Mirror:
+    try:
+        d = json.loads(path.read_bytes())
+        if d.get("format") != FORMAT:
+            raise ValueError(f"format {d.get('format')!r}, this build reads {FORMAT}")
+        pins = tuple(Pin(str(s), str(r), str(ref), int(t)) for s, r, ref, t in d["pins"])
+        if bad := [p.reason for p in pins if p.reason not in PIN_REASONS]:
+            raise ValueError(f"pin reason {bad[0]!r} is not one of {', '.join(PIN_REASONS)}")
+        hashes = {str(k): (None if v is None else str(v)) for k, v in d["pinned_sha256"].items()}
+        issuers = {str(k): (int(v), int(t)) for k, (v, t) in d["issuers"].items()}
+    except (OSError, ValueError, TypeError, KeyError, AttributeError) as e:
+        raise BadInput(f"catalog mirror {path} is unreadable ({e})") from None
+    return Mirror(pins, hashes, issuers)
+
+
+def restore_pending(catalog: Catalog) -> bool:
+    return catalog.db.execute("SELECT 1 FROM meta WHERE key = ?", (_PENDING_KEY,)).fetchone() is not None
+
+
+def begin_restore(root: Path, catalog: Catalog) -> Mirror | None:
+    """At every open: a catalog with no pin and no issuer beside a mirror that has some was made new
+    (or lost them all at once): issuers back now, before any pack is checked; pins marked pending.
+    Decided from the state, not from the open that made the catalog, so a crash in between changes
+    nothing. Raises BadInput when the mirror cannot be read (the caller keeps it aside)."""
+    path = root / MIRROR_NAME
+    if restore_pending(catalog) or not path.exists():
+        return None
+    if catalog.db.execute("SELECT EXISTS (SELECT 1 FROM pins) OR EXISTS (SELECT 1 FROM issuers)").fetchone()[0]:
+        return None
+    mirror = read(path)
+    if not mirror.pins and not mirror.issuers:
+        return None
+    with catalog.transaction():
+        for issuer, (version, trusted_ns) in mirror.issuers.items():
+            catalog.db.execute("INSERT INTO issuers VALUES (?, ?, ?) ON CONFLICT (issuer) DO UPDATE SET "
+                               "last_version = MAX(issuers.last_version, excluded.last_version), "
+                               "last_trusted_ns = MAX(issuers.last_trusted_ns, excluded.last_trusted_ns)",
+                               (issuer, version, trusted_ns))
+        catalog.db.execute("INSERT OR REPLACE INTO meta VALUES (?, 'pending')", (_PENDING_KEY,))
+    log.warning("event=catalog_mirror_restoring issuers=%d pins=%d", len(mirror.issuers), len(mirror.pins))
+    return mirror
+
+
+def finish_restore(root: Path, catalog: Catalog) -> Restored | None:
+    """Pins back onto the sequences the catalog now holds with the content they were pinned with.
+    Raises BadInput when the mirror cannot be read (the caller keeps it aside, then calls give_up)."""
+    if not restore_pending(catalog):
+        return None
+    mirror = read(root / MIRROR_NAME)
+    restored, missing = 0, set()
+    with catalog.transaction():
+        for pin in mirror.pins:
+            row = catalog.sequence(pin.sequence_id)
+            want = mirror.pinned_sha256.get(pin.sequence_id)
+            if row is None or row.state != "complete" or (want is not None and row.content_sha256 != want):
+                missing.add(pin.sequence_id)
+                continue
+            catalog.add_pin(pin)
+            restored += 1
+        give_up(catalog)
+    log.warning("event=catalog_mirror_restored pins=%d not_restored=%s", restored, ",".join(sorted(missing)) or "-")
+    return Restored(restored, tuple(sorted(missing)))
+
+
+def give_up(catalog: Catalog) -> None:
+    catalog.db.execute("DELETE FROM meta WHERE key = ?", (_PENDING_KEY,))
