@@ -11,11 +11,12 @@ from __future__ import annotations
 import argparse
 import functools
 import logging
+import sqlite3
 import sys
 from types import ModuleType
 
 from .. import __version__
-from ..errors import EXIT_INTERNAL, EXIT_USAGE, EdgeOmenError
+from ..errors import EXIT_INTERNAL, EXIT_USAGE, BadInput, EdgeOmenError, Unavailable
 from . import config as config_cmd
 from . import eval as eval_cmd
 from . import predict, train
@@ -125,6 +126,12 @@ def main(argv: list[str] | None = None) -> int:
     except EdgeOmenError as e:
         sys.stderr.write(f"edge-omen: error: {e}\n")
         return e.exit_code
+    except sqlite3.DatabaseError as e:  # the catalog found damaged or busy after it opened
+        err = _catalog_error(e)
+        if err is None:
+            raise
+        sys.stderr.write(f"edge-omen: error: {err}\n")
+        return err.exit_code
     except KeyboardInterrupt:
         sys.stderr.write("edge-omen: interrupted\n")
         return 130
@@ -136,6 +143,17 @@ def main(argv: list[str] | None = None) -> int:
         traceback.print_exc()
         sys.stderr.write("edge-omen: internal error: this is a bug, please report it with the traceback above\n")
         return EXIT_INTERNAL
+
+
+def _catalog_error(e: sqlite3.DatabaseError) -> EdgeOmenError | None:
+    from ..store.catalog import RECOVER_HINT, is_damage
+
+    if is_damage(e):
+        return BadInput(f"the store catalog is damaged: {e}", RECOVER_HINT)
+    if getattr(e, "sqlite_errorname", "") in ("SQLITE_BUSY", "SQLITE_LOCKED"):
+        return Unavailable(f"the store catalog stayed locked for 30 s: {e}",
+                           "another edge-omen process holds it (`edge-omen status`); try again")
+    return None
 
 
 def entry() -> None:

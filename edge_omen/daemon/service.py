@@ -11,7 +11,9 @@ What runs, and when (the table a newcomer reads first):
 | trainer              | a child process (trainer.py) | when a job is queued and the vehicle is parked |
 |                      | or edge-omen-trainer.service | for `hold_s`; SIGTERM as soon as it is not     |
 
-Start-up repairs before anything runs: the store is reconciled (torn recordings recovered), pack
+Start-up repairs before anything runs: the store is reconciled (torn recordings recovered; a damaged
+catalog moved to quarantine and rebuilt from the files and its mirror, so recording never waits on a
+person), pack
 ingests a crash interrupted are rolled back, the registry's active pointer is checked, and a job whose
 trainer died is marked preempted. Then READY=1.
 """
@@ -103,7 +105,7 @@ class Daemon:
 
     def start(self) -> None:
         cfg = self.cfg
-        self.store = Store.from_config(cfg)
+        self.store = Store.from_config(cfg, rebuild_damaged_catalog=True)  # the vehicle keeps recording
         self.session: Session = open_session(cfg, self.store)  # reconciles the store first
         rolled = recover_interrupted(self.store)
         self.registry: Registry = registry_for(cfg)

@@ -19,6 +19,8 @@ from typing import Any, Iterator
 from ..errors import BadInput, UnsupportedVersion
 
 PIN_REASONS = ("replay", "pack", "validation", "job", "operator")
+RECOVER_HINT = ("`edge-omen store recover` moves it to quarantine/ and rebuilds the catalog from the files, "
+                "its pins and issuer versions from catalog-mirror.json")
 
 
 def _migrations() -> list[str]:
@@ -111,6 +113,29 @@ def holds_schema(path: Path) -> bool:
         return True  # not SQLite at all: opening it says so (unreadable)
 
 
+def is_damage(e: sqlite3.Error) -> bool:
+    """SQLite says the file itself is bad (not a busy lock, not an I/O error that may pass)."""
+    return getattr(e, "sqlite_errorname", "") in ("SQLITE_CORRUPT", "SQLITE_NOTADB")
+
+
+def damage(path: Path) -> str | None:
+    """What is wrong with an existing catalog file, or None. SQLite's quick_check reads every page
+    (0.3-0.4 s for 100,000 sequences here), so this is for `store recover` and start-up, not for
+    every command."""
+    if path.stat().st_size == 0:
+        return "is empty (0 bytes)"
+    if not holds_schema(path):
+        return "is an SQLite file without the store's tables"
+    try:
+        with contextlib.closing(sqlite3.connect(path, timeout=30.0)) as conn:
+            found = [r[0] for r in conn.execute("PRAGMA quick_check")]
+    except sqlite3.DatabaseError as e:
+        if not is_damage(e):
+            raise
+        return f"is damaged ({e})"
+    return None if found == ["ok"] else f"is damaged (quick_check: {'; '.join(found[:3])})"
+
+
 class Catalog:
     """One SQLite connection per thread (the recorder's writer and the daemon's loop share a store):
     WAL lets them read side by side, and BEGIN IMMEDIATE makes a writer wait its turn."""
@@ -123,8 +148,9 @@ class Catalog:
         try:
             self._migrate()
         except sqlite3.DatabaseError as e:
-            raise BadInput(f"store catalog {path} is unreadable: {e}",
-                           "move it aside and run `edge-omen store recover` to rebuild it from the files") from None
+            if not is_damage(e):
+                raise
+            raise BadInput(f"store catalog {path} is unreadable: {e}", RECOVER_HINT) from None
 
     @property
     def db(self) -> sqlite3.Connection:

@@ -45,6 +45,8 @@ class ReconcileReport:
 
 def reconcile(store: Store) -> ReconcileReport:
     rep = ReconcileReport()
+    if store.catalog_moved_aside:
+        rep.quarantined.append(store.catalog_moved_aside)
     cat = store.catalog
     for row in cat.sequences("state = 'deleting'"):
         store._remove_files(row)

@@ -31,7 +31,7 @@ from ..errors import BadInput, InputMissing, OutputError, ResourceLimit
 from ..sequence import format as fmt
 from ..sequence.info import sequence_info
 from . import mirror
-from .catalog import PIN_REASONS, Catalog, LabelSetRow, Pin, SequenceRow, holds_schema
+from .catalog import PIN_REASONS, RECOVER_HINT, Catalog, LabelSetRow, Pin, SequenceRow, damage, holds_schema
 from .labels import LabelSet, read_label_set, to_json, validate
 
 if TYPE_CHECKING:
@@ -73,9 +73,10 @@ class Store:
     def __init__(self, root: str | os.PathLike[str], *, quota_bytes: int, free_low_bytes: int = 0,
                  free_high_bytes: int = 0, statvfs: Callable[[str], os.statvfs_result] = os.statvfs,
                  clock: Callable[[], int] = time.time_ns, rebuild_damaged_catalog: bool = False) -> None:
-        """rebuild_damaged_catalog: a catalog file that holds no catalog (empty, or another SQLite file) is
-        moved into quarantine/ and a new one started, for `store recover` to fill from the files and the
-        mirror; without it such a store is refused when it holds sequences or labels."""
+        """rebuild_damaged_catalog: a catalog file that holds no catalog (empty, another SQLite file) or
+        fails SQLite's quick_check is moved into quarantine/ and a new one started, for reconciliation to
+        fill from the files and the mirror (`store recover`, and the daemon's and recorder's start-up);
+        without it, an empty or foreign catalog is refused when sequences or labels are beside it."""
         self.root = durable.make_dirs(root)
         self.sequences_dir = durable.make_dirs(self.root / "sequences")
         self.labels_dir = durable.make_dirs(self.root / "labels")
@@ -85,6 +86,7 @@ class Store:
         self.free_high_bytes = max(free_high_bytes, free_low_bytes)
         self.statvfs = statvfs
         self.clock = clock
+        self.catalog_moved_aside: dict[str, str] | None = None  # {"file", "reason"} when rebuilt
         self._check_catalog(self.root / CATALOG_NAME, rebuild_damaged_catalog)
         self.catalog = Catalog(self.root / CATALOG_NAME)
         self.issuers_restored: tuple[str, ...] = ()
@@ -110,21 +112,28 @@ class Store:
         mirror.write(self.root, self.catalog)
 
     def _check_catalog(self, path: Path, rebuild: bool) -> None:
-        if not path.exists() or holds_schema(path):
+        if not path.exists():
+            return
+        if rebuild:
+            what = damage(path)
+        elif holds_schema(path):
+            return
+        else:
+            what = "is empty (0 bytes)" if path.stat().st_size == 0 else "is an SQLite file without the store's tables"
+        if what is None:
             return
         files = sum(1 for _ in self.sequences_dir.glob("*.mcap"))
         labels = any(p.is_file() for p in self.labels_dir.rglob("*"))
-        what = "is empty (0 bytes)" if path.stat().st_size == 0 else "is an SQLite file without the store's tables"
         if not rebuild and (files or labels):  # with nothing beside it (a crash as the store was made), start anew
-            raise BadInput(f"store catalog {path} {what}, beside {files} sequence files: its pins and labels are "
-                           "gone, and it is not taken for an empty store",
-                           f"`edge-omen store --root {self.root} recover` moves it to quarantine/ and rebuilds the "
-                           f"catalog from the files, its pins and issuer versions from {mirror.MIRROR_NAME}")
+            raise BadInput(f"store catalog {path} {what}, beside {files} sequence files: it is not taken for "
+                           "an empty store",
+                           RECOVER_HINT.replace("store recover", f"store --root {self.root} recover"))
         aside = self.quarantine_dir / f"{CATALOG_NAME}.damaged-{self.clock()}"
         for suffix in ("", "-wal", "-shm"):
             if Path(f"{path}{suffix}").exists():
                 os.replace(f"{path}{suffix}", f"{aside}{suffix}")
         durable.fsync_dir(self.root)
+        self.catalog_moved_aside = {"file": aside.name, "reason": f"catalog {what}"}
         log.error("event=catalog_damaged path=%s problem=%r moved_to=%s sequence_files=%d", path, what, aside, files)
 
     @classmethod

@@ -75,3 +75,25 @@ def test_a_source_failing_mid_recording_sets_the_exit_code_and_the_summary_says_
     assert "Traceback" not in proc.stderr
     assert "source failed: can: CAN replay log" in proc.stdout and "malformed at frame 2" in proc.stdout
     assert "without a pose (0 pose samples in from odometry" in proc.stdout
+
+
+def test_a_damaged_catalog_does_not_stop_recording(tmp_path):
+    """On the vehicle nobody is there to run `store recover`: the recorder's start-up moves a catalog that
+    fails SQLite's check aside, rebuilds it from the files and the mirror, and records on."""
+    root = tmp_path / "st"
+    assert subprocess.run(_cmd(root, "record", "--duration", "2.5"), capture_output=True, timeout=120).returncode == 0
+    with Store(root, quota_bytes=10**9) as store:
+        before = [r.id for r in store.catalog.sequences()]
+        store.pin(before[0], "replay", "v1")
+    with open(root / "catalog.sqlite", "r+b") as f:
+        f.seek(3 * 4096)  # the sequences table's first page (meta and the schema stay readable)
+        f.write(b"\x07" * 4096)
+    proc = subprocess.run(_cmd(root, "record", "--duration", "2.5", "--json"), capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "event=catalog_damaged" in proc.stderr and "Traceback" not in proc.stderr
+    with Store(root, quota_bytes=10**9) as store:
+        rows = [r.id for r in store.catalog.sequences()]
+        assert set(before) < set(rows) and [p.sequence_id for p in store.catalog.pins()] == [before[0]]
+        assert_consistent(store)
+    assert len(list((root / "quarantine").glob("catalog.sqlite.damaged-*"))) == 1

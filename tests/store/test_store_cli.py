@@ -88,6 +88,27 @@ def test_a_catalog_that_holds_no_catalog_is_refused_not_taken_for_an_empty_store
     assert code == 0 and [r["id"] for r in rows] == ["seq-0", "seq-1", "seq-2"]
 
 
+@pytest.mark.parametrize("damage", ["not_sqlite", "bad_page"])
+def test_a_damaged_catalog_is_named_and_recover_rebuilds_it(root, capsys, damage):
+    """SQLite finds the file bad (not a database, or a page that fails its check): every command says
+    so in one line with the way out, and `recover` moves it aside and rebuilds, pins from the mirror."""
+    with Store(root, quota_bytes=10**9) as s:
+        s.pin("seq-1", "validation", "base-v1")
+    cat = root / "catalog.sqlite"
+    with open(cat, "r+b") as f:
+        f.seek(0 if damage == "not_sqlite" else 3 * 4096)  # the header, or the sequences table's root page
+        f.write(b"\x07" * 4096)
+    for argv in (["ls"], ["du"], ["show", "seq-0"]):
+        code, _, err = run(capsys, "store", "--root", str(root), *argv)
+        assert code == EXIT_BAD_INPUT and ("damaged" in err or "unreadable" in err), err
+        assert "store recover" in err and "Traceback" not in err and err.count("\n") == 1, err
+    code, rep, _ = run(capsys, "store", "--root", str(root), "recover", "--json")
+    assert code == 0 and sorted(rep["adopted"]) == ["seq-0", "seq-1", "seq-2"] and rep["pins_restored"] == 1
+    assert rep["quarantined"][0]["file"].startswith("catalog.sqlite.damaged-")
+    code, rows, _ = run(capsys, "store", "--root", str(root), "ls", "--pinned", "--json")
+    assert [(r["id"], r["pins"]) for r in rows] == [("seq-1", ["validation:base-v1"])]
+
+
 def test_an_empty_catalog_with_nothing_beside_it_starts_a_new_store(tmp_path):
     """A crash as the store was first made leaves a 0-byte catalog and no data: nothing to lose, no refusal."""
     (tmp_path / "st" / "sequences").mkdir(parents=True)
