@@ -47,7 +47,7 @@ def main() -> None:
     from edge_omen.sequence.reader import SequenceReader
     from edge_omen.sim.generate import DatasetSpec, generate_dataset
     from edge_omen.sim.rig import preset
-    from edge_omen.train.data import find_sequences
+    from edge_omen.sequence.find import find_sequences
 
     torch.set_num_threads(args.threads)
     work = args.work or Path(tempfile.mkdtemp(prefix="filter-quality-"))

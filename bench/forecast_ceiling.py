@@ -151,7 +151,7 @@ def main() -> None:
 
     from edge_omen.model.checkpoint import load_checkpoint
     from edge_omen.model.shipped import base_model_path
-    from edge_omen.train.data import find_sequences
+    from edge_omen.sequence.find import find_sequences
     from edge_omen.train.evaluation import evaluate_model, predict_sequences
 
     torch.set_num_threads(args.threads)

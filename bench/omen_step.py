@@ -81,8 +81,9 @@ def main() -> None:
     from edge_omen.continual.masks import masks_directory
     from edge_omen.continual.step import StepSpec, choose_buffer, run_step
     from edge_omen.model.checkpoint import load_checkpoint, read_meta
+    from edge_omen.sequence.find import find_sequences
     from edge_omen.sequence.reader import SequenceReader
-    from edge_omen.train.data import ExtraLabels, find_sequences
+    from edge_omen.train.data import ExtraLabels
     from edge_omen.train.evaluation import evaluate_model
 
     torch.set_num_threads(args.threads)

@@ -34,7 +34,7 @@ def main() -> None:
 
     from edge_omen.continual.proposals import propose
     from edge_omen.model.checkpoint import load_checkpoint
-    from edge_omen.train.data import find_sequences
+    from edge_omen.sequence.find import find_sequences
 
     torch.set_num_threads(max(1, args.threads))
     thetas = [float(t) for t in args.thetas.split(",")]

@@ -12,8 +12,9 @@ from ..durable import atomic_write, check_target
 from ..errors import BadInput, UsageError
 from ..model.checkpoint import load_checkpoint
 from ..model.inference import DEFAULT_MIN_SCORE
+from ..sequence.find import find_sequences
 from ..sequence.reader import SequenceReader
-from ..train.data import build_index, find_sequences, frame_targets
+from ..train.data import build_index, frame_targets
 from ..train.evaluation import evaluate_model, predict_sequences
 from ..viz.picture import write_picture
 from .arguments import class_list, count, fraction, number

@@ -37,7 +37,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def cmd_nuscenes(args: argparse.Namespace) -> int:
     from ..datasets.nuscenes.exporter import ExportSpec, export_nuscenes
-    from ..train.data import find_sequences
+    from ..sequence.find import find_sequences
 
     files = find_sequences(args.sequences)
     if args.check:

@@ -191,7 +191,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     import sys
 
     from .. import sim
-    from ..train.data import find_sequences
+    from ..sequence.find import find_sequences
     from ..segment.train import TrainConfig, train
     from ..sequence.reader import SequenceReader
     from ..sim.classes import CLASS_NAMES
@@ -221,7 +221,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from ..train.data import find_sequences
+    from ..sequence.find import find_sequences
     from ..segment.evaluate import MIN_PIXELS, evaluate
     from ..segment.segmenter import OnnxSegmenter
 

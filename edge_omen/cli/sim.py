@@ -144,20 +144,10 @@ def cmd_gallery(args: argparse.Namespace) -> int:
 
 
 def cmd_mix(args: argparse.Namespace) -> int:
-    from ..errors import InputMissing, UsageError
+    from ..sequence.find import find_sequences
     from ..sim.mix import dataset_mix, markdown
 
-    files: list[Path] = []
-    for p in args.paths:
-        if p.is_dir():
-            files += sorted(p.glob("*.mcap"))
-        elif p.exists():
-            files.append(p)
-        else:
-            raise InputMissing(p, "sequence file or directory")
-    if not files:
-        raise UsageError(f"no .mcap sequence files in {', '.join(map(str, args.paths))}")
-    mix = dataset_mix(files)
+    mix = dataset_mix(find_sequences(args.paths))
     if args.markdown and not args.json:
         print(markdown(mix))
         return 0

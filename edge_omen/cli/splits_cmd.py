@@ -46,7 +46,7 @@ def cmd_nuscenes(args: argparse.Namespace) -> int:
     from .. import durable
     from ..datasets.nuscenes.splits import make_split, read_scene_info, step_dir
     from ..datasets.relabel import relabelled_copy
-    from ..train.data import find_sequences
+    from ..sequence.find import find_sequences
     from ..errors import UsageError
     from ..sequence.reader import SequenceReader
 

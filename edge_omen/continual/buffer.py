@@ -23,10 +23,11 @@ from typing import Any, Literal, Sequence
 
 from ..durable import atomic_write_json
 from ..errors import BadInput, InputMissing
+from ..sequence.find import find_sequences
 from ..sequence.reader import SequenceReader
 from ..sequence.records import SequenceMeta
 from ..store.labels import read_label_set
-from ..train.data import ExtraLabels, LabelSource, find_sequences
+from ..train.data import ExtraLabels, LabelSource
 
 FORMAT = "edge_omen.replay_buffer"
 VERSION = 1

@@ -37,11 +37,12 @@ from ..errors import BadInput, InputMissing, Interrupted, ResourceLimit, UsageEr
 from ..model.anchors import kmeans_motion_anchors
 from ..model.checkpoint import CheckpointMeta, load_checkpoint, read_meta, save_checkpoint
 from ..model.sparse_drive import SparseDrive
+from ..sequence.find import find_sequences
 from ..sequence.reader import SequenceReader
 from ..sequence.records import SequenceMeta
 from ..store.labels import LabelSet, read_label_set, to_json
 from ..store.store import file_sha256
-from ..train.data import DEFAULT_MIN_VISIBILITY, ClipDataset, ExtraLabels, LabelSource, build_index, find_sequences
+from ..train.data import DEFAULT_MIN_VISIBILITY, ClipDataset, ExtraLabels, LabelSource, build_index
 from ..train.loop import TrainConfig, build_model
 from ..train.memory import peak_rss_mb, reset_peak_rss
 from ..train.sampler import ClipSampler

@@ -25,7 +25,7 @@ import torch
 
 from ..durable import atomic_write, make_dirs
 from ..errors import BadInput, InputMissing, UsageError
-from ..train.data import find_sequences
+from ..sequence.find import find_sequences
 from .data import Sample, load_samples, make_batch, sampling_weights
 from .export import export_onnx
 from .loss import seg_loss

@@ -1,7 +1,7 @@
 """Training the model: clips of sequences with their targets (data), batches (sampler), the loop (loop)."""
 
-from .data import ClipDataset, collate, find_sequences
+from .data import ClipDataset, collate
 from .loop import TrainConfig, build_model, train
 from .sampler import ClipSampler
 
-__all__ = ["ClipDataset", "ClipSampler", "TrainConfig", "build_model", "collate", "find_sequences", "train"]
+__all__ = ["ClipDataset", "ClipSampler", "TrainConfig", "build_model", "collate", "train"]

@@ -27,12 +27,13 @@ from typing import Any, Callable, Iterable, Mapping, NamedTuple, Sequence
 import numpy as np
 import torch
 
-from ..errors import BadInput, InputMissing
+from ..errors import BadInput
 from ..model.box import encode_boxes
 from ..model.inputs import keyframe_arrays
 from ..model.losses import Targets
 from ..model.sparse_drive import FrameInput
 from ..sequence.reader import SequenceReader
+from ..sequence.find import find_sequences
 from ..sequence.records import Box3D, SequenceMeta
 
 log = logging.getLogger("edge_omen.train")
@@ -68,42 +69,6 @@ class _Label(NamedTuple):
     box: Box3D
     future: np.ndarray | None  # (T, 2) explicit absolute future in the keyframe's ego frame, or None
     future_valid: np.ndarray | None  # (T,) bool
-
-
-def _warn_if_unfinished(folders: set[Path]) -> None:
-    """A folder a cut-off `sim generate` left is usable (its finished files are whole) but not the dataset
-    asked for: say so on the log rather than train on part of it unknowingly."""
-    from ..sim.generate import unfinished
-
-    for folder in sorted(folders):
-        note = unfinished(folder)
-        if note:
-            log.warning("event=dataset_unfinished %s", note)
-
-
-def find_sequences(sources: str | os.PathLike[str] | Iterable[str | os.PathLike[str]]) -> list[Path]:
-    """A directory (all *.mcap under it) or files -> sorted, de-duplicated sequence paths."""
-    items = [sources] if isinstance(sources, (str, os.PathLike)) else list(sources)
-    out: list[Path] = []
-    for item in items:
-        p = Path(item)
-        if p.is_dir():
-            found = sorted(p.rglob("*.mcap"))
-            _warn_if_unfinished({f.parent for f in found})
-            out.extend(found)
-        elif p.is_file():
-            out.append(p)
-        else:
-            raise InputMissing(p, "sequence file or directory")
-    seen: set[Path] = set()
-    unique = []
-    for p in out:
-        if p.resolve() not in seen:
-            seen.add(p.resolve())
-            unique.append(p)
-    if not unique:
-        raise BadInput(f"no sequence files (*.mcap) in {', '.join(str(i) for i in items)}")
-    return unique
 
 
 @dataclass

@@ -83,7 +83,7 @@ def test_generate_preview_and_mix_from_the_command_line(tmp_path, capsys):
     (["sim", "preview", "{seq}", "--out", "{tmp}/p.png", "--keyframe", "7"], EXIT_USAGE,
      "--keyframe 7 is not one of them"),
     (["sim", "preview", "{seq}", "--out", "{tmp}/no/dir/p.png"], EXIT_CANT_CREATE, "is not a directory"),
-    (["sim", "mix", "{tmp}/empty"], EXIT_USAGE, "no .mcap sequence files"),
+    (["sim", "mix", "{tmp}/empty"], EXIT_BAD_INPUT, "no sequence files (*.mcap) in"),
     (["sim", "mix", "{tmp}/none"], EXIT_NO_INPUT, "not found"),
 ])
 def test_bad_input_gives_one_line_and_the_documented_code(tmp_path, capsys, sim_files, argv, code, message):
@@ -138,9 +138,9 @@ def test_the_same_command_continues_a_cut_off_run(tmp_path, capsys, caplog):
     doc = json.loads((out / "dataset.json").read_text())
     assert doc["complete"] is False and [s["path"] for s in doc["sequences"]] == [Path(first.path).name]
     assert current_manifest(out) is None  # nothing reuses a folder that is not finished
-    from edge_omen.train.data import find_sequences
+    from edge_omen.sequence.find import find_sequences
 
-    with caplog.at_level("WARNING", logger="edge_omen.train"):
+    with caplog.at_level("WARNING", logger="edge_omen.sequence"):
         assert find_sequences(tmp_path) == [Path(first.path)]  # training on it works, and says what it is
     assert "event=dataset_unfinished" in caplog.text and "holds 1 finished sequences" in caplog.text \
         and "run the same command again" in caplog.text
