@@ -168,15 +168,17 @@ class _SimFile:
 # --- the operations ---------------------------------------------------------------------------------
 
 
-def create_file(path: str | os.PathLike[str], mode: int = 0o644) -> IO[bytes]:
-    """Create (or truncate) a file for writing; it is durable once fsynced and its directory fsynced."""
+def create_file(path: str | os.PathLike[str], mode: int = 0o644, *,
+                named: str | os.PathLike[str] | None = None) -> IO[bytes]:
+    """Create (or truncate) a file for writing; it is durable once fsynced and its directory fsynced.
+    named: the file the user asked for, when `path` is its temporary name (an error names that one)."""
     path = os.path.abspath(path)
     if _faults is not None:
         _faults.op("create")
     try:
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
     except OSError as e:
-        raise os_error(e, path) from e
+        raise os_error(e, named or path) from e
     f = os.fdopen(fd, "wb")
     if _faults is None:
         return f
@@ -282,7 +284,7 @@ def atomic_write(path: str | os.PathLike[str], data: bytes | str, mode: int = 0o
         data = data.encode()
     tmp = path.with_name(f".{path.name}.{os.getpid()}{TEMP_SUFFIX}")
     try:
-        with create_file(tmp, mode) as f:
+        with create_file(tmp, mode, named=path) as f:
             f.write(data)
             fsync_file(f)
         durable_replace(tmp, path)

@@ -7,6 +7,7 @@ Exit codes follow BSD sysexits where one fits, so a supervisor can tell them apa
 
 from __future__ import annotations
 
+import errno
 import os
 
 EXIT_OK = 0
@@ -104,9 +105,21 @@ class ResourceLimit(EdgeOmenError):
 
 
 def require_file(path: str | os.PathLike[str], what: str) -> None:
-    """An input that must be a regular file: missing is InputMissing, a directory (or other) BadInput."""
+    """An input that must be a readable regular file: missing is InputMissing, a directory (or other)
+    or one this user may not read BadInput."""
     p = os.fspath(path)
     if not os.path.exists(p):
         raise InputMissing(path, what)
     if not os.path.isfile(p):
         raise BadInput(f"{path} is a directory (or other non-file), not a {what} file", "name the file itself")
+    try:
+        with open(p, "rb"):
+            pass
+    except OSError as e:
+        raise unreadable(e, path, what) from None
+
+
+def unreadable(e: OSError, path: object, what: str) -> BadInput:
+    """An input that exists but cannot be read, named with the way out."""
+    hint = "check its owner and mode" if e.errno in (errno.EACCES, errno.EPERM) else None
+    return BadInput(f"cannot read {what} {path}: {e.strerror}", hint)

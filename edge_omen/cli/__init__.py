@@ -16,7 +16,7 @@ import sys
 from types import ModuleType
 
 from .. import __version__
-from ..errors import EXIT_INTERNAL, EXIT_USAGE, BadInput, EdgeOmenError, Unavailable
+from ..errors import EXIT_INTERNAL, EXIT_IO, EXIT_USAGE, BadInput, EdgeOmenError, Unavailable
 from . import config as config_cmd
 from . import eval as eval_cmd
 from . import predict, train
@@ -137,6 +137,11 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return 0
+    except OSError as e:  # a fault of the machine that no check named first: one line all the same
+        where = f" ({e.filename})" if e.filename else ""
+        hint = "; check its owner and mode" if isinstance(e, PermissionError) else ""
+        sys.stderr.write(f"edge-omen: error: {e.strerror or e}{where}{hint}\n")
+        return EXIT_IO
     except Exception:
         import traceback
 
@@ -146,8 +151,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _catalog_error(e: sqlite3.DatabaseError) -> EdgeOmenError | None:
-    from ..store.catalog import RECOVER_HINT, is_damage
+    from ..store.catalog import RECOVER_HINT, access_error, is_damage
 
+    if (denied := access_error(e, None)) is not None:
+        return denied
     if is_damage(e):
         return BadInput(f"the store catalog is damaged: {e}", RECOVER_HINT)
     if getattr(e, "sqlite_errorname", "") in ("SQLITE_BUSY", "SQLITE_LOCKED"):

@@ -37,7 +37,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..errors import BadInput, InputMissing
+from ..errors import BadInput, InputMissing, unreadable
 from .classes import AV2_CATEGORIES, canonical
 
 CATEGORY_INDEX: dict[str, int] = {c: i for i, c in enumerate(AV2_CATEGORIES)}
@@ -154,7 +154,9 @@ def load_json(path: str | os.PathLike[str], what: str) -> Any:
             return json.load(f)
     except json.JSONDecodeError as e:
         raise BadInput(f"{p}: not valid JSON ({e.msg} at line {e.lineno}, column {e.colno})") from None
-    except (OSError, UnicodeDecodeError) as e:
+    except OSError as e:
+        raise unreadable(e, p, what) from None
+    except UnicodeDecodeError as e:
         raise BadInput(f"cannot read {what} {p}: {e}") from None
 
 

@@ -72,7 +72,7 @@ def build_pack(out: str | os.PathLike[str], *, kind: str, pack_id: str, version:
     tmp = out.with_name(f".{out.name}{durable.TEMP_SUFFIX}")
     mtime = created // 10**9
     try:
-        with durable.create_file(tmp) as raw:
+        with durable.create_file(tmp, named=out) as raw:
             sink = zstandard.ZstdCompressor(level=3).stream_writer(raw, closefd=False) if compress else raw
             with tarfile.open(fileobj=sink, mode="w|", format=tarfile.PAX_FORMAT) as tar:
                 _add_bytes(tar, MANIFEST_NAME, data, mtime)
@@ -98,7 +98,7 @@ def push(pack: str | os.PathLike[str], inbox: str | os.PathLike[str]) -> Path:
     require_file(pack, "pack")
     dst = inbox / pack.name
     tmp = inbox / f".{pack.name}{durable.TEMP_SUFFIX}"
-    with open(pack, "rb") as src, durable.create_file(tmp) as out:
+    with open(pack, "rb") as src, durable.create_file(tmp, named=dst) as out:
         shutil.copyfileobj(src, out, 1 << 20)
         durable.fsync_file(out)
     durable.durable_replace(tmp, dst)

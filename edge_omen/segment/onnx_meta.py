@@ -17,7 +17,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..errors import BadInput, InputMissing
+from ..errors import BadInput, InputMissing, unreadable
 
 # ModelProto
 _IR_VERSION, _PRODUCER_NAME, _PRODUCER_VERSION, _GRAPH, _OPSET_IMPORT, _METADATA_PROPS = 1, 2, 3, 7, 8, 14
@@ -72,7 +72,7 @@ def read_onnx(path: str | os.PathLike[str]) -> OnnxModel:
     except IsADirectoryError:
         raise BadInput(f"{path} is a directory, not an ONNX model file") from None
     except OSError as e:
-        raise BadInput(f"cannot read {path}: {e.strerror}") from None
+        raise unreadable(e, path, "ONNX model") from None
     return parse_onnx(data, where=str(path))
 
 

@@ -12,7 +12,7 @@ import os
 from pathlib import Path
 from typing import Iterable
 
-from ..errors import BadInput, InputMissing
+from ..errors import BadInput, InputMissing, unreadable
 
 log = logging.getLogger("edge_omen.sequence")
 
@@ -35,7 +35,7 @@ def find_sequences(sources: str | os.PathLike[str] | Iterable[str | os.PathLike[
     for item in items:
         p = Path(item)
         if p.is_dir():
-            found = sorted(p.rglob("*.mcap"))
+            found = _walk(p)
             _warn_if_unfinished({f.parent for f in found})
             out.extend(found)
         elif p.is_file():
@@ -51,3 +51,16 @@ def find_sequences(sources: str | os.PathLike[str] | Iterable[str | os.PathLike[
     if not unique:
         raise BadInput(f"no sequence files (*.mcap) in {', '.join(str(i) for i in items)}")
     return unique
+
+
+def _walk(folder: Path) -> list[Path]:
+    """Every *.mcap under `folder`; a folder this user may not list is an error, not silently skipped
+    (rglob skips it, and the data looks smaller, or empty, for no reason a user can see)."""
+    def refuse(e: OSError) -> None:
+        raise unreadable(e, e.filename, "folder")
+
+    found = []
+    for top, dirs, files in os.walk(folder, onerror=refuse):
+        dirs.sort()
+        found += [Path(top) / f for f in files if f.endswith(".mcap")]
+    return sorted(found)

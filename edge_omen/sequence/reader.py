@@ -17,7 +17,7 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata, Schema
 
-from ..errors import BadInput, InputMissing, TruncatedInput
+from ..errors import BadInput, InputMissing, TruncatedInput, unreadable
 from . import format as fmt
 from .records import Box3D, CameraCalibration, Keyframe, Pose, SequenceMeta
 from .scan import ScanState, scan
@@ -52,7 +52,7 @@ class SequenceReader:
         try:
             f = open(self.path, "rb")
         except OSError as e:
-            raise BadInput(f"cannot read {self.path}: {e.strerror}") from None
+            raise unreadable(e, self.path, "sequence file") from None
         return f, os.fstat(f.fileno()).st_size
 
     def _read_meta(self) -> SequenceMeta:

@@ -16,7 +16,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Iterator
 
-from ..errors import BadInput, UnsupportedVersion
+from ..errors import BadInput, OutputError, UnsupportedVersion
 
 PIN_REASONS = ("replay", "pack", "validation", "job", "operator")
 RECOVER_HINT = ("`edge-omen store recover` moves it to quarantine/ and rebuilds the catalog from the files, "
@@ -115,7 +115,18 @@ def holds_schema(path: Path) -> bool:
 
 def is_damage(e: sqlite3.Error) -> bool:
     """SQLite says the file itself is bad (not a busy lock, not an I/O error that may pass)."""
-    return getattr(e, "sqlite_errorname", "") in ("SQLITE_CORRUPT", "SQLITE_NOTADB")
+    return getattr(e, "sqlite_errorname", "").startswith(("SQLITE_CORRUPT", "SQLITE_NOTADB"))
+
+
+def access_error(e: sqlite3.Error, path: object) -> OutputError | None:
+    """The catalog cannot be opened as a writer (SQLite's WAL needs that even to read): named, with the
+    way out, or None when that is not the problem."""
+    if not getattr(e, "sqlite_errorname", "").startswith(("SQLITE_READONLY", "SQLITE_CANTOPEN", "SQLITE_PERM")):
+        return None
+    what = f"store catalog {path}" if path else "the store catalog"
+    return OutputError(f"cannot open {what} for writing, which SQLite needs even to read it: {e}",
+                       "run as the user that owns the store (the daemon's: `sudo -u edge-omen edge-omen ...`), "
+                       "or fix the owner and mode of the store's folder and its catalog files")
 
 
 def damage(path: Path) -> str | None:
@@ -130,6 +141,8 @@ def damage(path: Path) -> str | None:
         with contextlib.closing(sqlite3.connect(path, timeout=30.0)) as conn:
             found = [r[0] for r in conn.execute("PRAGMA quick_check")]
     except sqlite3.DatabaseError as e:
+        if (denied := access_error(e, path)) is not None:
+            raise denied from None
         if not is_damage(e):
             raise
         return f"is damaged ({e})"
@@ -148,6 +161,8 @@ class Catalog:
         try:
             self._migrate()
         except sqlite3.DatabaseError as e:
+            if (denied := access_error(e, path)) is not None:
+                raise denied from None
             if not is_damage(e):
                 raise
             raise BadInput(f"store catalog {path} is unreadable: {e}", RECOVER_HINT) from None

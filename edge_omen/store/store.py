@@ -229,7 +229,7 @@ class Store:
         dst = self.sequences_dir / f"{sequence_id}.mcap"
         tmp = self.sequences_dir / f".{sequence_id}.mcap{durable.TEMP_SUFFIX}"
         try:
-            with open(src, "rb") as i, durable.create_file(tmp) as o:
+            with open(src, "rb") as i, durable.create_file(tmp, named=dst) as o:
                 shutil.copyfileobj(i, o, HASH_CHUNK_BYTES)
                 durable.fsync_file(o)
             durable.durable_replace(tmp, dst)

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from ... import durable
-from ...errors import BadInput, InputMissing, UsageError
+from ...errors import BadInput, InputMissing, UsageError, unreadable
 from ...sequence.reader import SequenceReader
 from ...sequence.records import Box3D, CameraCalibration, Pose, SequenceMeta
 from ...sequence.writer import SequenceWriter
@@ -267,4 +267,4 @@ def _read(path: Path) -> bytes:
     except FileNotFoundError:
         raise InputMissing(path, "camera image", "the samples/ folder of this version must be downloaded too") from None
     except OSError as e:
-        raise BadInput(f"cannot read {path}: {e.strerror}") from None
+        raise unreadable(e, path, "camera image") from None

@@ -1,0 +1,92 @@
+"""Files and folders this user may not read or write: one line naming the file and the way out, never a
+traceback. Root reads and writes everything, so as root the commands run with CAP_DAC_OVERRIDE and
+CAP_DAC_READ_SEARCH dropped (setpriv), which makes the file modes apply to root too."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from edge_omen.errors import EXIT_BAD_INPUT, EXIT_CANT_CREATE, EXIT_CONFIG
+from edge_omen.sequence.sample import write_sample_sequence
+from edge_omen.store.store import Store
+
+from store_helpers import record
+
+if os.geteuid() == 0:
+    SETPRIV = shutil.which("setpriv")
+    PREFIX = [SETPRIV, "--bounding-set", "-dac_override,-dac_read_search", "--inh-caps=-all"] if SETPRIV else None
+else:
+    PREFIX = []
+pytestmark = pytest.mark.skipif(PREFIX is None, reason="running as root without setpriv to drop its file access")
+
+# Runs many commands in one interpreter (one torch import): each one's exit code and stderr, as JSON.
+RUNNER = """
+import io, json, sys
+from edge_omen.cli import main
+out = []
+for argv in json.loads(sys.argv[1]):
+    sys.stderr = io.StringIO()
+    code = main(argv)
+    out.append([code, sys.stderr.getvalue()])
+sys.stderr = sys.__stderr__
+print(json.dumps(out))
+"""
+
+
+def run_unprivileged(*argvs):
+    proc = subprocess.run([*PREFIX, sys.executable, "-c", RUNNER, json.dumps(argvs)], capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)
+
+
+@pytest.fixture(scope="module")
+def place(tmp_path_factory):
+    d = tmp_path_factory.mktemp("perm")
+    seq = write_sample_sequence(d / "seq.mcap", keyframes=2)
+    for name, src in (("locked.mcap", seq), ("locked.pt", None), ("locked.pack", None), ("locked.toml", None)):
+        if src is not None:
+            shutil.copy(src, d / name)
+        else:
+            (d / name).write_bytes(b"x" * 64)
+    (d / "folder").mkdir()
+    shutil.copy(seq, d / "folder" / "a.mcap")
+    with Store(d / "store", quota_bytes=10**9) as s:
+        record(s, "seq-0", keyframes=2)
+    (d / "readonly").mkdir()
+    for name in ("locked.mcap", "locked.pt", "locked.pack", "locked.toml"):
+        os.chmod(d / name, 0)
+    os.chmod(d / "folder", 0)
+    for p in [d / "store", *(d / "store").rglob("*"), d / "readonly"]:
+        os.chmod(p, 0o555 if p.is_dir() else 0o444)
+    yield d
+    for p in [d / "folder", d / "store", *(d / "store").rglob("*"), d / "readonly"]:
+        os.chmod(p, 0o755)
+
+
+def test_unreadable_inputs_and_unwritable_outputs_are_named(place):
+    d = str(place)
+    cases = [
+        (["predict", "--model", f"{d}/locked.pt", "--sequence", f"{d}/seq.mcap"], EXIT_BAD_INPUT,
+         f"cannot read model checkpoint {d}/locked.pt: Permission denied (check its owner and mode)"),
+        (["pack", "verify", f"{d}/locked.pack", "--trust", d], EXIT_BAD_INPUT, f"cannot read pack {d}/locked.pack"),
+        (["sim", "mix", f"{d}/folder"], EXIT_BAD_INPUT, f"cannot read folder {d}/folder: Permission denied"),
+        (["seq", "info", f"{d}/locked.mcap"], EXIT_BAD_INPUT, f"cannot read sequence file {d}/locked.mcap"),
+        (["--config", f"{d}/locked.toml", "status"], EXIT_CONFIG, f"cannot read config file {d}/locked.toml"),
+        (["sim", "preview", f"{d}/seq.mcap", "--out", f"{d}/readonly/p.png"], EXIT_CANT_CREATE,
+         f"cannot write {d}/readonly/p.png: Permission denied"),  # the file asked for, not its temporary name
+        (["sim", "generate", "--out", f"{d}/readonly/x", "--sequences", "1", "--seed", "1", "--preset", "tiny"],
+         EXIT_CANT_CREATE, f"cannot write {d}/readonly/x"),
+        (["store", "--root", f"{d}/store", "ls"], EXIT_CANT_CREATE,
+         f"cannot open store catalog {d}/store/catalog.sqlite for writing, which SQLite needs even to read it"),
+        (["store", "--root", f"{d}/store", "recover"], EXIT_CANT_CREATE,
+         f"cannot open store catalog {d}/store/catalog.sqlite for writing"),
+    ]
+    results = run_unprivileged(*[argv for argv, _, _ in cases])
+    for (argv, code, message), (got, err) in zip(cases, results):
+        assert got == code and message in err, (argv, got, err)
+        assert "Traceback" not in err and err.count("edge-omen: error:") == 1, (argv, err)
