@@ -55,16 +55,19 @@ def place(tmp_path_factory):
             (d / name).write_bytes(b"x" * 64)
     (d / "folder").mkdir()
     shutil.copy(seq, d / "folder" / "a.mcap")
+    (d / "trust").mkdir()
+    (d / "trust" / "fleet.pub").write_text("a key this user may not list")
     with Store(d / "store", quota_bytes=10**9) as s:
         record(s, "seq-0", keyframes=2)
     (d / "readonly").mkdir()
     for name in ("locked.mcap", "locked.pt", "locked.pack", "locked.toml"):
         os.chmod(d / name, 0)
     os.chmod(d / "folder", 0)
+    os.chmod(d / "trust", 0)
     for p in [d / "store", *(d / "store").rglob("*"), d / "readonly"]:
         os.chmod(p, 0o555 if p.is_dir() else 0o444)
     yield d
-    for p in [d / "folder", d / "store", *(d / "store").rglob("*"), d / "readonly"]:
+    for p in [d / "folder", d / "trust", d / "store", *(d / "store").rglob("*"), d / "readonly"]:
         os.chmod(p, 0o755)
 
 
@@ -74,6 +77,8 @@ def test_unreadable_inputs_and_unwritable_outputs_are_named(place):
         (["predict", "--model", f"{d}/locked.pt", "--sequence", f"{d}/seq.mcap"], EXIT_BAD_INPUT,
          f"cannot read model checkpoint {d}/locked.pt: Permission denied (check its owner and mode)"),
         (["pack", "verify", f"{d}/locked.pack", "--trust", d], EXIT_BAD_INPUT, f"cannot read pack {d}/locked.pack"),
+        (["pack", "verify", f"{d}/seq.mcap", "--trust", f"{d}/trust"], EXIT_BAD_INPUT,
+         f"cannot read trust store {d}/trust: Permission denied"),  # not 'unknown key' for every pack
         (["sim", "mix", f"{d}/folder"], EXIT_BAD_INPUT, f"cannot read folder {d}/folder: Permission denied"),
         (["seq", "info", f"{d}/locked.mcap"], EXIT_BAD_INPUT, f"cannot read sequence file {d}/locked.mcap"),
         (["--config", f"{d}/locked.toml", "status"], EXIT_CONFIG, f"cannot read config file {d}/locked.toml"),

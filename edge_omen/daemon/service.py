@@ -160,10 +160,11 @@ class Daemon:
         A fault that persists (a missing trust store, a full disk) is logged once, not every tick."""
         try:
             self.tick()
-        except EdgeOmenError as e:
-            if str(e) != self.tick_error:
-                self._event(f"tick_failed error={e}", logging.ERROR)
-            self.tick_error = str(e)
+        except (EdgeOmenError, OSError) as e:  # OSError: a folder it may not list, an outbox it cannot write
+            text = str(e) if isinstance(e, EdgeOmenError) else f"{e.strerror or e} ({e.filename})"
+            if text != self.tick_error:
+                self._event(f"tick_failed error={text}", logging.ERROR)
+            self.tick_error = text
             return
         if self.tick_error is not None:
             self._event("tick_recovered")

@@ -18,7 +18,7 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from .. import durable
-from ..errors import BadInput, InputMissing, OutputError, require_file
+from ..errors import BadInput, InputMissing, OutputError, require_file, unreadable
 
 log = logging.getLogger("edge_omen.packs")
 
@@ -95,9 +95,13 @@ class TrustStore:
                            "fleet's public keys (*.pub)")
         if not self.dir.is_dir():
             raise InputMissing(self.dir, "trust store", "create it and add the fleet's public keys (*.pub)")
+        try:  # not glob: it takes a folder it may not list for an empty one, and every pack for unsigned
+            names = sorted(n for n in os.listdir(self.dir) if n.endswith(".pub"))
+        except OSError as e:
+            raise unreadable(e, self.dir, "trust store") from None
         self.keys: dict[str, Ed25519PublicKey] = {}
         self.unreadable: dict[Path, str] = {}
-        for p in sorted(self.dir.glob("*.pub")):
+        for p in (self.dir / n for n in names):
             try:
                 key = load_public(p)
             except BadInput as e:

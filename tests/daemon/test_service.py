@@ -92,6 +92,29 @@ def test_a_rejected_pack_shows_in_status_and_outbox(daemon_config, fleet, tmp_pa
         d.shutdown()
 
 
+def test_a_machine_fault_in_the_loop_does_not_stop_the_daemon(daemon_config, caplog, monkeypatch):
+    """An OSError no check named first (the inbox became unlistable: permissions as root cannot be
+    taken away in-process, so the fault is injected) is a tick failure like the others, not a crash."""
+    cfg, sets = daemon_config
+    caplog.set_level("INFO", logger="edge_omen.daemon")
+    d = Daemon(cfg, None, sets, notifier=Notifier({}))
+    d.start()
+    try:
+        def denied():
+            raise PermissionError(13, "Permission denied", str(cfg.packs.inbox))
+
+        monkeypatch.setattr(d, "_take_inbox", denied)
+        for _ in range(2):
+            d.guarded_tick()
+        assert caplog.text.count("event=tick_failed") == 1
+        assert d.status()["error"] == f"Permission denied ({cfg.packs.inbox})"
+        monkeypatch.undo()
+        d.guarded_tick()
+        assert d.status()["error"] is None and "event=tick_recovered" in caplog.text
+    finally:
+        d.shutdown()
+
+
 def test_a_fault_that_persists_is_logged_once_and_shown_until_it_clears(daemon_config, fleet, caplog):
     cfg, sets = daemon_config
     caplog.set_level("INFO", logger="edge_omen.daemon")
