@@ -197,6 +197,7 @@ class DaemonConfig:
     min_soc: float = _bounded(0.5, 0.0, 1.0, "battery state of charge that allows training without charging")
     hold_s: float = _bounded(30.0, 0.0, 3600.0, "parked this long before a step starts")
     preempt_timeout_s: float = _bounded(60.0, 1.0, 3600.0, "the trainer must checkpoint and stop within this")
+    max_trainer_crashes: int = _bounded(3, 1, 100, "a job fails after its trainer dies this often in a row")
     tick_s: float = _bounded(1.0, 0.05, 60.0, "main loop period")
     # process: the daemon runs the trainer as its child; systemd: it writes <state_dir>/jobs/request and
     # edge-omen-trainer.path starts edge-omen-trainer.service (its own memory cap and idle scheduling)

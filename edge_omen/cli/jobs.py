@@ -68,7 +68,8 @@ def job_text(d: dict[str, Any]) -> str:
     running = d["state"] not in ("done", "failed", "cancelled") and d["phase"]
     lines = [f"job {d['id']} for pack {d['pack_id']}: {d['state']}"
              + (f" at {d['phase']} {d['progress']:.0%}" if running else "") + (f", model {d['model']}" if d["model"] else ""),
-             f"attempts {d['attempts']}; last change {when}; work directory {d['workdir']}"]
+             f"attempts {d['attempts']}" + (f" ({d['crashes']} ended in a crash)" if d.get("crashes") else "")
+             + f"; last change {when}; work directory {d['workdir']}"]
     if r.get("reason"):
         lines.append(f"reason: {r['reason']}")
     seconds = {**(step.get("phase_seconds") or {}), **{k: v["seconds"] for k, v in (("gate", gate), ("trial", trial))

@@ -46,7 +46,7 @@ from ..record.run import Session, open_session, run_session
 from ..store.store import Store
 from . import prometheus
 from .control import ControlServer
-from .jobs import Jobs
+from .jobs import Job, Jobs
 from .notify import Notifier
 from .outbox import report
 from .parked import ParkedRule, Verdict
@@ -352,13 +352,30 @@ class Daemon:
         self.trainer = None
         job = self.jobs.get(t.job_id)
         if code == EXIT_INTERRUPTED:
+            self.jobs.update(job.id, crashes=0)
             self._event(f"trainer_stopped job={job.id} phase={job.phase} (resumable)")
         elif code == EXIT_OK:
             self._event(f"trainer_done job={job.id} state={job.state} model={job.model}")
         else:
-            if job.state == "running":  # it crashed (OOM kill, bug) before recording why: resume later
-                self.jobs.update(job.id, state="preempted", pid=None)
             self._event(f"trainer_exited job={job.id} code={code}" + (" (failed)" if code == EXIT_FAILED else ""))
+            if job.state == "running":  # it died (OOM kill, a bug) before recording why
+                self._crashed(job, code)
+
+    def _crashed(self, job: Job, code: int) -> None:
+        """Resumed later, unless it keeps dying: then it fails, rather than use every parked hour on it."""
+        crashes, limit = job.crashes + 1, self.cfg.daemon.max_trainer_crashes
+        if crashes < limit:
+            self.jobs.update(job.id, state="preempted", pid=None, crashes=crashes)
+            return
+        why = "killed by a signal" if code < 0 else f"exit code {code}"
+        reason = (f"the trainer died {crashes} times in a row without saying why (last: {why}, phase "
+                  f"{job.phase}); its error is in the journal (journalctl -u edge-omen -u edge-omen-trainer)")
+        body = {**(job.result or {}), "reason": reason}
+        self.jobs.update(job.id, crashes=crashes)
+        self.jobs.finish(job.id, "failed", body)
+        report(self.cfg.packs.outbox.expanduser(), job.pack_id, {"pack": job.pack_id, "state": "failed", **body},
+               self.cfg.record.vehicle)
+        self._event(f"job_failed job={job.id} crashes={crashes}", logging.ERROR)
 
     def _reload(self) -> None:
         try:

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -5,9 +6,11 @@ import time
 
 import pytest
 
+from edge_omen.cli.jobs import job_text
 from edge_omen.daemon.control import request
 from edge_omen.daemon.notify import Notifier
-from edge_omen.daemon.service import Daemon
+from edge_omen.daemon.service import Daemon, Trainer
+from edge_omen.errors import EXIT_INTERRUPTED
 from edge_omen.packs import keys
 from edge_omen.packs.build import PayloadFile, build_pack, push
 from edge_omen.sim.generate import DatasetSpec, generate_dataset
@@ -133,6 +136,43 @@ def test_a_fault_that_persists_is_logged_once_and_shown_until_it_clears(daemon_c
         d.guarded_tick()
         assert d.status()["error"] is None and "event=tick_recovered" in caplog.text
         assert d.registry.active_version() == "v0001"
+    finally:
+        d.shutdown()
+
+
+def test_a_trainer_that_keeps_dying_fails_its_job_with_the_reason(daemon_config, caplog):
+    """A crash is resumed like a preemption; the third in a row (daemon.max_trainer_crashes) fails the
+    job and says so, where before every parked hour went to one more try. A trainer that stopped when
+    asked in between resets the count."""
+    cfg, sets = daemon_config
+    caplog.set_level("INFO", logger="edge_omen.daemon")
+    d = Daemon(cfg, None, sets, notifier=Notifier({}))
+    d.start()
+    try:
+        d.store.catalog.db.execute(
+            "INSERT INTO packs (pack_id, issuer, version, kind, state, classes, manifest, file_sha256, received_ns) "
+            "VALUES ('ped-1', 'fleet', 2, 'class', 'queued', '[\"car\", \"pedestrian\"]', '{}', '', 0)")
+        job = d.jobs.create("ped-1")
+
+        def trainer_exits(code):
+            d.jobs.start(job.id, pid=1)
+            d.jobs.update(job.id, phase="stage1")
+            if code == EXIT_INTERRUPTED:  # what a trainer that stops when asked writes before it exits
+                d.jobs.update(job.id, state="preempted", pid=None)
+            d._trainer_exited(Trainer(job.id, None, time.monotonic()), code)
+            return d.jobs.get(job.id)
+
+        assert [trainer_exits(c).state for c in (-9, 1, EXIT_INTERRUPTED, -9, -9)] == ["preempted"] * 5
+        assert d.jobs.get(job.id).crashes == 2
+        failed = trainer_exits(-9)
+        assert failed.state == "failed" and failed.crashes == 3
+        assert failed.result["reason"].startswith("the trainer died 3 times in a row without saying why (last: "
+                                                  "killed by a signal, phase stage1)")
+        report = json.loads((cfg.packs.outbox / "ped-1.json").read_text())
+        assert report["state"] == "failed" and report["reason"] == failed.result["reason"]
+        assert d.store.catalog.db.execute("SELECT state FROM packs WHERE pack_id = 'ped-1'").fetchone()[0] == "failed"
+        assert "event=job_failed job=1 crashes=3" in caplog.text and d.jobs.next_runnable() is None
+        assert "attempts 6 (3 ended in a crash)" in job_text(dataclasses.asdict(failed))
     finally:
         d.shutdown()
 
