@@ -132,6 +132,29 @@ def test_catalog_from_a_newer_build_is_refused(tmp_path):
         Store(tmp_path / "s", quota_bytes=1)
 
 
+def test_a_catalog_from_an_older_build_is_migrated_in_place(tmp_path):
+    """A vehicle upgraded from a build whose catalog had schema 3: its rows stay, the new column comes."""
+    import sqlite3
+
+    from edge_omen.store.catalog import _migrations, _statements
+
+    (tmp_path / "s").mkdir()
+    with sqlite3.connect(tmp_path / "s" / "catalog.sqlite") as db:
+        db.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
+        for script in _migrations()[:3]:
+            for stmt in _statements(script):
+                db.execute(stmt)
+        db.execute("INSERT INTO meta VALUES ('schema_version', '3')")
+        db.execute("INSERT INTO packs (pack_id, issuer, version, kind, state, classes, manifest, file_sha256, "
+                   "received_ns) VALUES ('p', 'k', 1, 'class', 'running', '[]', '{}', '', 0)")
+        db.execute("INSERT INTO jobs (pack_id, state, attempts, workdir, created_ns, updated_ns) "
+                   "VALUES ('p', 'preempted', 2, 'w', 0, 0)")
+    with Store(tmp_path / "s", quota_bytes=1) as s:
+        assert s.catalog.schema_version == len(_migrations()) == 4
+        row = dict(s.catalog.db.execute("SELECT * FROM jobs").fetchone())
+        assert row["state"] == "preempted" and row["attempts"] == 2 and row["crashes"] == 0
+
+
 def test_garbage_catalog_is_a_named_error(tmp_path):
     (tmp_path / "s").mkdir()
     (tmp_path / "s" / "catalog.sqlite").write_bytes(b"not a database" * 100)
