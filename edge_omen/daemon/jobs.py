@@ -33,7 +33,7 @@ class Job:
     created_ns: int
     updated_ns: int
     result: dict[str, Any] | None
-    crashes: int  # trainer deaths in a row (OOM kill, a bug): the job fails at daemon.max_trainer_crashes
+    crashes: int = 0  # trainer deaths in a row (OOM kill, a bug): the job fails at daemon.max_trainer_crashes
 
     @classmethod
     def from_row(cls, r: Any) -> Job:
