@@ -89,7 +89,7 @@ def test_unreadable_inputs_and_unwritable_outputs_are_named(place):
         (["store", "--root", f"{d}/store", "ls"], EXIT_CANT_CREATE,
          f"cannot open store catalog {d}/store/catalog.sqlite for writing, which SQLite needs even to read it"),
         (["store", "--root", f"{d}/store", "recover"], EXIT_CANT_CREATE,
-         f"cannot open store catalog {d}/store/catalog.sqlite for writing"),
+         f"cannot open {d}/store/recording.lock: Permission denied (run as the user that owns the store"),
     ]
     results = run_unprivileged(*[argv for argv, _, _ in cases])
     for (argv, code, message), (got, err) in zip(cases, results):

@@ -148,6 +148,7 @@ def cmd_gc(args: argparse.Namespace) -> int:
 
 def cmd_recover(args: argparse.Namespace) -> int:
     with open_store(args, must_exist=False, rebuild_damaged_catalog=True) as store:
+        store.hold_recording_lock()  # a running recorder's open sequence is not a torn one
         rep = reconcile(store)
     result = dataclasses.asdict(rep)
     emit(args, result, lambda d: "\n".join(f"{k}: {v}" for k, v in d.items() if v) or "catalog and files agree")

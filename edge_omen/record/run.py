@@ -68,6 +68,7 @@ def settings(cfg: Config, **over: object) -> RecorderSettings:
 
 def open_session(cfg: Config, store: Store | None = None) -> Session:
     store = store or Store.from_config(cfg, rebuild_damaged_catalog=True)
+    store.hold_recording_lock()
     startup = reconcile(store)
     for r in startup.recovered:
         log.warning("event=recovered_torn_recording id=%s keyframes=%d lost=%s", r["id"], r["keyframes"], r["lost"])

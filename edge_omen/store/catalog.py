@@ -19,6 +19,8 @@ from typing import Any, Iterator
 from ..errors import BadInput, OutputError, UnsupportedVersion
 
 PIN_REASONS = ("replay", "pack", "validation", "job", "operator")
+OWNER_HINT = ("run as the user that owns the store (the daemon's: `sudo -u edge-omen edge-omen ...`), or fix the "
+              "owner and mode of the store's folder and its catalog files")
 RECOVER_HINT = ("`edge-omen store recover` moves it to quarantine/ and rebuilds the catalog from the files, "
                 "its pins and issuer versions from catalog-mirror.json")
 
@@ -124,9 +126,7 @@ def access_error(e: sqlite3.Error, path: object) -> OutputError | None:
     if not getattr(e, "sqlite_errorname", "").startswith(("SQLITE_READONLY", "SQLITE_CANTOPEN", "SQLITE_PERM")):
         return None
     what = f"store catalog {path}" if path else "the store catalog"
-    return OutputError(f"cannot open {what} for writing, which SQLite needs even to read it: {e}",
-                       "run as the user that owns the store (the daemon's: `sudo -u edge-omen edge-omen ...`), "
-                       "or fix the owner and mode of the store's folder and its catalog files")
+    return OutputError(f"cannot open {what} for writing, which SQLite needs even to read it: {e}", OWNER_HINT)
 
 
 def damage(path: Path) -> str | None:

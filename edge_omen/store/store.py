@@ -3,6 +3,7 @@
 Layout under the root:
     catalog.sqlite            the catalog (WAL)
     catalog-mirror.json       its pins and issuer versions, which the files cannot give back (mirror.py)
+    recording.lock            held by the one process that records into the store (lock.py)
     sequences/<id>.mcap       finished sequences (<id>.mcap.part while recording)
     labels/<id>/<name>.v<N>.json  label sets
     quarantine/               files that could not be read, each with a .reason.txt
@@ -33,6 +34,7 @@ from ..sequence.info import sequence_info
 from . import mirror
 from .catalog import PIN_REASONS, RECOVER_HINT, Catalog, LabelSetRow, Pin, SequenceRow, damage, holds_schema
 from .labels import LabelSet, read_label_set, to_json, validate
+from .lock import RecordingLock
 
 if TYPE_CHECKING:
     from ..config import Config
@@ -75,8 +77,9 @@ class Store:
                  clock: Callable[[], int] = time.time_ns, rebuild_damaged_catalog: bool = False) -> None:
         """rebuild_damaged_catalog: a catalog file that holds no catalog (empty, another SQLite file) or
         fails SQLite's quick_check is moved into quarantine/ and a new one started, for reconciliation to
-        fill from the files and the mirror (`store recover`, and the daemon's and recorder's start-up);
-        without it, an empty or foreign catalog is refused when sequences or labels are beside it."""
+        fill from the files and the mirror (`store recover`, and the daemon's and recorder's start-up,
+        which therefore take the recording lock first); without it, an empty or foreign catalog is refused
+        when sequences or labels are beside it."""
         self.root = durable.make_dirs(root)
         self.sequences_dir = durable.make_dirs(self.root / "sequences")
         self.labels_dir = durable.make_dirs(self.root / "labels")
@@ -87,8 +90,15 @@ class Store:
         self.statvfs = statvfs
         self.clock = clock
         self.catalog_moved_aside: dict[str, str] | None = None  # {"file", "reason"} when rebuilt
-        self._check_catalog(self.root / CATALOG_NAME, rebuild_damaged_catalog)
-        self.catalog = Catalog(self.root / CATALOG_NAME)
+        self.recording_lock = RecordingLock(self.root)
+        if rebuild_damaged_catalog:  # only the process that records and repairs may move a catalog aside
+            self.recording_lock.acquire()
+        try:
+            self._check_catalog(self.root / CATALOG_NAME, rebuild_damaged_catalog)
+            self.catalog = Catalog(self.root / CATALOG_NAME)
+        except BaseException:
+            self.recording_lock.release()
+            raise
         self.issuers_restored: tuple[str, ...] = ()
         self.mirror_quarantined: str | None = None  # why an unreadable mirror was moved aside at open
         self._begin_restore()
@@ -156,7 +166,13 @@ class Store:
         return cls(root, quota_bytes=s.quota_bytes, free_low_bytes=s.free_low_bytes,
                    free_high_bytes=s.free_high_bytes, **kw)  # type: ignore[arg-type]
 
+    def hold_recording_lock(self) -> None:
+        """For the one process that records into this store and repairs it (lock.py says why); released
+        by close()."""
+        self.recording_lock.acquire()
+
     def close(self) -> None:
+        self.recording_lock.release()
         self.catalog.close()
 
     def __enter__(self) -> Store:

@@ -52,6 +52,7 @@ def test_sigkill_mid_recording_is_recovered_at_next_start(tmp_path):
     parts = list((root / "sequences").glob("*.mcap.part"))
     assert len(parts) == 1  # the sequence being written when the power went
     store = Store(root, quota_bytes=10**9)
+    store.hold_recording_lock()  # the killed recorder's lock went with it
     report = reconcile(store)
     assert [r["id"] for r in report.recovered] == [parts[0].name[: -len(".mcap.part")]]
     assert_consistent(store)
@@ -97,3 +98,37 @@ def test_a_damaged_catalog_does_not_stop_recording(tmp_path):
         assert set(before) < set(rows) and [p.sequence_id for p in store.catalog.pins()] == [before[0]]
         assert_consistent(store)
     assert len(list((root / "quarantine").glob("catalog.sqlite.damaged-*"))) == 1
+
+
+def test_recover_or_a_second_recorder_beside_a_running_one_is_refused(tmp_path, capsys):
+    """The running recorder's open sequence is not a torn one: `store recover` would 'recover' it and
+    unlink it under the writer. Both are refused, naming the recorder's pid; once it stops, recover runs."""
+    from edge_omen.cli import main
+    from edge_omen.errors import EXIT_UNAVAILABLE
+
+    root = tmp_path / "st"
+    proc = subprocess.Popen(_cmd(root, "record", speed=2), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # a sequence finished: the next is open as .part
+            line = proc.stderr.readline()
+            if "event=sequence_finished" in line:
+                break
+            assert line or proc.poll() is None, "the recorder exited early"
+        parts = []
+        while not parts and time.monotonic() < deadline:  # the next sequence starts with its first keyframe
+            time.sleep(0.1)
+            parts = list((root / "sequences").glob("*.mcap.part"))
+        assert len(parts) == 1
+        assert main(["store", "--root", str(root), "recover"]) == EXIT_UNAVAILABLE
+        err = capsys.readouterr().err
+        assert f"is in use by a running recorder (pid {proc.pid}" in err and "systemctl stop edge-omen" in err
+        code = main(["--set", f"store.root={root}", "--set", "sim.preset=tiny", "record", "--duration", "1"])
+        assert code == EXIT_UNAVAILABLE and f"pid {proc.pid}" in capsys.readouterr().err
+        assert parts[0].exists() and main(["store", "--root", str(root), "ls"]) == 0  # inspection works beside it
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 0
+    capsys.readouterr()
+    assert main(["store", "--root", str(root), "recover", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["recovered"] == []  # the recorder finished its sequence itself
