@@ -29,7 +29,7 @@ EXIT_CODES: dict[int, str] = {
     EXIT_USAGE: "usage error (bad flags or arguments)",
     EXIT_BAD_INPUT: "bad input: corrupt, truncated or unsupported file or value",
     EXIT_NO_INPUT: "a named input file or directory does not exist",
-    EXIT_UNAVAILABLE: "a needed service or component is unavailable",
+    EXIT_UNAVAILABLE: "a needed service or component is unavailable, or busy (a store another recorder holds)",
     EXIT_CANT_CREATE: "an output cannot be created",
     EXIT_IO: "I/O error (disk full, read or write failure)",
     EXIT_INTERRUPTED: "interrupted on request; progress saved, run again to resume",
