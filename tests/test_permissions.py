@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from edge_omen.errors import EXIT_BAD_INPUT, EXIT_CANT_CREATE, EXIT_CONFIG
+from edge_omen.errors import EXIT_BAD_INPUT, EXIT_CANT_CREATE, EXIT_CONFIG, EXIT_IO
 from edge_omen.sequence.sample import write_sample_sequence
 from edge_omen.store.store import Store
 
@@ -29,11 +29,10 @@ import io, json, sys
 from edge_omen.cli import main
 out = []
 for argv in json.loads(sys.argv[1]):
-    sys.stderr = io.StringIO()
+    sys.stdout, sys.stderr = io.StringIO(), io.StringIO()
     code = main(argv)
     out.append([code, sys.stderr.getvalue()])
-sys.stderr = sys.__stderr__
-print(json.dumps(out))
+sys.__stdout__.write(json.dumps(out))
 """
 
 
@@ -60,6 +59,8 @@ def place(tmp_path_factory):
     with Store(d / "store", quota_bytes=10**9) as s:
         record(s, "seq-0", keyframes=2)
     (d / "readonly").mkdir()
+    Store(d / "recording", quota_bytes=10**9).close()
+    os.chmod(d / "recording" / "sequences", 0o555)  # the catalog can be written, the sequence files cannot
     for name in ("locked.mcap", "locked.pt", "locked.pack", "locked.toml"):
         os.chmod(d / name, 0)
     os.chmod(d / "folder", 0)
@@ -67,7 +68,7 @@ def place(tmp_path_factory):
     for p in [d / "store", *(d / "store").rglob("*"), d / "readonly"]:
         os.chmod(p, 0o555 if p.is_dir() else 0o444)
     yield d
-    for p in [d / "folder", d / "trust", d / "store", *(d / "store").rglob("*"), d / "readonly"]:
+    for p in [d / "folder", d / "trust", d / "recording" / "sequences", d / "store", *(d / "store").rglob("*"), d / "readonly"]:
         os.chmod(p, 0o755)
 
 
@@ -95,3 +96,13 @@ def test_unreadable_inputs_and_unwritable_outputs_are_named(place):
     for (argv, code, message), (got, err) in zip(cases, results):
         assert got == code and message in err, (argv, got, err)
         assert "Traceback" not in err and err.count("edge-omen: error:") == 1, (argv, err)
+
+
+def test_recording_into_a_folder_it_may_not_write_says_so_once_and_exits_74(place):
+    """A read-only mount or a wrong owner: every sequence fails to start. The recorder keeps trying (the
+    fault may clear), says it once, and `record` ends with exit 74 and the last error, not 0."""
+    d = str(place)
+    [(code, err)] = run_unprivileged(["--set", f"store.root={d}/recording", "--set", "sim.preset=tiny", "--set",
+                                      "sim.speed=8", "record", "--duration", "2"])
+    assert code == EXIT_IO, err
+    assert err.count("event=sequence_open_failed") == 1 and "Traceback" not in err, err

@@ -9,7 +9,7 @@ import threading
 from typing import Any
 
 from ..config import load_config
-from ..errors import EXIT_INTERNAL, EXIT_OK, EdgeOmenError
+from ..errors import EXIT_INTERNAL, EXIT_IO, EXIT_OK, EdgeOmenError
 from ..record.recorder import skipped_note
 from ..record.run import open_session, run_session
 from .arguments import positive
@@ -47,7 +47,11 @@ def cmd_record(args: argparse.Namespace) -> int:
                               "source_errors": [text for text, _ in failures], "pose_source": cfg.pose.source,
                               "skipped": skipped_note(session.recorder.stats, cfg.pose.source)}
     emit(args, result, _text)
-    return failures[0][1] if failures else EXIT_OK  # what was recorded is kept; a script still learns a source failed
+    if failures:  # what was recorded is kept; a script still learns a source failed
+        return failures[0][1]
+    if stats["disk_errors"]:  # ... or that the store could not take everything (the last error is in the stats)
+        return EXIT_IO
+    return EXIT_OK
 
 
 def _text(r: dict[str, Any]) -> str:
@@ -65,4 +69,6 @@ def _text(r: dict[str, Any]) -> str:
         lines.append("recovered at start-up: " + ", ".join(f"{x['id']} ({x['keyframes']} keyframes)"
                                                          for x in r["startup"]["recovered"]))
     lines += [f"source failed: {e}" for e in r["source_errors"]]
+    if s["disk_errors"]:
+        lines.append(f"last disk error: {s['last_error']}")
     return "\n".join(lines)

@@ -112,6 +112,7 @@ class Recorder:
         self._seq_start = 0
         self._last_frame_ns: int | None = None
         self._retry_ns = 0
+        self._open_failures = 0  # attempts in a row that could not start a sequence
         self._paused: str | None = None
 
     # --- called by sources, from any thread; never block -------------------------------------------
@@ -302,13 +303,19 @@ class Recorder:
             self.stats.disk_errors += 1
             self.stats.last_error = str(e)
             self._retry_ns = t_ns + OPEN_RETRY_NS
-            log.error("event=sequence_open_failed id=%s error=%s", seq_id, e)
+            self._open_failures += 1  # a fault that lasts (a read-only mount) is said once, then when it clears
+            level = logging.ERROR if self._open_failures == 1 else logging.DEBUG
+            log.log(level, "event=sequence_open_failed id=%s error=%s (retried every %.0f s of recording; said "
+                    "again when it works)", seq_id, e, OPEN_RETRY_NS / 1e9)
             if begun:
                 try:
                     self.store.abort(seq_id)
                 except (DiskError, OutputError):
                     pass  # start-up reconciliation drops the empty recording
             return
+        if self._open_failures:
+            log.warning("event=sequence_open_recovered id=%s failed_attempts=%d", seq_id, self._open_failures)
+            self._open_failures = 0
         self._seq_id, self._seq_start = seq_id, t_ns
         self._last_frame_ns = None
         self._selector = KeyframeSelector(names, int(1e9 / self.s.keyframe_hz), int(1e9 / self.s.frame_hz),
