@@ -35,7 +35,8 @@ from edge_omen.record.recorder import Recorder, RecorderSettings
 from edge_omen.record.samples import CameraFrame, PoseSample
 from edge_omen.sequence.records import CameraCalibration, CanFrame, Pose
 from edge_omen.sequence.writer import HAND_OFFS_PER_FLUSH
-from edge_omen.store.catalog import SequenceRow
+from edge_omen.store import mirror
+from edge_omen.store.catalog import SequenceRow, damage
 from edge_omen.store.retention import enforce
 from edge_omen.store.store import Store
 
@@ -172,8 +173,24 @@ def bench_catalog(root: Path, n: int = 100_000) -> dict:
     report = enforce(store)
     evict_s = time.perf_counter() - t0
     assert len(listed) == n and len(report.evicted) == 1000
+    pins = len(store.catalog.pins())
+    t0 = time.perf_counter()
+    store.write_mirror()  # what every pin change costs (mirror.py)
+    mirror_s = time.perf_counter() - t0
+    with store.catalog.transaction() as db:  # the catalog lost its pins: the restore a rebuild does
+        db.execute("DELETE FROM pins")
+        db.execute("INSERT INTO meta VALUES ('mirror_restore', 'pending')")
+    t0 = time.perf_counter()
+    restored = mirror.finish_restore(store.root, store.catalog)
+    restore_s = time.perf_counter() - t0
+    assert restored is not None and restored.pins == pins
+    t0 = time.perf_counter()
+    assert damage(store.root / "catalog.sqlite") is None
+    check_s = time.perf_counter() - t0
     return {"catalog_sequences": n, "store_ls_s": round(ls_s, 3), "evict_1000_of_100k_s": round(evict_s, 3),
-            "evict_ms_per_sequence": round(evict_s / 1000 * 1e3, 3)}
+            "evict_ms_per_sequence": round(evict_s / 1000 * 1e3, 3), "pins": pins,
+            "mirror_write_s": round(mirror_s, 4), "mirror_restore_s": round(restore_s, 4),
+            "catalog_quick_check_s": round(check_s, 3)}
 
 
 def main() -> None:

@@ -41,8 +41,8 @@ class Restored:
 
 def snapshot(catalog: Catalog) -> dict:
     pins = catalog.pins()
-    ids = sorted({p.sequence_id for p in pins})
-    hashes = {i: row.content_sha256 for i in ids if (row := catalog.sequence(i)) is not None}
+    hashes = dict(catalog.db.execute("SELECT DISTINCT s.id, s.content_sha256 FROM pins p JOIN sequences s "
+                                     "ON s.id = p.sequence_id ORDER BY s.id").fetchall())
     issuers = {r[0]: [r[1], r[2]] for r in catalog.db.execute("SELECT * FROM issuers ORDER BY issuer")}
     return {"format": FORMAT, "pins": [[p.sequence_id, p.reason, p.ref, p.created_ns] for p in pins],
             "pinned_sha256": hashes, "issuers": issuers}
