@@ -181,7 +181,7 @@ def bench_catalog(root: Path, n: int = 100_000) -> dict:
         db.execute("DELETE FROM pins")
         db.execute("INSERT INTO meta VALUES ('mirror_restore', 'pending')")
     t0 = time.perf_counter()
-    restored = mirror.finish_restore(store.root, store.catalog)
+    restored = mirror.finish_restore(store.catalog)
     restore_s = time.perf_counter() - t0
     assert restored is not None and restored.pins == pins
     t0 = time.perf_counter()

@@ -6,6 +6,8 @@ reports its phase and progress here.
 from __future__ import annotations
 
 import json
+import logging
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -13,8 +15,10 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import BadInput, InputMissing
+from ..store import mirror
 from ..store.catalog import Catalog
 
+log = logging.getLogger("edge_omen.daemon")
 RUNNABLE = ("queued", "preempted")
 FINISHED = ("done", "failed", "cancelled")
 
@@ -54,8 +58,13 @@ class Jobs:
             cur = db.execute("INSERT INTO jobs (pack_id, state, workdir, created_ns, updated_ns) "
                              "VALUES (?, 'queued', '', ?, ?)", (pack_id, now, now))
             job_id = int(cur.lastrowid)
-            db.execute("UPDATE jobs SET workdir = ? WHERE id = ?", (str(self.root / f"job-{job_id}"), job_id))
+            workdir = self.root / f"job-{job_id}"
+            db.execute("UPDATE jobs SET workdir = ? WHERE id = ?", (str(workdir), job_id))
             db.execute("UPDATE packs SET state = 'running' WHERE pack_id = ?", (pack_id,))
+        mirror.write(self.cat)
+        if workdir.exists():  # a job of a catalog since rebuilt had this id: its checkpoints are not this job's
+            log.warning("event=stale_job_workdir_removed path=%s", workdir)
+            shutil.rmtree(workdir)
         return self.get(job_id)
 
     def get(self, job_id: int) -> Job:
@@ -98,6 +107,7 @@ class Jobs:
         with self.cat.transaction() as db:
             db.execute("UPDATE packs SET state = ?, result = ? WHERE pack_id = ?",
                        ("done" if state == "done" else "failed", json.dumps(result, default=str), job.pack_id))
+        mirror.write(self.cat)
         return job
 
     def cancel(self, job_id: int, reason: str) -> Job:

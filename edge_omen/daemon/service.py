@@ -265,6 +265,7 @@ class Daemon:
         with self.store.catalog.transaction() as db:
             db.execute("UPDATE packs SET state = 'done', result = ? WHERE pack_id = ?",
                        (json.dumps({"model": slot.version}), pack_id))
+        self.store.write_mirror()
         self._event(f"provisioned pack={pack_id} model={slot.version}")
         report(self.cfg.packs.outbox.expanduser(), pack_id, {"pack": pack_id, "state": "committed",
                                                              "model": slot.version}, self.cfg.record.vehicle)

@@ -1,12 +1,13 @@
 """What a catalog rebuilt from the files could not learn from them, kept beside it.
 
 The sequence files describe themselves, so `store recover` can rebuild their rows after the catalog is
-lost or damaged. Two things live only in the catalog: which sequences are pinned (the replay buffer,
-pack data, validation sets: the store must never evict them) and each pack issuer's last accepted
-version (what refuses an old pack replayed). ROOT/catalog-mirror.json holds a copy of both, rewritten
-atomically after they change. A catalog made new beside a mirror takes the issuers back at once and
-marks the pins pending; reconciliation puts them back once the files are adopted, and only then is the
-mirror rewritten from the catalog.
+lost or damaged. Three things live only in the catalog: which sequences are pinned (the replay buffer,
+pack data, validation sets: the store must never evict them), each pack issuer's last accepted version
+(what refuses an old pack replayed) and the accepted packs (the vehicle's classes, the queue, where a
+step finds its manifest and segmenter). ROOT/catalog-mirror.json holds a copy, rewritten atomically
+after they change. A catalog made new beside a mirror takes the issuers and packs back at once (a pack
+whose job the catalog lost is queued again, to run from the start) and marks the pins pending;
+reconciliation puts them back once the files are adopted, and only then is the mirror rewritten.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ log = logging.getLogger("edge_omen.store")
 MIRROR_NAME = "catalog-mirror.json"
 FORMAT = 1
 _PENDING_KEY = "mirror_restore"
+PACK_COLUMNS = ("pack_id", "issuer", "version", "kind", "state", "classes", "manifest", "file_sha256", "received_ns",
+                "queued_ns", "result")
 
 
 @dataclass(frozen=True)
@@ -31,6 +34,7 @@ class Mirror:
     pins: tuple[Pin, ...]
     pinned_sha256: dict[str, str | None]  # sequence id -> its content hash when it was pinned
     issuers: dict[str, tuple[int, int]]  # issuer -> (last_version, last_trusted_ns)
+    packs: tuple[tuple, ...]  # rows of the packs table, PACK_COLUMNS
 
 
 @dataclass(frozen=True)
@@ -44,17 +48,19 @@ def snapshot(catalog: Catalog) -> dict:
     hashes = dict(catalog.db.execute("SELECT DISTINCT s.id, s.content_sha256 FROM pins p JOIN sequences s "
                                      "ON s.id = p.sequence_id ORDER BY s.id").fetchall())
     issuers = {r[0]: [r[1], r[2]] for r in catalog.db.execute("SELECT * FROM issuers ORDER BY issuer")}
+    packs = [list(r) for r in catalog.db.execute(f"SELECT {', '.join(PACK_COLUMNS)} FROM packs WHERE state != "
+                                                 "'ingesting' ORDER BY received_ns, pack_id")]
     return {"format": FORMAT, "pins": [[p.sequence_id, p.reason, p.ref, p.created_ns] for p in pins],
-            "pinned_sha256": hashes, "issuers": issuers}
+            "pinned_sha256": hashes, "issuers": issuers, "packs": packs}
 
 
-def write(root: Path, catalog: Catalog) -> None:
-    """Mirror the catalog's pins and issuers, unless a restore from the mirror is still pending."""
+def write(catalog: Catalog) -> None:
+    """Mirror the catalog's pins, issuers and packs (beside it), unless a restore from it is pending."""
     with catalog.transaction():  # the write lock: two processes cannot put an older snapshot over a newer one
         if restore_pending(catalog):
             return
         text = json.dumps(snapshot(catalog), indent=1, sort_keys=True) + "\n"
-        path = root / MIRROR_NAME
+        path = catalog.path.parent / MIRROR_NAME
         try:
             if path.read_text() == text:
                 return
@@ -73,27 +79,31 @@ def read(path: Path) -> Mirror:
             raise ValueError(f"pin reason {bad[0]!r} is not one of {', '.join(PIN_REASONS)}")
         hashes = {str(k): (None if v is None else str(v)) for k, v in d["pinned_sha256"].items()}
         issuers = {str(k): (int(v), int(t)) for k, (v, t) in d["issuers"].items()}
+        packs = tuple(tuple(r) for r in d.get("packs", []))
+        if bad_rows := [r for r in packs if len(r) != len(PACK_COLUMNS)]:
+            raise ValueError(f"a pack row of {len(bad_rows[0])} fields, not {len(PACK_COLUMNS)}")
     except (OSError, ValueError, TypeError, KeyError, AttributeError) as e:
         raise BadInput(f"catalog mirror {path} is unreadable ({e})") from None
-    return Mirror(pins, hashes, issuers)
+    return Mirror(pins, hashes, issuers, packs)
 
 
 def restore_pending(catalog: Catalog) -> bool:
     return catalog.db.execute("SELECT 1 FROM meta WHERE key = ?", (_PENDING_KEY,)).fetchone() is not None
 
 
-def begin_restore(root: Path, catalog: Catalog) -> Mirror | None:
+def begin_restore(catalog: Catalog) -> Mirror | None:
     """At every open: a catalog with no pin and no issuer beside a mirror that has some was made new
     (or lost them all at once): issuers back now, before any pack is checked; pins marked pending.
     Decided from the state, not from the open that made the catalog, so a crash in between changes
     nothing. Raises BadInput when the mirror cannot be read (the caller keeps it aside)."""
-    path = root / MIRROR_NAME
+    path = catalog.path.parent / MIRROR_NAME
     if restore_pending(catalog) or not path.exists():
         return None
-    if catalog.db.execute("SELECT EXISTS (SELECT 1 FROM pins) OR EXISTS (SELECT 1 FROM issuers)").fetchone()[0]:
+    if catalog.db.execute("SELECT EXISTS (SELECT 1 FROM pins) OR EXISTS (SELECT 1 FROM issuers) "
+                          "OR EXISTS (SELECT 1 FROM packs)").fetchone()[0]:
         return None
     mirror = read(path)
-    if not mirror.pins and not mirror.issuers:
+    if not mirror.pins and not mirror.issuers and not mirror.packs:
         return None
     with catalog.transaction():
         for issuer, (version, trusted_ns) in mirror.issuers.items():
@@ -101,17 +111,24 @@ def begin_restore(root: Path, catalog: Catalog) -> Mirror | None:
                                "last_version = MAX(issuers.last_version, excluded.last_version), "
                                "last_trusted_ns = MAX(issuers.last_trusted_ns, excluded.last_trusted_ns)",
                                (issuer, version, trusted_ns))
+        for row in mirror.packs:
+            values = dict(zip(PACK_COLUMNS, row))
+            if values["state"] == "running":  # its job went with the catalog: it runs again, from the start
+                values["state"] = "queued"
+            catalog.db.execute(f"INSERT OR IGNORE INTO packs ({', '.join(PACK_COLUMNS)}) VALUES "
+                               f"({', '.join('?' * len(PACK_COLUMNS))})", list(values.values()))
         catalog.db.execute("INSERT OR REPLACE INTO meta VALUES (?, 'pending')", (_PENDING_KEY,))
-    log.warning("event=catalog_mirror_restoring issuers=%d pins=%d", len(mirror.issuers), len(mirror.pins))
+    log.warning("event=catalog_mirror_restoring issuers=%d packs=%d pins=%d", len(mirror.issuers),
+                len(mirror.packs), len(mirror.pins))
     return mirror
 
 
-def finish_restore(root: Path, catalog: Catalog) -> Restored | None:
+def finish_restore(catalog: Catalog) -> Restored | None:
     """Pins back onto the sequences the catalog now holds with the content they were pinned with.
     Raises BadInput when the mirror cannot be read (the caller keeps it aside, then calls give_up)."""
     if not restore_pending(catalog):
         return None
-    mirror = read(root / MIRROR_NAME)
+    mirror = read(catalog.path.parent / MIRROR_NAME)
     restored, missing = 0, set()
     with catalog.transaction():
         for pin in mirror.pins:

@@ -84,7 +84,7 @@ def reconcile(store: Store) -> ReconcileReport:
 def _restore_pins(store: Store, rep: ReconcileReport) -> None:
     rep.issuers_restored = list(store.issuers_restored)
     try:
-        restored = mirror.finish_restore(store.root, store.catalog)
+        restored = mirror.finish_restore(store.catalog)
     except BadInput as e:
         store.quarantine_mirror(str(e))
         restored = None

@@ -105,7 +105,7 @@ class Store:
 
     def _begin_restore(self) -> None:
         try:
-            m = mirror.begin_restore(self.root, self.catalog)
+            m = mirror.begin_restore(self.catalog)
         except BadInput as e:
             self.quarantine_mirror(str(e))
             return
@@ -118,8 +118,8 @@ class Store:
         log.error("event=catalog_mirror_unreadable problem=%r", reason)
 
     def write_mirror(self) -> None:
-        """Called after pins or issuer versions change (mirror.py says why)."""
-        mirror.write(self.root, self.catalog)
+        """Called after pins, issuer versions or packs change (mirror.py says why)."""
+        mirror.write(self.catalog)
 
     def _check_catalog(self, path: Path, rebuild: bool) -> None:
         if not path.exists():

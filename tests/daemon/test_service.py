@@ -177,6 +177,19 @@ def test_a_trainer_that_keeps_dying_fails_its_job_with_the_reason(daemon_config,
         d.shutdown()
 
 
+def test_a_new_job_does_not_resume_from_a_forgotten_job_s_work_directory(tmp_path):
+    """After a catalog rebuild job ids start again at 1; job-1/ may hold another step's checkpoints."""
+    from edge_omen.daemon.jobs import Jobs
+
+    with Store(tmp_path / "st", quota_bytes=10**9) as s:
+        s.catalog.db.execute("INSERT INTO packs (pack_id, issuer, version, kind, state, classes, manifest, "
+                             "file_sha256, received_ns) VALUES ('p', 'k', 1, 'class', 'queued', '[]', '{}', '', 0)")
+        (tmp_path / "jobs" / "job-1" / "step").mkdir(parents=True)
+        (tmp_path / "jobs" / "job-1" / "step" / "stage1.ckpt").write_bytes(b"another step's")
+        job = Jobs(s.catalog, tmp_path / "jobs").create("p")
+        assert job.workdir == str(tmp_path / "jobs" / "job-1") and not (tmp_path / "jobs" / "job-1").exists()
+
+
 def test_systemd_launch_writes_a_request_and_a_stop_file(daemon_config, tmp_path):
     import dataclasses
 

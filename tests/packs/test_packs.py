@@ -254,6 +254,8 @@ def test_rollback_is_still_refused_after_the_catalog_is_lost(vehicle, world, tmp
     assert reconcile(store).pins_restored == len(had) > 0
     assert sorted((p.sequence_id, p.reason, p.ref) for p in store.catalog.pins()) == had
     refused(vehicle, class_pack(world, tmp_path / "old.pack", version=3), "rollback")
+    assert expected_classes(store) == ("car",)  # still provisioned: a new class pack is taken, not 'not_provisioned'
+    assert ingest(vehicle, class_pack(world, tmp_path / "new.pack", version=6)).classes == ("car", "scooter")
 
 
 def test_expired(vehicle, world, tmp_path):

@@ -163,3 +163,20 @@ def test_power_cut_while_pinning_then_the_catalog_lost(tmp_path):
         lose_catalog(s.root, "deleted")
         with Store(s.root, quota_bytes=10**9) as s:
             assert reconcile(s).pins_restored == 3 and pins(s) == had, cut
+
+
+def test_packs_come_back_and_one_whose_job_was_lost_is_queued_again(root):
+    """The packs table says what the vehicle was provisioned with and what waits; a job the catalog lost
+    with it cannot resume, so its pack runs again from the start. A half-ingested pack is not mirrored."""
+    with Store(root, quota_bytes=10**9) as s:
+        for pack_id, state, at in (("base-v1", "done", 1), ("ped-v2", "running", 2), ("bus-v3", "queued", 3),
+                                   ("half-v4", "ingesting", 4)):
+            s.catalog.db.execute(
+                "INSERT INTO packs (pack_id, issuer, version, kind, state, classes, manifest, file_sha256, "
+                "received_ns, queued_ns) VALUES (?, 'fleet', ?, 'class', ?, '[\"car\"]', '{}', 'h', ?, ?)",
+                (pack_id, at, state, at, at))
+        s.write_mirror()
+    lose_catalog(root, "deleted")
+    with Store(root, quota_bytes=10**9) as s:
+        got = s.catalog.db.execute("SELECT pack_id, state, queued_ns FROM packs ORDER BY received_ns").fetchall()
+        assert [tuple(r) for r in got] == [("base-v1", "done", 1), ("ped-v2", "queued", 2), ("bus-v3", "queued", 3)]
