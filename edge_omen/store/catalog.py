@@ -22,7 +22,7 @@ PIN_REASONS = ("replay", "pack", "validation", "job", "operator")
 OWNER_HINT = ("run as the user that owns the store (the daemon's: `sudo -u edge-omen edge-omen ...`), or fix the "
               "owner and mode of the store's folder and its catalog files")
 RECOVER_HINT = ("`edge-omen store recover` moves it to quarantine/ and rebuilds the catalog from the files, "
-                "its pins and issuer versions from catalog-mirror.json")
+                "its pins, issuer versions and packs from catalog-mirror.json")
 
 
 def _migrations() -> list[str]:

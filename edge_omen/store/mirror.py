@@ -92,8 +92,9 @@ def restore_pending(catalog: Catalog) -> bool:
 
 
 def begin_restore(catalog: Catalog) -> Mirror | None:
-    """At every open: a catalog with no pin and no issuer beside a mirror that has some was made new
-    (or lost them all at once): issuers back now, before any pack is checked; pins marked pending.
+    """At every open: a catalog with no pin, issuer or pack beside a mirror that has some was made new
+    (or lost them all at once): issuers and packs back now, before any pack is checked; pins marked
+    pending.
     Decided from the state, not from the open that made the catalog, so a crash in between changes
     nothing. Raises BadInput when the mirror cannot be read (the caller keeps it aside)."""
     path = catalog.path.parent / MIRROR_NAME

@@ -37,6 +37,7 @@ class ReconcileReport:
     pins_restored: int = 0
     pins_not_restored: list[str] = field(default_factory=list)  # pinned sequences gone from the store
     issuers_restored: list[str] = field(default_factory=list)
+    packs_restored: list[str] = field(default_factory=list)
 
     @property
     def changed(self) -> bool:
@@ -83,6 +84,7 @@ def reconcile(store: Store) -> ReconcileReport:
 
 def _restore_pins(store: Store, rep: ReconcileReport) -> None:
     rep.issuers_restored = list(store.issuers_restored)
+    rep.packs_restored = list(store.packs_restored)
     try:
         restored = mirror.finish_restore(store.catalog)
     except BadInput as e:

@@ -2,7 +2,7 @@
 
 Layout under the root:
     catalog.sqlite            the catalog (WAL)
-    catalog-mirror.json       its pins and issuer versions, which the files cannot give back (mirror.py)
+    catalog-mirror.json       its pins, issuer versions and packs, which the files cannot give back (mirror.py)
     recording.lock            held by the one process that records into the store (lock.py)
     sequences/<id>.mcap       finished sequences (<id>.mcap.part while recording)
     labels/<id>/<name>.v<N>.json  label sets
@@ -100,6 +100,7 @@ class Store:
             self.recording_lock.release()
             raise
         self.issuers_restored: tuple[str, ...] = ()
+        self.packs_restored: tuple[str, ...] = ()
         self.mirror_quarantined: str | None = None  # why an unreadable mirror was moved aside at open
         self._begin_restore()
 
@@ -110,6 +111,7 @@ class Store:
             self.quarantine_mirror(str(e))
             return
         self.issuers_restored = tuple(sorted(m.issuers)) if m else ()
+        self.packs_restored = tuple(str(r[0]) for r in m.packs) if m else ()
 
     def quarantine_mirror(self, reason: str) -> None:
         self.quarantine(self.root / mirror.MIRROR_NAME, reason)

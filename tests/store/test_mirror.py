@@ -180,3 +180,4 @@ def test_packs_come_back_and_one_whose_job_was_lost_is_queued_again(root):
     with Store(root, quota_bytes=10**9) as s:
         got = s.catalog.db.execute("SELECT pack_id, state, queued_ns FROM packs ORDER BY received_ns").fetchall()
         assert [tuple(r) for r in got] == [("base-v1", "done", 1), ("ped-v2", "queued", 2), ("bus-v3", "queued", 3)]
+        assert reconcile(s).packs_restored == ["base-v1", "ped-v2", "bus-v3"]
