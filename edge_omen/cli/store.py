@@ -125,16 +125,23 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
+    from ..store import mirror
+    from ..store.catalog import RECOVER_HINT, damage
+
     with open_store(args) as store:
+        catalog = damage(store.catalog.path)  # pages the commands never read are checked too
         verdicts = verify(store, args.sequences or None)
+        stale = mirror.disagreement(store.catalog)
     result = {"checked": sum(v.label_set is None for v in verdicts),
               "label_sets_checked": sum(v.label_set is not None for v in verdicts),
-              "bad": [dataclasses.asdict(v) for v in verdicts if not v.ok]}
+              "bad": [dataclasses.asdict(v) for v in verdicts if not v.ok],
+              "catalog": "ok" if catalog is None else f"{catalog}: {RECOVER_HINT}",
+              "mirror": stale or "agrees with the catalog"}
     emit(args, result, lambda d: "\n".join(
         [f"checked {d['checked']} sequences and {d['label_sets_checked']} label sets, {len(d['bad'])} bad"]
         + [f"  {b['sequence_id']}{' label set ' + b['label_set'] if b['label_set'] else ''}: {b['problem']}"
-           for b in d["bad"]]))
-    return 0 if not result["bad"] else 65
+           for b in d["bad"]] + [f"catalog: {d['catalog']}", f"mirror: {d['mirror']}"]))
+    return 0 if not result["bad"] and catalog is None else 65
 
 
 def cmd_gc(args: argparse.Namespace) -> int:
@@ -147,9 +154,17 @@ def cmd_gc(args: argparse.Namespace) -> int:
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
     with open_store(args, must_exist=False, rebuild_damaged_catalog=True) as store:
         store.hold_recording_lock()  # a running recorder's open sequence is not a torn one
-        rep = reconcile(store)
+        console = Console(stderr=True)
+        columns = (TextColumn("store recover"), BarColumn(), MofNCompleteColumn(), TextColumn("files read"),
+                   TimeRemainingColumn())
+        with Progress(*columns, console=console, transient=True, disable=not console.is_terminal) as bar:
+            task = bar.add_task("adopt", total=None)
+            rep = reconcile(store, on_adopt=lambda done, total: bar.update(task, completed=done, total=total))
     result = dataclasses.asdict(rep)
     emit(args, result, lambda d: "\n".join(f"{k}: {v}" for k, v in d.items() if v) or "catalog and files agree")
     return 0

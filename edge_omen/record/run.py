@@ -66,10 +66,22 @@ def settings(cfg: Config, **over: object) -> RecorderSettings:
     return RecorderSettings(**{**base.__dict__, **over})  # type: ignore[arg-type]
 
 
+def _adoption_log(every_s: float = 10.0) -> Callable[[int, int], None]:
+    """A rebuilt catalog reads and hashes every sequence before recording starts: say how far it is
+    (journald has no progress bar), at most every `every_s`, and when it is done."""
+    last = [time.monotonic()]
+
+    def tell(done: int, total: int) -> None:
+        if done == total or time.monotonic() - last[0] >= every_s:
+            log.warning("event=store_adopting files=%d of=%d", done, total)
+            last[0] = time.monotonic()
+    return tell
+
+
 def open_session(cfg: Config, store: Store | None = None) -> Session:
     store = store or Store.from_config(cfg, rebuild_damaged_catalog=True)
     store.hold_recording_lock()
-    startup = reconcile(store)
+    startup = reconcile(store, on_adopt=_adoption_log())
     for r in startup.recovered:
         log.warning("event=recovered_torn_recording id=%s keyframes=%d lost=%s", r["id"], r["keyframes"], r["lost"])
     if cfg.record.source == "sim":

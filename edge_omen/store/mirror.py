@@ -54,6 +54,25 @@ def snapshot(catalog: Catalog) -> dict:
             "pinned_sha256": hashes, "issuers": issuers, "packs": packs}
 
 
+def disagreement(catalog: Catalog) -> str | None:
+    """How the mirror beside the catalog differs from it, or None (for `store verify`; reconciliation
+    rewrites a stale one)."""
+    path = catalog.path.parent / MIRROR_NAME
+    if not path.exists():
+        return "missing (written at the next pin change or start-up)"
+    try:
+        have = read(path)
+    except BadInput as e:
+        return str(e)
+    want = snapshot(catalog)
+    diffs = [f"{what} {len(mine)} here, {len(theirs)} in the catalog"
+             for what, mine, theirs in (("pins", have.pins, want["pins"]), ("issuers", have.issuers, want["issuers"]),
+                                        ("packs", have.packs, want["packs"])) if len(mine) != len(theirs)]
+    if not diffs and json.loads(path.read_text()) != json.loads(json.dumps(want)):
+        diffs = ["same counts, other content"]
+    return None if not diffs else "stale: " + "; ".join(diffs) + " (rewritten at the next start-up or pin change)"
+
+
 def write(catalog: Catalog) -> None:
     """Mirror the catalog's pins, issuers and packs (beside it), unless a restore from it is pending."""
     with catalog.transaction():  # the write lock: two processes cannot put an older snapshot over a newer one

@@ -9,6 +9,7 @@ come back from the mirror once the files are adopted; then the mirror is brought
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,7 +45,9 @@ class ReconcileReport:
         return any(v for k, v in self.__dict__.items())
 
 
-def reconcile(store: Store) -> ReconcileReport:
+def reconcile(store: Store, on_adopt: Callable[[int, int], None] | None = None) -> ReconcileReport:
+    """on_adopt(done, total): after each file the catalog did not know is read and hashed, the slow part
+    of rebuilding a lost catalog (every sequence of the store)."""
     rep = ReconcileReport()
     if store.catalog_moved_aside:
         rep.quarantined.append(store.catalog_moved_aside)
@@ -66,10 +69,11 @@ def reconcile(store: Store) -> ReconcileReport:
             rep.dropped_open.append(row.id)
 
     known = {row.file for row in cat.sequences()}
-    for path in sorted(store.sequences_dir.glob("*.mcap")):
-        rel = str(path.relative_to(store.root))
-        if rel not in known:
-            _adopt(store, path, rep)
+    unknown = [p for p in sorted(store.sequences_dir.glob("*.mcap")) if str(p.relative_to(store.root)) not in known]
+    for i, path in enumerate(unknown):
+        _adopt(store, path, rep)
+        if on_adopt is not None:
+            on_adopt(i + 1, len(unknown))
     for row in cat.sequences("state = 'complete' AND integrity != 'missing'"):
         if not store.path_of(row).exists():
             with cat.transaction():

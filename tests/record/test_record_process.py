@@ -93,6 +93,7 @@ def test_a_damaged_catalog_does_not_stop_recording(tmp_path):
                           timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "event=catalog_damaged" in proc.stderr and "Traceback" not in proc.stderr
+    assert f"event=store_adopting files={len(before)} of={len(before)}" in proc.stderr  # the rebuild said how far
     with Store(root, quota_bytes=10**9) as store:
         rows = [r.id for r in store.catalog.sequences()]
         assert set(before) < set(rows) and [p.sequence_id for p in store.catalog.pins()] == [before[0]]

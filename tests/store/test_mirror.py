@@ -181,3 +181,16 @@ def test_packs_come_back_and_one_whose_job_was_lost_is_queued_again(root):
         got = s.catalog.db.execute("SELECT pack_id, state, queued_ns FROM packs ORDER BY received_ns").fetchall()
         assert [tuple(r) for r in got] == [("base-v1", "done", 1), ("ped-v2", "queued", 2), ("bus-v3", "queued", 3)]
         assert reconcile(s).packs_restored == ["base-v1", "ped-v2", "bus-v3"]
+
+
+def test_verify_says_whether_the_mirror_agrees(root, capsys):
+    with Store(root, quota_bytes=10**9) as s:
+        s.pin("seq-3", "operator", mirrored=False)  # as a batch does before its one write
+    code = main(["store", "--root", str(root), "verify", "--json"])
+    got = json.loads(capsys.readouterr().out)
+    assert code == 0 and got["catalog"] == "ok"
+    assert got["mirror"].startswith("stale: pins 3 here, 4 in the catalog")
+    with Store(root, quota_bytes=10**9) as s:
+        s.write_mirror()
+    main(["store", "--root", str(root), "verify", "--json"])
+    assert json.loads(capsys.readouterr().out)["mirror"] == "agrees with the catalog"

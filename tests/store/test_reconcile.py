@@ -65,3 +65,16 @@ def test_label_set_written_but_not_catalogued_is_adopted(tmp_path):
     assert report.label_sets_adopted == ["labels/a/pseudo.v1.json"]
     assert report.label_sets_dropped == ["labels/a/orphan.v1.json"]
     assert_consistent(s)
+
+
+def test_rebuilding_a_lost_catalog_reports_each_file_it_reads(tmp_path):
+    """Adopting reads and hashes every file (minutes on a full vehicle store): `store recover` shows a bar
+    and the recorder's start-up logs from the same count."""
+    with Store(tmp_path / "s", quota_bytes=10**9) as s:
+        for i in range(3):
+            record(s, f"seq-{i}", i, keyframes=2)
+    (tmp_path / "s" / "catalog.sqlite").unlink()
+    seen = []
+    with Store(tmp_path / "s", quota_bytes=10**9) as s:
+        rep = reconcile(s, on_adopt=lambda done, total: seen.append((done, total)))
+    assert rep.adopted == ["seq-0", "seq-1", "seq-2"] and seen == [(1, 3), (2, 3), (3, 3)]

@@ -129,3 +129,20 @@ def test_recover_does_not_turn_a_mistyped_folder_or_a_file_into_a_store(tmp_path
     assert code == 73 and "is a file, not a folder" in err
     code, _, _ = run(capsys, "store", "--root", str(tmp_path / "new"), "recover")  # a new folder: a new, empty store
     assert code == 0 and (tmp_path / "new" / "catalog.sqlite").exists()
+
+
+def test_verify_checks_the_catalog_s_own_pages(root, capsys):
+    """A damaged index page: listing never reads it, so only SQLite's check finds it, and says what to do."""
+    import sqlite3
+
+    cat = root / "catalog.sqlite"
+    with sqlite3.connect(cat) as db:
+        db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        page = db.execute("SELECT rootpage FROM sqlite_master WHERE name = 'sequences_by_source'").fetchone()[0]
+    with open(cat, "r+b") as f:
+        f.seek((page - 1) * 4096)
+        f.write(b"\x07" * 4096)
+    assert run(capsys, "store", "--root", str(root), "ls")[0] == 0
+    code, got, _ = run(capsys, "store", "--root", str(root), "verify", "--json")
+    assert code == EXIT_BAD_INPUT and got["bad"] == [] and got["catalog"].startswith("is damaged")
+    assert "store recover" in got["catalog"]
