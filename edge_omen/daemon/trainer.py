@@ -106,8 +106,9 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
 
     try:
         if job.phase in (None, *STEP_PHASES):
-            train = views.select(store, pinned="pack", pin_ref=job.pack_id)
             labelled = views.select(store, label_set=f"pack-{job.pack_id}", require_label_set=True)
+            relabelled = {i.path for i in labelled}  # pinned for the pack too, but labelled by its label set
+            train = [i for i in views.select(store, pinned="pack", pin_ref=job.pack_id) if i.path not in relabelled]
             replay = views.select(store, pinned="replay", label_set="pseudo")
             t = manifest.get("training", {})
             folder = pack_dir(store, job.pack_id) / "masks"

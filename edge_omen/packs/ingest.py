@@ -157,6 +157,8 @@ def _ingest(vp: VerifiedPack, store: Store, classes: tuple[str, ...], now: int) 
                           producer={"kind": "pack", "pack_id": m.pack_id, "issuer": m.issuer, **ls.producer},
                           keyframes=ls.keyframes)
             label_sets.append(store.write_label_set(ls).file)
+            # a recorded drive is evicted oldest first: kept until the step the labels are for
+            store.pin(target.id, "pack", m.pack_id, mirrored=False)
     with cat.transaction():
         cat.db.execute("UPDATE packs SET state = 'queued', queued_ns = ? WHERE pack_id = ?", (now, m.pack_id))
         cat.db.execute("INSERT INTO issuers VALUES (?, ?, ?) ON CONFLICT (issuer) DO UPDATE SET "

@@ -127,6 +127,31 @@ def test_labels_pack_labels_sequences_the_vehicle_has(vehicle, world, tmp_path):
     acc = ingest(vehicle, pack)
     assert acc.label_sets == [f"labels/{row.id}/pack-labels-1.v1.json"]
     assert store.read_label_set(store.label_sets(row.id)[0]).keyframes == ls.keyframes
+    # the labelled drive is pinned for the pack: retention, oldest first, would take it before its step
+    assert ("pack", "labels-1") in {(p.reason, p.ref) for p in store.catalog.pins(row.id)}
+
+
+def test_a_labelled_drive_is_kept_for_its_step_under_a_tiny_quota(vehicle, world, tmp_path):
+    """Retention evicts the oldest unpinned drive first, and a labels pack labels old drives: without
+    the pack's pin the step would find its data gone."""
+    from edge_omen.store.retention import enforce
+    from store_helpers import record
+
+    provision(vehicle, world, tmp_path)
+    store = vehicle["store"]
+    for i in range(3):
+        record(store, f"drive-{i}", i, keyframes=2)
+    row = store.get("drive-0")
+    ls = LabelSet("drive-0", "scooter-labels", ("scooter",), {"labeller": "fleet"},
+                  {row.start_ns: (Label(Box3D(5, "scooter", (8.0, 1.0, 0.7), (1.2, 0.5, 1.4), 0.0)),)})
+    (tmp_path / "labels.json").write_text(json.dumps(to_json(ls)))
+    build_pack(tmp_path / "labels.pack", kind="labels", pack_id="labels-2", version=2, key=world["key"],
+               classes=("car",), new_classes=SCOOTER,
+               files=[PayloadFile(tmp_path / "labels.json", "labels", sequence_sha256=row.content_sha256)])
+    ingest(vehicle, tmp_path / "labels.pack")
+    store.quota_bytes = store.catalog.pinned_bytes()  # room for the pinned data alone
+    assert enforce(store).evicted == ["drive-1", "drive-2"]
+    assert store.get("drive-0").state == "complete" and store.label_sets("drive-0")
 
 
 # --- signatures and keys ---------------------------------------------------------------------------
