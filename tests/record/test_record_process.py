@@ -129,7 +129,12 @@ def test_recover_or_a_second_recorder_beside_a_running_one_is_refused(tmp_path, 
         assert parts[0].exists() and main(["store", "--root", str(root), "ls"]) == 0  # inspection works beside it
     finally:
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=60) == 0
+        try:
+            code = proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:  # never leave a recorder running after the test
+            proc.kill()
+            raise
+    assert code == 0
     capsys.readouterr()
     assert main(["store", "--root", str(root), "recover", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["recovered"] == []  # the recorder finished its sequence itself
