@@ -64,3 +64,18 @@ def power_cuts(tmp_path: Path, setup: Callable[[Path], Store], action: Callable[
             raise durable.PowerCut("after the end")
         faults.cut()
         yield cut, s
+
+
+def lose_catalog(root: Path, how: str = "deleted") -> None:
+    """The catalog gone with its WAL files ("deleted"), or left as a 0-byte file ("empty")."""
+    for suffix in ("", "-wal", "-shm"):
+        (root / f"catalog.sqlite{suffix}").unlink(missing_ok=True)
+    if how == "empty":
+        (root / "catalog.sqlite").write_bytes(b"")
+
+
+def damage_page(path: Path, page: int) -> None:
+    """Overwrite one 4 KiB SQLite page (1-based) with garbage, as a bad sector would."""
+    with open(path, "r+b") as f:
+        f.seek((page - 1) * 4096)
+        f.write(b"\x07" * 4096)

@@ -157,8 +157,8 @@ def cmd_recover(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+    # rebuild_damaged_catalog takes the recording lock: a running recorder's open sequence is not a torn one
     with open_store(args, must_exist=False, rebuild_damaged_catalog=True) as store:
-        store.hold_recording_lock()  # a running recorder's open sequence is not a torn one
         console = Console(stderr=True)
         columns = (TextColumn("store recover"), BarColumn(), MofNCompleteColumn(), TextColumn("files read"),
                    TimeRemainingColumn())

@@ -129,14 +129,16 @@ def access_error(e: sqlite3.Error, path: object) -> OutputError | None:
     return OutputError(f"cannot open {what} for writing, which SQLite needs even to read it: {e}", OWNER_HINT)
 
 
-def damage(path: Path) -> str | None:
-    """What is wrong with an existing catalog file, or None. SQLite's quick_check reads every page
-    (0.3-0.4 s for 100,000 sequences here), so this is for `store recover` and start-up, not for
-    every command."""
+def damage(path: Path, thorough: bool = True) -> str | None:
+    """What is wrong with an existing catalog file, or None. thorough: also SQLite's quick_check, which
+    reads every page (0.3-0.4 s for 100,000 sequences here): for `store recover`, start-up and
+    `store verify`, not for every command."""
     if path.stat().st_size == 0:
         return "is empty (0 bytes)"
     if not holds_schema(path):
         return "is an SQLite file without the store's tables"
+    if not thorough:
+        return None
     try:
         with contextlib.closing(sqlite3.connect(path, timeout=30.0)) as conn:
             found = [r[0] for r in conn.execute("PRAGMA quick_check")]
@@ -225,10 +227,12 @@ class Catalog:
         sets = ", ".join(f"{k} = ?" for k in fields)
         self.db.execute(f"UPDATE sequences SET {sets} WHERE id = ?", [*fields.values(), sequence_id])
 
-    def delete_sequence_rows(self, sequence_id: str) -> None:
+    def delete_sequence_rows(self, sequence_id: str) -> int:
+        """Returns how many pins went with it."""
         self.db.execute("DELETE FROM label_sets WHERE sequence_id = ?", (sequence_id,))
-        self.db.execute("DELETE FROM pins WHERE sequence_id = ?", (sequence_id,))
+        pins = self.db.execute("DELETE FROM pins WHERE sequence_id = ?", (sequence_id,)).rowcount
         self.db.execute("DELETE FROM sequences WHERE id = ?", (sequence_id,))
+        return pins
 
     def sequence(self, sequence_id: str) -> SequenceRow | None:
         r = self.db.execute("SELECT * FROM sequences WHERE id = ?", (sequence_id,)).fetchone()

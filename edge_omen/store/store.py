@@ -32,7 +32,7 @@ from ..errors import BadInput, InputMissing, OutputError, ResourceLimit
 from ..sequence import format as fmt
 from ..sequence.info import sequence_info
 from . import mirror
-from .catalog import PIN_REASONS, RECOVER_HINT, Catalog, LabelSetRow, Pin, SequenceRow, damage, holds_schema
+from .catalog import PIN_REASONS, RECOVER_HINT, Catalog, LabelSetRow, Pin, SequenceRow, damage
 from .labels import LabelSet, read_label_set, to_json, validate
 from .lock import RecordingLock
 
@@ -124,15 +124,7 @@ class Store:
         mirror.write(self.catalog)
 
     def _check_catalog(self, path: Path, rebuild: bool) -> None:
-        if not path.exists():
-            return
-        if rebuild:
-            what = damage(path)
-        elif holds_schema(path):
-            return
-        else:
-            what = "is empty (0 bytes)" if path.stat().st_size == 0 else "is an SQLite file without the store's tables"
-        if what is None:
+        if not path.exists() or (what := damage(path, thorough=rebuild)) is None:
             return
         files = sum(1 for _ in self.sequences_dir.glob("*.mcap"))
         labels = any(p.is_file() for p in self.labels_dir.rglob("*"))
@@ -358,7 +350,6 @@ class Store:
         return row.bytes
 
     def _remove_files(self, row: SequenceRow) -> None:
-        pinned = bool(self.catalog.pins(row.id))
         for ls in self.catalog.label_sets(row.id):
             durable.durable_unlink(self.root / ls.file)
         folder = self.labels_dir / row.id
@@ -368,7 +359,7 @@ class Store:
             folder.rmdir()
             durable.fsync_dir(self.labels_dir)
         with self.catalog.transaction():
-            self.catalog.delete_sequence_rows(row.id)
+            pinned = self.catalog.delete_sequence_rows(row.id)
         if pinned:
             self.write_mirror()
 

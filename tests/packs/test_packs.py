@@ -23,6 +23,7 @@ from edge_omen.sequence.reader import SequenceReader
 from edge_omen.store.labels import Label, LabelSet, to_json
 from edge_omen.store.reconcile import reconcile
 from edge_omen.store.store import Store
+from store_helpers import lose_catalog
 
 SCOOTER = (NewClass("scooter", "WHEELED_RIDER", ("vehicle.scooter",)),)
 
@@ -273,8 +274,7 @@ def test_rollback_is_still_refused_after_the_catalog_is_lost(vehicle, world, tmp
     store = vehicle["store"]
     had = sorted((p.sequence_id, p.reason, p.ref) for p in store.catalog.pins())
     store.close()
-    for suffix in ("", "-wal", "-shm"):
-        Path(f"{store.root / 'catalog.sqlite'}{suffix}").unlink(missing_ok=True)
+    lose_catalog(store.root)
     vehicle["store"] = store = Store(store.root, quota_bytes=10**10)
     assert reconcile(store).pins_restored == len(had) > 0
     assert sorted((p.sequence_id, p.reason, p.ref) for p in store.catalog.pins()) == had

@@ -10,7 +10,7 @@ import time
 from edge_omen.sequence.reader import SequenceReader
 from edge_omen.store.reconcile import reconcile
 from edge_omen.store.store import Store
-from store_helpers import assert_consistent
+from store_helpers import assert_consistent, damage_page
 
 
 def _cmd(root, *extra, speed=8):
@@ -86,9 +86,7 @@ def test_a_damaged_catalog_does_not_stop_recording(tmp_path):
     with Store(root, quota_bytes=10**9) as store:
         before = [r.id for r in store.catalog.sequences()]
         store.pin(before[0], "replay", "v1")
-    with open(root / "catalog.sqlite", "r+b") as f:
-        f.seek(3 * 4096)  # the sequences table's first page (meta and the schema stay readable)
-        f.write(b"\x07" * 4096)
+    damage_page(root / "catalog.sqlite", 4)  # the sequences table's first page (meta and the schema stay readable)
     proc = subprocess.run(_cmd(root, "record", "--duration", "2.5", "--json"), capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr

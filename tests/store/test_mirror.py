@@ -11,7 +11,7 @@ from edge_omen.store.reconcile import reconcile
 from edge_omen.store.retention import enforce
 from edge_omen.store.store import Store
 
-from store_helpers import assert_consistent, power_cuts, record
+from store_helpers import assert_consistent, lose_catalog, power_cuts, record
 
 
 def pins(store):
@@ -33,15 +33,6 @@ def root(tmp_path):
         s.catalog.db.execute("INSERT INTO issuers VALUES ('fleet', 7, 1234)")
         s.write_mirror()
     return tmp_path / "st"
-
-
-def lose_catalog(root, how):
-    for suffix in ("", "-wal", "-shm"):
-        p = root / f"catalog.sqlite{suffix}"
-        if p.exists():
-            p.unlink()
-    if how == "empty":
-        (root / "catalog.sqlite").write_bytes(b"")
 
 
 def recover(capsys, root):

@@ -6,7 +6,7 @@ from edge_omen.cli import main
 from edge_omen.errors import EXIT_BAD_INPUT, EXIT_NO_INPUT, EXIT_RESOURCE
 from edge_omen.store.store import Store
 
-from store_helpers import record
+from store_helpers import damage_page, record
 
 
 @pytest.fixture
@@ -94,10 +94,7 @@ def test_a_damaged_catalog_is_named_and_recover_rebuilds_it(root, capsys, damage
     so in one line with the way out, and `recover` moves it aside and rebuilds, pins from the mirror."""
     with Store(root, quota_bytes=10**9) as s:
         s.pin("seq-1", "validation", "base-v1")
-    cat = root / "catalog.sqlite"
-    with open(cat, "r+b") as f:
-        f.seek(0 if damage == "not_sqlite" else 3 * 4096)  # the header, or the sequences table's root page
-        f.write(b"\x07" * 4096)
+    damage_page(root / "catalog.sqlite", 1 if damage == "not_sqlite" else 4)  # the header, or the sequences table's root
     for argv in (["ls"], ["du"], ["show", "seq-0"]):
         code, _, err = run(capsys, "store", "--root", str(root), *argv)
         assert code == EXIT_BAD_INPUT and ("damaged" in err or "unreadable" in err), err
@@ -139,9 +136,7 @@ def test_verify_checks_the_catalog_s_own_pages(root, capsys):
     with sqlite3.connect(cat) as db:
         db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
         page = db.execute("SELECT rootpage FROM sqlite_master WHERE name = 'sequences_by_source'").fetchone()[0]
-    with open(cat, "r+b") as f:
-        f.seek((page - 1) * 4096)
-        f.write(b"\x07" * 4096)
+    damage_page(cat, page)
     assert run(capsys, "store", "--root", str(root), "ls")[0] == 0
     code, got, _ = run(capsys, "store", "--root", str(root), "verify", "--json")
     assert code == EXIT_BAD_INPUT and got["bad"] == [] and got["catalog"].startswith("is damaged")
