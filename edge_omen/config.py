@@ -179,6 +179,8 @@ class PacksConfig:
     inbox: Path = Path("~/.local/state/edge-omen/inbox")  # the fleet's transport drops packs here
     trust_dir: Path = Path("~/.local/state/edge-omen/trust")  # public keys (*.pub) packs may be signed by
     quarantine_dir: Path = Path("~/.local/state/edge-omen/quarantine")  # rejected packs, with a reason file
+    quarantine_max_bytes: int = _bounded(2 * GiB, 0, None, "refused pack files kept, oldest dropped first")
+    quarantine_max_packs: int = _bounded(20, 0, None, "refusals kept (pack file and reason), oldest dropped first")
     outbox: Path = Path("~/.local/state/edge-omen/outbox")  # one JSON report per pack, for the fleet
     max_pack_bytes: int = _bounded(8 * GiB, 1, None, "a larger pack file is refused unread")
     max_member_bytes: int = _bounded(4 * GiB, 1, None, "largest single payload file")
@@ -216,6 +218,7 @@ class DaemonConfig:
     trial_min_agreement: float = _bounded(0.7, 0.0, 1.0, "old-class detections the new model must agree on")
     trial_max_latency_ratio: float = _bounded(1.5, 1.0, 10.0, "new model's inference time over the active one's")
     trial_sequences: int = _bounded(3, 1, 100, "recent drives the trial runs both models on")
+    keep_models: int = _bounded(3, 0, 100, "earlier models kept for a rollback besides the active one")
     replay_size: int = _bounded(30, 1, 1000, "sequences in the replay buffer")
     notify_command: str = ""  # run after a model switch with (version, path), e.g. to tell the driving stack
     socket_group: str = ""  # group allowed on the control socket (default: the service's own)

@@ -7,7 +7,6 @@ import dataclasses
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
 
 from ..config import load_config
 from ..errors import UsageError
@@ -17,6 +16,7 @@ from ..packs.content import check_content
 from ..packs.ingest import process, recover_interrupted
 from ..packs.keys import TrustStore
 from ..packs.manifest import NewClass
+from ..packs.quarantine import Quarantine
 from ..packs.verify import Limits, verify_pack
 from ..sequence.reader import SequenceReader
 from .arguments import class_list, number
@@ -103,16 +103,11 @@ def cmd_build(args: argparse.Namespace) -> int:
     return 0
 
 
-def _limits(cfg: Any) -> Limits:
-    p = cfg.packs
-    return Limits(p.max_pack_bytes, p.max_member_bytes, p.max_unpacked_bytes, p.max_members)
-
-
 def cmd_verify(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, overrides=args.overrides)
     trust = TrustStore((args.trust or cfg.packs.trust_dir).expanduser())
     with tempfile.TemporaryDirectory() as staging:
-        vp = verify_pack(args.pack, trust, Path(staging), now_ns=time.time_ns(), limits=_limits(cfg))
+        vp = verify_pack(args.pack, trust, Path(staging), now_ns=time.time_ns(), limits=Limits.from_config(cfg.packs))
         check_content(vp.manifest, vp.staged)
         sequences = {p: SequenceReader(f).meta.sequence_id for p, f in vp.staged.items() if p.endswith(".mcap")}
     m = vp.manifest
@@ -136,7 +131,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     with open_store(args, must_exist=False) as store:
         recover_interrupted(store)
         queued = push(args.pack, cfg.packs.inbox.expanduser())  # the original stays where it is
-        acc = process(queued, store, trust, cfg.packs.quarantine_dir.expanduser(), limits=_limits(cfg))
+        acc = process(queued, store, trust, Quarantine.from_config(cfg.packs), limits=Limits.from_config(cfg.packs))
     emit(args, dataclasses.asdict(acc), lambda d: f"accepted {d['kind']} pack {d['pack_id']} v{d['version']}: "
          f"{len(d['sequences'])} sequences, {len(d['label_sets'])} label sets; vehicle classes {d['classes']}")
     return 0

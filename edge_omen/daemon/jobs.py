@@ -15,8 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import BadInput, InputMissing
-from ..store import mirror
-from ..store.catalog import Catalog
+from ..packs import files as pack_files
+from ..store.store import Store
 
 log = logging.getLogger("edge_omen.daemon")
 RUNNABLE = ("queued", "preempted")
@@ -47,8 +47,9 @@ class Job:
 
 
 class Jobs:
-    def __init__(self, catalog: Catalog, root: Path, clock: Callable[[], int] = time.time_ns) -> None:
-        self.cat = catalog
+    def __init__(self, store: Store, root: Path, clock: Callable[[], int] = time.time_ns) -> None:
+        self.store = store
+        self.cat = store.catalog
         self.root = root  # job work directories live under it
         self.clock = clock
 
@@ -61,7 +62,7 @@ class Jobs:
             workdir = self.root / f"job-{job_id}"
             db.execute("UPDATE jobs SET workdir = ? WHERE id = ?", (str(workdir), job_id))
             db.execute("UPDATE packs SET state = 'running' WHERE pack_id = ?", (pack_id,))
-        mirror.write(self.cat)
+        self.store.write_mirror()
         if workdir.exists():  # a job of a catalog since rebuilt had this id: its checkpoints are not this job's
             log.warning("event=stale_job_workdir_removed path=%s", workdir)
             shutil.rmtree(workdir)
@@ -101,13 +102,29 @@ class Jobs:
         return self.update(job_id, state="running", pid=pid, attempts=job.attempts + 1)
 
     def finish(self, job_id: int, state: str, result: dict[str, Any], model: str | None = None) -> Job:
-        """Close a job and its pack: done, failed or cancelled."""
+        """Close a job and its pack: done, failed or cancelled. What only the step needed goes with it, so
+        a vehicle that takes a class pack a month does not keep every month's step: the pack's 'pack' pins
+        (its sequences become ordinary data for retention; those the new buffer chose are pinned 'replay'),
+        the pack's files but the newest segmenter (packs/files.py), and the job's work directory (a failed
+        job's is kept until the next job fails, for an engineer to look at)."""
         assert state in FINISHED
-        job = self.update(job_id, state=state, pid=None, result=result, model=model)
+        fields = {"state": state, "pid": None, "result": json.dumps(result, default=str), "model": model,
+                  "updated_ns": self.clock()}
         with self.cat.transaction() as db:
+            db.execute(f"UPDATE jobs SET {', '.join(f'{k} = ?' for k in fields)} WHERE id = ?",
+                       [*fields.values(), job_id])
+            job = self.get(job_id)
             db.execute("UPDATE packs SET state = ?, result = ? WHERE pack_id = ?",
-                       ("done" if state == "done" else "failed", json.dumps(result, default=str), job.pack_id))
-        mirror.write(self.cat)
+                       ("done" if state == "done" else "failed", fields["result"], job.pack_id))
+            released = self.store.release_pins("pack", job.pack_id)
+        self.store.write_mirror()
+        pack_files.tidy(self.store)
+        finished = [j for j in self.all() if j.state in FINISHED]
+        kept = max((j.id for j in finished if j.state == "failed"), default=None)
+        for old in finished:
+            if old.id != kept and old.workdir and Path(old.workdir).exists():
+                shutil.rmtree(old.workdir, ignore_errors=True)
+        log.info("event=job_finished job=%d state=%s pack_pins_released=%d", job.id, state, released)
         return job
 
     def cancel(self, job_id: int, reason: str) -> Job:

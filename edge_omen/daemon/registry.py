@@ -19,7 +19,7 @@ import os
 import shutil
 import subprocess
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -203,6 +203,31 @@ class Registry:
                                timeout=30, check=False)
             except (OSError, subprocess.TimeoutExpired) as e:
                 log.error("event=model_notify_failed command=%r error=%s", self.notify_command, e)
+
+    def prune(self, keep: int, in_use: Collection[str] = ()) -> list[str]:
+        """Remove versions no one will go back to, so a vehicle that takes a pack a month does not keep
+        every model it ever had. Kept: the active one, the `keep` newest others that were in use once
+        (what a rollback goes to), the newest rejected or rolled back one (for an engineer to look at),
+        the newest of all (version numbers are never reused), and `in_use` (a job's staged model). A
+        STAGED or TRIAL version no job holds is a crashed trainer's leftover and goes. Returns those removed."""
+        slots = self.slots(readable_only=True)
+        active = self.active_version()
+        used = [s.version for s in slots if s.version != active and any(h[0] == "COMMITTED" for h in s.history)]
+        refused = [s.version for s in slots if s.state in ("REJECTED", "ROLLED_BACK")]
+        kept = {active, *(used[-keep:] if keep else []), *refused[-1:], *in_use}
+        if slots:
+            kept.add(slots[-1].version)
+        removed = []
+        for s in slots:
+            if s.version in kept:
+                continue
+            doomed = self.root / f".{s.version}{durable.TEMP_SUFFIX}"  # reconcile() finishes a cut removal
+            durable.durable_replace(self.root / s.version, doomed)
+            shutil.rmtree(doomed)
+            removed.append(s.version)
+        if removed:
+            log.info("event=models_pruned removed=%s kept=%s", ",".join(removed), ",".join(sorted(k for k in kept if k)))
+        return removed
 
     # --- start-up ----------------------------------------------------------------------------------
 

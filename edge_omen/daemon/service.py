@@ -37,16 +37,19 @@ from typing import Any
 from .. import durable
 from ..config import Config, load_config
 from ..errors import EXIT_INTERRUPTED, EXIT_OK, EdgeOmenError
-from ..packs.ingest import pack_dir, process, recover_interrupted
+from ..packs import files as pack_files
+from ..packs.files import pack_dir
+from ..packs.ingest import process, recover_interrupted
 from ..packs.keys import TrustStore
 from ..packs.manifest import PackRejected
+from ..packs.quarantine import Quarantine
 from ..packs.verify import Limits
 from ..record.recorder import POSE_HINTS
 from ..record.run import Session, open_session, run_session
 from ..store.store import Store
 from . import prometheus
 from .control import ControlServer
-from .jobs import Job, Jobs
+from .jobs import FINISHED, Job, Jobs
 from .notify import Notifier
 from .outbox import report
 from .parked import ParkedRule, Verdict
@@ -230,10 +233,10 @@ class Daemon:
             return
         trust = TrustStore(self.trust_dir)
         p = self.cfg.packs
-        limits = Limits(p.max_pack_bytes, p.max_member_bytes, p.max_unpacked_bytes, p.max_members)
+        quarantine, limits = Quarantine.from_config(p), Limits.from_config(p)
         for f in files:
             try:
-                acc = process(f, self.store, trust, p.quarantine_dir.expanduser(), limits=limits)
+                acc = process(f, self.store, trust, quarantine, limits=limits)
             except PackRejected as e:
                 self.last_rejection = {"pack": f.name, "code": e.code, "reason": e.message}
                 self._event(f"pack_rejected file={f.name} code={e.code}")
@@ -266,7 +269,9 @@ class Daemon:
             db.execute("UPDATE packs SET state = 'done', result = ? WHERE pack_id = ?",
                        (json.dumps({"model": slot.version}), pack_id))
         self.store.write_mirror()
+        pack_files.tidy(self.store)  # the model is in the registry now
         self._event(f"provisioned pack={pack_id} model={slot.version}")
+        self._prune_models()
         report(self.cfg.packs.outbox.expanduser(), pack_id, {"pack": pack_id, "state": "committed",
                                                              "model": slot.version}, self.cfg.record.vehicle)
 
@@ -361,6 +366,14 @@ class Daemon:
             self._event(f"trainer_exited job={job.id} code={code}" + (" (failed)" if code == EXIT_FAILED else ""))
             if job.state == "running":  # it died (OOM kill, a bug) before recording why
                 self._crashed(job, code)
+        if code != EXIT_INTERRUPTED:
+            self._prune_models()
+
+    def _prune_models(self) -> None:
+        """After a step or a provisioning: models no rollback will go to leave the disk."""
+        in_use = {j.model for j in self.jobs.all() if j.state not in FINISHED and j.model}
+        for v in self.registry.prune(self.cfg.daemon.keep_models, in_use):
+            self._event(f"model_removed version={v}")
 
     def _crashed(self, job: Job, code: int) -> None:
         """Resumed later, unless it keeps dying: then it fails, rather than use every parked hour on it."""

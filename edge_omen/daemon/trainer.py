@@ -24,7 +24,7 @@ from typing import Any, Callable
 from .. import durable
 from ..config import Config
 from ..errors import EXIT_INTERRUPTED, EXIT_OK, EdgeOmenError, InputMissing, Interrupted
-from ..packs.ingest import pack_dir
+from ..packs.files import newest_segmenter, pack_dir
 from ..store import views
 from ..store.labels import LabelSet
 from ..store.store import Store
@@ -51,24 +51,12 @@ def registry_for(cfg: Config, must_exist: bool = False) -> Registry:
 
 
 def jobs_for(cfg: Config, store: Store) -> Jobs:
-    return Jobs(store.catalog, cfg.paths.state_dir.expanduser() / "jobs")
+    return Jobs(store, cfg.paths.state_dir.expanduser() / "jobs")
 
 
 def _manifest(store: Store, pack_id: str) -> dict[str, Any]:
     row = store.catalog.db.execute("SELECT manifest FROM packs WHERE pack_id = ?", (pack_id,)).fetchone()
     return json.loads(row[0])
-
-
-def _segmenter(store: Store) -> Path | None:
-    """The newest segmenter any accepted pack delivered."""
-    for (pack_id, manifest) in store.catalog.db.execute(
-            "SELECT pack_id, manifest FROM packs WHERE state != 'ingesting' ORDER BY queued_ns DESC"):
-        for f in json.loads(manifest)["files"]:
-            if f["role"] == "segmenter":
-                path = pack_dir(store, pack_id) / Path(f["path"]).name
-                if path.exists():
-                    return path
-    return None
 
 
 def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
@@ -116,7 +104,7 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
             spec = StepSpec(model=registry.model_path(active.version), new=[i.path for i in train + labelled],
                             new_classes=new_classes, replay=[i.path for i in replay],
                             replay_labels=views.label_source(store, replay), workdir=work / "step",
-                            segmenter=None if masks else _segmenter(store), masks=masks or None,
+                            segmenter=None if masks else newest_segmenter(store), masks=masks or None,
                             replay_size=cfg.daemon.replay_size, theta=cfg.daemon.pseudo_label_theta,
                             calibrate_theta=cfg.daemon.calibrate_theta, epochs_stage1=t.get("epochs_stage1"),
                             epochs_stage2=t.get("epochs_stage2"), lr_scale=0.5 * t.get("lr_scale", 1.0),

@@ -13,7 +13,6 @@ store is left as it was.
 
 from __future__ import annotations
 
-import errno
 import json
 import logging
 import shutil
@@ -28,8 +27,10 @@ from ..store.labels import LabelSet
 from ..store.labels import from_json as label_set_from_json
 from ..store.store import Store
 from .content import check_content
+from .files import pack_dir
 from .keys import TrustStore
 from .manifest import PackRejected
+from .quarantine import Quarantine
 from .verify import IssuerState, Limits, VerifiedPack, verify_pack
 
 log = logging.getLogger("edge_omen.packs")
@@ -59,12 +60,7 @@ def issuer_states(store: Store) -> dict[str, IssuerState]:
     return {r[0]: IssuerState(r[1], r[2]) for r in store.catalog.db.execute("SELECT * FROM issuers")}
 
 
-def pack_dir(store: Store, pack_id: str) -> Path:
-    """Where a pack's model and segmenter files are kept once ingested."""
-    return store.root / "packs" / pack_id
-
-
-def process(pack: Path, store: Store, trust: TrustStore, quarantine_dir: Path, *, limits: Limits = Limits(),
+def process(pack: Path, store: Store, trust: TrustStore, quarantine: Quarantine, *, limits: Limits = Limits(),
             now_ns: int | None = None) -> Accepted:
     """Verify, check and ingest one pack from the inbox; on refusal quarantine it and raise PackRejected."""
     now = time.time_ns() if now_ns is None else now_ns
@@ -83,7 +79,8 @@ def process(pack: Path, store: Store, trust: TrustStore, quarantine_dir: Path, *
             _roll_back(store, vp.manifest.pack_id)
             raise PackRejected("ingest_failed", str(e)) from None
     except PackRejected as e:
-        _quarantine(pack, store, quarantine_dir, e, now)
+        dst = quarantine.keep(pack, store, e, now)
+        log.warning("event=pack_rejected file=%s code=%s quarantined=%s", pack.name, e.code, dst)
         raise
     finally:
         shutil.rmtree(staging, ignore_errors=True)
@@ -198,29 +195,3 @@ def _roll_back(store: Store, pack_id: str) -> None:
         cat.db.execute("DELETE FROM packs WHERE pack_id = ?", (pack_id,))
     store.write_mirror()
     log.warning("event=pack_ingest_rolled_back id=%s", pack_id)
-
-
-def _quarantine(pack: Path, store: Store, quarantine_dir: Path, e: PackRejected, now: int) -> None:
-    folder = durable.make_dirs(quarantine_dir)
-    dst = folder / pack.name
-    n = 1
-    while dst.exists():
-        dst = folder / f"{pack.name}.{n}"
-        n += 1
-    durable.atomic_write_json(dst.with_name(dst.name + ".reason.json"),
-                              {"pack": pack.name, "code": e.code, "reason": e.message, "at_ns": now})
-    if pack.exists():
-        try:
-            durable.durable_replace(pack, dst)
-        except OSError as err:
-            if err.errno != errno.EXDEV:
-                raise
-            with open(pack, "rb") as src, durable.create_file(dst) as out:  # another filesystem: copy
-                shutil.copyfileobj(src, out, 1 << 20)
-                durable.fsync_file(out)
-            durable.fsync_dir(dst.parent)
-            durable.durable_unlink(pack)
-        durable.fsync_dir(pack.parent)
-    with store.catalog.transaction():
-        store.catalog.db.execute("INSERT INTO pack_rejections VALUES (?, ?, ?, ?)", (str(dst), e.code, e.message, now))
-    log.warning("event=pack_rejected file=%s code=%s quarantined=%s", pack.name, e.code, dst)

@@ -17,7 +17,7 @@ import os
 import tarfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO, Mapping
+from typing import Any, BinaryIO, Mapping
 
 import zstandard
 
@@ -37,6 +37,10 @@ class Limits:
     max_member_bytes: int = 4 * 1024**3
     max_unpacked_bytes: int = 16 * 1024**3
     max_members: int = 20_000
+
+    @classmethod
+    def from_config(cls, packs: Any) -> Limits:
+        return cls(packs.max_pack_bytes, packs.max_member_bytes, packs.max_unpacked_bytes, packs.max_members)
 
 
 @dataclass(frozen=True)

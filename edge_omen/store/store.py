@@ -7,6 +7,7 @@ Layout under the root:
     sequences/<id>.mcap       finished sequences (<id>.mcap.part while recording)
     labels/<id>/<name>.v<N>.json  label sets
     quarantine/               files that could not be read, each with a .reason.txt
+    packs/<pack id>/          an accepted pack's model, segmenter, masks (packs/files.py)
 
 Order of operations (what keeps a crash harmless, see reconcile.py for the other half):
 - recording: catalog row 'open' first, then the file; the row becomes 'complete' after the rename;
@@ -299,11 +300,21 @@ class Store:
         self._row(sequence_id)
         with self.catalog.transaction():
             n = self.catalog.remove_pins(sequence_id, reason, ref)
-            if self.catalog.pinned_bytes() <= self.quota_bytes:
-                self.catalog.clear_alarm("pins_exceed_quota")
+            self._settle_pin_alarm()
         if n and mirrored:
             self.write_mirror()
         return n
+
+    def release_pins(self, reason: str, ref: str) -> int:
+        """Every pin with this reason and reference, inside the caller's catalog transaction (a finished
+        job releases its pack's pins in the transaction that finishes it); the caller writes the mirror."""
+        n = self.catalog.db.execute("DELETE FROM pins WHERE reason = ? AND ref = ?", (reason, ref)).rowcount
+        self._settle_pin_alarm()
+        return n
+
+    def _settle_pin_alarm(self) -> None:
+        if self.catalog.pinned_bytes() <= self.quota_bytes:
+            self.catalog.clear_alarm("pins_exceed_quota")
 
     # --- label sets ------------------------------------------------------------------------------
 

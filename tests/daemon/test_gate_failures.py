@@ -41,7 +41,7 @@ def vehicle(tmp_path):
     reg = Registry(state / "models")
     reg.commit(reg.stage(tiny_checkpoint(tmp_path / "car.pt"), source={"pack": "base"}).version)
     staged = reg.stage(tiny_checkpoint(tmp_path / "new.pt", ("car", "pedestrian"), seed=3), source={}, parent="v0001")
-    jobs = Jobs(store.catalog, state / "jobs")
+    jobs = Jobs(store, state / "jobs")
     job = jobs.create("ped-1")
     yield cfg, store, reg, jobs, job, staged
     store.close()

@@ -146,3 +146,55 @@ def test_a_malformed_version_file_is_named_not_a_traceback(tmp_path, ckpts, meta
     f.mkdir()
     with pytest.raises(BadInput, match="cannot be read: Is a directory"):
         reg.slot(v)
+
+
+def _history(reg, ckpts):
+    """v1 v2 committed, v3 refused at the gate, v4 committed, v5 refused, v6 active, v7 a crashed trainer's
+    leftover, v8 a preempted job's staged model."""
+    parent = None
+    for n in range(1, 9):
+        s = reg.stage(ckpts[n % 2], source={}, parent=parent)
+        if n in (3, 5):
+            reg.rollback("gate: no", s.version)
+        elif n <= 6:
+            reg.commit(s.version)
+            parent = s.version
+    return reg
+
+
+def test_prune_keeps_the_active_the_rollback_targets_the_last_refusal_and_a_jobs_model(tmp_path, ckpts):
+    reg = _history(Registry(tmp_path / "models"), ckpts)
+    assert reg.prune(keep=2, in_use={"v0008"}) == ["v0001", "v0003", "v0007"]
+    assert [s.version for s in reg.slots()] == ["v0002", "v0004", "v0005", "v0006", "v0008"]
+    assert sorted(p.name for p in (tmp_path / "models").iterdir() if p.name.startswith(("v", "."))) == \
+        ["v0002", "v0004", "v0005", "v0006", "v0008"]
+    assert reg.rollback("operator asked").version == "v0004"
+    assert reg.stage(ckpts[0], source={}).version == "v0009"  # numbers go on from the newest kept
+
+
+def test_prune_with_keep_zero_leaves_no_rollback_target_but_the_newest(tmp_path, ckpts):
+    reg = _history(Registry(tmp_path / "models"), ckpts)
+    assert reg.prune(keep=0) == ["v0001", "v0002", "v0003", "v0004", "v0007"]
+    assert [s.version for s in reg.slots()] == ["v0005", "v0006", "v0008"]
+    with pytest.raises(BadInput, match="no earlier committed model"):
+        reg.rollback("operator asked")
+
+
+def test_a_power_cut_during_a_prune_leaves_each_version_whole_or_gone(tmp_path, ckpts):
+    probe_reg = _history(Registry(tmp_path / "probe"), ckpts)
+    with durable.simulate(durable.Faults()) as probe:
+        probe_reg.prune(keep=1)
+    after = [s.version for s in probe_reg.slots()]
+    for cut in range(1, probe.ops + 1):
+        reg = _history(Registry(tmp_path / f"r{cut}"), ckpts)
+        faults = durable.Faults(cut_at_op=cut)
+        with pytest.raises(durable.PowerCut), durable.simulate(faults):
+            reg.prune(keep=1)
+            raise durable.PowerCut("after the end")
+        faults.cut()
+        reg = Registry(tmp_path / f"r{cut}")
+        reg.reconcile()
+        assert not [p for p in reg.root.iterdir() if p.name.endswith(durable.TEMP_SUFFIX)], cut
+        assert reg.active_version() == "v0006" and all(reg.problem(s.version) is None for s in reg.slots())
+        reg.prune(keep=1)
+        assert [s.version for s in reg.slots()] == after, cut

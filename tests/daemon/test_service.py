@@ -7,6 +7,7 @@ import time
 import pytest
 
 from edge_omen.cli.jobs import job_text
+from edge_omen.config import load_config
 from edge_omen.daemon.control import request
 from edge_omen.daemon.notify import Notifier
 from edge_omen.daemon.service import Daemon, Trainer
@@ -28,7 +29,9 @@ def fleet(tmp_path_factory):
     build_pack(root / "base.pack", kind="base", pack_id="base-1", version=1, key=kp.private_path, classes=("car",),
                files=[PayloadFile(tiny_checkpoint(root / "car.pt"), "model"), PayloadFile(seqs[0], "replay"),
                       PayloadFile(seqs[1], "validation")])
-    return {"pack": root / "base.pack", "pub": kp.public_path}
+    build_pack(root / "base2.pack", kind="base", pack_id="base-2", version=2, key=kp.private_path, classes=("car",),
+               files=[PayloadFile(tiny_checkpoint(root / "car2.pt", seed=5), "model")])
+    return {"pack": root / "base.pack", "pack2": root / "base2.pack", "pub": kp.public_path}
 
 
 def wait_for(cond, timeout=30.0):
@@ -77,6 +80,24 @@ def test_start_provision_status_metrics_and_stop(daemon_config, notify_socket, f
     with Store.from_config(cfg) as store:
         assert [r.state for r in store.catalog.sequences()] == ["complete"] * store.catalog.count()  # flushed
         assert store.catalog.count() >= 3  # 2 from the pack + what was recorded
+
+
+def test_a_model_no_rollback_goes_to_leaves_the_disk(daemon_config, fleet, tmp_path):
+    cfg, sets = daemon_config
+    sets = [*sets, "daemon.keep_models=0"]
+    shutil.copy(fleet["pub"], cfg.packs.trust_dir / fleet["pub"].name)
+    d = Daemon(load_config(env={}, overrides=sets), None, sets, notifier=Notifier({}))
+    d.start()
+    try:
+        push(fleet["pack"], cfg.packs.inbox)
+        d.tick()
+        push(fleet["pack2"], cfg.packs.inbox)
+        d.tick()  # re-provisioned: v0001 is no one's rollback target with keep_models = 0
+        assert d.registry.active_version() == "v0002" and [s.version for s in d.registry.slots()] == ["v0002"]
+        assert not (cfg.paths.state_dir / "models" / "v0001").exists()
+        assert any("model_removed version=v0001" in e for e in d.events)
+    finally:
+        d.shutdown()
 
 
 def test_a_rejected_pack_shows_in_status_and_outbox(daemon_config, fleet, tmp_path):
@@ -186,7 +207,7 @@ def test_a_new_job_does_not_resume_from_a_forgotten_job_s_work_directory(tmp_pat
                              "file_sha256, received_ns) VALUES ('p', 'k', 1, 'class', 'queued', '[]', '{}', '', 0)")
         (tmp_path / "jobs" / "job-1" / "step").mkdir(parents=True)
         (tmp_path / "jobs" / "job-1" / "step" / "stage1.ckpt").write_bytes(b"another step's")
-        job = Jobs(s.catalog, tmp_path / "jobs").create("p")
+        job = Jobs(s, tmp_path / "jobs").create("p")
         assert job.workdir == str(tmp_path / "jobs" / "job-1") and not (tmp_path / "jobs" / "job-1").exists()
 
 

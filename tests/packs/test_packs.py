@@ -16,6 +16,7 @@ from edge_omen.packs.build import PayloadFile, build_pack, push
 from edge_omen.packs.ingest import expected_classes, process, recover_interrupted
 from edge_omen.packs.keys import TrustStore, load_private
 from edge_omen.packs.manifest import NewClass, PackRejected
+from edge_omen.packs.quarantine import Quarantine
 from edge_omen.packs.verify import Limits
 from edge_omen.sequence.records import Box3D
 from edge_omen.sequence.writer import SequenceWriter
@@ -48,7 +49,7 @@ def class_pack(world, out, version=2, files=None, **kw):
 @pytest.fixture
 def vehicle(tmp_path, world):
     store = Store(tmp_path / "store", quota_bytes=10**10)
-    yield {"store": store, "trust": TrustStore(world["trust"]), "quarantine": tmp_path / "quarantine",
+    yield {"store": store, "trust": TrustStore(world["trust"]), "quarantine": Quarantine(tmp_path / "quarantine"),
            "inbox": tmp_path / "inbox"}
     store.close()
 
@@ -73,8 +74,8 @@ def refused(vehicle, pack, code, **kw):
         ingest(vehicle, pack, **kw)
     assert e.value.code == code, e.value
     assert snapshot(vehicle["store"]) == before  # nothing changed in the store
-    reason = json.loads((vehicle["quarantine"] / (pack.name + ".reason.json")).read_text())
-    assert reason["code"] == code and (vehicle["quarantine"] / pack.name).exists()
+    reason = json.loads((vehicle["quarantine"].folder / (pack.name + ".reason.json")).read_text())
+    assert reason["code"] == code and (vehicle["quarantine"].folder / pack.name).exists()
     assert not (vehicle["inbox"] / pack.name).exists()
     return e.value
 
@@ -391,12 +392,12 @@ def test_crash_in_the_middle_of_ingest_leaves_nothing_half_ingested(vehicle, wor
     for cut in range(1, total + 1, max(1, total // 25)):
         v = Store(tmp_path / f"s{cut}", quota_bytes=10**10)
         inbox = tmp_path / f"inbox{cut}"
-        process(push(base_pack(world, tmp_path / f"b{cut}.pack"), inbox), v, vehicle["trust"], tmp_path / "q")
+        process(push(base_pack(world, tmp_path / f"b{cut}.pack"), inbox), v, vehicle["trust"], Quarantine(tmp_path / "q"))
         clean = snapshot(v)
         dst = push(pack, inbox)
         faults = durable.Faults(cut_at_op=cut)
         with pytest.raises(durable.PowerCut), durable.simulate(faults):
-            process(dst, v, vehicle["trust"], tmp_path / "q")
+            process(dst, v, vehicle["trust"], Quarantine(tmp_path / "q"))
             raise durable.PowerCut("after the end")
         faults.cut()
         v.close()
@@ -410,7 +411,7 @@ def test_crash_in_the_middle_of_ingest_leaves_nothing_half_ingested(vehicle, wor
         else:  # rolled back: exactly as before, and the pack is still in the inbox to try again
             assert state == clean, cut
             assert (inbox / pack.name).exists()
-            process(inbox / pack.name, v, vehicle["trust"], tmp_path / "q")
+            process(inbox / pack.name, v, vehicle["trust"], Quarantine(tmp_path / "q"))
             assert expected_classes(v) == ("car", "scooter")
         v.close()
     assert snapshot(store) != before
