@@ -340,6 +340,9 @@ class Recorder:
         self.stats.last_error = str(e)
         log.error("event=write_failed id=%s error=%s", seq_id, e)
         part = writer.abandon()
+        if not part.exists():
+            log.error("event=sequence_lost id=%s (its file is gone: nothing to salvage)", seq_id)
+            return
         try:
             report = enforce(self.store)
             if report.evicted:

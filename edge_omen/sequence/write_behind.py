@@ -39,6 +39,7 @@ class WriteBehindFile:
         self._done = 0  # items finished by the thread, ever
         self._last_hand_off = 0  # the ticket of the last hand-off's fsync
         self._failure: BaseException | None = None
+        self._closed = False
         self._cv = threading.Condition()
         self._thread = threading.Thread(target=self._run, name="write-behind", daemon=True)
         self._thread.start()
@@ -82,8 +83,9 @@ class WriteBehindFile:
         here: `sync` raises it, and a writer that met one only closes to let go."""
         try:
             with self._cv:
-                if self._thread.is_alive():  # not after a failure, nor a second close
+                if self._thread.is_alive() and not self._closed:  # not after a failure, nor a second close
                     self._wait(self._hand_over(_CLOSE, 0))
+                self._closed = True  # the thread is gone: a later write or sync would wait for it forever
             self._thread.join()
         finally:
             self._f.close()
@@ -103,6 +105,8 @@ class WriteBehindFile:
     def _check(self) -> None:
         if self._failure is not None:
             raise self._failure
+        if self._closed:
+            raise ValueError("I/O operation on a closed write-behind file")
 
     # --- the thread's side ---------------------------------------------------------------------------
 

@@ -173,6 +173,12 @@ class SequenceWriter:
             self._size = self._file.tell()
             self._file.close()
             durable.durable_replace(self.part_path, self.path)
+        except FileNotFoundError as e:
+            if self.part_path.parent.is_dir() and not self.part_path.exists():
+                raise OutputError(f"{self.part_path} was removed or renamed while it was being recorded",
+                                  "let one process at a time use the store: a second recorder, or "
+                                  "`edge-omen store recover` while recording, takes its open file") from e
+            raise durable.os_error(e, self.part_path) from e
         except OSError as e:
             raise durable.os_error(e, self.part_path) from e
         self._closed = True

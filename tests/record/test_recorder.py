@@ -1,4 +1,6 @@
 
+import threading
+
 import cv2
 import numpy as np
 import pytest
@@ -144,6 +146,27 @@ def test_disk_full_keeps_recording_alive_evicts_and_reports(tmp_path):
     assert rec.stats.sequences_salvaged >= 1
     resumed = [r for r in rows if r.start_ns >= T0 + 18 * 10**9]
     assert sum(r.keyframes for r in resumed) >= 10, [(r.id, r.start_ns - T0, r.keyframes) for r in rows]
+
+
+def test_an_open_sequence_whose_file_another_process_took_is_lost_and_recording_goes_on(tmp_path, caplog):
+    """A second recorder, or `store recover` while recording, takes the open .part (the recording lock
+    stops both; a person can still delete it): the rollover names that, and the next sequence is
+    written; before, the writer waited forever for its file's closed write-behind thread."""
+    store = Store(tmp_path / "s", quota_bytes=10**9)
+    rec = Recorder(store, CAMS, RecorderSettings(duration_s=5.0))
+    drive(rec, 3.0)
+    (part,) = store.sequences_dir.glob("*.mcap.part")
+    part.unlink()
+    t = threading.Thread(target=drive, args=(rec, 9.0), kwargs={"start": T0 + 3 * 10**9, "seed": 1}, daemon=True)
+    t.start()
+    t.join(timeout=60)
+    assert not t.is_alive(), "the recorder hung on the lost file"
+    rec.close()
+    assert "was removed or renamed while it was being recorded" in rec.stats.last_error
+    assert "event=sequence_lost" in caplog.text and rec.stats.disk_errors == 1
+    rows = store.catalog.sequences()
+    assert [r.state for r in rows] == ["open", "complete", "complete"]  # start-up reconciliation drops the first
+    assert rows[1].keyframes >= 8 and sum(r.keyframes for r in rows[1:]) >= 14
 
 
 def test_selector_skips_a_tick_without_a_near_frame():

@@ -63,6 +63,26 @@ def test_a_full_disk_on_the_thread_is_raised_to_the_writer(tmp_path):
     assert (tmp_path / "a").read_bytes() == b"a" * 600 + b"b" * 400  # what a full disk takes, nothing more
 
 
+def test_after_close_a_write_or_sync_is_refused_instead_of_waiting_for_a_thread_that_is_gone(tmp_path):
+    f = WriteBehindFile(durable.create_file(tmp_path / "a"))
+    f.write(b"a" * 10)
+    f.close()
+    done = []
+
+    def late():  # what a writer's abandon() after a failed close does
+        for op in (lambda: f.write(b"b"), f.sync, f.hand_off, f.flush):
+            with pytest.raises(ValueError, match="closed"):
+                op()
+            done.append(op)
+        f.close()  # a second close lets go too
+
+    t = threading.Thread(target=late, daemon=True)
+    t.start()
+    t.join(timeout=10)
+    assert len(done) == 4 and not t.is_alive()
+    assert (tmp_path / "a").read_bytes() == b"a" * 10
+
+
 def test_a_power_cut_on_the_thread_is_raised_to_the_writer(tmp_path):
     with durable.simulate(durable.Faults(cut_at_op=3)):  # create, write, then the second write
         f = WriteBehindFile(durable.create_file(tmp_path / "a"))
