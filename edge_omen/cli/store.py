@@ -103,7 +103,9 @@ def cmd_du(args: argparse.Namespace) -> int:
     result = dataclasses.asdict(u) | {"by_source": by_source, "root": str(store.root)}
     emit(args, result, lambda d: "\n".join([
         f"{d['root']}: {d['sequences']} sequences, {human_bytes(d['bytes'])} of {human_bytes(d['quota_bytes'])} "
-        f"quota ({human_bytes(d['pinned_bytes'])} pinned); {human_bytes(d['free_bytes'])} free on the filesystem",
+        f"quota ({human_bytes(d['pinned_bytes'])} pinned"
+        + (f", {human_bytes(d['quarantine_bytes'])} more in quarantine/" if d["quarantine_bytes"] else "")
+        + f"); {human_bytes(d['free_bytes'])} free on the filesystem",
         *(f"  {k}: {v['sequences']} sequences, {human_bytes(v['bytes'])}" for k, v in d["by_source"].items()),
         *(f"  ALARM {k}: {v}" for k, v in d["alarms"].items())]))
     return 0
@@ -148,8 +150,9 @@ def cmd_gc(args: argparse.Namespace) -> int:
     with open_store(args) as store:
         rep = enforce(store)
     result = dataclasses.asdict(rep) | {"used_after": rep.used_after}
-    emit(args, result, lambda d: f"evicted {len(d['evicted'])} sequences, freed {human_bytes(d['freed_bytes'])}"
-         + (f"\nALARM: {d['alarm']}" if d["alarm"] else ""))
+    emit(args, result, lambda d: f"evicted {len(d['evicted'])} sequences"
+         + (f" and {len(d['quarantine_dropped'])} quarantined files" if d["quarantine_dropped"] else "")
+         + f", freed {human_bytes(d['freed_bytes'])}" + (f"\nALARM: {d['alarm']}" if d["alarm"] else ""))
     return 0
 
 

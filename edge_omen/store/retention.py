@@ -4,13 +4,18 @@ Eviction starts when the store holds more than its quota, or the filesystem has 
 the low watermark; it deletes the oldest complete, unpinned sequences (from the catalog's index) until
 the store is within its quota and, if free space was low, until the high watermark is free again.
 Pinned and open sequences are never evicted: if they alone break a bound, an alarm is raised instead.
+Files set aside in quarantine/ (unreadable recordings, a damaged catalog) count toward the quota and go
+first, oldest first: an unreadable file is worth less than any drive.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 from .store import Store, free_bytes
+
+log = logging.getLogger("edge_omen.store")
 
 BATCH = 64  # candidates fetched per catalog query
 
@@ -20,6 +25,7 @@ class EvictionReport:
     used_before: int
     free_before: int
     evicted: list[str] = field(default_factory=list)
+    quarantine_dropped: list[str] = field(default_factory=list)
     freed_bytes: int = 0
     alarm: str | None = None
 
@@ -29,8 +35,10 @@ class EvictionReport:
 
 
 def enforce(store: Store) -> EvictionReport:
-    """One retention pass. Cheap when nothing is to be done (two catalog sums and one statvfs)."""
-    used = store.catalog.total_bytes()
+    """One retention pass. Cheap when nothing is to be done (two catalog sums, one statvfs, one listing
+    of quarantine/)."""
+    aside = store.quarantined()
+    used = store.catalog.total_bytes() + sum(n for _, _, n in aside)
     free = free_bytes(store.statvfs, store.root)
     report = EvictionReport(used_before=used, free_before=free)
     low_space = store.free_low_bytes > 0 and free < store.free_low_bytes
@@ -40,6 +48,12 @@ def enforce(store: Store) -> EvictionReport:
         short = low_space and free + report.freed_bytes < store.free_high_bytes
         return not over_quota and not short
 
+    while aside and not satisfied():
+        _, path, n = aside.pop(0)
+        store.drop_quarantined(path)
+        report.freed_bytes += n
+        report.quarantine_dropped.append(path.name)
+        log.warning("event=quarantine_dropped file=%s bytes=%d (the store is over its bounds)", path.name, n)
     while not satisfied():
         batch = store.catalog.eviction_candidates(BATCH)
         if not batch:

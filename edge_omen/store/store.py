@@ -43,6 +43,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("edge_omen.store")
 CATALOG_NAME = "catalog.sqlite"
 HASH_CHUNK_BYTES = 1024 * 1024
+REASON_SUFFIX = ".reason.txt"  # beside each file in quarantine/: why it is there
 
 
 class PinRefused(ResourceLimit):
@@ -57,6 +58,7 @@ class Usage:
     quota_bytes: int
     free_bytes: int
     alarms: dict[str, str]
+    quarantine_bytes: int = 0  # files set aside (quarantine/): within the quota, the first to go
 
 
 def file_sha256(path: Path) -> str:
@@ -268,7 +270,8 @@ class Store:
     def usage(self) -> Usage:
         return Usage(sequences=self.catalog.count(), bytes=self.catalog.total_bytes(),
                      pinned_bytes=self.catalog.pinned_bytes(), quota_bytes=self.quota_bytes,
-                     free_bytes=free_bytes(self.statvfs, self.root), alarms=self.catalog.alarms())
+                     free_bytes=free_bytes(self.statvfs, self.root), alarms=self.catalog.alarms(),
+                     quarantine_bytes=sum(n for _, _, n in self.quarantined()))
 
     # --- pins ------------------------------------------------------------------------------------
 
@@ -381,10 +384,29 @@ class Store:
         while dst.exists():
             dst = self.quarantine_dir / f"{path.name}.{n}"
             n += 1
-        durable.atomic_write(dst.with_name(dst.name + ".reason.txt"), reason + "\n")
+        durable.atomic_write(dst.with_name(dst.name + REASON_SUFFIX), reason + "\n")
         durable.durable_replace(path, dst)
         durable.fsync_dir(path.parent)
         return dst
+
+    def quarantined(self) -> list[tuple[float, Path, int]]:
+        """(set aside at, file, bytes with its reason) for each file in quarantine/, oldest first."""
+        out = []
+        for p in self.quarantine_dir.iterdir():
+            if p.name.endswith(REASON_SUFFIX) or not p.is_file():
+                continue
+            reason = p.with_name(p.name + REASON_SUFFIX)
+            try:
+                st, rs = p.stat(), reason.stat() if reason.exists() else None
+            except FileNotFoundError:  # dropped meanwhile
+                continue
+            out.append((rs.st_mtime if rs else st.st_mtime, p, st.st_size + (rs.st_size if rs else 0)))
+        return sorted(out)
+
+    def drop_quarantined(self, path: Path) -> None:
+        for p in (path.with_name(path.name + REASON_SUFFIX), path):
+            if p.exists():
+                durable.durable_unlink(p)
 
     def _row(self, sequence_id: str) -> SequenceRow:
         row = self.catalog.sequence(sequence_id)

@@ -62,3 +62,28 @@ def test_pins_alone_over_the_quota_raise_an_alarm_and_delete_nothing_pinned(tmp_
     assert "store_over_bounds" in s.usage().alarms and s.catalog.count() == 3
     s.quota_bytes = 10**9
     assert enforce(s).alarm is None and "store_over_bounds" not in s.usage().alarms
+
+
+def test_quarantined_files_count_toward_the_quota_and_go_first_oldest_first(tmp_path):
+    import os
+
+    s = _store(tmp_path, 4, quota_bytes=10**9)
+    size = s.get("seq-00").bytes
+    for i, name in enumerate(("old.mcap", "new.mcap")):
+        junk = s.sequences_dir / name
+        junk.write_bytes(b"x" * size)
+        aside = s.quarantine(junk, "unreadable sequence: not an MCAP file")
+        when = 1_700_000_000 + i
+        os.utime(aside.with_name(aside.name + ".reason.txt"), (when, when))
+    assert [p.name for _, p, _ in s.quarantined()] == ["old.mcap", "new.mcap"]
+    held = s.usage().quarantine_bytes
+    assert size * 2 < held < size * 2 + 200  # the files and their reasons
+    s.quota_bytes = s.catalog.total_bytes() + held // 2  # room for the sequences and one of the two
+    report = enforce(s)
+    assert report.quarantine_dropped == ["old.mcap"] and report.evicted == []
+    assert sorted(p.name for p in s.quarantine_dir.iterdir()) == ["new.mcap", "new.mcap.reason.txt"]
+    s.quota_bytes = s.catalog.total_bytes() - size // 2  # now a sequence must go too, after the other file
+    report = enforce(s)
+    assert report.quarantine_dropped == ["new.mcap"] and report.evicted == ["seq-00"]
+    assert not list(s.quarantine_dir.iterdir()) and s.usage().quarantine_bytes == 0
+    assert_consistent(s)
