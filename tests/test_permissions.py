@@ -31,7 +31,7 @@ out = []
 for argv in json.loads(sys.argv[1]):
     sys.stdout, sys.stderr = io.StringIO(), io.StringIO()
     code = main(argv)
-    out.append([code, sys.stderr.getvalue()])
+    out.append([code, sys.stderr.getvalue(), sys.stdout.getvalue()])
 sys.__stdout__.write(json.dumps(out))
 """
 
@@ -87,22 +87,45 @@ def test_unreadable_inputs_and_unwritable_outputs_are_named(place):
          f"cannot write {d}/readonly/p.png: Permission denied"),  # the file asked for, not its temporary name
         (["sim", "generate", "--out", f"{d}/readonly/x", "--sequences", "1", "--seed", "1", "--preset", "tiny"],
          EXIT_CANT_CREATE, f"cannot write {d}/readonly/x"),
-        (["store", "--root", f"{d}/store", "ls"], EXIT_CANT_CREATE,
-         f"cannot open store catalog {d}/store/catalog.sqlite for writing, which SQLite needs even to read it"),
+        (["store", "--root", f"{d}/store", "pin", "seq-0"], EXIT_CANT_CREATE,
+         f"cannot write store catalog {d}/store/catalog.sqlite: attempt to write a readonly database (run as "
+         "the user that owns the store"),
         (["store", "--root", f"{d}/store", "recover"], EXIT_CANT_CREATE,
          f"cannot open {d}/store/recording.lock: Permission denied (run as the user that owns the store"),
     ]
     results = run_unprivileged(*[argv for argv, _, _ in cases])
-    for (argv, code, message), (got, err) in zip(cases, results):
+    for (argv, code, message), (got, err, _) in zip(cases, results):
         assert got == code and message in err, (argv, got, err)
         assert "Traceback" not in err and err.count("edge-omen: error:") == 1, (argv, err)
+
+
+def test_a_user_who_may_read_the_store_but_not_write_it_inspects_it(place):
+    """The service's group reads the state (0750/0640) but does not own it; SQLite's WAL wants to write
+    even to read, so inspection opens the catalog read-only: with no writer (no -wal file) as an
+    immutable file, and beside a live writer through its WAL, whose last commit it sees."""
+    d = str(place)
+    st = ["--set", f"store.root={d}/store", "--set", f"paths.state_dir={d}/readonly"]
+    inspect = [["store", "--root", f"{d}/store", "ls", "--json"], ["store", "--root", f"{d}/store", "du", "--json"],
+               ["store", "--root", f"{d}/store", "show", "seq-0"], [*st, "jobs", "ls"], [*st, "buffer", "ls"]]
+    results = run_unprivileged(*inspect)
+    assert [code for code, _, _ in results] == [0] * len(inspect), results
+    assert [r["id"] for r in json.loads(results[0][2])] == ["seq-0"] and json.loads(results[1][2])["sequences"] == 1
+    assert "seq-0" in results[2][2] and results[3][2] == "(no jobs)\n"
+    assert sorted(p.name for p in (place / "store").iterdir()) == \
+        ["catalog.sqlite", "labels", "quarantine", "sequences"]  # nothing made
+    with Store(place / "store", quota_bytes=10**9) as writer:  # the daemon, recording
+        record(writer, "seq-1", index=1, keyframes=2)
+        assert (place / "store" / "catalog.sqlite-wal").exists()
+        [(code, err, out)] = run_unprivileged(inspect[0])
+        assert code == 0 and [r["id"] for r in json.loads(out)] == ["seq-0", "seq-1"], err
+        writer.delete("seq-1")
 
 
 def test_recording_into_a_folder_it_may_not_write_says_so_once_and_exits_74(place):
     """A read-only mount or a wrong owner: every sequence fails to start. The recorder keeps trying (the
     fault may clear), says it once, and `record` ends with exit 74 and the last error, not 0."""
     d = str(place)
-    [(code, err)] = run_unprivileged(["--set", f"store.root={d}/recording", "--set", "sim.preset=tiny", "--set",
+    [(code, err, _)] = run_unprivileged(["--set", f"store.root={d}/recording", "--set", "sim.preset=tiny", "--set",
                                       "sim.speed=8", "record", "--duration", "2"])
     assert code == EXIT_IO, err
     assert err.count("event=sequence_open_failed") == 1 and "Traceback" not in err, err

@@ -50,7 +50,7 @@ def _entries(args: argparse.Namespace) -> list[dict[str, Any]]:
     from ..store.store import Store
 
     cfg = load_config(args.config, overrides=args.overrides)
-    with Store.from_config(cfg, must_exist=True) as store:
+    with Store.from_config(cfg, read_only=True) as store:
         chosen = _choices(store)
         rows = []
         for seq_id in sorted({p.sequence_id for p in store.catalog.pins(reason="replay")}):

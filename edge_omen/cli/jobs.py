@@ -31,12 +31,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         add_json_flag(sp)
 
 
-def _jobs(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+def _jobs(args: argparse.Namespace, read_only: bool = True):  # type: ignore[no-untyped-def]
     from ..daemon.trainer import jobs_for
     from ..store.store import Store
 
     cfg = load_config(args.config, overrides=args.overrides)
-    store = Store.from_config(cfg, must_exist=True)
+    store = Store.from_config(cfg, must_exist=True, read_only=read_only)
     return store, jobs_for(cfg, store)
 
 
@@ -104,7 +104,7 @@ def job_text(d: dict[str, Any]) -> str:
 def cmd_cancel(args: argparse.Namespace) -> int:
     from ..errors import BadInput
 
-    store, jobs = _jobs(args)
+    store, jobs = _jobs(args, read_only=False)
     with store:
         if jobs.get(args.job).state == "running":
             raise BadInput(f"job {args.job} is running", "stop the daemon's trainer first (it is preempted when "

@@ -28,7 +28,7 @@ def offline_status(cfg: Any) -> dict[str, Any]:
     from ..daemon.trainer import jobs_for, registry_for
     from ..store.store import Store
 
-    with Store.from_config(cfg, must_exist=True) as store:
+    with Store.from_config(cfg, read_only=True) as store:
         active = registry_for(cfg, must_exist=True).active()
         jobs = jobs_for(cfg, store)
         running = jobs.running()

@@ -68,7 +68,7 @@ def _row(r: SequenceRow, pins: list[str]) -> dict[str, Any]:
 
 
 def cmd_ls(args: argparse.Namespace) -> int:
-    with open_store(args) as store:
+    with open_store(args, read_only=True) as store:
         where, params = ["state != 'deleting'"], []
         if args.source:
             where.append("source = ?")
@@ -96,7 +96,7 @@ def _ls_text(rows: list[dict[str, Any]]) -> str:
 
 
 def cmd_du(args: argparse.Namespace) -> int:
-    with open_store(args) as store:
+    with open_store(args, read_only=True) as store:
         u = store.usage()
         by_source = {r[0]: {"sequences": r[1], "bytes": r[2]} for r in store.catalog.db.execute(
             "SELECT source, COUNT(*), SUM(bytes) FROM sequences GROUP BY source ORDER BY source")}
@@ -112,7 +112,7 @@ def cmd_du(args: argparse.Namespace) -> int:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    with open_store(args) as store:
+    with open_store(args, read_only=True) as store:
         row = store.get(args.sequence)
         pins = [dataclasses.asdict(p) for p in store.catalog.pins(row.id)]
         labels = [dataclasses.asdict(ls) for ls in store.label_sets(row.id)]

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any, Iterator
+from urllib.parse import quote
 
 from ..errors import BadInput, OutputError, UnsupportedVersion
 
@@ -120,13 +121,13 @@ def is_damage(e: sqlite3.Error) -> bool:
     return getattr(e, "sqlite_errorname", "").startswith(("SQLITE_CORRUPT", "SQLITE_NOTADB"))
 
 
-def access_error(e: sqlite3.Error, path: object) -> OutputError | None:
-    """The catalog cannot be opened as a writer (SQLite's WAL needs that even to read): named, with the
-    way out, or None when that is not the problem."""
+def access_error(e: sqlite3.Error, path: object, read_only: bool = False) -> OutputError | None:
+    """The catalog cannot be opened (as a writer, or at all): named, with the way out, or None when that
+    is not the problem."""
     if not getattr(e, "sqlite_errorname", "").startswith(("SQLITE_READONLY", "SQLITE_CANTOPEN", "SQLITE_PERM")):
         return None
     what = f"store catalog {path}" if path else "the store catalog"
-    return OutputError(f"cannot open {what} for writing, which SQLite needs even to read it: {e}", OWNER_HINT)
+    return OutputError(f"cannot {'read' if read_only else 'write'} {what}: {e}", OWNER_HINT)
 
 
 def damage(path: Path, thorough: bool = True) -> str | None:
@@ -153,19 +154,25 @@ def damage(path: Path, thorough: bool = True) -> str | None:
 
 class Catalog:
     """One SQLite connection per thread (the recorder's writer and the daemon's loop share a store):
-    WAL lets them read side by side, and BEGIN IMMEDIATE makes a writer wait its turn."""
+    WAL lets them read side by side, and BEGIN IMMEDIATE makes a writer wait its turn.
 
-    def __init__(self, path: Path) -> None:
+    read_only: for inspection by a user who may read the store but not write it (the service's group):
+    no migration (an older schema is refused), and a connection SQLite opens read-only, which reads the
+    writer's WAL when one has the catalog open; with none (so no -wal file), SQLite could not make the
+    -shm file it wants in a folder this user may not write, so the file is read as immutable."""
+
+    def __init__(self, path: Path, read_only: bool = False) -> None:
         self.path = path
+        self.read_only = read_only
         self._local = threading.local()
         self._connections: list[sqlite3.Connection] = []
         self._lock = threading.Lock()
         try:
-            self._migrate()
+            self._check_schema() if read_only else self._migrate()
         except sqlite3.DatabaseError as e:
-            if (denied := access_error(e, path)) is not None:
+            if (denied := access_error(e, path, read_only)) is not None:
                 raise denied from None
-            if not is_damage(e):
+            if not is_damage(e) and "no such table" not in str(e):
                 raise
             raise BadInput(f"store catalog {path} is unreadable: {e}", RECOVER_HINT) from None
 
@@ -173,15 +180,41 @@ class Catalog:
     def db(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)
         if conn is None:
-            conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
+            conn = self._connect_read_only() if self.read_only else self._connect()
             conn.row_factory = sqlite3.Row
-            conn.execute("PRAGMA journal_mode=WAL")
-            conn.execute("PRAGMA synchronous=FULL")
             conn.execute("PRAGMA foreign_keys=ON")
             self._local.conn = conn
             with self._lock:
                 self._connections.append(conn)
         return conn
+
+    def _connect(self) -> sqlite3.Connection:
+        conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute("PRAGMA synchronous=FULL")
+        return conn
+
+    def _connect_read_only(self) -> sqlite3.Connection:
+        uri = f"file:{quote(str(self.path))}?mode=ro"
+        conn = sqlite3.connect(uri, uri=True, timeout=30.0, isolation_level=None, check_same_thread=False)
+        try:
+            conn.execute("SELECT 1 FROM sqlite_master LIMIT 1")
+            return conn
+        except sqlite3.OperationalError:
+            conn.close()
+            if Path(f"{self.path}-wal").exists():  # a writer has it open: its WAL must be read, not skipped
+                raise
+        return sqlite3.connect(uri + "&immutable=1", uri=True, isolation_level=None, check_same_thread=False)
+
+    def _check_schema(self) -> None:
+        have, want = self.schema_version, len(_migrations())
+        if have > want:
+            raise UnsupportedVersion(f"store catalog {self.path} has schema version {have}; this build "
+                                     f"knows up to {want}", "upgrade edge-omen")
+        if have < want:
+            raise BadInput(f"store catalog {self.path} has schema version {have}, older than this build's {want}, "
+                           "and is opened read-only", "the daemon upgrades it at its next start (or run the "
+                           "command as the store's owner)")
 
     def _migrate(self) -> None:
         migrations = _migrations()

@@ -77,16 +77,20 @@ def free_bytes(statvfs: Callable[[str], os.statvfs_result], root: Path) -> int:
 class Store:
     def __init__(self, root: str | os.PathLike[str], *, quota_bytes: int, free_low_bytes: int = 0,
                  free_high_bytes: int = 0, statvfs: Callable[[str], os.statvfs_result] = os.statvfs,
-                 clock: Callable[[], int] = time.time_ns, rebuild_damaged_catalog: bool = False) -> None:
+                 clock: Callable[[], int] = time.time_ns, rebuild_damaged_catalog: bool = False,
+                 read_only: bool = False) -> None:
         """rebuild_damaged_catalog: a catalog file that holds no catalog (empty, another SQLite file) or
         fails SQLite's quick_check is moved into quarantine/ and a new one started, for reconciliation to
         fill from the files and the mirror (`store recover`, and the daemon's and recorder's start-up,
         which therefore take the recording lock first); without it, an empty or foreign catalog is refused
-        when sequences or labels are beside it."""
-        self.root = durable.make_dirs(root)
-        self.sequences_dir = durable.make_dirs(self.root / "sequences")
-        self.labels_dir = durable.make_dirs(self.root / "labels")
-        self.quarantine_dir = durable.make_dirs(self.root / "quarantine")
+        when sequences or labels are beside it. read_only: an existing store, for inspection by a user who
+        may read it but not write it; nothing is created, repaired or restored, and a write is refused."""
+        self.read_only = read_only
+        folder = Path if read_only else durable.make_dirs
+        self.root = folder(root)
+        self.sequences_dir = folder(self.root / "sequences")
+        self.labels_dir = folder(self.root / "labels")
+        self.quarantine_dir = folder(self.root / "quarantine")
         self.quota_bytes = quota_bytes
         self.free_low_bytes = free_low_bytes
         self.free_high_bytes = max(free_high_bytes, free_low_bytes)
@@ -98,14 +102,15 @@ class Store:
             self.recording_lock.acquire()
         try:
             self._check_catalog(self.root / CATALOG_NAME, rebuild_damaged_catalog)
-            self.catalog = Catalog(self.root / CATALOG_NAME)
+            self.catalog = Catalog(self.root / CATALOG_NAME, read_only=read_only)
         except BaseException:
             self.recording_lock.release()
             raise
         self.issuers_restored: tuple[str, ...] = ()
         self.packs_restored: tuple[str, ...] = ()
         self.mirror_quarantined: str | None = None  # why an unreadable mirror was moved aside at open
-        self._begin_restore()
+        if not read_only:
+            self._begin_restore()
 
     def _begin_restore(self) -> None:
         try:
@@ -131,7 +136,8 @@ class Store:
             return
         files = sum(1 for _ in self.sequences_dir.glob("*.mcap"))
         labels = any(p.is_file() for p in self.labels_dir.rglob("*"))
-        if not rebuild and (files or labels):  # with nothing beside it (a crash as the store was made), start anew
+        # with nothing beside it (a crash as the store was made) a writer starts anew
+        if not rebuild and (files or labels or self.read_only):
             raise BadInput(f"store catalog {path} {what}, beside {files} sequence files: it is not taken for "
                            "an empty store",
                            RECOVER_HINT.replace("store recover", f"store --root {self.root} recover"))
@@ -150,6 +156,7 @@ class Store:
         commands: a mistyped path is an error, not a new empty store)."""
         s = cfg.store
         root = (root or s.root).expanduser()
+        must_exist = must_exist or bool(kw.get("read_only"))
         if must_exist and not (root / CATALOG_NAME).exists():
             raise InputMissing(root, "store", "set store.root, or pass --root to the store commands; the daemon "
                                "creates it on its first start and `edge-omen store recover` makes an empty one")
