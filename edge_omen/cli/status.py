@@ -24,6 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def offline_status(cfg: Any) -> dict[str, Any]:
     """The same shape as the daemon's, from files: no live recording or vehicle state."""
+    from ..daemon.footprint import footprint
     from ..daemon.service import last_job
     from ..daemon.trainer import jobs_for, registry_for
     from ..store.store import Store
@@ -34,6 +35,7 @@ def offline_status(cfg: Any) -> dict[str, Any]:
         running = jobs.running()
         return {"daemon": "not running", "recording": None, "vehicle": None, "parked": None,
                 "store": dataclasses.asdict(store.usage()),
+                "disk": footprint(cfg),
                 "buffer": {"size": len({p.sequence_id for p in store.catalog.pins(reason="replay")}),
                            "target": cfg.daemon.replay_size},
                 "model": None if active is None else {"version": active.version, "classes": list(active.classes)},
@@ -70,8 +72,16 @@ def _text(s: dict[str, Any]) -> str:
                      + (f" ({', '.join(p['why_not'])})" if p["why_not"] else ""))
     st = s["store"]
     lines.append(f"store: {st['sequences']} sequences, {human_bytes(st['bytes'])} of {human_bytes(st['quota_bytes'])}"
-                 f" ({human_bytes(st['pinned_bytes'])} pinned), {human_bytes(st['free_bytes'])} free"
+                 f" ({human_bytes(st['pinned_bytes'])} pinned"
+                 + (f", {human_bytes(st['quarantine_bytes'])} in quarantine/" if st.get("quarantine_bytes") else "")
+                 + f"), {human_bytes(st['free_bytes'])} free"
                  + "".join(f"; ALARM {k}: {v}" for k, v in st["alarms"].items()))
+    if s.get("disk"):
+        d = s["disk"]
+        m, r = d["models"], d["refused_packs"]
+        lines.append(f"beside the store: models {_n(m['versions'], 'version')}, {human_bytes(m['bytes'])} (keeps the "
+                     f"active and {m['keep']} earlier); step work {human_bytes(d['jobs_bytes'])}; refused packs "
+                     f"{r['packs']}, {human_bytes(r['bytes'])} (keeps {r['max_packs']}, {human_bytes(r['max_bytes'])})")
     lines.append(f"buffer: {s['buffer']['size']}/{s['buffer']['target']}")
     m = s["model"]
     lines.append(f"model: {m['version']} ({', '.join(m['classes'])})" if m else "model: none (not provisioned)")
@@ -90,3 +100,7 @@ def _text(s: dict[str, Any]) -> str:
         lines.append(f"error (retried every tick): {s['error']}")
     lines += [f"  {e}" for e in s["events"][-5:]]
     return "\n".join(lines)
+
+
+def _n(n: int, what: str) -> str:
+    return f"{n} {what}{'' if n == 1 else 's'}"

@@ -49,6 +49,7 @@ from ..record.run import Session, open_session, run_session
 from ..store.store import Store
 from . import prometheus
 from .control import ControlServer
+from .footprint import footprint
 from .jobs import FINISHED, Job, Jobs
 from .notify import Notifier
 from .outbox import report
@@ -415,6 +416,7 @@ class Daemon:
             "vehicle": dataclasses.asdict(self.session.vehicle_state) if self.session.vehicle_state else None,
             "parked": {"parked": verdict.parked, "ready": verdict.ready, "why_not": list(verdict.why_not)},
             "store": dataclasses.asdict(usage),
+            "disk": footprint(self.cfg),
             "buffer": {"size": len({p.sequence_id for p in self.store.catalog.pins(reason="replay")}),
                        "target": self.cfg.daemon.replay_size},
             "model": None if active is None else {"version": active.version, "classes": list(active.classes)},

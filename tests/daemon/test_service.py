@@ -7,6 +7,8 @@ import time
 import pytest
 
 from edge_omen.cli.jobs import job_text
+from edge_omen.cli.output import human_bytes
+from edge_omen.cli.status import _text as status_text
 from edge_omen.config import load_config
 from edge_omen.daemon.control import request
 from edge_omen.daemon.notify import Notifier
@@ -96,6 +98,11 @@ def test_a_model_no_rollback_goes_to_leaves_the_disk(daemon_config, fleet, tmp_p
         assert d.registry.active_version() == "v0002" and [s.version for s in d.registry.slots()] == ["v0002"]
         assert not (cfg.paths.state_dir / "models" / "v0001").exists()
         assert any("model_removed version=v0001" in e for e in d.events)
+        disk = d.status()["disk"]
+        size = sum(f.stat().st_size for f in (cfg.paths.state_dir / "models").rglob("*") if f.is_file())
+        assert disk["models"] == {"versions": 1, "bytes": size, "keep": 0} and disk["jobs_bytes"] == 0
+        assert f"models 1 version, {human_bytes(size)} (keeps the active and 0 earlier)" in status_text(
+            {"daemon": "running", **d.status()})
     finally:
         d.shutdown()
 
