@@ -11,8 +11,12 @@ Environment variables use a double underscore between section and key:
 from __future__ import annotations
 
 import dataclasses
+import datetime
+import errno
 import math
 import os
+import stat
+import sys
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -25,6 +29,8 @@ ENV_PREFIX = "EDGE_OMEN_"
 ENV_CONFIG_FILE = "EDGE_OMEN_CONFIG"
 # EDGE_OMEN_* variables that are not configuration keys (datasets/nuscenes/devkit.py's interpreter)
 ENV_NOT_CONFIG = (ENV_CONFIG_FILE, "EDGE_OMEN_NUSCENES_PYTHON")
+MAX_FILE_BYTES = 1024 * 1024
+INT_MAX = 2**63 - 1  # what SQLite, struct and the kernel take
 
 
 def _bounded(default: Any, lo: float | None = None, hi: float | None = None, doc: str = "") -> Any:
@@ -77,8 +83,8 @@ class CameraConfig:
 
     name: str  # CAM_FRONT, ...; also its frame id
     source: str  # "v4l2:/dev/video0", "file:drive.mp4", "rtsp://...", "spool:/run/edge-omen/cam_front"
-    width: int
-    height: int
+    width: int = _bounded(dataclasses.MISSING, 1, 65_535, "pixels of the frames the source gives")
+    height: int = _bounded(dataclasses.MISSING, 1, 65_535, "pixels of the frames the source gives")
     K: tuple[float, ...] = _numbers(9, doc="intrinsics, 3x3 row-major, for width x height")
     translation: tuple[float, ...] = _numbers(3, doc="camera position in base_link, metres")
     yaw_deg: float = _bounded(0.0, -360.0, 360.0, "viewing direction about +z, 0 = forward, 90 = left")
@@ -291,7 +297,7 @@ def config_to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
 
 def _read_toml(path: Path, given_by: str = "--config") -> dict[str, dict[str, Any]]:
     try:
-        data = tomllib.loads(path.read_text())
+        raw = _read_file(path)
     except FileNotFoundError:
         if given_by == "--config":
             raise ConfigError(f"config file not found: {path}", "pass an existing file with --config") from None
@@ -299,12 +305,45 @@ def _read_toml(path: Path, given_by: str = "--config") -> dict[str, dict[str, An
                           f"set {given_by} to an existing file, or unset it") from None
     except OSError as e:  # a directory, no permission, an I/O error
         raise ConfigError(f"cannot read config file {path}: {e.strerror}", "pass a readable TOML file") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+    try:
+        data = tomllib.loads(raw.decode("utf-8-sig"))  # -sig: drops the byte-order mark some editors write
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path} is not valid TOML: not UTF-8 text (at byte offset {e.start})",
+                          "save the file as UTF-8") from None
+    except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path} is not valid TOML: {e}") from None
+    except ValueError:  # int() refuses over sys.get_int_max_str_digits() digits
+        raise ConfigError(f"{path}: a number in it is too large (over {sys.get_int_max_str_digits()} digits)",
+                          "no setting takes a number that long") from None
+    except RecursionError:
+        raise ConfigError(f"{path} is not valid TOML: its arrays or tables nest too deeply") from None
     for section, values in data.items():
         if not isinstance(values, dict):
             raise ConfigError(f"{path}: top-level key {section!r} must be a [section] table", _known_sections())
     return data
+
+
+def _read_file(path: Path) -> bytes:
+    """The file's bytes, refusing what is not a regular file before reading: /dev/zero never ends and
+    a FIFO blocks (hence O_NONBLOCK on open); a configuration is a few kilobytes, so a huge one is a mistake."""
+    if "\0" in str(path):
+        raise ConfigError(f"config file name {str(path)!r} contains a NUL byte", "pass the file's real path")
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        mode = os.fstat(fd).st_mode
+        if stat.S_ISDIR(mode):
+            raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR), str(path))
+        if not stat.S_ISREG(mode):
+            raise ConfigError(f"config file {path} is not a regular file (a device, pipe or socket)",
+                              "pass a TOML file on disk")
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
+    finally:
+        os.close(fd)
+    if len(raw) > MAX_FILE_BYTES:
+        raise ConfigError(f"config file {path} is larger than {MAX_FILE_BYTES // 1024} KiB",
+                          "a configuration is a few kilobytes: pass the right file")
+    return raw
 
 
 def _env_layer(env: Mapping[str, str]) -> dict[str, dict[str, Any]]:
@@ -353,27 +392,25 @@ def _coerce(cls: type, f: dataclasses.Field[Any], value: Any, name: str, origin:
     """`value` checked against the field's type. Only `text` layers (environment, --set) have their strings
     parsed: TOML has types of its own, so `budget_mb = "500"` there is a mistake worth naming."""
     hint = typing.get_type_hints(cls)[f.name]
-    bad = lambda accepted: ConfigError(f"{origin}: {name} = {value!r} is invalid", f"expected {accepted}")  # noqa: E731
+    shown = _shown(value)
+    bad = lambda accepted: ConfigError(f"{origin}: {name} = {shown} is invalid", f"expected {accepted}")  # noqa: E731
+    wrong = lambda accepted: bad(accepted if text else f"{accepted}, got {_kind(value)}")  # noqa: E731
     if typing.get_origin(hint) is Literal:
         choices = typing.get_args(hint)
         if value not in choices:
-            raise bad("one of " + ", ".join(repr(c) for c in choices))
+            accepted = "one of " + ", ".join(repr(c) for c in choices)
+            raise bad(accepted) if isinstance(value, str) else wrong(accepted)
         return value
     if hint is bool:
         if isinstance(value, bool):
             return value
         if text and value.lower() in ("1", "true", "yes", "on", "0", "false", "no", "off"):
             return value.lower() in ("1", "true", "yes", "on")
-        raise bad("true or false")
+        raise wrong("true or false")
     if hint in (int, float):
-        if isinstance(value, bool) or (isinstance(value, str) and not text):
-            raise bad(f"a number ({hint.__name__})")
-        try:
-            number = hint(value) if isinstance(value, str) or hint is float else value
-        except ValueError:
-            raise bad(f"a number ({hint.__name__})") from None
-        if not isinstance(number, (int, float)) or (hint is int and not isinstance(number, int)):
-            raise bad(f"a number ({hint.__name__})")
+        number = _number(value, hint, text, name, origin, f.metadata)
+        if number is None:
+            raise wrong(f"a number ({hint.__name__})")
         if not math.isfinite(number):
             raise bad("a finite number")
         lo, hi = f.metadata.get("min"), f.metadata.get("max")
@@ -381,33 +418,30 @@ def _coerce(cls: type, f: dataclasses.Field[Any], value: Any, name: str, origin:
             raise bad(f"a value in [{lo}, {hi}]" if lo is not None and hi is not None
                       else f"at least {lo}" if lo is not None else f"at most {hi}")
         return number
-    if hint is Path:
-        if not isinstance(value, str) or not value:
-            raise bad("a path")
-        return Path(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise bad("a string")
-        return value
+    if hint in (Path, str):
+        if not isinstance(value, str) or (hint is Path and not value):
+            raise wrong("a path" if hint is Path else "a string")
+        _refuse_nul(value, name, origin)
+        return Path(value) if hint is Path else value
     if typing.get_origin(hint) is tuple:
         elem = typing.get_args(hint)[0]
         if dataclasses.is_dataclass(elem):
             if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
-                raise bad(f"a list of tables ([[{name}]] in TOML)")
+                raise wrong(f"a list of tables ([[{name}]] in TOML)")
             return tuple(_build(elem, v, f"{name}[{i}]", origin) for i, v in enumerate(value))
         items = [s.strip() for s in value.split(",") if s.strip()] if isinstance(value, str) and text else value
         if not isinstance(items, list):
-            raise bad(f"a list of {elem.__name__}")
+            raise wrong(f"a list of {elem.__name__}")
         if elem is str:
             if not all(isinstance(v, str) for v in items):
                 raise bad("a list of strings")
+            for v in items:
+                _refuse_nul(v, name, origin)
             return tuple(items)
-        try:
-            numbers = tuple(elem(v) if isinstance(v, str) and text else v for v in items)
-        except ValueError:
-            raise bad(f"a list of numbers ({elem.__name__})") from None
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in numbers):
-            raise bad(f"a list of numbers ({elem.__name__})")
+        numbers = tuple(_number(v, elem, text, f"{name}[{i}]", origin, {}) for i, v in enumerate(items))
+        if None in numbers:
+            i = numbers.index(None)
+            raise bad(f"a list of numbers ({elem.__name__})" + ("" if text else f", got {_kind(items[i])} at [{i}]"))
         if not all(math.isfinite(v) for v in numbers):
             raise bad(f"a list of finite numbers ({elem.__name__})")
         length = f.metadata.get("length")
@@ -415,6 +449,55 @@ def _coerce(cls: type, f: dataclasses.Field[Any], value: Any, name: str, origin:
             raise bad(f"exactly {length} numbers")
         return tuple(float(v) if elem is float else v for v in numbers)
     raise AssertionError(f"config field {name} has unsupported type {hint}")
+
+
+def _number(value: Any, kind: type, text: bool, name: str, origin: str, bounds: Mapping[str, Any]) -> Any:
+    """`value` as an int or float of `kind`, None when it is no such number, or ConfigError when it is too
+    large to hold: float() of a 400-digit integer overflows, and code past here takes 64-bit integers."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)) or (isinstance(value, str) and not text):
+        return None
+    most = INT_MAX if kind is int else float(f"{sys.float_info.max:.3g}")
+    lo = -most if bounds.get("min") is None else bounds["min"]
+    hi = most if bounds.get("max") is None else bounds["max"]
+    size = "small" if (value.strip().startswith("-") if isinstance(value, str) else value < 0) else "large"
+    too_large = lambda: ConfigError(f"{origin}: {name} = {_shown(value)} is too {size}",  # noqa: E731
+                                    f"expected a value in [{lo}, {hi}]")
+    spelled = value.strip().lstrip("+-").lower() if isinstance(value, str) else ""
+    try:
+        number = kind(value) if isinstance(value, str) or kind is float else value
+    except OverflowError:
+        raise too_large() from None
+    except ValueError:  # not a number, or int() of over sys.get_int_max_str_digits() digits
+        if spelled.replace("_", "").isdigit():
+            raise too_large() from None
+        return None
+    if kind is int and not isinstance(number, int):
+        return None
+    if (kind is int and abs(number) > INT_MAX) or (math.isinf(number) and spelled not in ("", "inf", "infinity")):
+        raise too_large()  # float("1e400") is inf; only a spelled-out inf is "not finite"
+    return number
+
+
+def _refuse_nul(value: str, name: str, origin: str) -> None:
+    """A NUL byte ends a C string: no path, device or name can hold one, and os calls would raise later."""
+    if "\0" in value:
+        raise ConfigError(f"{origin}: {name} = {_shown(value)} contains a NUL byte", "remove it from the value")
+
+
+_TOML_KINDS = ((bool, "a boolean"), (int, "an integer"), (float, "a float"), (str, "a string"), (list, "a list"),
+               (dict, "a table"), (datetime.datetime, "a date-time"), (datetime.date, "a date"),
+               (datetime.time, "a time"))
+
+
+def _kind(value: Any) -> str:
+    """What TOML calls the type of `value`, for "expected a number, got a list"."""
+    return next((kind for t, kind in _TOML_KINDS if isinstance(value, t)), type(value).__name__)
+
+
+def _shown(value: Any) -> str:
+    """`value` as a message quotes it: dates as TOML writes them, a long value cut short."""
+    shown = value.isoformat() if isinstance(value, (datetime.date, datetime.time)) else repr(value)
+    return shown if len(shown) <= 60 else f"{shown[:40]}... ({len(shown)} characters)"
 
 
 def _build(cls: type, values: dict[str, Any], name: str, origin: str) -> Any:

@@ -1,3 +1,4 @@
+import os
 from pathlib import Path
 
 import pytest
@@ -120,3 +121,141 @@ def test_camera_table_missing_required_keys(tmp_path):
     f.write_text('[[record.cameras]]\nname = "C"\n')
     with pytest.raises(ConfigError, match=r"record.cameras\[0\] lacks source, width, height, K, translation"):
         load_config(f, env={})
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[sequence]\nkeyframe_hz = [1, 2]\n",
+     r"sequence.keyframe_hz = \[1, 2\] is invalid \(expected a number \(float\), got a list\)"),
+    ("[sequence]\nkeyframe_hz = {a = 1}\n", r"keyframe_hz = \{'a': 1\} is invalid .*a number \(float\), got a table"),
+    ("[sequence]\nkeyframe_hz = 1979-05-27\n", r"keyframe_hz = 1979-05-27 is invalid .*\(float\), got a date\)"),
+    ("[sequence]\nduration_s = 1979-05-27T07:32:00\n", r"= 1979-05-27T07:32:00 is invalid .*got a date-time"),
+    ("[sequence]\nchunk_bytes = [4096]\n", r"sequence.chunk_bytes = \[4096\] is invalid .*\(int\), got a list"),
+    ("[sequence]\ncompression = ['zstd']\n", r"compression = \['zstd'\] is invalid .*'none', got a list"),
+    ("[store]\nroot = {a = 1}\n", r"store.root = \{'a': 1\} is invalid .*a path, got a table"),
+    ("[can]\ndbc = 07:32:00\n", r"can.dbc = 07:32:00 is invalid .*a string, got a time"),
+    ("[daemon]\nrequire_park_gear = 1\n", r"daemon.require_park_gear = 1 is invalid .*true or false, got an integer"),
+    ("[record]\ncameras = 3\n", r"record.cameras = 3 is invalid .*list of tables .*got an integer"),
+])
+def test_wrong_typed_toml_values_name_what_was_given(tmp_path, text, message):
+    f = tmp_path / "c.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError, match=message) as e:
+        load_config(f, env={})
+    assert e.value.exit_code == 78
+
+
+HUGE = "9" * 400
+
+
+@pytest.mark.parametrize("text, overrides, env, message", [
+    (f"[sequence]\nkeyframe_hz = {HUGE}\n", [], {}, r"c.toml: sequence.keyframe_hz = 9{40}\.\.\. \(400 characters\) "
+                                                     r"is too large \(expected a value in \[0.1, 100.0\]\)"),
+    (f"[store]\nquota_bytes = {HUGE}\n", [], {}, r"c.toml: store.quota_bytes = 9+\.\.\. .* is too large "
+                                                 r"\(expected a value in \[1, 9223372036854775807\]\)"),
+    (f"[store]\nfree_low_bytes = -{HUGE}\n", [], {}, r"store.free_low_bytes = -9+\.\.\. .* is too small"),
+    ("", [f"store.quota_bytes={HUGE}"], {}, r"--set: store.quota_bytes = '9+\.\.\. .* is too large"),
+    ("", ["store.quota_bytes=" + "9" * 5000], {}, r"--set: store.quota_bytes = '9+\.\.\. .* is too large"),
+    ("", [f"sequence.keyframe_hz={HUGE}"], {}, r"--set: sequence.keyframe_hz = .* is too large"),
+    ("", ["sequence.keyframe_hz=1e400"], {}, r"--set: sequence.keyframe_hz = '1e400' is too large"),
+    ("", [], {"EDGE_OMEN_STORE__QUOTA_BYTES": HUGE}, r"environment: store.quota_bytes = .* is too large"),
+    ("", [], {"EDGE_OMEN_DAEMON__HOLD_S": HUGE}, r"environment: daemon.hold_s = .* is too large"),
+    ("[store]\nquota_bytes = " + "9" * 5000 + "\n", [], {},
+     r"c.toml: a number in it is too large \(over 4300 digits\)"),
+])
+def test_huge_numbers_are_too_large_not_an_overflow(tmp_path, text, overrides, env, message):
+    f = tmp_path / "c.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        load_config(f, env=env, overrides=overrides)
+
+
+def test_a_spelled_out_infinity_is_not_finite_rather_than_too_large():
+    with pytest.raises(ConfigError, match=r"sequence.keyframe_hz = 'inf' is invalid \(expected a finite number\)"):
+        load_config(env={}, overrides=["sequence.keyframe_hz=inf"])
+
+
+CAMERA = ['[[record.cameras]]', 'name = "C"', 'source = "file:x"', "translation = [0, 0, 0]"]
+
+
+@pytest.mark.parametrize("lines, message", [
+    (["width = 4", "height = 4", f"K = [{HUGE}, 0, 0, 0, 1, 0, 0, 0, 1]"],
+     r"record.cameras\[0\].K\[0\] = 9+\.\.\. .* is too large"),
+    (["width = 4", "height = 4", "K = [1, 0, 0, 0, 1, 0, 0, 0, [1]]"],
+     r"record.cameras\[0\].K = .* is invalid \(expected a list of numbers \(float\), got a list at \[8\]\)"),
+    (["width = -5", "height = 4", "K = [1, 0, 0, 0, 1, 0, 0, 0, 1]"],
+     r"record.cameras\[0\].width = -5 is invalid \(expected a value in \[1, 65535\]\)"),
+    (["width = 4", "height = 0", "K = [1, 0, 0, 0, 1, 0, 0, 0, 1]"],
+     r"record.cameras\[0\].height = 0 is invalid \(expected a value in \[1, 65535\]\)"),
+    (["width = 4.5", "height = 4", "K = [1, 0, 0, 0, 1, 0, 0, 0, 1]"],
+     r"record.cameras\[0\].width = 4.5 is invalid \(expected a number \(int\), got a float\)"),
+])
+def test_camera_sizes_and_intrinsics_are_checked(tmp_path, lines, message):
+    f = tmp_path / "c.toml"
+    f.write_text("\n".join(CAMERA + lines) + "\n")
+    with pytest.raises(ConfigError, match=message):
+        load_config(f, env={})
+
+
+def test_nul_bytes_in_paths_and_names_are_refused(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text('[store]\nroot = "/tmp/a\\u0000b"\n')
+    with pytest.raises(ConfigError, match=r"c.toml: store.root = '/tmp/a\\x00b' contains a NUL byte"):
+        load_config(f, env={})
+    with pytest.raises(ConfigError, match=r"--set: store.root = '/tmp/a\\x00b' contains a NUL byte"):
+        load_config(env={}, overrides=["store.root=/tmp/a\0b"])
+    with pytest.raises(ConfigError, match=r"--set: can.dbc = .* contains a NUL byte"):
+        load_config(env={}, overrides=["can.dbc=a\0.dbc"])
+    with pytest.raises(ConfigError, match=r"config file name '/tmp/a\\x00b' contains a NUL byte"):
+        load_config("/tmp/a\0b", env={})
+
+
+def test_a_byte_order_mark_is_accepted(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_bytes(b'\xef\xbb\xbf[log]\nlevel = "debug"\n')
+    assert load_config(f, env={}).log.level == "debug"
+
+
+def test_text_that_is_not_utf8_is_named(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_bytes(b'[log]\nlevel = "\xff"\n')
+    with pytest.raises(ConfigError, match=r"c.toml is not valid TOML: not UTF-8 text \(at byte offset 15\) \(save"):
+        load_config(f, env={})
+
+
+def test_deeply_nested_toml_is_invalid_not_a_recursion_error(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text("[sequence]\nkeyframe_hz = " + "[" * 5000 + "\n")
+    with pytest.raises(ConfigError, match=r"c.toml is not valid TOML: its arrays or tables nest too deeply"):
+        load_config(f, env={})
+
+
+def test_config_path_must_be_a_regular_file(tmp_path):
+    with pytest.raises(ConfigError, match=r"config file /dev/zero is not a regular file") as e:
+        load_config("/dev/zero", env={})
+    assert e.value.exit_code == 78
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    with pytest.raises(ConfigError, match=r"config file .*fifo is not a regular file"):
+        load_config(fifo, env={})  # without O_NONBLOCK this blocks for a writer
+    with pytest.raises(ConfigError, match=r"cannot read config file .*: Is a directory"):
+        load_config(tmp_path, env={})
+    big = tmp_path / "big.toml"
+    big.write_text("# padding\n" * 200_000)
+    with pytest.raises(ConfigError, match=r"config file .*big.toml is larger than 1024 KiB"):
+        load_config(big, env={})
+
+
+@pytest.mark.parametrize("text", [
+    "[sequence]\nkeyframe_hz = [1, 2]\n",
+    f"[store]\nquota_bytes = {HUGE}\n",
+    '[store]\nroot = "/tmp/a\\u0000b"\n',
+])
+def test_the_cli_prints_one_line_and_exits_78(tmp_path, capsys, monkeypatch, text):
+    from edge_omen.cli import main
+
+    monkeypatch.delenv("EDGE_OMEN_CONFIG", raising=False)
+    f = tmp_path / "c.toml"
+    f.write_text(text)
+    assert main(["--config", str(f), "config"]) == 78
+    err = capsys.readouterr().err
+    assert err.startswith("edge-omen: error: ") and err.count("\n") == 1 and "Traceback" not in err
