@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import tempfile
 import time
 from pathlib import Path
@@ -15,7 +16,7 @@ from ..packs.build import PayloadFile, build_pack, push
 from ..packs.content import check_content
 from ..packs.ingest import process, recover_interrupted
 from ..packs.keys import TrustStore
-from ..packs.manifest import NewClass
+from ..packs.manifest import INT_MAX, NewClass
 from ..packs.quarantine import Quarantine
 from ..packs.verify import Limits, verify_pack
 from ..sequence.reader import SequenceReader
@@ -35,7 +36,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--key", type=Path, required=True, help="private signing key (from `edge-omen keygen`)")
     b.add_argument("--out", type=Path, required=True)
     b.add_argument("--id", dest="pack_id", required=True, help="pack id (letters, digits, '-', '_', '.')")
-    b.add_argument("--version", type=int, required=True, help="per-issuer version; must exceed the last accepted")
+    b.add_argument("--version", type=_version, required=True, help="per-issuer version; must exceed the last accepted")
     b.add_argument("--classes", required=True, type=class_list, help="the vehicle's classes, in order (base: the model's)")
     b.add_argument("--new-class", dest="new_classes", action="append", default=[], metavar="NAME[=AV2]",
                    help="a class this pack adds (repeatable); its av2 category defaults to the project map")
@@ -45,7 +46,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        ("replay", "base: the initial replay buffer"),
                        ("validation", "held-out validation sequences")):
         b.add_argument(f"--{role}", nargs="+", type=Path, default=[], metavar="FILE_OR_DIR", help=what)
-    b.add_argument("--labels", nargs="+", type=Path, default=[], metavar="SEQ_SHA256=FILE",
+    b.add_argument("--labels", nargs="+", type=_labels_item, default=[], metavar="SEQ_SHA256=FILE",
                    help="labels: label-set files for sequences the vehicle has, by content hash")
     b.add_argument("--valid-days", type=number(above=0.0, most=36500.0), default=30.0)
     b.add_argument("--epochs-stage1", type=number(int, least=0))
@@ -68,6 +69,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         add_json_flag(sp)
 
 
+def _version(text: str) -> int:
+    """1..2**63-1: the vehicle's catalog keeps it as a signed 64-bit integer."""
+    v = number(int, least=1)(text)
+    if v > INT_MAX:
+        raise argparse.ArgumentTypeError(f"must be at most {INT_MAX}, not {text}")
+    return v
+
+
+def _labels_item(text: str) -> tuple[str, Path]:
+    """`SEQ_SHA256=FILE` -> (hash, file), refused as usage here: without the `=` the file would be `.`."""
+    sha, eq, path = text.partition("=")
+    if not eq or not path:
+        raise argparse.ArgumentTypeError(f"{text!r} is not SEQ_SHA256=FILE (the SHA-256 of a sequence the "
+                                         "vehicle has, '=', then its label-set file)")
+    if not re.fullmatch(r"[0-9a-fA-F]{64}", sha):
+        raise argparse.ArgumentTypeError(f"{text!r}: {sha!r} is not a SHA-256 (64 hex digits) in SEQ_SHA256=FILE")
+    return sha.lower(), Path(path)
+
+
 def _sequences(items: list[Path], flag: str) -> list[Path]:
     """Each item a sequence file, or a folder of them: a folder without one is a mistake, not an empty set."""
     out: list[Path] = []
@@ -85,9 +105,8 @@ def cmd_build(args: argparse.Namespace) -> int:
         files.append(PayloadFile(args.segmenter, "segmenter"))
     for role in ("train", "replay", "validation"):
         files += [PayloadFile(p, role) for p in _sequences(getattr(args, role), role)]
-    for item in args.labels:
-        sha, _, path = str(item).partition("=")
-        files.append(PayloadFile(Path(path), "labels", sequence_sha256=sha))
+    for sha, path in args.labels:
+        files.append(PayloadFile(path, "labels", sequence_sha256=sha))
     new = []
     for spec in args.new_classes:
         name, _, av2 = spec.partition("=")

@@ -2,8 +2,8 @@
 
 The fleet runs these checks on the source files before it signs (build), so a pack every vehicle
 would refuse is never made; the vehicle runs them again on the staged files after verifying the
-signature (ingest), because it trusts no builder. Checks that need the vehicle's state (its classes,
-the sequences it holds) stay in ingest.
+signature (ingest, and `pack verify`), because it trusts no builder. Checks that need the vehicle's
+state (its classes, the sequences it holds) stay in ingest.
 """
 
 from __future__ import annotations
@@ -43,6 +43,8 @@ def check_content(m: Manifest, files: Mapping[str, Path]) -> None:
             _check_labels(files[f.path], f.path, allowed)
         elif f.role == "masks" and f.sequence_sha256 is None:
             raise PackRejected("malformed_manifest", f"{f.path}: masks must name their sequence's SHA-256")
+        elif f.role == "segmenter":
+            _check_segmenter(files[f.path], f.path)
 
 
 def _check_model(m: Manifest, files: Mapping[str, Path]) -> None:
@@ -58,6 +60,20 @@ def _check_model(m: Manifest, files: Mapping[str, Path]) -> None:
     if tuple(meta.classes) != m.classes:
         raise PackRejected("wrong_taxonomy", f"the model's classes {meta.classes} differ from the manifest's "
                            f"{list(m.classes)}")
+
+
+def _check_segmenter(path: Path, name: str) -> None:
+    """A YOLO-seg ONNX export the vehicle's runtime can load (graph, names, input size, layout): a file
+    that is not would first fail in a training step, long after the pack was taken in."""
+    from ..segment.onnx_meta import parse_onnx
+    from ..segment.yolo import yolo_seg_info
+
+    try:
+        yolo_seg_info(parse_onnx(path.read_bytes(), where=name), Path(name))
+    except OSError as e:
+        raise PackRejected("bad_segmenter", f"cannot read {name}: {e.strerror}") from None
+    except BadInput as e:
+        raise PackRejected("bad_segmenter", e.message, e.hint) from None
 
 
 def _check_sequence(path: Path, name: str, allowed: set[str]) -> None:

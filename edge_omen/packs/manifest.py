@@ -33,6 +33,7 @@ TRAINING_BOUNDS: dict[str, tuple[float, float]] = {  # what a pack may ask of th
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
 _SAFE_PATH = re.compile(r"^payload/([A-Za-z0-9][A-Za-z0-9_.-]{0,127}/)*[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
 _HEX64 = re.compile(r"^[0-9a-f]{64}$")
+INT_MAX = 2**63 - 1  # the catalog keeps versions and times as SQLite INTEGERs (signed 64-bit)
 
 
 class PackRejected(VerificationError):
@@ -108,7 +109,8 @@ def parse(data: bytes) -> Manifest:
     try:
         m = Manifest(
             kind=_choice(d, "kind", tuple(ROLES_BY_KIND)), pack_id=_name(d, "pack_id"), issuer=_str(d, "issuer"),
-            version=_int(d, "version", 1), created_ns=_int(d, "created_ns", 0), expires_ns=_int(d, "expires_ns", 0),
+            version=_int(d, "version", 1, INT_MAX), created_ns=_int(d, "created_ns", 0, INT_MAX),
+            expires_ns=_int(d, "expires_ns", 0, INT_MAX),
             classes=tuple(_name_list(d, "classes")), new_classes=tuple(_new_class(c, i) for i, c in
                                                                       enumerate(_list(d, "new_classes", []))),
             files=tuple(_file(f, i) for i, f in enumerate(_list(d, "files"))),
@@ -149,10 +151,13 @@ def _name(d: dict[str, Any], key: str) -> str:
     return v
 
 
-def _int(d: dict[str, Any], key: str, lo: int) -> int:
+def _int(d: dict[str, Any], key: str, lo: int, hi: int | None = None) -> int:
     v = d[key]
-    if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-        raise PackRejected("malformed_manifest", f"{key} must be an integer >= {lo}, got {v!r}")
+    if not isinstance(v, int) or isinstance(v, bool) or v < lo or (hi is not None and v > hi):
+        bounds = f">= {lo}" if hi is None else f"in {lo}..{hi}"
+        shown = repr(v)
+        raise PackRejected("malformed_manifest", f"{key} must be an integer {bounds}, got "
+                           f"{shown[:40]}{'...' if len(shown) > 40 else ''}")
     return v
 
 

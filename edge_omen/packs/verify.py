@@ -29,6 +29,7 @@ ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 MAX_MANIFEST_BYTES = 4 * 1024 * 1024
 SIGNATURE_BYTES = 64
 COPY_BLOCK = 1 << 20
+_ENDED = ("unexpected end of data", "truncated header", "empty header", "empty file")  # tarfile: out of data
 
 
 @dataclass(frozen=True)
@@ -89,20 +90,50 @@ def verify_pack(path: str | os.PathLike[str], trust: TrustStore, staging: Path, 
         raw.seek(0)
         hashed = _Hashing(raw, file_hash)
         stream: BinaryIO = hashed  # type: ignore[assignment]
-        if magic == ZSTD_MAGIC:
+        zstd = magic == ZSTD_MAGIC
+        if zstd:
             stream = zstandard.ZstdDecompressor().stream_reader(hashed, read_across_frames=True)  # type: ignore[assignment]
-        capped = io.BufferedReader(_Capped(stream, limits.max_unpacked_bytes), COPY_BLOCK)
+        unpacked = _Capped(stream, limits.max_unpacked_bytes)
+        capped = io.BufferedReader(unpacked, COPY_BLOCK)
         try:
-            with tarfile.open(fileobj=capped, mode="r|") as tar:
+            tar = tarfile.open(fileobj=capped, mode="r|")
+        except (tarfile.ReadError, EOFError, zstandard.ZstdError) as e:
+            raise _unreadable(e, size, unpacked.count, zstd, first=True) from None
+        try:
+            with tar:
                 manifest, manifest_bytes = _signed_manifest(tar, trust)
                 _check_freshness(manifest, (issuers or {}).get(manifest.issuer, IssuerState()), now_ns)
                 staged = _stage_payload(tar, manifest, staging, limits)
             while raw.read(COPY_BLOCK):
                 pass  # hash the rest (tar padding) so file_sha256 covers the whole file
         except (tarfile.ReadError, EOFError, zstandard.ZstdError) as e:
-            raise PackRejected("truncated_pack", f"pack file ({size} bytes) is truncated or not a (zstd) tar: "
-                               f"{'it ends before its first record' if str(e) == 'empty file' else e}") from None
+            raise _unreadable(e, size, unpacked.count, zstd, first=False) from None
     return VerifiedPack(manifest, manifest_bytes, staged, file_hash.hexdigest())
+
+
+def _unreadable(e: Exception, size: int, unpacked: int, zstd: bool, first: bool) -> PackRejected:
+    """Name why tarfile or zstd gave up. A cut-off pack still begins with a tar header, so only a first
+    header that is there but is no tar header shows the file was never a pack; a zstd stream cut short
+    ends quietly, so running out of data, after any number of records, means the file was cut off."""
+    what = f"pack file ({size} bytes)"
+    if isinstance(e, zstandard.ZstdError):
+        return PackRejected("truncated_pack", f"{what} is damaged: its zstd stream is corrupt after {unpacked} "
+                            f"unpacked bytes ({e})", "copy the pack again")
+    if first and str(e) in ("invalid header", "bad checksum"):
+        shape = "is zstd-compressed, but not a tar inside" if zstd else "is neither a tar nor a zstd-compressed tar"
+        return PackRejected("not_a_pack", f"{what} {shape}: its first 512 bytes{' unpacked' if zstd else ''} are "
+                            f"no tar header ({e})", "name a pack that `edge-omen pack build` wrote")
+    if size == 0:
+        return PackRejected("truncated_pack", f"{what} is empty", "copy the pack again")
+    if not isinstance(e, EOFError) and str(e) not in _ENDED:
+        return PackRejected("truncated_pack", f"{what} is damaged: a tar header after {unpacked} "
+                            f"{'unpacked ' if zstd else ''}bytes is corrupt ({e})", "copy the pack again")
+    if zstd and unpacked == 0:
+        return PackRejected("truncated_pack", f"{what} is cut off: its zstd stream ends inside its first block",
+                            "copy the pack again")
+    where = "inside its first tar header" if first else "inside a member"
+    return PackRejected("truncated_pack", f"{what} is cut off: it ends after {unpacked} "
+                        f"{'unpacked ' if zstd else ''}bytes, {where} ({e})", "copy the pack again")
 
 
 class _Hashing(io.RawIOBase):

@@ -449,3 +449,116 @@ def test_a_signing_key_that_is_no_key_is_named_without_the_library_s_faq_link(tm
         load_private(bad)
     assert str(e.value) == (f"{bad} is not an unencrypted PEM private key: Unable to load PEM file "
                             "(use the .key that `edge-omen keygen` wrote)")
+
+
+# --- found by probing: each refused with its code, never a crash ------------------------------------
+
+SHIPPED_SEGMENTER = Path(__file__).parents[2] / "edge_omen" / "segment" / "models" / "sim_segmenter.onnx"
+
+
+def _pack_cli(capsys, *argv):
+    from edge_omen.cli import main
+
+    try:
+        code = main(["pack", *argv])
+    except SystemExit as e:  # argparse: a usage error
+        code = e.code
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return code, err
+
+
+def test_a_version_beyond_64_bits_is_refused_at_build_verify_and_ingest(vehicle, world, tmp_path, capsys):
+    """The catalog keeps versions as SQLite INTEGERs: 10**26 used to verify OK and crash ingest (OverflowError)."""
+    from edge_omen.packs.manifest import INT_MAX
+
+    with pytest.raises(BadInput, match=r"\(malformed_manifest\): version must be an integer in "
+                                       r"1\.\.9223372036854775807, got 9223372036854775808"):
+        base_pack(world, tmp_path / "b.pack", version=INT_MAX + 1)
+    assert not (tmp_path / "b.pack").exists()
+
+    def huge(d):
+        d["version"] = 10**26
+    pack = _rewrite(base_pack(world, tmp_path / "b.pack"), tmp_path / "x.pack", manifest_edit=huge,
+                    sign_with=world["key"])
+    code, err = _pack_cli(capsys, "verify", str(pack), "--trust", str(world["trust"]))
+    assert code == 77 and "pack rejected (malformed_manifest): version must be an integer in 1..9223372036854775807, " \
+                          "got 100000000000000000000000000" in err
+    err = refused(vehicle, pack, "malformed_manifest")
+    assert "version must be an integer in 1..9223372036854775807" in str(err)
+    assert ingest(vehicle, base_pack(world, tmp_path / "max.pack", version=INT_MAX)).version == INT_MAX
+
+    code, err = _pack_cli(capsys, "build", "--kind", "class", "--key", str(world["key"]), "--out",
+                          str(tmp_path / "c.pack"), "--id", "c", "--version", "99999999999999999999999999",
+                          "--classes", "car", "--new-class", "scooter", "--train", str(world["scooter"][0]))
+    assert code == 2 and "argument --version: must be at most 9223372036854775807, not 999999" in err
+    assert not (tmp_path / "c.pack").exists()
+    schema = json.loads((Path(__file__).parents[2] / "storage" / "pack-manifest.schema.json").read_text())
+    assert {k: schema["properties"][k].get("maximum") for k in ("version", "created_ns", "expires_ns")} == \
+        dict.fromkeys(("version", "created_ns", "expires_ns"), INT_MAX)
+
+
+def test_a_segmenter_must_be_a_yolo_seg_onnx_export(vehicle, world, tmp_path, capsys):
+    """Random bytes as the segmenter used to build, verify and ingest; the step would have failed on it later."""
+    provision(vehicle, world, tmp_path)
+    scooter = [PayloadFile(world["scooter"][0], "train"), PayloadFile(world["scooter"][2], "validation")]
+    noise = tmp_path / "random.onnx"
+    noise.write_bytes(bytes(range(256)) * 16)
+    err = refused(vehicle, hostile_class_pack(world, tmp_path / "x.pack", "bad_segmenter",
+                                              files=[*scooter, PayloadFile(noise, "segmenter")]), "bad_segmenter")
+    assert "payload/segmenter/random.onnx is not a valid ONNX model" in str(err)
+    code, err = _pack_cli(capsys, "verify", str(vehicle["quarantine"].folder / "x.pack"), "--trust",
+                          str(world["trust"]))
+    assert code == 77 and "(bad_segmenter): payload/segmenter/random.onnx is not a valid ONNX model" in err
+    bare = tmp_path / "bare" / "bare.onnx"  # well-formed ONNX (ir_version 8, an empty graph), no YOLO metadata
+    bare.parent.mkdir()
+    bare.write_bytes(bytes([0x08, 8, 0x3A, 0]))
+    err = refused(vehicle, hostile_class_pack(world, tmp_path / "y.pack", "bad_segmenter",
+                                              files=[*scooter, PayloadFile(bare, "segmenter")]), "bad_segmenter")
+    assert "payload/segmenter/bare.onnx has no 'names' metadata: not an Ultralytics YOLO export" in str(err)
+    good = [*scooter, PayloadFile(SHIPPED_SEGMENTER, "segmenter")]
+    acc = ingest(vehicle, class_pack(world, tmp_path / "ok.pack", files=good))
+    assert (vehicle["store"].root / "packs" / acc.pack_id / SHIPPED_SEGMENTER.name).read_bytes() == \
+        SHIPPED_SEGMENTER.read_bytes()
+
+
+@pytest.mark.parametrize("item, message", [
+    ("noequals", "'noequals' is not SEQ_SHA256=FILE"),
+    ("ab" * 32 + "=", f"'{'ab' * 32}=' is not SEQ_SHA256=FILE"),
+    ("nothex=labels.json", "'nothex=labels.json': 'nothex' is not a SHA-256 (64 hex digits) in SEQ_SHA256=FILE"),
+])
+def test_labels_that_are_not_sha_equals_file_are_a_usage_error(world, tmp_path, capsys, item, message):
+    """`--labels noequals` used to say that `.` is a directory, not a labels file."""
+    code, err = _pack_cli(capsys, "build", "--kind", "labels", "--key", str(world["key"]), "--out",
+                          str(tmp_path / "l.pack"), "--id", "l", "--version", "2", "--classes", "car",
+                          "--new-class", "scooter", "--labels", item)
+    assert code == 2 and f"argument --labels: {message}" in err and "directory" not in err
+
+
+def test_random_bytes_are_not_a_pack_and_a_pack_cut_short_is_called_cut_off(vehicle, world, tmp_path):
+    import random
+
+    noise = random.Random(0).randbytes(5000)
+    assert noise[:4] != b"\x28\xb5\x2f\xfd"
+    (tmp_path / "noise.pack").write_bytes(noise)
+    err = refused(vehicle, tmp_path / "noise.pack", "not_a_pack")
+    assert "is neither a tar nor a zstd-compressed tar" in str(err)
+    (tmp_path / "znoise.pack").write_bytes(zstandard.ZstdCompressor().compress(noise))
+    err = refused(vehicle, tmp_path / "znoise.pack", "not_a_pack")
+    assert "is zstd-compressed, but not a tar inside" in str(err)
+
+    lf = tmp_path / "labels.json"
+    lf.write_text(json.dumps(to_json(LabelSet("x", "s", ("scooter",), {}, {}))))
+    small = tmp_path / "small.pack"
+    build_pack(small, kind="labels", pack_id="labels-x", version=2, key=world["key"], classes=("car",),
+               new_classes=SCOOTER, files=[PayloadFile(lf, "labels", sequence_sha256="ab" * 32)])
+    assert small.stat().st_size < 128 * 1024  # one zstd block: cut, it unpacks to nothing at all
+    small.write_bytes(small.read_bytes()[:-1])
+    err = refused(vehicle, small, "truncated_pack")
+    assert "is cut off: its zstd stream ends inside its first block" in str(err) and "first record" not in str(err)
+    big = base_pack(world, tmp_path / "big.pack")
+    big.write_bytes(big.read_bytes()[:-1])
+    err = refused(vehicle, big, "truncated_pack")
+    assert "is cut off: it ends after" in str(err) and "inside a member (unexpected end of data)" in str(err)
+    (tmp_path / "empty.pack").write_bytes(b"")
+    assert "pack file (0 bytes) is empty" in str(refused(vehicle, tmp_path / "empty.pack", "truncated_pack"))

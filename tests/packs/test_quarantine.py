@@ -35,7 +35,7 @@ def test_the_oldest_refusals_go_once_more_than_max_packs_are_held(tmp_path):
         for i in range(5):
             code = _refuse(store, TrustStore(tmp_path / "trust"), q,
                            _push_garbage(tmp_path / "inbox", f"p{i}.pack", 1100), now=1000 + i)
-            assert code == "truncated_pack"
+            assert code == "not_a_pack"  # garbage, not a pack cut short
         assert sorted(p.name for p in (tmp_path / "q").iterdir()) == \
             sorted([f"p{i}.pack" for i in (2, 3, 4)] + [f"p{i}.pack.reason.json" for i in (2, 3, 4)])
         assert _held(store) == [str(tmp_path / "q" / f"p{i}.pack") for i in (2, 3, 4)]
@@ -54,7 +54,7 @@ def test_the_byte_bound_keeps_the_newest_and_drops_a_pack_too_big_for_it(tmp_pat
         _refuse(store, trust, q, _push_garbage(tmp_path / "inbox", "huge.pack", 30_000), now=2000)
         assert not (tmp_path / "q" / "huge.pack").exists() and not (tmp_path / "inbox" / "huge.pack").exists()
         reason = json.loads((tmp_path / "q" / "huge.pack.reason.json").read_text())
-        assert reason["code"] == "truncated_pack" and reason["bytes"] == 30_000 - 30_000 % 11
+        assert reason["code"] == "not_a_pack" and reason["bytes"] == 30_000 - 30_000 % 11
         assert "packs.quarantine_max_bytes (25000 B)" in reason["not_kept"]
         assert [p.name for _, p in q.entries()] == ["p1.pack", "p2.pack", "huge.pack"]  # its reason is kept
 
