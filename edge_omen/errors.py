@@ -110,8 +110,10 @@ def require_file(path: str | os.PathLike[str], what: str) -> None:
     p = os.fspath(path)
     if not os.path.exists(p):
         raise InputMissing(path, what)
-    if not os.path.isfile(p):
-        raise BadInput(f"{path} is a directory (or other non-file), not a {what} file", "name the file itself")
+    if not os.path.isfile(p):  # a device or a FIFO would be read without end, or block
+        kind = "a directory" if os.path.isdir(p) else "not a regular file (a device, pipe or socket)"
+        article = "an" if what[:1].lower() in "aeiou" or what.startswith("ONNX") else "a"
+        raise BadInput(f"{path} is {kind}, not {article} {what} file", "name the file itself")
     try:
         with open(p, "rb"):
             pass

@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from edge_omen.cli import main
-from edge_omen.errors import EXIT_BAD_INPUT, EXIT_CANT_CREATE, EXIT_CONFIG, EXIT_NO_INPUT, EXIT_USAGE
+from edge_omen.errors import EXIT_BAD_INPUT, EXIT_CANT_CREATE, EXIT_CONFIG, EXIT_IO, EXIT_NO_INPUT, EXIT_USAGE
 from edge_omen.sequence.sample import write_sample_sequence
 
 
@@ -70,7 +70,7 @@ def test_bad_input_gives_one_line_and_the_documented_code(capsys, argv, code, me
     (["train", "--data", "{tmp}", "--classes", "car", "--out", "{tmp}/m.pt", "--epochs", "0"], EXIT_USAGE,
      "--epochs must be at least 1"),
     (["predict", "--model", "{tmp}/dir", "--sequence", "{tmp}/s.mcap"], EXIT_BAD_INPUT,
-     "{tmp}/dir is a directory (or other non-file), not a model checkpoint file"),
+     "{tmp}/dir is a directory, not a model checkpoint file"),
     (["predict", "--model", "{tmp}/model.json", "--sequence", "{tmp}/s.mcap"], EXIT_BAD_INPUT,
      "not a torch zip archive"),
     (["--config", "{tmp}/dir", "config"], EXIT_CONFIG, "cannot read config file {tmp}/dir: Is a directory"),
@@ -92,6 +92,13 @@ def test_bad_input_gives_one_line_and_the_documented_code(capsys, argv, code, me
     (["eval", "--model", "{tmp}/model.json", "--data", "{tmp}/s.mcap", "--out", "{tmp}/typo/e.md"], EXIT_CANT_CREATE,
      "cannot write {tmp}/typo/e.md: its directory does not exist"),
     (["--set", "paths.state_dir={tmp}/typo", "model", "rollback"], EXIT_NO_INPUT, "set paths.state_dir"),
+    # a device or a pipe would be read without end, or block
+    (["segment", "info", "/dev/zero"], EXIT_BAD_INPUT,
+     "/dev/zero is not a regular file (a device, pipe or socket), not an ONNX model file"),
+    (["metrics", "forgetting", "/dev/zero", "--base", "car"], EXIT_BAD_INPUT, "/dev/zero is not a regular file"),
+    (["--set", "store.root={tmp}/store", "jobs", "show", "99999999999999999999"], EXIT_NO_INPUT,
+     "job not found: 99999999999999999999"),
+    (["store", "--root", "{tmp}/dirstore", "ls"], EXIT_BAD_INPUT, "store catalog {tmp}/dirstore/catalog.sqlite is not a file"),
 ])
 def test_bad_files_and_values_give_one_line_and_the_documented_code(tmp_path, capsys, argv, code, message):
     from edge_omen.store.store import Store
@@ -99,6 +106,7 @@ def test_bad_files_and_values_give_one_line_and_the_documented_code(tmp_path, ca
     (tmp_path / "dir").mkdir()
     (tmp_path / "model.json").write_text('{"not": "a checkpoint"}')
     Store(tmp_path / "store", quota_bytes=10**9).close()
+    (tmp_path / "dirstore" / "catalog.sqlite").mkdir(parents=True)
     fill = lambda a: a.replace("{tmp}", str(tmp_path))  # noqa: E731
     got, out, err = run(capsys, *map(fill, argv))
     assert got == code, err
@@ -108,6 +116,10 @@ def test_bad_files_and_values_give_one_line_and_the_documented_code(tmp_path, ca
 
 @pytest.mark.parametrize("argv, message", [
     (["train", "--data", "x", "--classes", "car,car", "--out", "m.pt"], "argument --classes: names car more than once"),
+    (["sim", "preview", "x.mcap", "--out", "p.png", "--scale", "1e9"], "--scale: must be at most 16"),
+    (["sim", "gallery", "--out", "g.png", "--seed", "-5"], "--seed: must be at least 0"),
+    (["export", "nuscenes", "--sequences", "s.mcap", "--out", "exp", "--version", "../../x"],
+     "--version: must be a folder name"),
     (["step", "--model", "m.pt", "--new", "x", "--classes", ",", "--out", "s.pt"], "argument --classes: names no class"),
     (["seq", "frobnicate"], "invalid choice"),
 ])
@@ -179,3 +191,28 @@ def test_numeric_flags_refuse_nan_infinity_and_out_of_range_values_before_any_wo
         main(argv)
     err = capsys.readouterr().err
     assert e.value.code == EXIT_USAGE and message in err and "Traceback" not in err
+
+
+def test_a_full_disk_or_an_io_error_on_the_catalog_is_named_not_a_traceback():
+    import sqlite3
+
+    from edge_omen.cli import _catalog_error
+    from edge_omen.errors import DiskError
+
+    for name, text in (("SQLITE_FULL", "disk full while writing the store catalog"),
+                       ("SQLITE_IOERR_WRITE", "I/O error on the store catalog")):
+        e = sqlite3.OperationalError("database or disk is full")
+        e.sqlite_errorname = name
+        err = _catalog_error(e)
+        assert isinstance(err, DiskError) and err.exit_code == EXIT_IO and text in str(err)
+
+
+def test_a_minimum_score_below_the_models_track_threshold_is_a_usage_error(tmp_path, capsys):
+    from edge_omen.sequence.sample import write_sample_sequence
+    from tiny_models import tiny_checkpoint
+
+    model = tiny_checkpoint(tmp_path / "m.pt")
+    seq = write_sample_sequence(tmp_path / "s.mcap", keyframes=2)
+    got, _, err = run(capsys, "predict", "--model", str(model), "--sequence", str(seq), "--min-score", "0.01")
+    assert got == EXIT_USAGE and "a minimum score of 0.01 is below the model's track threshold 0.05" in err
+    assert "Traceback" not in err and err.count("\n") == 1

@@ -16,7 +16,7 @@ import sys
 from types import ModuleType
 
 from .. import __version__
-from ..errors import EXIT_INTERNAL, EXIT_IO, EXIT_USAGE, BadInput, EdgeOmenError, Unavailable
+from ..errors import EXIT_INTERNAL, EXIT_IO, EXIT_USAGE, BadInput, DiskError, EdgeOmenError, Unavailable
 from . import config as config_cmd
 from . import eval as eval_cmd
 from . import predict, train
@@ -120,8 +120,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _merge_global_options(args)
-    _setup_logging(args)
     try:
+        _setup_logging(args)
         return int(args.func(args) or 0)
     except EdgeOmenError as e:
         sys.stderr.write(f"edge-omen: error: {e}\n")
@@ -157,9 +157,14 @@ def _catalog_error(e: sqlite3.DatabaseError) -> EdgeOmenError | None:
         return denied
     if is_damage(e):
         return BadInput(f"the store catalog is damaged: {e}", RECOVER_HINT)
-    if getattr(e, "sqlite_errorname", "") in ("SQLITE_BUSY", "SQLITE_LOCKED"):
+    name = getattr(e, "sqlite_errorname", "")
+    if name in ("SQLITE_BUSY", "SQLITE_LOCKED"):
         return Unavailable(f"the store catalog stayed locked for 30 s: {e}",
                            "another edge-omen process holds it (`edge-omen status`); try again")
+    if name == "SQLITE_FULL":
+        return DiskError(f"disk full while writing the store catalog: {e}", "free space on the store's disk")
+    if name.startswith("SQLITE_IOERR"):
+        return DiskError(f"I/O error on the store catalog: {e}", "check the store's disk (dmesg, `edge-omen store verify`)")
     return None
 
 

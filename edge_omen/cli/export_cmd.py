@@ -21,7 +21,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     n = s.add_parser("nuscenes", help="v1.0 tables, camera images, a custom split of every exported scene")
     n.add_argument("--sequences", nargs="+", type=Path, required=True, metavar="DIR_OR_FILE")
     n.add_argument("--out", type=Path, required=True, metavar="DIR", help="the dataroot to write")
-    n.add_argument("--version", default=DEFAULT_VERSION, metavar="NAME",
+    n.add_argument("--version", default=DEFAULT_VERSION, metavar="NAME", type=_folder_name,
                    help=f"name of the table folder (default {DEFAULT_VERSION})")
     n.add_argument("--split-name", default=DEFAULT_SPLIT, metavar="NAME",
                    help=f"the custom split holding every exported scene (default {DEFAULT_SPLIT})")
@@ -101,3 +101,11 @@ def _text(r: dict[str, Any]) -> str:
         lines.append(table(rows, ["class", "GT", "AP edge-omen", "AP devkit", "AMOTA edge-omen", "AMOTA devkit"]))
         lines.append("check " + ("passed" if c["ok"] else "FAILED"))
     return "\n".join(lines)
+
+
+def _folder_name(text: str) -> str:
+    from ..datasets.nuscenes.exporter import is_folder_name
+
+    if not is_folder_name(text):
+        raise argparse.ArgumentTypeError(f"must be a folder name (letters, digits, '.', '-', '_'), not a path: {text!r}")
+    return text

@@ -8,6 +8,7 @@ import time
 from typing import Any
 
 from ..config import load_config
+from .arguments import count
 from .output import add_json_flag, emit, table
 
 NAME = "jobs"
@@ -21,10 +22,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     ls = s.add_parser("ls", help="every incremental step: pack, state, phase, progress, attempts, model")
     ls.set_defaults(func=cmd_ls)
     show = s.add_parser("show", help="one step: every field of its record (result and error included)")
-    show.add_argument("job", type=int)
+    show.add_argument("job", type=count)
     show.set_defaults(func=cmd_show)
     cancel = s.add_parser("cancel", help="give up a queued or preempted step (a running one: stop it first)")
-    cancel.add_argument("job", type=int)
+    cancel.add_argument("job", type=count)
     cancel.add_argument("--reason", default="cancelled by an operator")
     cancel.set_defaults(func=cmd_cancel)
     for sp in (ls, show, cancel):

@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .arguments import count, number, positive
+from .arguments import count, number
 from .output import add_json_flag, emit, human_bytes, table
 
 NAME = "sim"
@@ -48,7 +48,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     v.add_argument("file", type=Path)
     v.add_argument("--out", type=Path, required=True, metavar="PNG")
     v.add_argument("--keyframe", type=number(int, least=0), default=0, metavar="I")
-    v.add_argument("--scale", type=positive, default=2.0, help="camera image enlargement (default 2)")
+    v.add_argument("--scale", type=number(float, above=0.0, most=16.0), default=2.0,
+                   help="camera image enlargement (default 2, at most 16)")
     add_json_flag(v)
     v.set_defaults(func=cmd_preview)
     m = s.add_parser("mix", help="class mix and motion-profile mix (static/linear/non-linear) of sequences")
@@ -58,7 +59,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     m.set_defaults(func=cmd_mix)
     gal = s.add_parser("gallery", help="picture of every class in front of the camera, moving and parked")
     gal.add_argument("--out", type=Path, required=True, metavar="PNG|JPG")
-    gal.add_argument("--seed", type=int, default=0)
+    gal.add_argument("--seed", type=number(int, least=0), default=0)
     add_json_flag(gal)
     gal.set_defaults(func=cmd_gallery)
     r = s.add_parser("presets", help="the camera rigs and their sizes")

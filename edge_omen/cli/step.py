@@ -1,8 +1,8 @@
 """`edge-omen step`: one incremental step offline (OMEN or a baseline), as the daemon would run it.
 
-Writes the new checkpoint (--out), the label set of every new sequence in `labels/<id>/pseudo.v1.json`
-beside it (the store's format), the new replay buffer's manifest (OUT.buffer.json, the next step's
---replay), and a report with the filter's counts and each phase's time (OUT.step.json). Intermediate
+Writes the new checkpoint (--out), the label set of every new sequence in `labels/<id>/pseudo.v<N>.json`
+beside it (the store's format; the next free version, so steps never overwrite each other's), the new
+replay buffer's manifest (OUT.buffer.json, the next step's --replay), and a report with the filter's counts and each phase's time (OUT.step.json). Intermediate
 state lives in --workdir (default OUT.work/): run the same command again after an interruption
 (SIGINT/SIGTERM: exit 75) and it continues.
 """
@@ -10,6 +10,7 @@ state lives in --workdir (default OUT.work/): run the same command again after a
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import threading
@@ -131,7 +132,6 @@ def cmd_step(args: argparse.Namespace) -> int:
     from ..continual.masks import masks_directory
     from ..continual.step import StepSpec, run_step
     from ..model.checkpoint import read_meta
-    from ..store.labels import LabelSet, to_json
     from ..train.threads import use_threads
 
     adaptive = use_threads(args.threads)
@@ -163,10 +163,7 @@ def cmd_step(args: argparse.Namespace) -> int:
     durable.atomic_write(out, result.checkpoint.read_bytes())
     written: dict[str, Path] = {}
     for ls in result.label_sets:
-        folder = durable.make_dirs(out.parent / "labels" / ls.sequence_id)
-        path = folder / f"{ls.name}.v1.json"
-        durable.atomic_write_json(path, to_json(LabelSet(**{**ls.__dict__, "version": 1})))
-        written[ls.sequence_id] = path
+        written[ls.sequence_id] = _write_label_set(out.parent / "labels" / ls.sequence_id, ls)
     before = {os.path.abspath(e.sequence): e for e in entries}
     buffer = []
     for e in result.buffer:
@@ -196,6 +193,25 @@ def _method_replay(name: str) -> str | None:
     from ..continual.methods import METHODS
 
     return METHODS[name].replay
+
+
+def _write_label_set(folder: Path, ls: Any) -> Path:
+    """The next version in the folder, as the store numbers them, so a second step over the same
+    sequences (another class, another method) does not overwrite the first's; the same labels again
+    (a rerun) are the version already there."""
+    from ..store.labels import LabelSet, to_json
+
+    folder = durable.make_dirs(folder)
+    versions = sorted(int(v) for p in folder.glob(f"{ls.name}.v*.json")
+                      if (v := p.name[len(ls.name) + 2:-len(".json")]).isdigit())
+    for v in versions:
+        path = folder / f"{ls.name}.v{v}.json"
+        if json.loads(path.read_bytes()) == to_json(LabelSet(**{**ls.__dict__, "version": v})):
+            return path
+    v = (versions[-1] if versions else 0) + 1
+    path = folder / f"{ls.name}.v{v}.json"
+    durable.atomic_write_json(path, to_json(LabelSet(**{**ls.__dict__, "version": v})))
+    return path
 
 
 def _text(r: dict[str, Any]) -> str:

@@ -143,7 +143,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
         [f"checked {d['checked']} sequences and {d['label_sets_checked']} label sets, {len(d['bad'])} bad"]
         + [f"  {b['sequence_id']}{' label set ' + b['label_set'] if b['label_set'] else ''}: {b['problem']}"
            for b in d["bad"]] + [f"catalog: {d['catalog']}", f"mirror: {d['mirror']}"]))
-    return 0 if not result["bad"] and catalog is None else 65
+    return 0 if not result["bad"] and catalog is None and stale is None else 65
 
 
 def cmd_gc(args: argparse.Namespace) -> int:

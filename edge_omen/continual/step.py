@@ -269,6 +269,14 @@ def _open(spec: StepSpec, progress: Progress | None, stop: threading.Event | Non
     ids = [m.sequence_id for m in metas.values()]
     if len(set(ids)) != len(ids):
         raise BadInput("two new sequences share a sequence id", "each sequence needs its own id")
+    if spec.new_labels is None:  # a labels pack brings the new classes' labels beside the sequences
+        annotated = {c for m in metas.values() for c in m.annotated_classes}
+        missing = [c for c in spec.new_classes if c not in annotated]
+        if missing:
+            raise BadInput(f"no new sequence is annotated for {', '.join(missing)}: the step would learn "
+                           f"{'it' if len(missing) == 1 else 'them'} from no label at all",
+                           "pass sequences labelled for the new classes (`edge-omen seq info` shows what a "
+                           "sequence is annotated for)")
     keyframes = {p: SequenceReader(p).keyframe_count() for p in new}
     if max(keyframes.values()) < spec.clip_length:  # stage 1 trains on them alone: refuse before pseudo-labels
         raise BadInput(f"no new sequence holds a clip of {spec.clip_length} keyframes: stage 1 would have nothing "

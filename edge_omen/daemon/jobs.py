@@ -69,7 +69,7 @@ class Jobs:
         return self.get(job_id)
 
     def get(self, job_id: int) -> Job:
-        r = self.cat.db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        r = self.cat.db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone() if job_id < 2**63 else None
         if r is None:
             raise InputMissing(job_id, "job", "`edge-omen jobs ls` lists them")
         return Job.from_row(r)

@@ -37,7 +37,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..errors import BadInput, InputMissing, unreadable
+from ..errors import BadInput, require_file, unreadable
 from .classes import AV2_CATEGORIES, canonical
 
 CATEGORY_INDEX: dict[str, int] = {c: i for i, c in enumerate(AV2_CATEGORIES)}
@@ -147,8 +147,7 @@ def to_jsonable(x: Any) -> Any:
 
 def load_json(path: str | os.PathLike[str], what: str) -> Any:
     p = Path(path)
-    if not p.exists():
-        raise InputMissing(p, what)
+    require_file(p, what)  # not a device or a FIFO, which would be read without end
     try:
         with open(p, "rb") as f:
             return json.load(f)

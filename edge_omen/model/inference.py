@@ -21,6 +21,7 @@ from typing import Iterator
 import numpy as np
 import torch
 
+from ..errors import UsageError
 from ..prediction import Prediction
 from ..sequence.reader import SequenceReader
 from ..sequence.records import Keyframe
@@ -88,7 +89,9 @@ class Tracker:
     def __init__(self, model: SparseDrive, cameras: tuple[str, ...], min_score: float = DEFAULT_MIN_SCORE,
                  max_detections: int = DEFAULT_MAX_DETECTIONS, nms_radius_m: float | None = None) -> None:
         if min_score < model.cfg.track_threshold:
-            raise ValueError(f"min_score {min_score} is below the model's track_threshold {model.cfg.track_threshold}")
+            raise UsageError(f"a minimum score of {min_score:g} is below the model's track threshold "
+                             f"{model.cfg.track_threshold:g}: detections below it are not tracked",
+                             f"ask for {model.cfg.track_threshold:g} or more")
         self.model = model.eval()
         self.cameras = cameras
         self.min_score = min_score

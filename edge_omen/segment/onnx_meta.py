@@ -17,7 +17,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..errors import BadInput, InputMissing, unreadable
+from ..errors import BadInput, require_file, unreadable
 
 # ModelProto
 _IR_VERSION, _PRODUCER_NAME, _PRODUCER_VERSION, _GRAPH, _OPSET_IMPORT, _METADATA_PROPS = 1, 2, 3, 7, 8, 14
@@ -65,12 +65,9 @@ class OnnxModel:
 def read_onnx(path: str | os.PathLike[str]) -> OnnxModel:
     """Parse an ONNX file's header, graph signature and metadata. Raises InputMissing or BadInput."""
     path = Path(path)
+    require_file(path, "ONNX model")  # not a device or a FIFO, which would be read without end
     try:
         data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputMissing(path, "ONNX model") from None
-    except IsADirectoryError:
-        raise BadInput(f"{path} is a directory, not an ONNX model file") from None
     except OSError as e:
         raise unreadable(e, path, "ONNX model") from None
     return parse_onnx(data, where=str(path))

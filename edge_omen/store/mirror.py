@@ -58,19 +58,21 @@ def disagreement(catalog: Catalog) -> str | None:
     """How the mirror beside the catalog differs from it, or None (for `store verify`; reconciliation
     rewrites a stale one)."""
     path = catalog.path.parent / MIRROR_NAME
+    want = snapshot(catalog)
     if not path.exists():
-        return "missing (written at the next pin change or start-up)"
+        if not any(want[k] for k in ("pins", "issuers", "packs")):
+            return None  # nothing to mirror yet
+        return "missing (`edge-omen store recover` writes it now; the next start-up or pin change would)"
     try:
         have = read(path)
     except BadInput as e:
-        return str(e)
-    want = snapshot(catalog)
+        return f"{e} (`edge-omen store recover` moves it aside and writes it again)"
     diffs = [f"{what} {len(mine)} here, {len(theirs)} in the catalog"
              for what, mine, theirs in (("pins", have.pins, want["pins"]), ("issuers", have.issuers, want["issuers"]),
                                         ("packs", have.packs, want["packs"])) if len(mine) != len(theirs)]
     if not diffs and json.loads(path.read_text()) != json.loads(json.dumps(want)):
         diffs = ["same counts, other content"]
-    return None if not diffs else "stale: " + "; ".join(diffs) + " (rewritten at the next start-up or pin change)"
+    return None if not diffs else "stale: " + "; ".join(diffs) + " (`edge-omen store recover` rewrites it now; the next start-up or pin change would)"
 
 
 def write(catalog: Catalog) -> None:

@@ -132,6 +132,9 @@ class Store:
         mirror.write(self.catalog)
 
     def _check_catalog(self, path: Path, rebuild: bool) -> None:
+        if path.exists() and not path.is_file():
+            raise BadInput(f"store catalog {path} is not a file", "rename or remove what is there; `edge-omen store "
+                           f"--root {self.root} recover` then rebuilds the catalog from the sequence files")
         if not path.exists() or (what := damage(path, thorough=rebuild)) is None:
             return
         files = sum(1 for _ in self.sequences_dir.glob("*.mcap"))

@@ -247,10 +247,12 @@ class ClipDataset:
         self.lengths: list[int] = []
         self.cameras: tuple[str, ...] | None = None
         self.sim_versions: set[str | None] = set()
+        self.annotated: set[str] = set()  # classes some sequence is labelled for (label sets aside)
         for k, path in enumerate(self.sequences):
             index = self.index(k)
             self.lengths.append(len(index))
             self.sim_versions.add(index.meta.sim_version)
+            self.annotated.update(index.meta.annotated_classes)
             if self.cameras is None:
                 self.cameras = tuple(index.meta.cameras)
             elif tuple(index.meta.cameras) != self.cameras:

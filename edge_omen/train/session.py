@@ -69,6 +69,13 @@ def _prepare(req: TrainRequest, log: Log) -> tuple[SparseDrive, ClipDataset, Che
     cfg = model.cfg if model is not None else req.model
     dataset = ClipDataset(req.data, req.classes, (cfg.image_height, cfg.image_width), req.train.clip_length,
                           cfg.future_steps, cfg.max_range_m, req.label_source, cache_bytes=req.cache_mb * 1024 ** 2)
+    learnt = req.classes if model is None else req.classes[len(model.classes):]  # --init knows its own already
+    unlabelled = [c for c in learnt if c not in dataset.annotated]
+    if unlabelled and req.label_source is None:  # label sets may bring them; the files' own annotations do not
+        raise BadInput(f"no sequence in the data is annotated for {', '.join(unlabelled)}: the model would learn "
+                       f"{'it' if len(unlabelled) == 1 else 'them'} from no label at all",
+                       "train on sequences labelled for every class in --classes (`edge-omen seq info` shows "
+                       "what a sequence is annotated for)")
     if model is None:
         model = build_model(dataset, cfg, req.train.seed)
     else:

@@ -76,6 +76,7 @@ def test_two_chained_steps(world, confident_base, mask_dir, tmp_path, capsys):
     (["--theta", "1.5"], EXIT_USAGE, "theta 1.5"),
     (["--theta", "high"], EXIT_USAGE, "--theta 'high': expected a number in [0, 1) or auto"),
     (["--theta", "auto", "--method", "forgetting"], EXIT_USAGE, "no threshold to calibrate"),
+    (["--classes", "bicycle"], EXIT_BAD_INPUT, "no new sequence is annotated for bicycle"),
 ])
 def test_bad_input_is_one_line(world, confident_base, mask_dir, tmp_path, capsys, argv, code, message):
     (tmp_path / "bad.json").write_text('{"format": "something else"}')
@@ -87,3 +88,18 @@ def test_bad_input_is_one_line(world, confident_base, mask_dir, tmp_path, capsys
     got, out, err = run(capsys, *args)
     assert got == code and message in err and len(err.strip().splitlines()) == 1, err
     assert err.startswith("edge-omen: error: ") and "Traceback" not in err
+
+
+def test_a_second_step_over_the_same_sequences_writes_the_next_label_set_version(tmp_path):
+    """Two offline steps over one sequence (another class, another method) each keep their label set."""
+    from edge_omen.cli.step import _write_label_set
+    from edge_omen.store.labels import LabelSet
+
+    ls = LabelSet("seq-a", "pseudo", ("car",), {"step_classes": ["pedestrian"]}, {})
+    folder = tmp_path / "labels" / "seq-a"
+    assert _write_label_set(folder, ls) == folder / "pseudo.v1.json"
+    assert _write_label_set(folder, ls) == folder / "pseudo.v1.json"  # a rerun: the same labels, not a copy
+    other = LabelSet("seq-a", "pseudo", ("car",), {"step_classes": ["truck"]}, {})
+    assert _write_label_set(folder, other) == folder / "pseudo.v2.json"
+    assert read_label_set(folder / "pseudo.v1.json").producer == {"step_classes": ["pedestrian"]}
+    assert read_label_set(folder / "pseudo.v2.json").version == 2

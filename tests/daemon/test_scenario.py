@@ -121,7 +121,9 @@ def test_drive_park_pack_step_commit_drive(tmp_path, fleet):
         assert 1 <= len(buffer) <= 3 and all(p.ref == "v0002" for p in d.store.catalog.pins(reason="replay"))
         labelled = [ls for ls in d.store.label_sets() if ls.name == "pseudo"]
         assert len(labelled) == 2 and all(ls.producer["job"] == 1 for ls in labelled)
-        # what only the step needed is gone: the pack's pins, its masks, the job's checkpoints
+        # what only the step needed is gone: the pack's pins, its masks, the job's checkpoints (the trainer
+        # removes the files after it has marked the job done)
+        wait_for("the trainer to exit", lambda: any("trainer_done" in e for e in d.events), timeout=60)
         assert d.store.catalog.pins(reason="pack") == [] and len(d.store.catalog.pins(reason="validation")) == 2
         assert not (state / "store" / "packs").exists() or not list((state / "store" / "packs").iterdir())
         assert not Path(job.workdir).exists()  # (the base pack's model went when it was staged)

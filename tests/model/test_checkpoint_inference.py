@@ -84,7 +84,7 @@ def test_garbage_and_foreign_files_are_refused(tmp_path):
         load_checkpoint(tmp_path / "other.pt")
     with pytest.raises(InputMissing):
         load_checkpoint(tmp_path / "missing.pt")
-    with pytest.raises(BadInput, match="is a directory .*not a model checkpoint file"):
+    with pytest.raises(BadInput, match="is a directory, not a model checkpoint file"):
         read_meta(tmp_path)
 
 

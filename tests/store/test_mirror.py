@@ -179,9 +179,12 @@ def test_verify_says_whether_the_mirror_agrees(root, capsys):
         s.pin("seq-3", "operator", mirrored=False)  # as a batch does before its one write
     code = main(["store", "--root", str(root), "verify", "--json"])
     got = json.loads(capsys.readouterr().out)
-    assert code == 0 and got["catalog"] == "ok"
-    assert got["mirror"].startswith("stale: pins 3 here, 4 in the catalog")
-    with Store(root, quota_bytes=10**9) as s:
-        s.write_mirror()
-    main(["store", "--root", str(root), "verify", "--json"])
+    assert code == 65 and got["catalog"] == "ok" and got["bad"] == []  # a rebuild now would lose seq-3's pin
+    assert got["mirror"].startswith("stale: pins 3 here, 4 in the catalog") and "store recover" in got["mirror"]
+    assert main(["store", "--root", str(root), "recover"]) == 0
+    capsys.readouterr()
+    assert main(["store", "--root", str(root), "verify", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["mirror"] == "agrees with the catalog"
+    (root / mirror.MIRROR_NAME).write_text("{garbage")
+    assert main(["store", "--root", str(root), "verify", "--json"]) == 65
+    assert "store recover` moves it aside" in json.loads(capsys.readouterr().out)["mirror"]

@@ -8,6 +8,7 @@ import torch
 from edge_omen.cli import main
 from edge_omen.errors import EXIT_BAD_INPUT, EXIT_USAGE
 from edge_omen.model import read_meta
+from edge_omen.sequence.sample import write_sample_sequence
 
 
 def run(capsys, *argv):
@@ -81,7 +82,13 @@ def test_stage3_trains_the_motion_head_of_the_init_model(trained, sample_dir, tm
 
 
 def test_init_appends_new_classes(trained, sample_dir, tmp_path, capsys):
-    code, _, _ = run(capsys, "train", "--data", sample_dir, "--classes", "car,pedestrian,truck", "--init", trained,
+    code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "car,pedestrian,truck", "--init", trained,
+                       "--out", tmp_path / "x.pt", "--epochs", "1", "--clip-length", "4")
+    assert code == EXIT_BAD_INPUT and "no sequence in the data is annotated for truck" in err  # not one truck label
+    data = tmp_path / "data"
+    data.mkdir()
+    write_sample_sequence(data / "trucks.mcap", keyframes=20, seed=7, annotated=("car", "pedestrian", "truck"))
+    code, _, _ = run(capsys, "train", "--data", data, "--classes", "car,pedestrian,truck", "--init", trained,
                      "--out", tmp_path / "x.pt", "--stage", "2", "--epochs", "1", "--clip-length", "4", "--json",
                      "--nms-radius", "1.5")
     assert code == 0

@@ -23,6 +23,7 @@ import datetime
 import hashlib
 import json
 import math
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,6 +70,11 @@ def sample_tokens(meta: SequenceMeta, timestamps_ns: list[int]) -> list[str]:
         return [str(t) for t in original]
     return [token("sample", meta.sequence_id, t) for t in timestamps_ns]
 
+
+
+def is_folder_name(name: str) -> bool:
+    """A table folder's name: one plain path component, so the export cannot land outside --out."""
+    return bool(re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", name)) and ".." not in name
 
 @dataclass(frozen=True)
 class ExportSpec:
@@ -136,6 +142,9 @@ class Exporter:
 
     def run(self) -> ExportResult:
         start = time.perf_counter()
+        if not is_folder_name(self.spec.version):
+            raise UsageError(f"--version {self.spec.version!r} must be a folder name (letters, digits, '.', '-', '_'), "
+                             "not a path", "e.g. v1.0-mini")
         table_dir = self.spec.out / self.spec.version
         if (table_dir / "scene.json").exists() and not self.spec.overwrite:
             raise UsageError(f"{table_dir} already holds a nuScenes dataset", "use --overwrite or another --out")
