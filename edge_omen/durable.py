@@ -319,6 +319,8 @@ def os_error(e: OSError, path: object, full_hint: str = "free space on that disk
         if e.errno == errno.ENOENT and parent.is_dir():  # /proc, /sys: the folder is there, new files are not allowed
             return OutputError(f"cannot write {path}: {parent} does not allow new files", "write elsewhere")
         return OutputError(f"cannot write {path}: its directory does not exist", "create it first")
+    if e.errno == errno.ENAMETOOLONG:
+        return OutputError(f"cannot write {path}: {e.strerror}", "use a shorter name (255 bytes per name at most)")
     if e.errno == errno.EISDIR:
         return OutputError(f"cannot write {path}: it is a directory", "name a file, e.g. one inside that directory")
     return DiskError(f"I/O error writing {path}: {e.strerror}")

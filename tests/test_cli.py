@@ -216,3 +216,33 @@ def test_a_minimum_score_below_the_models_track_threshold_is_a_usage_error(tmp_p
     got, _, err = run(capsys, "predict", "--model", str(model), "--sequence", str(seq), "--min-score", "0.01")
     assert got == EXIT_USAGE and "a minimum score of 0.01 is below the model's track threshold 0.05" in err
     assert "Traceback" not in err and err.count("\n") == 1
+
+
+def test_a_dangling_active_pointer_is_named_with_the_way_back(tmp_path, capsys):
+    import os
+
+    from edge_omen.daemon.registry import Registry
+    from tiny_models import tiny_checkpoint
+
+    reg = Registry(tmp_path / "state" / "models")
+    reg.commit(reg.stage(tiny_checkpoint(tmp_path / "m.pt"), source={}).version)
+    os.remove(tmp_path / "state" / "models" / "active")
+    os.symlink("v0042", tmp_path / "state" / "models" / "active")
+    state = ["--set", f"paths.state_dir={tmp_path}/state"]
+    got, _, err = run(capsys, *state, "model", "rollback")
+    assert got == EXIT_BAD_INPUT and "the active pointer" in err and "names v0042, which is not in the registry" in err
+    assert "model promote VERSION" in err and "Traceback" not in err
+    assert run(capsys, *state, "model", "promote", "v0001")[0] == 0  # the way back it names
+    assert reg.active_version() == "v0001" and reg.active().state == "COMMITTED"
+
+
+@pytest.mark.parametrize("report, message", [
+    ({"summary": {"car": {"mAP_f": float("nan")}}, "classes": ["car"]}, "mAP_f of car is nan, not a number in [0, 1]"),
+    ({"summary": {"car": {"mAP_f": 5.0}}, "classes": ["car"]}, "mAP_f of car is 5.0, not a number in [0, 1]"),
+    ({"summary": {"car": {"mAP_f": 0.3}}, "classes": "car"}, "classes is 'car', not a list of class names"),
+])
+def test_forgetting_refuses_reports_that_no_evaluation_writes(tmp_path, capsys, report, message):
+    path = tmp_path / "step0.json"
+    path.write_text(json.dumps(report))
+    got, _, err = run(capsys, "metrics", "forgetting", str(path), "--base", "car")
+    assert got == EXIT_BAD_INPUT and message in err and err.count("\n") == 1

@@ -161,10 +161,13 @@ def cmd_forgetting(args: argparse.Namespace) -> int:
         except (KeyError, TypeError, AttributeError):
             raise BadInput(f"{path}: not an `edge-omen metrics report --json` output (needs summary.*.mAP_f "
                            "and classes)") from None
-        bad = {c: v for c, v in summary.items()
-               if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)))}
+        bad = {c: v for c, v in summary.items() if v is not None and (isinstance(v, bool) or not isinstance(
+            v, (int, float)) or not 0.0 <= v <= 1.0)}  # NaN fails the range too
         if bad:
-            raise BadInput(f"{path}: mAP_f of {', '.join(bad)} is {next(iter(bad.values()))!r}, not a number",
+            raise BadInput(f"{path}: mAP_f of {', '.join(bad)} is {next(iter(bad.values()))!r}, not a number in [0, 1]",
+                           "give reports written by `edge-omen metrics report --json`")
+        if not isinstance(learned[-1], list) or not all(isinstance(c, str) for c in learned[-1]):
+            raise BadInput(f"{path}: classes is {learned[-1]!r}, not a list of class names",
                            "give reports written by `edge-omen metrics report --json`")
         per_step.append({c: math.nan if v is None else float(v) for c, v in summary.items()})
     m = AccuracyMatrix.from_steps(per_step, [p.stem for p in args.reports], learned)

@@ -109,7 +109,14 @@ class Registry:
 
     def active(self) -> Slot | None:
         v = self.active_version()
+        if v is not None and self._dangling(v):
+            raise BadInput(f"the active pointer {self.root / ACTIVE} names {v}, which is not in the registry",
+                           "start the daemon (its start-up goes back to the last good version), or "
+                           "`edge-omen model promote VERSION` one that `model ls` lists")
         return None if v is None else self.slot(v)
+
+    def _dangling(self, version: str) -> bool:
+        return not (self.root / version / META_FILE).exists()
 
     # --- changing --------------------------------------------------------------------------------
 
@@ -148,11 +155,14 @@ class Registry:
     def commit(self, version: str) -> Slot:
         """Make `version` the active model: switch the pointer, then the version file, then tell the stack."""
         slot = self.slot(version)
-        if slot.state not in ("TRIAL", "STAGED", "SUPERSEDED", "ROLLED_BACK"):
+        if self.active_version() == version and slot.state == "COMMITTED":
+            raise BadInput(f"model {version} is already the active one")
+        # COMMITTED but not active: the pointer was moved by hand, and this puts it back
+        if slot.state not in ("TRIAL", "STAGED", "SUPERSEDED", "ROLLED_BACK", "COMMITTED"):
             raise BadInput(f"model {version} is {slot.state} and cannot be made active")
         previous = self.active_version()
         self._switch(version)
-        if previous and previous != version:
+        if previous and previous != version and not self._dangling(previous):  # a promote repairs a dangling one
             self.mark(previous, "SUPERSEDED")
         return self.mark(version, "COMMITTED")
 
@@ -161,6 +171,8 @@ class Registry:
         target = version or self.active_version()
         if target is None:
             raise BadInput("there is no active model to roll back")
+        if version is None:
+            self.active()  # a dangling pointer is named as one
         slot = self.slot(target)
         if self.active_version() == target:
             back = self._previous_good(target)

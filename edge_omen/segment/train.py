@@ -177,7 +177,9 @@ def load_weights(model: SegNet, path: Path) -> None:
     except FileNotFoundError:
         raise InputMissing(path, "weights file (--init)") from None
     except Exception as e:  # noqa: BLE001  (torch raises many kinds for a bad file)
-        raise BadInput(f"{path} is not a weights file this trainer wrote: {str(e).splitlines()[0][:200]}") from None
+        first = str(e).split(". ")[0].strip()[:200] or type(e).__name__  # torch appends advice, some of it unsafe
+        raise BadInput(f"{path} is not a weights file this trainer wrote: {first}",
+                       "pass the .pt that `edge-omen segment train` wrote (it holds tensors only)") from None
     if blob.get("names") != list(model.cfg.names) or blob.get("width") != model.cfg.width:
         raise BadInput(f"{path} holds a width-{blob.get('width')} net for classes {blob.get('names')}; this run "
                        f"trains width {model.cfg.width} for {list(model.cfg.names)}")
