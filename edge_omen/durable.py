@@ -12,6 +12,7 @@ import contextlib
 import errno
 import json
 import os
+import shutil
 import stat
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -292,6 +293,24 @@ def atomic_write(path: str | os.PathLike[str], data: bytes | str, mode: int = 0o
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise os_error(e, path) from e
+
+
+def atomic_copy(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:
+    """Copy `src` to `dst` whole or not at all (as atomic_write); a failed write names `dst`, not `src`."""
+    dst = Path(dst)
+    tmp = dst.with_name(f".{dst.name}.{os.getpid()}{TEMP_SUFFIX}")
+    with open(src, "rb") as fin:
+        try:
+            with create_file(tmp, named=dst) as out:
+                shutil.copyfileobj(fin, out, 1 << 20)
+                fsync_file(out)
+            durable_replace(tmp, dst)
+        except BaseException as e:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            if isinstance(e, OSError):
+                raise os_error(e, dst) from e
+            raise
 
 
 def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> None:

@@ -246,3 +246,11 @@ def test_forgetting_refuses_reports_that_no_evaluation_writes(tmp_path, capsys, 
     path.write_text(json.dumps(report))
     got, _, err = run(capsys, "metrics", "forgetting", str(path), "--base", "car")
     assert got == EXIT_BAD_INPUT and message in err and err.count("\n") == 1
+
+
+def test_a_snapshot_folder_that_is_not_there_is_not_found(tmp_path, capsys):
+    from edge_omen.sequence.sample import write_sample_sequence
+
+    seq = write_sample_sequence(tmp_path / "s.mcap", keyframes=2)
+    got, _, err = run(capsys, "eval", "--snapshots", str(tmp_path / "nosnaps"), "--data", str(seq))
+    assert got == EXIT_NO_INPUT and f"snapshot directory not found: {tmp_path / 'nosnaps'}" in err

@@ -117,3 +117,17 @@ def test_make_dirs_names_a_file_in_the_way_instead_of_a_missing_directory(tmp_pa
     with pytest.raises(OutputError, match=f"cannot create the folder {tmp_path / 'f' / 'a' / 'b'}: {tmp_path / 'f'} is a file"):
         durable.make_dirs(tmp_path / "f" / "a" / "b")
     assert (tmp_path / "f").read_text() == "x" and durable.make_dirs(tmp_path / "d" / "e").is_dir()
+
+
+def test_a_copy_that_fills_the_disk_names_the_copy_and_leaves_neither_it_nor_a_temp(tmp_path):
+    src = tmp_path / "store" / "seq.mcap"
+    src.parent.mkdir()
+    src.write_bytes(os.urandom(50_000))
+    out = tmp_path / "out"
+    out.mkdir()
+    with durable.simulate(durable.Faults(enospc_after_bytes=10_000)), pytest.raises(DiskError) as e:
+        durable.atomic_copy(src, out / "seq.mcap")
+    assert f"disk full while writing {out / 'seq.mcap'}" in str(e.value)  # not the store's own file
+    assert list(out.iterdir()) == [] and src.stat().st_size == 50_000
+    durable.atomic_copy(src, out / "seq.mcap")
+    assert (out / "seq.mcap").read_bytes() == src.read_bytes()

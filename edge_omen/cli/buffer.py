@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -103,7 +102,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     r = _one(args)
     durable.make_dirs(args.out)
     dst = args.out / Path(r["path"]).name
-    shutil.copyfile(r["path"], dst)
+    durable.atomic_copy(r["path"], dst)
     n = sum(1 for _ in SequenceReader(dst).keyframes(with_images=False, with_gt=False))
     png = write_preview(dst, args.out / f"{r['sequence']}.png", n // 2)
     emit(args, {"sequence": str(dst), "picture": str(png)}, lambda d: f"wrote {d['sequence']} and {d['picture']}")

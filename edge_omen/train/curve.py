@@ -14,7 +14,7 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
-from ..errors import BadInput
+from ..errors import BadInput, InputMissing
 from ..model.checkpoint import load_checkpoint, read_meta
 from ..viz.picture import write_picture
 from .evaluation import evaluate_model
@@ -23,6 +23,9 @@ METRICS = ("AP", "mAP_f")
 
 
 def snapshot_paths(directory: str | os.PathLike[str]) -> list[Path]:
+    if not Path(directory).is_dir():
+        raise InputMissing(directory, "snapshot directory", "pass the OUT.snapshots folder of a run trained with "
+                           "--snapshot-every")
     paths = sorted(Path(directory).glob("t*min-stage*.pt"))
     if not paths:
         raise BadInput(f"no snapshots (t*min-stage*.pt) in {directory}", "train with --snapshot-every MINUTES")
