@@ -99,6 +99,10 @@ def test_bad_input_gives_one_line_and_the_documented_code(capsys, argv, code, me
     (["--set", "store.root={tmp}/store", "jobs", "show", "99999999999999999999"], EXIT_NO_INPUT,
      "job not found: 99999999999999999999"),
     (["store", "--root", "{tmp}/dirstore", "ls"], EXIT_BAD_INPUT, "store catalog {tmp}/dirstore/catalog.sqlite is not a file"),
+    (["--set", "store.root={tmp}/rec", "--set", "record.source=sensors", "record", "--duration", "1"], EXIT_CONFIG,
+     "record.source = 'sensors' but no [[record.cameras]] are configured"),
+    (["import", "nuscenes", "--dataroot", "{tmp}/model.json", "--version", "v1.0-mini", "--out", "{tmp}/imp"],
+     EXIT_BAD_INPUT, "nuScenes dataroot {tmp}/model.json is a file, not a folder"),
 ])
 def test_bad_files_and_values_give_one_line_and_the_documented_code(tmp_path, capsys, argv, code, message):
     from edge_omen.store.store import Store

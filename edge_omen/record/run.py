@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from ..config import CameraConfig, Config
-from ..errors import EdgeOmenError, UsageError
+from ..errors import ConfigError, EdgeOmenError
 from ..geometry import camera_rotation, make_transform
 from ..sequence.records import CameraCalibration, CanFrame, Pose
 from ..store.reconcile import ReconcileReport, reconcile
@@ -89,7 +89,8 @@ def open_session(cfg: Config, store: Store | None = None) -> Session:
 
         return sim_session(cfg, store, startup)
     if not cfg.record.cameras:
-        raise UsageError("record.source = 'sensors' but no [[record.cameras]] are configured")
+        raise ConfigError("record.source = 'sensors' but no [[record.cameras]] are configured",
+                          "add a [[record.cameras]] table per camera (deploy/configs/vehicle.toml shows one)")
     cams = [calibration(c) for c in cfg.record.cameras]
     recorder = Recorder(store, cams, settings(cfg))
     sources: dict[str, Source] = {c.name: make_camera(c, recorder.submit_frame) for c in cfg.record.cameras}
@@ -108,7 +109,7 @@ def open_session(cfg: Config, store: Store | None = None) -> Session:
     if cfg.pose.source == "gnss":
         sources["gnss"] = NmeaSource(cfg.pose.nmea, recorder.submit_pose)
     elif cfg.pose.source == "sim":
-        raise UsageError("pose.source = 'sim' needs record.source = 'sim'")
+        raise ConfigError("pose.source = 'sim' needs record.source = 'sim'", "set pose.source to odometry or gnss")
     return Session(store, recorder, sources, startup, decoder)
 
 

@@ -112,6 +112,9 @@ def _read_table(path: Path, name: str) -> list[Record]:
 def load_tables(dataroot: str | Path, version: str) -> Tables:
     """Read the tables of `dataroot/version/` (e.g. /data/nuscenes, v1.0-mini)."""
     root = Path(dataroot)
+    if root.exists() and not root.is_dir():
+        raise BadInput(f"nuScenes dataroot {root} is a file, not a folder", "pass the folder holding v1.0-*/, "
+                       "samples/ and sweeps/")
     if not root.is_dir():
         raise InputMissing(root, "nuScenes dataroot", "the folder holding v1.0-*/, samples/ and sweeps/")
     if not (root / version).is_dir():
