@@ -7,6 +7,15 @@ from edge_omen.config import Config, load_config
 from edge_omen.errors import ConfigError
 
 
+def refused(tmp_path, text, message, env=None, overrides=()):
+    """Load `text` as c.toml; it must be refused with a ConfigError matching `message` (returned)."""
+    f = tmp_path / "c.toml"
+    f.write_bytes(text if isinstance(text, bytes) else text.encode())
+    with pytest.raises(ConfigError, match=message) as e:
+        load_config(f, env=env or {}, overrides=list(overrides))
+    return e.value
+
+
 def test_defaults_serve_the_simulated_world():
     cfg = load_config(env={})
     assert cfg == Config()
@@ -44,10 +53,7 @@ def test_config_file_from_environment(tmp_path):
     ("[sequence\n", r"is not valid TOML"),
 ])
 def test_bad_files_name_key_value_and_what_is_accepted(tmp_path, text, message):
-    f = tmp_path / "c.toml"
-    f.write_text(text)
-    with pytest.raises(ConfigError, match=message):
-        load_config(f, env={})
+    refused(tmp_path, text, message)
 
 
 def test_bad_environment_and_flags():
@@ -110,17 +116,12 @@ def test_bad_camera_tables(tmp_path, extra, message):
     lines.append(extra if extra.startswith("K") else base["K"])
     if not extra.startswith("K"):
         lines.append(extra)
-    f = tmp_path / "c.toml"
-    f.write_text("\n".join(lines) + "\n")
-    with pytest.raises(ConfigError, match=message):
-        load_config(f, env={})
+    refused(tmp_path, "\n".join(lines) + "\n", message)
 
 
 def test_camera_table_missing_required_keys(tmp_path):
-    f = tmp_path / "c.toml"
-    f.write_text('[[record.cameras]]\nname = "C"\n')
-    with pytest.raises(ConfigError, match=r"record.cameras\[0\] lacks source, width, height, K, translation"):
-        load_config(f, env={})
+    refused(tmp_path, '[[record.cameras]]\nname = "C"\n',
+            r"record.cameras\[0\] lacks source, width, height, K, translation")
 
 
 @pytest.mark.parametrize("text, message", [
@@ -137,11 +138,7 @@ def test_camera_table_missing_required_keys(tmp_path):
     ("[record]\ncameras = 3\n", r"record.cameras = 3 is invalid .*list of tables .*got an integer"),
 ])
 def test_wrong_typed_toml_values_name_what_was_given(tmp_path, text, message):
-    f = tmp_path / "c.toml"
-    f.write_text(text)
-    with pytest.raises(ConfigError, match=message) as e:
-        load_config(f, env={})
-    assert e.value.exit_code == 78
+    assert refused(tmp_path, text, message).exit_code == 78
 
 
 HUGE = "9" * 400
@@ -163,10 +160,7 @@ HUGE = "9" * 400
      r"c.toml: a number in it is too large \(over 4300 digits\)"),
 ])
 def test_huge_numbers_are_too_large_not_an_overflow(tmp_path, text, overrides, env, message):
-    f = tmp_path / "c.toml"
-    f.write_text(text)
-    with pytest.raises(ConfigError, match=message):
-        load_config(f, env=env, overrides=overrides)
+    refused(tmp_path, text, message, env, overrides)
 
 
 def test_a_spelled_out_infinity_is_not_finite_rather_than_too_large():
@@ -190,10 +184,7 @@ CAMERA = ['[[record.cameras]]', 'name = "C"', 'source = "file:x"', "translation 
      r"record.cameras\[0\].width = 4.5 is invalid \(expected a number \(int\), got a float\)"),
 ])
 def test_camera_sizes_and_intrinsics_are_checked(tmp_path, lines, message):
-    f = tmp_path / "c.toml"
-    f.write_text("\n".join(CAMERA + lines) + "\n")
-    with pytest.raises(ConfigError, match=message):
-        load_config(f, env={})
+    refused(tmp_path, "\n".join(CAMERA + lines) + "\n", message)
 
 
 def test_nul_bytes_in_paths_and_names_are_refused(tmp_path):
@@ -216,17 +207,13 @@ def test_a_byte_order_mark_is_accepted(tmp_path):
 
 
 def test_text_that_is_not_utf8_is_named(tmp_path):
-    f = tmp_path / "c.toml"
-    f.write_bytes(b'[log]\nlevel = "\xff"\n')
-    with pytest.raises(ConfigError, match=r"c.toml is not valid TOML: not UTF-8 text \(at byte offset 15\) \(save"):
-        load_config(f, env={})
+    refused(tmp_path, b'[log]\nlevel = "\xff"\n',
+            r"c.toml is not valid TOML: not UTF-8 text \(at byte offset 15\) \(save")
 
 
 def test_deeply_nested_toml_is_invalid_not_a_recursion_error(tmp_path):
-    f = tmp_path / "c.toml"
-    f.write_text("[sequence]\nkeyframe_hz = " + "[" * 5000 + "\n")
-    with pytest.raises(ConfigError, match=r"c.toml is not valid TOML: its arrays or tables nest too deeply"):
-        load_config(f, env={})
+    refused(tmp_path, "[sequence]\nkeyframe_hz = " + "[" * 5000 + "\n",
+            r"c.toml is not valid TOML: its arrays or tables nest too deeply")
 
 
 def test_config_path_must_be_a_regular_file(tmp_path):

@@ -7,6 +7,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from ..packs.quarantine import Quarantine
+
 
 def folder_bytes(path: Path) -> int:
     """Bytes of the files under `path` (0 if it is not there); a file that goes meanwhile is skipped."""
@@ -24,9 +26,8 @@ def footprint(cfg: Any) -> dict[str, Any]:
     state = cfg.paths.state_dir.expanduser()
     models = state / "models"
     versions = [p for p in models.glob("v[0-9]*") if p.is_dir()] if models.is_dir() else []
-    q = cfg.packs.quarantine_dir.expanduser()
-    refused = list(q.glob("*.reason.json")) if q.is_dir() else []
+    q = Quarantine.from_config(cfg.packs)
     return {"models": {"versions": len(versions), "bytes": folder_bytes(models), "keep": cfg.daemon.keep_models},
             "jobs_bytes": folder_bytes(state / "jobs"),
-            "refused_packs": {"packs": len(refused), "bytes": folder_bytes(q), "max_packs": cfg.packs.quarantine_max_packs,
-                              "max_bytes": cfg.packs.quarantine_max_bytes}}
+            "refused_packs": {"packs": len(q.entries()), "bytes": folder_bytes(q.folder), "max_packs": q.max_packs,
+                              "max_bytes": q.max_bytes}}

@@ -154,13 +154,12 @@ class Registry:
 
     def commit(self, version: str) -> Slot:
         """Make `version` the active model: switch the pointer, then the version file, then tell the stack."""
-        slot = self.slot(version)
-        if self.active_version() == version and slot.state == "COMMITTED":
+        slot, previous = self.slot(version), self.active_version()
+        if previous == version and slot.state == "COMMITTED":
             raise BadInput(f"model {version} is already the active one")
         # COMMITTED but not active: the pointer was moved by hand, and this puts it back
         if slot.state not in ("TRIAL", "STAGED", "SUPERSEDED", "ROLLED_BACK", "COMMITTED"):
             raise BadInput(f"model {version} is {slot.state} and cannot be made active")
-        previous = self.active_version()
         self._switch(version)
         if previous and previous != version and not self._dangling(previous):  # a promote repairs a dangling one
             self.mark(previous, "SUPERSEDED")

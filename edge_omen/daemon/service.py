@@ -38,7 +38,6 @@ from .. import durable
 from ..config import Config, load_config
 from ..errors import EXIT_INTERRUPTED, EXIT_OK, EdgeOmenError
 from ..packs import files as pack_files
-from ..packs.files import pack_dir
 from ..packs.ingest import process, recover_interrupted
 from ..packs.keys import TrustStore
 from ..packs.manifest import PackRejected
@@ -263,7 +262,7 @@ class Daemon:
 
     def _provision(self, pack_id: str, manifest: dict[str, Any]) -> None:
         model = next(f for f in manifest["files"] if f["role"] == "model")
-        slot = self.registry.stage(pack_dir(self.store, pack_id) / Path(model["path"]).name,
+        slot = self.registry.stage(pack_files.pack_dir(self.store, pack_id) / Path(model["path"]).name,
                                    source={"pack": pack_id}, parent=self.registry.active_version())
         self.registry.commit(slot.version)  # a base pack's model is trusted by its signature
         with self.store.catalog.transaction() as db:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import errno
 import json
 import logging
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -106,9 +105,6 @@ def _move(pack: Path, dst: Path) -> None:
     except OSError as err:
         if err.errno != errno.EXDEV:
             raise
-        with open(pack, "rb") as src, durable.create_file(dst) as out:  # another filesystem: copy
-            shutil.copyfileobj(src, out, 1 << 20)
-            durable.fsync_file(out)
-        durable.fsync_dir(dst.parent)
+        durable.atomic_copy(pack, dst)  # another filesystem
         durable.durable_unlink(pack)
     durable.fsync_dir(pack.parent)

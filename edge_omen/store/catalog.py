@@ -304,21 +304,12 @@ class Catalog:
         self.db.execute("INSERT OR IGNORE INTO pins VALUES (?, ?, ?, ?)",
                         (pin.sequence_id, pin.reason, pin.ref, pin.created_ns))
 
-    def remove_pins(self, sequence_id: str, reason: str | None, ref: str | None) -> int:
-        sql, params = "DELETE FROM pins WHERE sequence_id = ?", [sequence_id]
-        if reason is not None:
-            sql, params = sql + " AND reason = ?", params + [reason]
-        if ref is not None:
-            sql, params = sql + " AND ref = ?", params + [ref]
-        return self.db.execute(sql, params).rowcount
+    def remove_pins(self, sequence_id: str | None, reason: str | None, ref: str | None) -> int:
+        where, params = _pin_match(sequence_id, reason, ref)
+        return self.db.execute(f"DELETE FROM pins WHERE {where}", params).rowcount
 
     def pins(self, sequence_id: str | None = None, reason: str | None = None, ref: str | None = None) -> list[Pin]:
-        clauses, params = [], []
-        for col, val in (("sequence_id", sequence_id), ("reason", reason), ("ref", ref)):
-            if val is not None:
-                clauses.append(f"{col} = ?")
-                params.append(val)
-        where = " AND ".join(clauses) or "1"
+        where, params = _pin_match(sequence_id, reason, ref)
         return [Pin(**dict(r)) for r in self.db.execute(f"SELECT * FROM pins WHERE {where} ORDER BY created_ns",
                                                        params)]
 
@@ -367,6 +358,12 @@ class _Tx:
 
     def __exit__(self, et: type[BaseException] | None, *exc: object) -> None:
         self.db.execute("COMMIT" if et is None else "ROLLBACK")
+
+
+def _pin_match(sequence_id: str | None, reason: str | None, ref: str | None) -> tuple[str, list[str]]:
+    """The WHERE clause for pins matching every given field (None: any)."""
+    given = [(col, v) for col, v in (("sequence_id", sequence_id), ("reason", reason), ("ref", ref)) if v is not None]
+    return " AND ".join(f"{col} = ?" for col, _ in given) or "1", [v for _, v in given]
 
 
 def _statements(script: str) -> Iterator[str]:

@@ -321,7 +321,7 @@ class Store:
     def release_pins(self, reason: str, ref: str) -> int:
         """Every pin with this reason and reference, inside the caller's catalog transaction (a finished
         job releases its pack's pins in the transaction that finishes it); the caller writes the mirror."""
-        n = self.catalog.db.execute("DELETE FROM pins WHERE reason = ? AND ref = ?", (reason, ref)).rowcount
+        n = self.catalog.remove_pins(None, reason, ref)
         self._settle_pin_alarm()
         return n
 
