@@ -9,7 +9,8 @@ For every detector instance (slot) of the current frame:
      definition, and what replay selection reads, method.md section 3).
   3. mode expansion: the agent's class picks K motion anchors (agent frame, per class, k-means), rotated by
      the detected yaw into the ego frame; the sine embedding of each anchor's end point is the mode query,
-     added to the motion query -> (B, N, K, D).
+     added to the motion query -> (B, N, K, D); with `mode_context_points`, plus the image features along
+     each anchor's path (mode_context.py: our addition, SparseDrive attends to map instances instead).
   4. per mode: one logit, and T x 2 step offsets (ego frame) whose cumulative sum is added to the rotated
      anchor (our choice: residual to the anchor, so modes specialise from the first step) -> positions
      relative to the agent's centre. Absolute positions = box centre + these.
@@ -26,6 +27,7 @@ import torch.nn as nn
 from .box import COS_YAW, SIN_YAW
 from .config import ModelConfig
 from .decoder import FFN, mlp
+from .mode_context import ModeContext
 
 
 def sine_embedding(xy: torch.Tensor, dim: int, scale: float = 2 * math.pi, temperature: float = 10000.0
@@ -87,14 +89,16 @@ class MotionHead(nn.Module):
         self.register_buffer("anchors", motion_anchors.clone().float())  # (C, K, T, 2) agent frame, metres
         self.blocks = nn.ModuleList(MotionBlock(cfg) for _ in range(cfg.motion_layers))
         self.mode_encoder = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d))
+        self.context = ModeContext(cfg) if cfg.mode_context_points else None
         self.cls = mlp(d, 1)
         self.reg = mlp(d, t * 2)
         nn.init.zeros_(self.reg[-1].weight)  # start at the anchors
         nn.init.zeros_(self.reg[-1].bias)
 
     def forward(self, feature: torch.Tensor, embed: torch.Tensor, box: torch.Tensor, score: torch.Tensor,
-                cls: torch.Tensor, hist_feature: torch.Tensor, hist_embed: torch.Tensor, hist_valid: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                cls: torch.Tensor, hist_feature: torch.Tensor, hist_embed: torch.Tensor, hist_valid: torch.Tensor,
+                strips: list[torch.Tensor] | None = None, lidar2img: torch.Tensor | None = None,
+                image_hw: tuple[int, int] = (0, 0)) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """-> mode logits (B, N, K), positions relative to the box centre (B, N, K, T, 2), motion query (B, N, D).
 
         feature/embed (B, N, D): final detector features and anchor embeddings; box (B, N, 11) the final
@@ -114,6 +118,10 @@ class MotionHead(nn.Module):
         anchors = rotate_xy(anchors, sin, cos)  # (B, N, K, T, 2) ego frame
         mode_query = self.mode_encoder(sine_embedding(anchors[..., -1, :] / self.cfg.max_range_m, d))  # (B, N, K, D)
         query = motion_query[:, :, None, :] + mode_query  # (B, N, K, D)
+        if self.context is not None:
+            if strips is None or lidar2img is None:
+                raise ValueError("this motion head samples image features along its modes: pass strips and lidar2img")
+            query = query + self.context(anchors, box, strips, lidar2img, image_hw)
         logits = self.cls(query).squeeze(-1)  # (B, N, K)
         steps = self.reg(query).reshape(b, n, k, t, 2)  # (B, N, K, T, 2)
         positions = anchors + steps.cumsum(dim=3)

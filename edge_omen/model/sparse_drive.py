@@ -14,7 +14,7 @@ with the returned (detached) state handed to the next frame, as SparseDrive does
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -28,6 +28,7 @@ from .config import ModelConfig
 from .decoder import CNS, PRIOR_LOGIT, DecoderLayer
 from .encoder import ImageEncoder
 from .instance_bank import BankState, InstanceBank
+from .mode_context import ModeContext
 from .motion import MotionHead
 
 if TYPE_CHECKING:
@@ -146,10 +147,21 @@ class SparseDrive(nn.Module):
             hist_feature, hist_anchor, hist_valid = history
             hist_embed = self.anchor_encoder(hist_anchor)  # (B, N, H, D)
             out.mode_logits, out.trajectories, out.motion_query = self.motion(
-                feature, anchor_embed, final_box, score, clss[-1], hist_feature, hist_embed, hist_valid)
+                feature, anchor_embed, final_box, score, clss[-1], hist_feature, hist_embed, hist_valid,
+                strips, lidar2img, self.image_hw)
         new_state, out.track_id = self.bank.cache(feature, final_box, score, state, carried, history,
                                                   frame.timestamp, frame.ego_pose)
         return out, new_state
+
+    def set_mode_context(self, points: int) -> None:
+        """Give the motion head image features at `points` points of each mode's path (0: take them away).
+        A new part's output starts at 0, so the model forecasts exactly as before until it is trained."""
+        if points == self.cfg.mode_context_points:
+            return
+        cfg = replace(self.cfg, mode_context_points=points)
+        cfg.validate()
+        self.cfg = self.motion.cfg = cfg
+        self.motion.context = ModeContext(cfg) if points else None
 
     # --- class-incremental surgery -----------------------------------------------------------------
 

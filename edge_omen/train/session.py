@@ -43,6 +43,7 @@ class TrainRequest:
     snapshot_dir: Path | None = None  # checkpoints every train.snapshot_every_min (learning curves)
     half: bool = False  # store float16 weights (shipping)
     nms_radius_m: float | None = None  # decode-time NMS stored in the checkpoint's config (None: keep)
+    mode_context_points: int | None = None  # the motion head's scene context (None: keep the model's)
     command: list[str] = field(default_factory=list)  # recorded in the checkpoint
 
 
@@ -90,6 +91,8 @@ def _prepare(req: TrainRequest, log: Log) -> tuple[SparseDrive, ClipDataset, Che
                                                 f"the data is sim {dataset.sim_version}"})
     if req.nms_radius_m is not None:  # decode-only: no weight depends on it
         model.cfg = replace(model.cfg, nms_radius_m=req.nms_radius_m)
+    if req.mode_context_points is not None:
+        model.set_mode_context(req.mode_context_points)
     return model, dataset, init_meta
 
 

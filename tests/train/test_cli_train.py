@@ -7,7 +7,7 @@ import torch
 
 from edge_omen.cli import main
 from edge_omen.errors import EXIT_BAD_INPUT, EXIT_USAGE
-from edge_omen.model import read_meta
+from edge_omen.model import load_checkpoint, read_meta
 from edge_omen.sequence.sample import write_sample_sequence
 
 
@@ -79,6 +79,25 @@ def test_stage3_trains_the_motion_head_of_the_init_model(trained, sample_dir, tm
     before, after = torch.load(trained, weights_only=True), torch.load(tmp_path / "m.pt", weights_only=True)
     changed = {k.split(".")[0] for k in before["state_dict"] if not torch.equal(before["state_dict"][k], after["state_dict"][k])}
     assert changed == {"motion"}
+
+
+def test_mode_context_is_added_to_an_init_model_and_trained_in_stage3(trained, sample_dir, tmp_path, capsys):
+    code, _, _ = run(capsys, "train", "--data", sample_dir, "--classes", "car,pedestrian", "--init", trained,
+                     "--out", tmp_path / "m.pt", "--stage", "3", "--epochs", "1", "--clip-length", "4", "--json",
+                     "--mode-context", "2")
+    assert code == 0
+    meta = read_meta(tmp_path / "m.pt")
+    assert read_meta(trained).model_config["mode_context_points"] == 0 and meta.model_config["mode_context_points"] == 2
+    cmd = meta.train["command"]
+    assert cmd[cmd.index("--mode-context") + 1] == "2"
+    weights = torch.load(tmp_path / "m.pt", weights_only=True)["state_dict"]
+    assert weights["motion.context.proj.weight"].abs().sum() > 0  # trained away from its zero start
+    model, _, _ = load_checkpoint(tmp_path / "m.pt")
+    assert torch.equal(model.motion.context.proj.weight, weights["motion.context.proj.weight"].float())
+    code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "car,pedestrian", "--init", trained,
+                       "--out", tmp_path / "n.pt", "--stage", "3", "--epochs", "1", "--clip-length", "4",
+                       "--mode-context", "99")
+    assert code == EXIT_BAD_INPUT and "mode_context_points must be in [0, future_steps=4], got 99" in err
 
 
 def test_init_appends_new_classes(trained, sample_dir, tmp_path, capsys):
