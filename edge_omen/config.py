@@ -188,6 +188,7 @@ class PacksConfig:
     quarantine_max_bytes: int = _bounded(2 * GiB, 0, None, "refused pack files kept, oldest dropped first")
     quarantine_max_packs: int = _bounded(20, 0, None, "refusals kept (pack file and reason), oldest dropped first")
     outbox: Path = Path("~/.local/state/edge-omen/outbox")  # one JSON report per pack, for the fleet
+    outbox_max_rejections: int = _bounded(100, 0, None, "reports of refused inbox files kept, oldest removed first")
     max_pack_bytes: int = _bounded(8 * GiB, 1, None, "a larger pack file is refused unread")
     max_member_bytes: int = _bounded(4 * GiB, 1, None, "largest single payload file")
     max_unpacked_bytes: int = _bounded(16 * GiB, 1, None, "decompressed size cap (stops decompression bombs)")

@@ -51,7 +51,7 @@ from .control import ControlServer
 from .footprint import footprint
 from .jobs import FINISHED, Job, Jobs
 from .notify import Notifier
-from .outbox import report
+from .outbox import report, report_rejection
 from .parked import ParkedRule, Verdict
 from .registry import Registry
 from .trainer import EXIT_FAILED, REQUEST_FILE, STOP_FILE, control_dir, jobs_for, registry_for
@@ -240,9 +240,9 @@ class Daemon:
             except PackRejected as e:
                 self.last_rejection = {"pack": f.name, "code": e.code, "reason": e.message}
                 self._event(f"pack_rejected file={f.name} code={e.code}")
-                report(p.outbox.expanduser(), f"rejected-{f.name}", {"pack": f.name, "state": "rejected",
-                                                                    "code": e.code, "reason": e.message},
-                       self.cfg.record.vehicle)
+                report_rejection(p.outbox.expanduser(), f.name, {"pack": f.name, "state": "rejected",
+                                                                 "code": e.code, "reason": e.message},
+                                 self.cfg.record.vehicle, p.outbox_max_rejections)
                 continue
             self._event(f"pack_accepted id={acc.pack_id} kind={acc.kind}")
             report(p.outbox.expanduser(), acc.pack_id, {"pack": acc.pack_id, "state": "accepted", "kind": acc.kind,

@@ -123,6 +123,27 @@ def test_a_rejected_pack_shows_in_status_and_outbox(daemon_config, fleet, tmp_pa
         d.shutdown()
 
 
+def test_refusal_reports_stay_within_their_bound(daemon_config):
+    """Whoever can write the inbox picks the file names; while no transport collects the outbox, only
+    the newest packs.outbox_max_rejections reports of refused files stay, and other reports are untouched."""
+    cfg, sets = daemon_config
+    cfg = dataclasses.replace(cfg, packs=dataclasses.replace(cfg.packs, outbox_max_rejections=2))
+    cfg.packs.outbox.mkdir(parents=True, exist_ok=True)
+    (cfg.packs.outbox / "pack-1.json").write_text("{}")  # an accepted pack's report
+    d = Daemon(cfg, None, sets, notifier=Notifier({}))
+    d.start()
+    try:
+        cfg.packs.inbox.mkdir(parents=True, exist_ok=True)
+        for i in range(4):
+            (cfg.packs.inbox / f"junk-{i}.pack").write_bytes(b"not a pack %d " % i * 100)
+            d.tick()
+        assert sorted(p.name for p in cfg.packs.outbox.iterdir()) == [
+            "pack-1.json", "rejected-junk-2.pack.json", "rejected-junk-3.pack.json"]
+        assert json.loads((cfg.packs.outbox / "rejected-junk-3.pack.json").read_text())["code"] == "not_a_pack"
+    finally:
+        d.shutdown()
+
+
 def test_a_machine_fault_in_the_loop_does_not_stop_the_daemon(daemon_config, caplog, monkeypatch):
     """An OSError no check named first (the inbox became unlistable: permissions as root cannot be
     taken away in-process, so the fault is injected) is a tick failure like the others, not a crash."""
