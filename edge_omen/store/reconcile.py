@@ -9,7 +9,8 @@ come back from the mirror once the files are adopted; then the mirror is brought
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import json
+from collections.abc import Callable, Set
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -70,8 +71,9 @@ def reconcile(store: Store, on_adopt: Callable[[int, int], None] | None = None) 
 
     known = {row.file for row in cat.sequences()}
     unknown = [p for p in sorted(store.sequences_dir.glob("*.mcap")) if str(p.relative_to(store.root)) not in known]
+    delivered = _pack_files(store) if unknown else set()
     for i, path in enumerate(unknown):
-        _adopt(store, path, rep)
+        _adopt(store, path, rep, delivered=delivered)
         if on_adopt is not None:
             on_adopt(i + 1, len(unknown))
     for row in cat.sequences("state = 'complete' AND integrity != 'missing'"):
@@ -134,7 +136,21 @@ def recover_recording(store: Store, part: Path, rep: ReconcileReport | None = No
     rep.recovered.append({"id": sequence_id, "keyframes": report.keyframes, "lost": lost})
 
 
-def _adopt(store: Store, path: Path, rep: ReconcileReport, integrity: str = "ok", note: str | None = None) -> None:
+def _pack_files(store: Store) -> set[str]:
+    """The content hashes of every file the accepted packs delivered (from their manifests, which a
+    rebuilt catalog has back from the mirror): a sequence a pack brought is source 'pack', whatever
+    the file itself says it was recorded as."""
+    hashes = set()
+    for (text,) in store.catalog.db.execute("SELECT manifest FROM packs WHERE manifest IS NOT NULL"):
+        try:
+            hashes.update(str(f["sha256"]) for f in json.loads(text)["files"])
+        except (ValueError, TypeError, KeyError):  # a row only a newer build wrote: its files keep their source
+            continue
+    return hashes
+
+
+def _adopt(store: Store, path: Path, rep: ReconcileReport, integrity: str = "ok", note: str | None = None,
+           delivered: Set[str] = frozenset()) -> None:
     from .catalog import SequenceRow
 
     try:
@@ -143,6 +159,8 @@ def _adopt(store: Store, path: Path, rep: ReconcileReport, integrity: str = "ok"
         store.quarantine(path, f"unreadable sequence: {e}")
         rep.quarantined.append({"file": path.name, "reason": str(e)})
         return
+    if fields["content_sha256"] in delivered:
+        fields["source"] = "pack"
     sequence_id = path.name[: -len(".mcap")]
     with store.catalog.transaction():
         store.catalog.insert_sequence(SequenceRow(id=sequence_id, file=str(path.relative_to(store.root)),

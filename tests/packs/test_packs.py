@@ -270,15 +270,19 @@ def test_rollback_older_version(vehicle, world, tmp_path):
 
 def test_rollback_is_still_refused_after_the_catalog_is_lost(vehicle, world, tmp_path):
     """The issuer's last version is mirrored beside the catalog (store/mirror.py), so a rebuilt catalog
-    still refuses an old pack, and the pack's pins come back with it."""
+    still refuses an old pack, and the pack's pins come back with it; the sequences it delivered are
+    still the pack's (the files say 'sim'), so a trial does not take them for recent drives."""
     ingest(vehicle, base_pack(world, tmp_path / "b5.pack", version=5))
     store = vehicle["store"]
     had = sorted((p.sequence_id, p.reason, p.ref) for p in store.catalog.pins())
+    sources = {r.id: r.source for r in store.catalog.sequences()}
+    assert set(sources.values()) == {"pack"}
     store.close()
     lose_catalog(store.root)
     vehicle["store"] = store = Store(store.root, quota_bytes=10**10)
     assert reconcile(store).pins_restored == len(had) > 0
     assert sorted((p.sequence_id, p.reason, p.ref) for p in store.catalog.pins()) == had
+    assert {r.id: r.source for r in store.catalog.sequences()} == sources
     refused(vehicle, class_pack(world, tmp_path / "old.pack", version=3), "rollback")
     assert expected_classes(store) == ("car",)  # still provisioned: a new class pack is taken, not 'not_provisioned'
     assert ingest(vehicle, class_pack(world, tmp_path / "new.pack", version=6)).classes == ("car", "scooter")
