@@ -326,6 +326,21 @@ def check_target(path: str | os.PathLike[str]) -> None:
         raise os_error(OSError(code, os.strerror(code)), p)
 
 
+def check_folder(path: str | os.PathLike[str]) -> Path:
+    """Make an output folder now and create (then remove) a file in it, so a folder that cannot take
+    files is refused before the work whose results would go there, not after it."""
+    folder = make_dirs(path)
+    probe = folder / f".edge-omen-probe-{os.getpid()}"
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+    except FileExistsError:
+        pass
+    except OSError as e:
+        raise os_error(e, folder) from None
+    probe.unlink(missing_ok=True)
+    return folder
+
+
 def os_error(e: OSError, path: object, full_hint: str = "free space on that disk, or write elsewhere"
              ) -> DiskError | OutputError:
     """Name an OSError from writing `path` as the edge-omen error a user can act on."""

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ..durable import atomic_write, check_target
+from ..durable import atomic_write, check_folder, check_target
 from ..errors import BadInput, UsageError
 from ..model.checkpoint import load_checkpoint
 from ..model.inference import DEFAULT_MIN_SCORE
@@ -16,7 +16,7 @@ from ..sequence.find import find_sequences
 from ..sequence.reader import SequenceReader
 from ..train.data import build_index, frame_targets
 from ..train.evaluation import evaluate_model, predict_sequences
-from ..viz.picture import write_picture
+from ..viz.picture import check_picture_target, write_picture
 from .arguments import class_list, count, fraction, number
 from .output import add_json_flag, emit, table
 
@@ -52,9 +52,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.nms_radius is not None and args.nms_radius < 0:
         raise UsageError(f"--nms-radius must be at least 0, got {args.nms_radius:g}")
     torch.set_num_threads(max(1, args.threads))
-    for target in (args.out, args.curve):
-        if target:
-            check_target(target)
+    if args.out:
+        check_target(args.out)
+    if args.curve:
+        check_picture_target(args.curve, "--curve")
+    if args.pictures:
+        check_folder(args.pictures)
     paths = find_sequences(args.data)
     _require_keyframes(args.data, paths)
     if args.snapshots:

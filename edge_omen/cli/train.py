@@ -192,7 +192,10 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace, classes: list[str], stages: list[int], cfg: TrainConfig, dist: Dist) -> int:
-    log_file = open(args.log, "a") if args.log and dist.is_main else None
+    try:
+        log_file = open(args.log, "a") if args.log and dist.is_main else None
+    except OSError as e:
+        raise durable.os_error(e, args.log) from None
 
     def log(record: dict[str, Any]) -> None:
         if not dist.is_main:

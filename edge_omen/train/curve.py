@@ -124,4 +124,4 @@ def plot(rows: list[dict[str, float]], classes: list[str], path: str | os.PathLi
             cv2.line(img, (w - right + 10, y), (w - right + 30, y), col, 2)
             cv2.putText(img, f"{c} {m}", (w - right + 36, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.42, black, 1, cv2.LINE_AA)
             k += 1
-    write_picture(path, img)
+    write_picture(path, img, flag="--curve")

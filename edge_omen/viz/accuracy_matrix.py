@@ -15,9 +15,8 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from ..durable import atomic_write
-from ..errors import OutputError
 from ..metrics.forgetting import AccuracyMatrix
+from .picture import write_picture
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 WHITE, BLACK, GREY, LIGHT = (255, 255, 255), (20, 20, 20), (150, 150, 150), (225, 225, 225)
@@ -109,8 +108,4 @@ def render_accuracy_matrix(m: AccuracyMatrix, base_classes: Sequence[str] | None
 def write_accuracy_matrix(m: AccuracyMatrix, path: str | os.PathLike[str], base_classes: Sequence[str] | None = None,
                           title: str = "mAP_f (%) after each step") -> Path:
     """Render and write the picture as PNG (atomically)."""
-    ok, png = cv2.imencode(".png", render_accuracy_matrix(m, base_classes, title))
-    if not ok:
-        raise OutputError(f"cannot encode {path} as PNG")
-    atomic_write(path, png.tobytes())
-    return Path(path)
+    return write_picture(path, render_accuracy_matrix(m, base_classes, title), flag="--plot")

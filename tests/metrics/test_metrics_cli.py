@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from edge_omen.cli import main
-from edge_omen.errors import EXIT_BAD_INPUT, EXIT_NO_INPUT
+from edge_omen.errors import EXIT_BAD_INPUT, EXIT_NO_INPUT, EXIT_USAGE
 
 from metrics_build import agent, gt_frame, ts
 
@@ -98,6 +98,8 @@ def test_forgetting_from_step_reports(tmp_path, capsys):
     assert out["FPP"] == pytest.approx(10.0)
     assert out["mAP_f"] == [[0.40, 0.35, 0.30], [None, 0.20, 0.25]]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["metrics", "forgetting", *paths, "--base", "car", "--plot", str(tmp_path / "am.txt")]) == EXIT_USAGE
+    assert "--plot must name a .png file" in capsys.readouterr().err and not (tmp_path / "am.txt").exists()
 
 
 def test_forgetting_says_what_it_cannot_measure_and_writes_strict_json(tmp_path, capsys):

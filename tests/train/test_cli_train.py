@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from edge_omen.cli import main
-from edge_omen.errors import EXIT_BAD_INPUT, EXIT_USAGE
+from edge_omen.errors import EXIT_BAD_INPUT, EXIT_CANT_CREATE, EXIT_USAGE
 from edge_omen.model import load_checkpoint, read_meta
 from edge_omen.sequence.sample import write_sample_sequence
 
@@ -143,6 +143,24 @@ def test_eval_reports_every_metric(trained, sample_dir, tmp_path, capsys):
     torn.write_bytes((sample_dir / "seq0.mcap").read_bytes()[:3000])
     code, _, err = run(capsys, "eval", "--model", trained, "--data", torn, "--classes", "car")
     assert code == EXIT_BAD_INPUT and "no keyframe to evaluate in" in err and "torn.mcap" in err
+
+
+def test_outputs_that_cannot_be_written_are_refused_before_the_work(trained, sample_dir, tmp_path, capsys, monkeypatch):
+    import edge_omen.cli.eval as eval_cli
+
+    def no_inference(*a, **k):
+        raise AssertionError("the model ran before the outputs were checked")
+
+    monkeypatch.setattr(eval_cli, "predict_sequences", no_inference)
+    monkeypatch.setattr(eval_cli, "_curve", no_inference)
+    (tmp_path / "a_file").write_text("")
+    code, _, err = run(capsys, "eval", "--model", trained, "--data", sample_dir, "--pictures", tmp_path / "a_file")
+    assert code == EXIT_CANT_CREATE and "a_file is a file, not a folder" in err
+    code, _, err = run(capsys, "eval", "--snapshots", tmp_path, "--data", sample_dir, "--curve", tmp_path / "curve.txt")
+    assert code == EXIT_USAGE and "--curve must name a .png file, got" in err
+    code, _, err = run(capsys, "train", "--data", sample_dir, "--classes", "car", "--out", tmp_path / "m.pt",
+                       "--model-preset", "tiny", "--log", tmp_path / "no" / "log.jsonl")
+    assert code == EXIT_CANT_CREATE and "log.jsonl: its directory does not exist" in err and not (tmp_path / "m.pt").exists()
 
 
 def test_pickled_checkpoint_is_refused_by_the_cli(trained, sample_dir, tmp_path, capsys):
