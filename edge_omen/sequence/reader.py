@@ -58,16 +58,26 @@ class SequenceReader:
     def _read_meta(self) -> SequenceMeta:
         f, size = self._open()
         state = ScanState(size)
+        found = None
         with f:
-            for record in scan(f, size, state, where=self.path):
-                if isinstance(record, Metadata) and record.name == fmt.METADATA_NAME:
-                    return fmt.meta_from_record(record.metadata, self.path)
-                if isinstance(record, (Message, Channel, Schema)):
-                    break
-            else:
-                if state.tail_problem:
-                    raise TruncatedInput(f"{self.path} is torn before its {fmt.METADATA_NAME} record "
-                                         f"({state.tail_problem})", "nothing in it can be recovered")
+            try:
+                for record in scan(f, size, state, where=self.path):
+                    if isinstance(record, Metadata) and record.name == fmt.METADATA_NAME:
+                        found = record
+                        break
+                    if isinstance(record, (Message, Channel, Schema)):
+                        break
+            except BadInput as e:
+                if not state.good_bytes:  # not an MCAP file at all
+                    raise
+                # damage before the record that says what the file is: `seq recover` cannot help
+                raise BadInput(f"{e.message}, before its {fmt.METADATA_NAME} record",
+                               "nothing in it can be recovered: copy it again") from None
+        if found is not None:
+            return fmt.meta_from_record(found.metadata, self.path)
+        if state.tail_problem:
+            raise TruncatedInput(f"{self.path} is torn before its {fmt.METADATA_NAME} record "
+                                 f"({state.tail_problem})", "nothing in it can be recovered")
         raise BadInput(f"{self.path} has no {fmt.METADATA_NAME} metadata record: not an edge-omen sequence",
                        "was it written by edge-omen?")
 

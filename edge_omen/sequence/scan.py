@@ -70,6 +70,9 @@ def scan(f: BinaryIO, file_size: int, state: ScanState, *, where: object, skip_c
     """
     if f.read(len(MAGIC)) != MAGIC:
         raise BadInput(f"{where} is not an MCAP file (bad magic)", "is this a sequence file?")
+    f.seek(max(file_size - len(MAGIC), len(MAGIC)))
+    closed = file_size >= 2 * len(MAGIC) and f.read(len(MAGIC)) == MAGIC  # a cut-off file ends so by chance only
+    f.seek(len(MAGIC))
     state.good_bytes = len(MAGIC)
     while True:
         start = f.tell()
@@ -80,9 +83,17 @@ def scan(f: BinaryIO, file_size: int, state: ScanState, *, where: object, skip_c
             return
         opcode, length = struct.unpack("<BQ", head)
         if start + 9 + length > file_size:
+            if closed and not skip_corrupt:
+                raise BadInput(f"{where} is damaged: the record at byte {start} ({_opname(opcode)}) claims "
+                               f"{length} bytes, past the end of the file at byte {file_size}, yet the file ends "
+                               "with MCAP's closing magic, so it was not cut off: that record's length is corrupt",
+                               "run `edge-omen seq recover` to salvage what comes before it")
             state.torn_record = _opname(opcode)
             state.tail_problem = (f"record at byte {start} ({_opname(opcode)}, {length} bytes) is cut off "
-                                  f"by the end of the file at byte {file_size}")
+                                  f"by the end of the file at byte {file_size}" if not closed else
+                                  f"record at byte {start} ({_opname(opcode)}) claims {length} bytes, past the end "
+                                  f"of the file at byte {file_size}: a corrupt length (the file ends with its "
+                                  "closing magic), nothing after it can be read")
             return
         body = f.read(length)
         parser = _PARSERS.get(opcode)  # type: ignore[call-overload]

@@ -9,7 +9,7 @@ import textwrap
 import pytest
 from mcap.reader import make_reader
 
-from edge_omen.errors import BadInput, InputMissing, UnsupportedVersion
+from edge_omen.errors import BadInput, InputMissing, TruncatedInput, UnsupportedVersion
 from edge_omen.sequence import format as fmt
 from edge_omen.sequence.reader import SequenceReader
 from edge_omen.sequence.recover import recover
@@ -33,6 +33,40 @@ def test_flipped_byte_in_a_chunk_is_reported_and_recover_skips_only_that_chunk(t
     total = len(list(SequenceReader(path).keyframes()))
     fixed = list(SequenceReader(tmp_path / "fixed.mcap").keyframes(with_images=False))
     assert 0 < len(fixed) < total
+
+
+def test_a_corrupt_record_length_in_a_whole_file_is_damage_not_a_tear(tmp_path):
+    """A length that runs past the end of a file that still ends with MCAP's closing magic was not cut
+    off: it is named as damage. Before the sequence's own metadata nothing can be recovered; after it,
+    recover keeps what comes before the record."""
+    path = write_sample_sequence(tmp_path / "s.mcap", keyframes=12)
+    with open(path, "rb") as f:
+        chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    for where, offset in (("header", 8), ("chunk", chunks[len(chunks) // 2].chunk_start_offset)):
+        data = bytearray(path.read_bytes())
+        data[offset + 8] ^= 0x01  # the top byte of the record's 8-byte length
+        bad = tmp_path / f"{where}.mcap"
+        bad.write_bytes(bytes(data))
+        if where == "header":
+            with pytest.raises(BadInput) as e:
+                SequenceReader(bad)
+            assert "record at byte 8 (HEADER) claims" in e.value.message and "not cut off" in e.value.message
+            assert "before its edge_omen.sequence record" in e.value.message
+            assert "nothing in it can be recovered" in e.value.hint
+            continue
+        with pytest.raises(BadInput) as e:
+            list(SequenceReader(bad).keyframes(with_images=False))
+        assert not isinstance(e.value, TruncatedInput) and f"record at byte {offset} (CHUNK) claims" in e.value.message
+        assert "seq recover" in e.value.hint
+        report = recover(bad, tmp_path / "fixed.mcap")
+        assert "a corrupt length" in report.tail_problem
+        kept = list(SequenceReader(tmp_path / "fixed.mcap").keyframes(with_images=False))
+        assert 0 < len(kept) < 12
+    cut = tmp_path / "cut.mcap"  # without the closing magic the same record is a tear, as before
+    cut.write_bytes(path.read_bytes()[:chunks[len(chunks) // 2].chunk_start_offset + 100])
+    reader = SequenceReader(cut)
+    assert 0 < len(list(reader.keyframes(with_images=False))) < 12
+    assert reader.scan_state is not None and "is cut off by the end of the file" in reader.scan_state.tail_problem
 
 
 def test_a_torn_file_read_for_training_or_scoring_is_named_on_the_log(tmp_path, caplog):
