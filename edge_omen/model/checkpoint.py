@@ -2,7 +2,9 @@
 
 A checkpoint is a `torch.save` archive holding only tensors and one JSON string:
     {"format": "edge-omen-model", "version": 1, "meta": "<json>", "state_dict": {name: tensor},
-     "extra": {name: tensor or plain data}}   (extra: optimiser / scheduler state of a resumable run)
+     "extra": {name: tensor or plain data}, "sha256": "<hex>"}   (extra: optimiser / scheduler state of a
+     resumable run; sha256: of meta and state_dict, since torch's zip reader checks no CRC and a flipped
+     bit in a weight would otherwise load; files from before it load unchecked)
 `meta` records the ordered class list, the model config, the SIM_VERSION of the training data (None for
 real data), the training history and scores. Loading uses `torch.load(weights_only=True)`, which refuses
 any pickled Python object; that refusal becomes a BadInput naming the file. Writes are atomic
@@ -11,6 +13,7 @@ any pickled Python object; that refusal becomes a BadInput naming the file. Writ
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -61,11 +64,22 @@ def save_checkpoint(path: str | os.PathLike[str], model: SparseDrive, meta: Chec
     meta.created_unix = meta.created_unix or time.time()
     state = {k: (v.detach().half() if half and v.is_floating_point() else v.detach()).contiguous()
              for k, v in model.state_dict().items()}
-    payload = {"format": FORMAT, "version": VERSION, "meta": json.dumps(meta.__dict__, sort_keys=True),
-               "state_dict": state, "extra": extra or {}}
+    meta_json = json.dumps(meta.__dict__, sort_keys=True)
+    payload = {"format": FORMAT, "version": VERSION, "meta": meta_json, "state_dict": state, "extra": extra or {},
+               "sha256": content_digest(meta_json, state)}
     buf = io.BytesIO()
     torch.save(payload, buf)
     atomic_write(path, buf.getvalue())
+
+
+def content_digest(meta_json: str, state: dict[str, torch.Tensor]) -> str:
+    """SHA-256 of the metadata and of every weight's name, dtype, shape and bytes, in name order."""
+    h = hashlib.sha256(meta_json.encode())
+    for name in sorted(state):
+        t = state[name].detach().cpu().contiguous()
+        h.update(f"\0{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
 
 
 def _read(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -94,6 +108,11 @@ def _read(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise UnsupportedVersion(f"{path}: checkpoint version {obj.get('version')} (this build reads {VERSION})")
     if not isinstance(obj.get("meta"), str) or not isinstance(obj.get("state_dict"), dict):
         raise BadInput(f"{path}: checkpoint lacks its metadata or weights")
+    want = obj.get("sha256")
+    if want is not None and (not all(isinstance(t, torch.Tensor) for t in obj["state_dict"].values())
+                             or content_digest(obj["meta"], obj["state_dict"]) != want):
+        raise BadInput(f"{path} is damaged: its weights and metadata do not hash to the SHA-256 it was written "
+                       "with", "copy it again, or train it again")
     return obj
 
 

@@ -32,6 +32,31 @@ def test_round_trip_gives_identical_outputs(tiny_model, tiny_cfg, make_frame, tm
     assert torch.equal(a.boxes[-1], b.boxes[-1]) and torch.equal(a.trajectories, b.trajectories)
 
 
+def test_a_flipped_bit_in_a_weight_is_refused(tiny_model, tmp_path):
+    """torch's zip reader checks no CRC, so without the checkpoint's own SHA-256 this loads silently."""
+    import zipfile
+
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, tiny_model, CheckpointMeta([], {}))
+    with zipfile.ZipFile(path) as z:
+        biggest = max((i for i in z.infolist() if "/data/" in i.filename), key=lambda i: i.file_size)
+    data = bytearray(path.read_bytes())
+    name_len, extra_len = int.from_bytes(data[biggest.header_offset + 26:biggest.header_offset + 28], "little"), \
+        int.from_bytes(data[biggest.header_offset + 28:biggest.header_offset + 30], "little")
+    start = biggest.header_offset + 30 + name_len + extra_len
+    data[start + biggest.file_size // 2] ^= 0x04
+    (tmp_path / "flipped.pt").write_bytes(bytes(data))
+    with pytest.raises(BadInput) as e:
+        load_checkpoint(tmp_path / "flipped.pt")
+    assert "is damaged" in e.value.message and "SHA-256" in e.value.message
+    obj = torch.load(tmp_path / "flipped.pt", weights_only=True)  # a file from before the digest: unchecked
+    obj.pop("sha256")
+    torch.save(obj, tmp_path / "old.pt")
+    model, _, _ = load_checkpoint(tmp_path / "old.pt")
+    changed = [k for k, v in tiny_model.state_dict().items() if not torch.equal(v, model.state_dict()[k])]
+    assert len(changed) == 1  # ... and the flipped weight is in the model
+
+
 def test_half_precision_checkpoint_is_smaller_and_close(tiny_model, tiny_cfg, make_frame, tmp_path):
     tiny_model.eval()
     save_checkpoint(tmp_path / "f.pt", tiny_model, CheckpointMeta([], {}))
