@@ -70,14 +70,15 @@ def test_train_under_torchrun_writes_once_from_rank_0(sample_dir, tmp_path):
     args = ["--model-preset", "tiny", "--epochs", "1", "--clip-length", "2", "--lr", "1e-3,1e-3", "--batch-size", "1"]
     argv = train_argv(files, tmp_path / "ddp.pt", *args)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", *argv[1:]]
-    p = subprocess.run(cmd, capture_output=True, text=True, env=child_env(), timeout=300)
+    (tmp_path / "tmp").mkdir()
+    env = {**child_env(), "TMPDIR": str(tmp_path / "tmp")}  # torchrun leaves a torchelastic_* folder in TMPDIR
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     lines = [x for x in p.stdout.splitlines() if x.startswith("{")]
     assert sum('"event": "done"' in x for x in lines) == 1 and '"world_size": 2' in lines[0]
     assert not (tmp_path / "ddp.pt.resume.pt").exists()
     # --plan-memory under torchrun plans one rank of two (a gradient buffer more than alone), reported once
-    plan = subprocess.run([*cmd, "--plan-memory"], capture_output=True, text=True, env=child_env(),
-                          timeout=300)
+    plan = subprocess.run([*cmd, "--plan-memory"], capture_output=True, text=True, env=env, timeout=300)
     assert plan.returncode == 0, plan.stderr[-2000:]
     plans = [json.loads(x) for x in plan.stdout.splitlines() if '"memory_plan"' in x]
     code, records, err = run_train(files, tmp_path / "alone.pt", *args, "--plan-memory")
