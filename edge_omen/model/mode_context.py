@@ -7,7 +7,9 @@ would take it. Per agent and mode: S points of the mode's anchor path (evenly sp
 end), at the box centre's height, projected into every camera -> the FPN levels sampled there (bilinear,
 a plain mean over the cameras that see the point and over the levels) -> with one visibility flag per
 point -> Linear to D, added to the mode query. The projection's weights start at 0, so a head given this
-part outputs exactly what it did without it until it is trained (stage 3 on a shipped model).
+part outputs exactly what it did without it until it is trained (stage 3 on a shipped model). Measured on
+the shipped model it adds nothing (docs/model.md, "Image features along each mode"), so it is off by
+default; it stays for encoders trained to keep the road in their features.
 """
 
 from __future__ import annotations
