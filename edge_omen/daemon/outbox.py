@@ -32,8 +32,8 @@ def report_rejection(outbox: Path, file_name: str, body: dict[str, Any], vehicle
     return path
 
 
-def trim_rejections(outbox: Path, keep: int) -> list[str]:
-    """Remove all but the newest `keep` refusal reports (by modification time); -> the names removed."""
+def trim_rejections(outbox: Path, keep: int) -> None:
+    """Remove all but the newest `keep` refusal reports (by modification time)."""
     reports = []
     for p in outbox.glob(REJECTED_PREFIX + "*.json"):
         try:
@@ -41,8 +41,5 @@ def trim_rejections(outbox: Path, keep: int) -> list[str]:
         except FileNotFoundError:  # a collector took it meanwhile
             continue
     reports.sort(reverse=True)
-    removed = []
-    for _, name, p in reports[keep:]:
+    for _, _, p in reports[keep:]:
         p.unlink(missing_ok=True)
-        removed.append(name)
-    return removed

@@ -70,9 +70,6 @@ def scan(f: BinaryIO, file_size: int, state: ScanState, *, where: object, skip_c
     """
     if f.read(len(MAGIC)) != MAGIC:
         raise BadInput(f"{where} is not an MCAP file (bad magic)", "is this a sequence file?")
-    f.seek(max(file_size - len(MAGIC), len(MAGIC)))
-    closed = file_size >= 2 * len(MAGIC) and f.read(len(MAGIC)) == MAGIC  # a cut-off file ends so by chance only
-    f.seek(len(MAGIC))
     state.good_bytes = len(MAGIC)
     while True:
         start = f.tell()
@@ -83,6 +80,7 @@ def scan(f: BinaryIO, file_size: int, state: ScanState, *, where: object, skip_c
             return
         opcode, length = struct.unpack("<BQ", head)
         if start + 9 + length > file_size:
+            closed = _ends_with_magic(f, file_size)  # a cut-off file ends so by chance only
             if closed and not skip_corrupt:
                 raise BadInput(f"{where} is damaged: the record at byte {start} ({_opname(opcode)}) claims "
                                f"{length} bytes, past the end of the file at byte {file_size}, yet the file ends "
@@ -128,6 +126,13 @@ def scan(f: BinaryIO, file_size: int, state: ScanState, *, where: object, skip_c
             else:
                 state.tail_problem = "closing magic missing after the footer"
             return
+
+
+def _ends_with_magic(f: BinaryIO, file_size: int) -> bool:
+    if file_size < 2 * len(MAGIC):
+        return False
+    f.seek(file_size - len(MAGIC))
+    return f.read(len(MAGIC)) == MAGIC
 
 
 def _corrupt(state: ScanState, where: object, skip: bool, lost: LostChunk) -> None:
