@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import pytest
+from mcap.reader import make_reader
 
 from edge_omen.cli import main
 from edge_omen.errors import EXIT_BAD_INPUT, EXIT_CANT_CREATE, EXIT_CONFIG, EXIT_IO, EXIT_NO_INPUT, EXIT_USAGE
@@ -49,6 +50,20 @@ def test_seq_recover_json(tmp_path, capsys):
     code, out, _ = run(capsys, "seq", "recover", str(torn), "--overwrite")
     assert f"recovered {r['messages']} messages ({r['keyframes']} keyframes)" in out
     assert "the file ends without its summary" in out
+
+
+def test_seq_recover_names_a_corrupt_length_as_damage_not_a_tear(tmp_path, capsys):
+    path = write_sample_sequence(tmp_path / "s.mcap", keyframes=8)
+    with open(path, "rb") as f:
+        chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    offset = chunks[len(chunks) // 2].chunk_start_offset
+    data = bytearray(path.read_bytes())
+    data[offset + 8] ^= 0x01  # the top byte of the chunk record's 8-byte length
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    code, out, _ = run(capsys, "seq", "recover", str(bad))
+    assert code == 0 and "the file ends without its summary" not in out
+    assert "though the file was not cut off" in out and f"record at byte {offset} (CHUNK) claims" in out
 
 
 @pytest.mark.parametrize("argv, code, message", [

@@ -65,7 +65,10 @@ def _recover_text(r: dict[str, Any]) -> str:
     if r["was_complete"] and not r["lost_anything"]:
         return f"{r['source']} was complete; rewrote {r['messages']} messages to {r['output']}"
     lines = [f"recovered {r['messages']} messages ({r['keyframes']} keyframes) into {r['output']}"]
-    if not r["was_complete"] and not r["data_end_seen"]:
+    if r["length_corrupt"]:
+        lines.append(f"  the last {human_bytes(r['bytes_lost'])} could not be read, though the file was not cut "
+                     f"off: {r['tail_problem']}")
+    elif not r["was_complete"] and not r["data_end_seen"]:
         lines.append(f"  the file ends without its summary: anything written after the last "
                      f"{human_bytes(r['bytes_lost'])} (unreadable) is unknown; {r['tail_problem']}")
     for c in r["lost_chunks"]:

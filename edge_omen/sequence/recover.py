@@ -29,6 +29,7 @@ class RecoveryReport:
     bytes_lost: int = 0  # unreadable bytes at the torn tail
     torn_record: str | None = None  # the kind of record the tail cut through (CHUNK: its messages are gone)
     tail_problem: str | None = None
+    length_corrupt: bool = False  # the tail is unreadable because a record's length is corrupt, not cut off
     lost_chunks: list[LostChunk] = field(default_factory=list)
     orphan_messages: int = 0  # messages whose channel record was lost with a corrupt chunk
     topics: dict[str, int] = field(default_factory=dict)
@@ -111,6 +112,7 @@ def recover(src: str | os.PathLike[str], out: str | os.PathLike[str] | None = No
     report.bytes_lost = state.bytes_lost
     report.torn_record = state.torn_record
     report.tail_problem = state.tail_problem
+    report.length_corrupt = state.length_corrupt
     report.lost_chunks = state.lost_chunks
     report.messages = sum(topics.values())
     report.topics = dict(sorted(topics.items()))

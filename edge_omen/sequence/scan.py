@@ -54,6 +54,7 @@ class ScanState:
     data_end_seen: bool = False  # every data record is present (only the summary may be missing)
     tail_problem: str | None = None  # why the scan stopped before the footer
     torn_record: str | None = None  # the kind of record the tail cut through, when known
+    length_corrupt: bool = False  # the scan stopped at a corrupt record length, not at a cut-off end
     lost_chunks: list[LostChunk] = field(default_factory=list)  # corrupt chunks skipped
 
     @property
@@ -87,6 +88,7 @@ def scan(f: BinaryIO, file_size: int, state: ScanState, *, where: object, skip_c
                                "with MCAP's closing magic, so it was not cut off: that record's length is corrupt",
                                "run `edge-omen seq recover` to salvage what comes before it")
             state.torn_record = _opname(opcode)
+            state.length_corrupt = closed
             state.tail_problem = (f"record at byte {start} ({_opname(opcode)}, {length} bytes) is cut off "
                                   f"by the end of the file at byte {file_size}" if not closed else
                                   f"record at byte {start} ({_opname(opcode)}) claims {length} bytes, past the end "

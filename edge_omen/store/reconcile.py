@@ -127,7 +127,8 @@ def recover_recording(store: Store, part: Path, rep: ReconcileReport | None = No
         return
     durable.durable_unlink(part)
     lost = report.lost_anything
-    note = (f"recovered from a torn recording: {report.keyframes} keyframes kept; {report.tail_problem}"
+    damage = "a damaged" if report.length_corrupt else "a torn"
+    note = (f"recovered from {damage} recording: {report.keyframes} keyframes kept; {report.tail_problem}"
             if lost else None)
     if row is not None:
         store.finish(sequence_id, integrity="recovered" if lost else "ok", note=note)

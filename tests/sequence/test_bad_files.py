@@ -59,7 +59,7 @@ def test_a_corrupt_record_length_in_a_whole_file_is_damage_not_a_tear(tmp_path):
         assert not isinstance(e.value, TruncatedInput) and f"record at byte {offset} (CHUNK) claims" in e.value.message
         assert "seq recover" in e.value.hint
         report = recover(bad, tmp_path / "fixed.mcap")
-        assert "a corrupt length" in report.tail_problem
+        assert "a corrupt length" in report.tail_problem and report.length_corrupt
         kept = list(SequenceReader(tmp_path / "fixed.mcap").keyframes(with_images=False))
         assert 0 < len(kept) < 12
     cut = tmp_path / "cut.mcap"  # without the closing magic the same record is a tear, as before
@@ -67,6 +67,7 @@ def test_a_corrupt_record_length_in_a_whole_file_is_damage_not_a_tear(tmp_path):
     reader = SequenceReader(cut)
     assert 0 < len(list(reader.keyframes(with_images=False))) < 12
     assert reader.scan_state is not None and "is cut off by the end of the file" in reader.scan_state.tail_problem
+    assert not reader.scan_state.length_corrupt
 
 
 def test_a_torn_file_read_for_training_or_scoring_is_named_on_the_log(tmp_path, caplog):
