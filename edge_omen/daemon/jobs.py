@@ -16,11 +16,12 @@ from typing import Any
 
 from ..errors import BadInput, InputMissing
 from ..packs import files as pack_files
+from ..store.catalog import FINISHED_JOB_STATES
 from ..store.store import Store
 
 log = logging.getLogger("edge_omen.daemon")
 RUNNABLE = ("queued", "preempted")
-FINISHED = ("done", "failed", "cancelled")
+FINISHED = FINISHED_JOB_STATES
 
 
 @dataclass(frozen=True)

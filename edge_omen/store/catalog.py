@@ -20,10 +20,11 @@ from urllib.parse import quote
 from ..errors import BadInput, OutputError, UnsupportedVersion
 
 PIN_REASONS = ("replay", "pack", "validation", "job", "operator")
+FINISHED_JOB_STATES = ("done", "failed", "cancelled")  # a job in one of them never runs again
 OWNER_HINT = ("run as the user that owns the store (the daemon's: `sudo -u edge-omen edge-omen ...`), or fix the "
               "owner and mode of the store's folder and its catalog files")
 RECOVER_HINT = ("`edge-omen store recover` moves it to quarantine/ and rebuilds the catalog from the files, "
-                "its pins, issuer versions and packs from catalog-mirror.json")
+                "its pins, issuer versions, packs and finished jobs from catalog-mirror.json")
 
 
 def _migrations() -> list[str]:

@@ -1,13 +1,15 @@
 """What a catalog rebuilt from the files could not learn from them, kept beside it.
 
 The sequence files describe themselves, so `store recover` can rebuild their rows after the catalog is
-lost or damaged. Three things live only in the catalog: which sequences are pinned (the replay buffer,
+lost or damaged. Four things live only in the catalog: which sequences are pinned (the replay buffer,
 pack data, validation sets: the store must never evict them), each pack issuer's last accepted version
-(what refuses an old pack replayed) and the accepted packs (the vehicle's classes, the queue, where a
-step finds its manifest and segmenter). ROOT/catalog-mirror.json holds a copy, rewritten atomically
-after they change. A catalog made new beside a mirror takes the issuers and packs back at once (a pack
-whose job the catalog lost is queued again, to run from the start) and marks the pins pending;
-reconciliation puts them back once the files are adopted, and only then is the mirror rewritten.
+(what refuses an old pack replayed), the accepted packs (the vehicle's classes, the queue, where a
+step finds its manifest and segmenter) and the finished jobs (the vehicle's history of steps: what each
+gate and trial decided, which model it made). ROOT/catalog-mirror.json holds a copy, rewritten
+atomically after they change. A catalog made new beside a mirror takes the issuers, packs and finished
+jobs back at once (a pack whose unfinished job the catalog lost is queued again, to run from the start;
+job ids go on after the restored ones) and marks the pins pending; reconciliation puts them back once
+the files are adopted, and only then is the mirror rewritten.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from pathlib import Path
 
 from .. import durable
 from ..errors import BadInput
-from .catalog import PIN_REASONS, Catalog, Pin
+from .catalog import FINISHED_JOB_STATES, PIN_REASONS, Catalog, Pin
 
 log = logging.getLogger("edge_omen.store")
 MIRROR_NAME = "catalog-mirror.json"
@@ -27,6 +29,8 @@ FORMAT = 1
 _PENDING_KEY = "mirror_restore"
 PACK_COLUMNS = ("pack_id", "issuer", "version", "kind", "state", "classes", "manifest", "file_sha256", "received_ns",
                 "queued_ns", "result")
+JOB_COLUMNS = ("id", "pack_id", "state", "phase", "progress", "attempts", "pid", "workdir", "model", "created_ns",
+               "updated_ns", "result", "crashes")
 
 
 @dataclass(frozen=True)
@@ -35,6 +39,7 @@ class Mirror:
     pinned_sha256: dict[str, str | None]  # sequence id -> its content hash when it was pinned
     issuers: dict[str, tuple[int, int]]  # issuer -> (last_version, last_trusted_ns)
     packs: tuple[tuple, ...]  # rows of the packs table, PACK_COLUMNS
+    jobs: tuple[tuple, ...] = ()  # rows of the jobs table, JOB_COLUMNS, finished ones only
 
 
 @dataclass(frozen=True)
@@ -50,8 +55,11 @@ def snapshot(catalog: Catalog) -> dict:
     issuers = {r[0]: [r[1], r[2]] for r in catalog.db.execute("SELECT * FROM issuers ORDER BY issuer")}
     packs = [list(r) for r in catalog.db.execute(f"SELECT {', '.join(PACK_COLUMNS)} FROM packs WHERE state != "
                                                  "'ingesting' ORDER BY received_ns, pack_id")]
+    jobs = [list(r) for r in catalog.db.execute(f"SELECT {', '.join(JOB_COLUMNS)} FROM jobs WHERE state IN "
+                                                f"({', '.join('?' * len(FINISHED_JOB_STATES))}) ORDER BY id",
+                                                FINISHED_JOB_STATES)]
     return {"format": FORMAT, "pins": [[p.sequence_id, p.reason, p.ref, p.created_ns] for p in pins],
-            "pinned_sha256": hashes, "issuers": issuers, "packs": packs}
+            "pinned_sha256": hashes, "issuers": issuers, "packs": packs, "jobs": jobs}
 
 
 def disagreement(catalog: Catalog) -> str | None:
@@ -69,14 +77,16 @@ def disagreement(catalog: Catalog) -> str | None:
         return f"{e} (`edge-omen store recover` moves it aside and writes it again)"
     diffs = [f"{what} {len(mine)} here, {len(theirs)} in the catalog"
              for what, mine, theirs in (("pins", have.pins, want["pins"]), ("issuers", have.issuers, want["issuers"]),
-                                        ("packs", have.packs, want["packs"])) if len(mine) != len(theirs)]
+                                        ("packs", have.packs, want["packs"]), ("finished jobs", have.jobs, want["jobs"]))
+             if len(mine) != len(theirs)]
     if not diffs and json.loads(path.read_text()) != json.loads(json.dumps(want)):
         diffs = ["same counts, other content"]
     return None if not diffs else "stale: " + "; ".join(diffs) + " (`edge-omen store recover` rewrites it now; the next start-up or pin change would)"
 
 
 def write(catalog: Catalog) -> None:
-    """Mirror the catalog's pins, issuers and packs (beside it), unless a restore from it is pending."""
+    """Mirror the catalog's pins, issuers, packs and finished jobs (beside it), unless a restore from it is
+    pending."""
     with catalog.transaction():  # the write lock: two processes cannot put an older snapshot over a newer one
         if restore_pending(catalog):
             return
@@ -103,9 +113,12 @@ def read(path: Path) -> Mirror:
         packs = tuple(tuple(r) for r in d.get("packs", []))
         if bad_rows := [r for r in packs if len(r) != len(PACK_COLUMNS)]:
             raise ValueError(f"a pack row of {len(bad_rows[0])} fields, not {len(PACK_COLUMNS)}")
+        jobs = tuple(tuple(r) for r in d.get("jobs", []))  # mirrors written before jobs were kept have none
+        if bad_rows := [r for r in jobs if len(r) != len(JOB_COLUMNS)]:
+            raise ValueError(f"a job row of {len(bad_rows[0])} fields, not {len(JOB_COLUMNS)}")
     except (OSError, ValueError, TypeError, KeyError, AttributeError) as e:
         raise BadInput(f"catalog mirror {path} is unreadable ({e})") from None
-    return Mirror(pins, hashes, issuers, packs)
+    return Mirror(pins, hashes, issuers, packs, jobs)
 
 
 def restore_pending(catalog: Catalog) -> bool:
@@ -139,9 +152,12 @@ def begin_restore(catalog: Catalog) -> Mirror | None:
                 values["state"] = "queued"
             catalog.db.execute(f"INSERT OR IGNORE INTO packs ({', '.join(PACK_COLUMNS)}) VALUES "
                                f"({', '.join('?' * len(PACK_COLUMNS))})", list(values.values()))
+        for row in mirror.jobs:  # their explicit ids move AUTOINCREMENT past them: a new job never reuses one
+            catalog.db.execute(f"INSERT OR IGNORE INTO jobs ({', '.join(JOB_COLUMNS)}) VALUES "
+                               f"({', '.join('?' * len(JOB_COLUMNS))})", row)
         catalog.db.execute("INSERT OR REPLACE INTO meta VALUES (?, 'pending')", (_PENDING_KEY,))
-    log.warning("event=catalog_mirror_restoring issuers=%d packs=%d pins=%d", len(mirror.issuers),
-                len(mirror.packs), len(mirror.pins))
+    log.warning("event=catalog_mirror_restoring issuers=%d packs=%d jobs=%d pins=%d", len(mirror.issuers),
+                len(mirror.packs), len(mirror.jobs), len(mirror.pins))
     return mirror
 
 

@@ -2,7 +2,7 @@
 
 Layout under the root:
     catalog.sqlite            the catalog (WAL)
-    catalog-mirror.json       its pins, issuer versions and packs, which the files cannot give back (mirror.py)
+    catalog-mirror.json       its pins, issuer versions, packs and finished jobs, which the files cannot give back
     recording.lock            held by the one process that records into the store (lock.py)
     sequences/<id>.mcap       finished sequences (<id>.mcap.part while recording)
     labels/<id>/<name>.v<N>.json  label sets
@@ -128,7 +128,7 @@ class Store:
         log.error("event=catalog_mirror_unreadable problem=%r", reason)
 
     def write_mirror(self) -> None:
-        """Called after pins, issuer versions or packs change (mirror.py says why)."""
+        """Called after pins, issuer versions, packs or finished jobs change (mirror.py says why)."""
         mirror.write(self.catalog)
 
     def _check_catalog(self, path: Path, rebuild: bool) -> None:

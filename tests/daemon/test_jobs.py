@@ -87,3 +87,27 @@ def test_releasing_pack_pins_clears_the_alarm_once_the_pins_fit(tmp_path):
         assert "pins_exceed_quota" in store.catalog.alarms()  # a is still pinned for p1
         jobs.finish(jobs.create("p1").id, "done", {})
         assert "pins_exceed_quota" not in store.catalog.alarms()
+
+
+def test_finished_jobs_outlive_a_lost_catalog_and_new_ids_go_on_after_them(tmp_path):
+    """The history of steps (what each gate decided, which model it made) is mirrored with the packs; a
+    job still running when the catalog went is not restored (its pack is queued again) and the next job
+    does not take a restored job's id."""
+    from edge_omen.store.reconcile import reconcile
+    from store_helpers import lose_catalog
+
+    store, jobs = _vehicle(tmp_path)
+    with store:
+        j1, j2 = jobs.create("p1"), jobs.create("p2")
+        jobs.start(j1.id, pid=4242)
+        jobs.finish(j2.id, "done", {"gate": {"passed": True}}, model="v0002")
+        before = jobs.get(j2.id)
+    lose_catalog(store.root)
+    with Store(store.root, quota_bytes=10**9) as again:
+        reconcile(again)
+        jobs = Jobs(again, tmp_path / "jobs")
+        assert jobs.all() == [before]
+        packs = dict(again.catalog.db.execute("SELECT pack_id, state FROM packs").fetchall())
+        assert packs == {"p1": "queued", "p2": "done"}
+        assert jobs.create("p1").id == j2.id + 1  # not j1's id 1: ids stay in the order jobs were made
+        assert mirror.disagreement(again.catalog) is None
