@@ -121,6 +121,35 @@ def test_a_user_who_may_read_the_store_but_not_write_it_inspects_it(place):
         writer.delete("seq-1")
 
 
+# Opens the store read-only, lists it, waits for a line, lists it again with the same Store.
+LONG_READER = """
+import sys
+from edge_omen.store.store import Store
+with Store(sys.argv[1], quota_bytes=10**9, read_only=True) as s:
+    print(",".join(r.id for r in s.catalog.sequences()), flush=True)
+    sys.stdin.readline()
+    print(",".join(r.id for r in s.catalog.sequences()), flush=True)
+"""
+
+
+def test_a_reader_opened_before_a_writer_starts_sees_what_the_writer_commits(place):
+    """With no writer the catalog is read as an immutable file, which skips any WAL; a writer that
+    starts while the reader is open commits into its WAL, so the reader must switch to reading it."""
+    root = place / "store"
+    assert not (root / "catalog.sqlite-wal").exists()
+    reader = subprocess.Popen([*PREFIX, sys.executable, "-c", LONG_READER, str(root)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert reader.stdout.readline() == "seq-0\n", reader.stderr.read()
+        with Store(root, quota_bytes=10**9) as writer:
+            record(writer, "seq-2", index=2, keyframes=2)
+            assert (root / "catalog.sqlite-wal").exists()
+            out, err = reader.communicate("go\n", timeout=120)
+            writer.delete("seq-2")
+    finally:
+        reader.kill()
+    assert reader.returncode == 0 and out.splitlines()[-1] == "seq-0,seq-2", err
+
 def test_recording_into_a_folder_it_may_not_write_says_so_once_and_exits_74(place):
     """A read-only mount or a wrong owner: every sequence fails to start. The recorder keeps trying (the
     fault may clear), says it once, and `record` ends with exit 74 and the last error, not 0."""

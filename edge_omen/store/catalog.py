@@ -160,7 +160,8 @@ class Catalog:
     read_only: for inspection by a user who may read the store but not write it (the service's group):
     no migration (an older schema is refused), and a connection SQLite opens read-only, which reads the
     writer's WAL when one has the catalog open; with none (so no -wal file), SQLite could not make the
-    -shm file it wants in a folder this user may not write, so the file is read as immutable."""
+    -shm file it wants in a folder this user may not write, so the file is read as immutable, until a
+    writer starts (its -wal file appears): the next query then reads through the WAL."""
 
     def __init__(self, path: Path, read_only: bool = False) -> None:
         self.path = path
@@ -180,6 +181,9 @@ class Catalog:
     @property
     def db(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)
+        if conn is not None and getattr(self._local, "immutable", False) and self._wal.exists():
+            conn = None  # a writer started since: what it commits is in its WAL, which an immutable file skips
+            # (the old connection stays open until close(): a cursor may still be reading from it)
         if conn is None:
             conn = self._connect_read_only() if self.read_only else self._connect()
             conn.row_factory = sqlite3.Row
@@ -188,6 +192,10 @@ class Catalog:
             with self._lock:
                 self._connections.append(conn)
         return conn
+
+    @property
+    def _wal(self) -> Path:
+        return Path(f"{self.path}-wal")
 
     def _connect(self) -> sqlite3.Connection:
         conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
@@ -198,13 +206,15 @@ class Catalog:
     def _connect_read_only(self) -> sqlite3.Connection:
         uri = f"file:{quote(str(self.path))}?mode=ro"
         conn = sqlite3.connect(uri, uri=True, timeout=30.0, isolation_level=None, check_same_thread=False)
+        self._local.immutable = False
         try:
             conn.execute("SELECT 1 FROM sqlite_master LIMIT 1")
             return conn
         except sqlite3.OperationalError:
             conn.close()
-            if Path(f"{self.path}-wal").exists():  # a writer has it open: its WAL must be read, not skipped
+            if self._wal.exists():  # a writer has it open: its WAL must be read, not skipped
                 raise
+        self._local.immutable = True  # until a writer appears: `db` then opens it again, through the WAL
         return sqlite3.connect(uri + "&immutable=1", uri=True, isolation_level=None, check_same_thread=False)
 
     def _check_schema(self) -> None:
