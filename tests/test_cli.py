@@ -37,6 +37,17 @@ def test_seq_info_json_shape(tmp_path, capsys):
     assert info["topics"]["/can"] == {"schema": "edge_omen.CanFrame", "messages": 200}
 
 
+
+def test_seq_info_of_a_file_torn_before_its_first_chunk_says_nothing_could_be_read(tmp_path, capsys):
+    path = write_sample_sequence(tmp_path / "s.mcap", keyframes=4)
+    with open(path, "rb") as f:
+        first = min(c.chunk_start_offset for c in make_reader(f).get_summary().chunk_indexes)
+    torn = tmp_path / "t.mcap"
+    torn.write_bytes(path.read_bytes()[:first + 50])
+    code, out, _ = run(capsys, "seq", "info", str(torn))
+    assert code == 0 and "TORN: record at byte" in out and "0 keyframes" in out
+    assert "no message could be read" in out and "topic" not in out
+
 def test_seq_recover_json(tmp_path, capsys):
     path = write_sample_sequence(tmp_path / "s.mcap", keyframes=8)
     torn = tmp_path / "t.mcap"

@@ -50,7 +50,8 @@ def _info_text(i: dict[str, Any]) -> str:
         lines.append("  " + ", ".join(f"{k}: {v['boxes']} boxes / {v['tracks']} tracks"
                                       for k, v in i["classes"].items()))
     rows = [[t, v["schema"], v["messages"]] for t, v in i["topics"].items()]
-    lines.append(table(rows, ["topic", "schema", "messages"]))
+    lines.append(table(rows, ["topic", "schema", "messages"]) if rows else
+                 "  no message could be read (`edge-omen seq recover` says what can be salvaged)")
     return "\n".join(lines)
 
 
