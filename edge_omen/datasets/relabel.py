@@ -48,11 +48,11 @@ def relabelled_copy(src: str | os.PathLike[str], dst: str | os.PathLike[str], cl
             masks = {c: cv2.imdecode(np.frombuffer(m, np.uint8), cv2.IMREAD_UNCHANGED) for c, m in (kf.gt_masks or {}).items()}
             writer.write_keyframe(kf.timestamp_ns, kf.image_times_ns, boxes=boxes, gt_boxes=kf.gt_boxes,
                                   gt_masks=masks or None)
+        if writer is None:
+            raise BadInput(f"{src} has no keyframes")
+        writer.close()
     except BaseException:
         if writer is not None:
-            writer.abandon()
+            writer.discard()  # made from `src`, which is still there: half of it is worth nothing
         raise
-    if writer is None:
-        raise BadInput(f"{src} has no keyframes")
-    writer.close()
     return counts

@@ -32,7 +32,12 @@ HAND_OFFS_PER_FLUSH = 2  # chunks handed to disk (each fsynced) per flush interv
 
 
 class SequenceWriter:
-    """Writes a sequence file. Use as a context manager; `close()` finishes and renames it."""
+    """Writes a sequence file. Use as a context manager; `close()` finishes and renames it.
+
+    keep_torn: what an error inside the `with` leaves: the durable part as NAME.mcap.part (a recording,
+    which only this file holds), or nothing (a file made from other data, as generate or import
+    do: they make it again, and a disk that filled should not keep its half).
+    """
 
     def __init__(
         self,
@@ -43,8 +48,10 @@ class SequenceWriter:
         flush_interval_s: float = 1.0,
         chunk_bytes: int = 1024 * 1024,
         compression: str = "zstd",
+        keep_torn: bool = True,
     ) -> None:
         self.path = Path(path)
+        self.keep_torn = keep_torn
         if self.path.suffix != ".mcap":
             raise OutputError(f"sequence path must end in .mcap: {self.path}")
         names = [c.name for c in cameras]
@@ -193,8 +200,24 @@ class SequenceWriter:
                 self._file.sync()
             except (OSError, ValueError):
                 pass
-            self._file.close()
+            try:
+                self._file.close()
+            except OSError:
+                pass  # a disk that is full fails the close's last write too: what was synced is kept
         return self.part_path
+
+    def discard(self) -> None:
+        """Stop writing and remove the file: nothing of it is kept."""
+        if not self._closed:
+            self._closed = True
+            try:
+                self._file.close()
+            except (OSError, ValueError):
+                pass
+        try:
+            durable.durable_unlink(self.part_path)
+        except OSError:
+            pass  # what removes it is an error path already: the error that brought us here is the one to tell
 
     @property
     def keyframes(self) -> int:
@@ -213,10 +236,18 @@ class SequenceWriter:
         return self
 
     def __exit__(self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None) -> None:
-        if et is None:
+        if et is None and not self.keep_torn:
+            try:
+                self.close()
+            except BaseException:
+                self.discard()
+                raise
+        elif et is None:
             self.close()
-        else:
+        elif self.keep_torn:
             self.abandon()
+        else:
+            self.discard()
 
     # --- internals -------------------------------------------------------------------------------
 

@@ -129,7 +129,7 @@ def generate_sequence(path: str | os.PathLike[str], spec: DatasetSpec, index: in
     )
     tracks: set[int] = set()
     annotated = 0
-    with SequenceWriter(path, meta, cams) as w:
+    with SequenceWriter(path, meta, cams, keep_torn=False) as w:
         now_ns = t0
         prev = world.ego.snapshot(world.t)
         w.write_pose(now_ns, _pose(prev))

@@ -124,7 +124,7 @@ class Importer:
         keyframes, counts, dropped, unknown_v = self._plan(scene)
         meta = self._meta(scene, keyframes, counts)
         where = f"scene {scene['name']}"
-        with SequenceWriter(path, meta, keyframes[0].cameras, flush_interval_s=5.0) as w:
+        with SequenceWriter(path, meta, keyframes[0].cameras, flush_interval_s=5.0, keep_torn=False) as w:
             for kf in keyframes:
                 for cam in kf.cameras:
                     w.write_calibration(cam, kf.t_ns)
