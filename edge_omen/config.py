@@ -59,6 +59,7 @@ class PathsConfig:
     state_dir: Path = Path("~/.local/state/edge-omen")
 
 
+MiB = 1024**2
 GiB = 1024**3
 
 
@@ -70,6 +71,7 @@ class StoreConfig:
     quota_bytes: int = _bounded(20 * GiB, 1, None, "the store never holds more than this")
     free_low_bytes: int = _bounded(5 * GiB, 0, None, "evict when the filesystem has less free than this")
     free_high_bytes: int = _bounded(8 * GiB, 0, None, "... and keep evicting until this much is free")
+    reserve_bytes: int = _bounded(4 * MiB, 0, GiB, "space held back for the catalog to evict on a full disk")
 
     def __post_init__(self) -> None:
         if self.free_high_bytes < self.free_low_bytes:

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, Iterator
 from urllib.parse import quote
 
-from ..errors import BadInput, OutputError, UnsupportedVersion
+from ..errors import BadInput, DiskError, OutputError, UnsupportedVersion
 
 PIN_REASONS = ("replay", "pack", "validation", "job", "operator")
 FINISHED_JOB_STATES = ("done", "failed", "cancelled")  # a job in one of them never runs again
@@ -172,7 +172,7 @@ class Catalog:
         try:
             self._check_schema() if read_only else self._migrate()
         except sqlite3.DatabaseError as e:
-            if (denied := access_error(e, path, read_only)) is not None:
+            if (denied := access_error(e, path, read_only) or disk_error(e, path)) is not None:
                 raise denied from None
             if not is_damage(e) and "no such table" not in str(e):
                 raise
@@ -246,7 +246,14 @@ class Catalog:
         return int(self.db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0])
 
     def transaction(self) -> _Tx:
-        return _Tx(self.db)
+        return _Tx(self.db, self.path)
+
+    def give_back_wal(self) -> None:
+        """Copy the WAL into the catalog file and truncate it, for a disk running out of space: SQLite
+        lets the WAL grow to ~4 MB before reusing it, and never shrinks it on its own. Best effort: a
+        reader holding an old snapshot, or a disk too full for the catalog file to grow, stops it."""
+        with contextlib.suppress(sqlite3.OperationalError):
+            self.db.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchall()
 
     def close(self) -> None:
         with self._lock:
@@ -358,17 +365,43 @@ class Catalog:
 
 
 class _Tx:
-    """BEGIN IMMEDIATE ... COMMIT, or ROLLBACK on an exception (PowerCut included)."""
+    """BEGIN IMMEDIATE ... COMMIT, or ROLLBACK on an exception (PowerCut included). A full disk or an I/O
+    error, in the body or at COMMIT, is raised as the DiskError that callers already handle for files."""
 
-    def __init__(self, db: sqlite3.Connection) -> None:
+    def __init__(self, db: sqlite3.Connection, path: Path) -> None:
         self.db = db
+        self.path = path
 
     def __enter__(self) -> sqlite3.Connection:
-        self.db.execute("BEGIN IMMEDIATE")
+        try:
+            self.db.execute("BEGIN IMMEDIATE")
+        except sqlite3.OperationalError as e:
+            raise disk_error(e, self.path) or e
         return self.db
 
-    def __exit__(self, et: type[BaseException] | None, *exc: object) -> None:
-        self.db.execute("COMMIT" if et is None else "ROLLBACK")
+    def __exit__(self, et: type[BaseException] | None, e: BaseException | None, tb: object) -> None:
+        try:
+            if et is None:
+                self.db.execute("COMMIT")
+            elif self.db.in_transaction:  # SQLite has already rolled back after a full disk or an I/O error
+                self.db.execute("ROLLBACK")
+        except sqlite3.OperationalError as failed:
+            if self.db.in_transaction:  # a COMMIT that failed leaves the transaction open: end it
+                self.db.execute("ROLLBACK")
+            raise disk_error(failed, self.path) or failed
+        if isinstance(e, sqlite3.OperationalError) and (named := disk_error(e, self.path)) is not None:
+            raise named from e
+
+
+def disk_error(e: sqlite3.Error, path: Path) -> DiskError | None:
+    """SQLite's full disk or I/O error as DiskError, or None when it is something else."""
+    name = getattr(e, "sqlite_errorname", "")
+    if name == "SQLITE_FULL":
+        return DiskError(f"disk full while writing the store catalog {path}",
+                         "free space on that disk; the store's retention frees only its own unpinned sequences")
+    if name.startswith("SQLITE_IOERR"):
+        return DiskError(f"I/O error writing the store catalog {path}: {e}")
+    return None
 
 
 def _pin_match(sequence_id: str | None, reason: str | None, ref: str | None) -> tuple[str, list[str]]:

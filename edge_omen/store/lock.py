@@ -42,8 +42,9 @@ class RecordingLock:
             raise Unavailable(f"the store {self.path.parent} is in use by a running recorder (pid {holder}: the "
                               "daemon or `edge-omen record`)", "stop it first (`systemctl stop edge-omen`); "
                               "inspecting commands (store ls, du, show, verify) work beside it") from None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())  # for the message above; no state: never fsynced
+        with contextlib.suppress(OSError):  # for the message above, no state: never fsynced, and a full disk
+            os.ftruncate(fd, 0)              # (which recording must survive) only leaves the holder unnamed
+            os.write(fd, f"{os.getpid()}\n".encode())
         self.fd = fd
 
     def release(self) -> None:

@@ -5,7 +5,8 @@ the low watermark; it deletes the oldest complete, unpinned sequences (from the 
 the store is within its quota and, if free space was low, until the high watermark is free again.
 Pinned and open sequences are never evicted: if they alone break a bound, an alarm is raised instead.
 Files set aside in quarantine/ (unreadable recordings, a damaged catalog) count toward the quota and go
-first, oldest first: an unreadable file is worth less than any drive.
+first, oldest first: an unreadable file is worth less than any drive. On a disk that something else
+filled to the last byte, the store's reserve (reserve.py) gives the catalog room to record evictions.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 
+from ..errors import DiskError
+from . import reserve
 from .store import Store, free_bytes
 
 log = logging.getLogger("edge_omen.store")
@@ -42,27 +45,43 @@ def enforce(store: Store) -> EvictionReport:
     free = free_bytes(store.statvfs, store.root)
     report = EvictionReport(used_before=used, free_before=free)
     low_space = store.free_low_bytes > 0 and free < store.free_low_bytes
+    if low_space:  # the catalog's WAL first: its space costs no drive
+        store.catalog.give_back_wal()
+        free = free_bytes(store.statvfs, store.root)
+        low_space = free < store.free_low_bytes
 
     def satisfied() -> bool:
         over_quota = used - report.freed_bytes > store.quota_bytes
         short = low_space and free + report.freed_bytes < store.free_high_bytes
         return not over_quota and not short
 
-    while aside and not satisfied():
-        _, path, n = aside.pop(0)
-        store.drop_quarantined(path)
-        report.freed_bytes += n
-        report.quarantine_dropped.append(path.name)
-        log.warning("event=quarantine_dropped file=%s bytes=%d (the store is over its bounds)", path.name, n)
-    while not satisfied():
-        batch = store.catalog.eviction_candidates(BATCH)
-        if not batch:
-            break
-        for row in batch:
-            if satisfied():
+    def evict() -> None:
+        while aside and not satisfied():
+            _, path, n = aside.pop(0)
+            store.drop_quarantined(path)
+            report.freed_bytes += n
+            report.quarantine_dropped.append(path.name)
+            log.warning("event=quarantine_dropped file=%s bytes=%d (the store is over its bounds)", path.name, n)
+        while not satisfied():
+            batch = store.catalog.eviction_candidates(BATCH)
+            if not batch:
                 break
-            report.freed_bytes += store.delete(row.id)
-            report.evicted.append(row.id)
+            for row in batch:
+                if satisfied():
+                    break
+                report.freed_bytes += store.delete(row.id)
+                report.evicted.append(row.id)
+
+    try:
+        evict()
+    except DiskError:  # a disk too full for the catalog to journal a deletion: the reserve makes the room
+        if not reserve.release(store.root):
+            raise
+        evict()
+    if report.evicted:
+        why = "over_quota" if used > store.quota_bytes else "low_space"
+        log.info("event=retention_evicted n=%d freed=%d why=%s oldest=%s newest=%s", len(report.evicted),
+                 report.freed_bytes, why, report.evicted[0], report.evicted[-1])
     if satisfied():
         store.catalog.clear_alarm("store_over_bounds")
     else:
@@ -72,4 +91,5 @@ def enforce(store: Store) -> EvictionReport:
                         f"{free + report.freed_bytes} B free (low watermark {store.free_low_bytes} B)")
         with store.catalog.transaction():
             store.catalog.raise_alarm("store_over_bounds", report.alarm, store.clock())
+    reserve.keep(store.root, store.reserve_bytes, free_bytes(store.statvfs, store.root))
     return report

@@ -4,6 +4,7 @@ Layout under the root:
     catalog.sqlite            the catalog (WAL)
     catalog-mirror.json       its pins, issuer versions, packs and finished jobs, which the files cannot give back
     recording.lock            held by the one process that records into the store (lock.py)
+    reserve                   space given up when a full disk blocks an eviction (reserve.py)
     sequences/<id>.mcap       finished sequences (<id>.mcap.part while recording)
     labels/<id>/<name>.v<N>.json  label sets
     quarantine/               files that could not be read, each with a .reason.txt
@@ -78,7 +79,7 @@ class Store:
     def __init__(self, root: str | os.PathLike[str], *, quota_bytes: int, free_low_bytes: int = 0,
                  free_high_bytes: int = 0, statvfs: Callable[[str], os.statvfs_result] = os.statvfs,
                  clock: Callable[[], int] = time.time_ns, rebuild_damaged_catalog: bool = False,
-                 read_only: bool = False) -> None:
+                 read_only: bool = False, reserve_bytes: int = 0) -> None:
         """rebuild_damaged_catalog: a catalog file that holds no catalog (empty, another SQLite file) or
         fails SQLite's quick_check is moved into quarantine/ and a new one started, for reconciliation to
         fill from the files and the mirror (`store recover`, and the daemon's and recorder's start-up,
@@ -94,6 +95,7 @@ class Store:
         self.quota_bytes = quota_bytes
         self.free_low_bytes = free_low_bytes
         self.free_high_bytes = max(free_high_bytes, free_low_bytes)
+        self.reserve_bytes = reserve_bytes  # kept by retention (reserve.py)
         self.statvfs = statvfs
         self.clock = clock
         self.catalog_moved_aside: dict[str, str] | None = None  # {"file", "reason"} when rebuilt
@@ -171,7 +173,7 @@ class Store:
                            "root would be turned into a store", "set store.root (or --root) to the store's folder; "
                            "a new store needs a new or empty one")
         return cls(root, quota_bytes=s.quota_bytes, free_low_bytes=s.free_low_bytes,
-                   free_high_bytes=s.free_high_bytes, **kw)  # type: ignore[arg-type]
+                   free_high_bytes=s.free_high_bytes, reserve_bytes=s.reserve_bytes, **kw)  # type: ignore[arg-type]
 
     def hold_recording_lock(self) -> None:
         """For the one process that records into this store and repairs it (lock.py says why); released

@@ -1,3 +1,6 @@
+import pytest
+
+from edge_omen.errors import DiskError
 from edge_omen.store.retention import enforce
 from edge_omen.store.store import Store
 
@@ -87,3 +90,48 @@ def test_quarantined_files_count_toward_the_quota_and_go_first_oldest_first(tmp_
     assert report.quarantine_dropped == ["new.mcap"] and report.evicted == ["seq-00"]
     assert not list(s.quarantine_dir.iterdir()) and s.usage().quarantine_bytes == 0
     assert_consistent(s)
+
+
+def test_the_reserve_is_real_blocks_and_never_what_fills_a_disk(tmp_path):
+    from edge_omen.store import reserve
+
+    root = tmp_path / "r"
+    root.mkdir()
+    reserve.keep(root, 1 << 20, free=(1 << 21) - 1)  # not room for it twice over
+    assert not (root / reserve.RESERVE_NAME).exists()
+    reserve.keep(root, 1 << 20, free=1 << 21)
+    st = (root / reserve.RESERVE_NAME).stat()
+    assert st.st_size == 1 << 20 and st.st_blocks * 512 >= 1 << 20  # allocated, not sparse
+    assert reserve.release(root) and not (root / reserve.RESERVE_NAME).exists() and not reserve.release(root)
+
+
+def test_an_eviction_that_meets_a_full_disk_spends_the_reserve_and_goes_on(tmp_path, monkeypatch, caplog):
+    """The catalog cannot journal a deletion on a disk with no byte free (test_full_disk.py does it on a
+    real one); here the first deletion fails so while the reserve still holds its blocks."""
+    from edge_omen.store import reserve
+
+    s = _store(tmp_path, 4, quota_bytes=10**9, reserve_bytes=1 << 16)
+    assert enforce(s).evicted == [] and (s.root / reserve.RESERVE_NAME).exists()
+    delete = s.delete
+
+    def full_while_reserved(sequence_id, **kw):
+        if (s.root / reserve.RESERVE_NAME).exists():
+            raise DiskError("disk full while writing the store catalog")
+        return delete(sequence_id, **kw)
+
+    monkeypatch.setattr(s, "delete", full_while_reserved)
+    s.quota_bytes = s.get("seq-02").bytes + s.get("seq-03").bytes
+    report = enforce(s)
+    assert report.evicted == ["seq-00", "seq-01"] and "event=reserve_released" in caplog.text
+    assert (s.root / reserve.RESERVE_NAME).exists()  # made again: the disk has room
+    assert_consistent(s)
+    (s.root / reserve.RESERVE_NAME).unlink()  # spent and not made again: the disk error is the caller's
+    s.reserve_bytes, s.quota_bytes = 0, 1
+
+    def full(sequence_id, **kw):
+        raise DiskError("disk full while writing the store catalog")
+
+    monkeypatch.setattr(s, "delete", full)
+    with pytest.raises(DiskError):
+        enforce(s)
+    assert sorted(r.id for r in s.catalog.sequences()) == ["seq-02", "seq-03"]
