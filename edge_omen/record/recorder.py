@@ -113,6 +113,7 @@ class Recorder:
         self._last_frame_ns: int | None = None
         self._retry_ns = 0
         self._open_failures = 0  # attempts in a row that could not start a sequence
+        self._last_error_logged: str | None = None
         self._paused: str | None = None
 
     # --- called by sources, from any thread; never block -------------------------------------------
@@ -172,7 +173,9 @@ class Recorder:
             except Exception as e:  # the loop boundary: a bad sample must not stop recording
                 self.stats.errors += 1
                 self.stats.last_error = repr(e)
-                log.exception("event=recorder_error error=%r", e)
+                if repr(e) != self._last_error_logged:  # one that repeats every step is told once, not per step
+                    log.exception("event=recorder_error error=%r (said again only when another error comes)", e)
+                    self._last_error_logged = repr(e)
                 busy = True
             if stop.is_set() and not busy:
                 break

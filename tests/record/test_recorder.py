@@ -187,3 +187,26 @@ def test_pose_interpolation_is_slerp():
     a, b = Pose.from_xy_yaw(0, 0, 0.0), Pose.from_xy_yaw(2, 4, 1.0)
     m = interpolate(a, b, 0.25)
     assert m.translation == pytest.approx((0.5, 1.0, 0.0)) and m.yaw == pytest.approx(0.25)
+
+
+def test_an_error_that_repeats_every_step_is_logged_once_and_counted_every_time(tmp_path, caplog, monkeypatch):
+    store = Store(tmp_path / "s", quota_bytes=10**9)
+    rec = Recorder(store, CAMS, RecorderSettings(duration_s=5.0))
+
+    def bad(frame):
+        raise ValueError(f"cannot encode CAN id {frame.arbitration_id % 2}")
+
+    monkeypatch.setattr(rec, "_on_can", bad)
+    for k in range(40):
+        rec.submit_can(CanFrame(T0 + k, k, b"\x00", channel="can0"))
+    stop = threading.Event()
+    stop.set()
+    rec.run(stop)  # each step takes one frame and fails; it ends when the queue is empty
+    assert rec.stats.errors == 40
+    assert caplog.text.count("event=recorder_error") == 40  # alternating: each differs from the one before
+    caplog.clear()
+    monkeypatch.setattr(rec, "_on_can", lambda frame: bad(CanFrame(T0, 0, b"", channel="can0")))
+    for k in range(40):
+        rec.submit_can(CanFrame(T0 + k, k, b"\x00", channel="can0"))
+    rec.run(stop)
+    assert rec.stats.errors == 80 and caplog.text.count("event=recorder_error") == 1
