@@ -76,9 +76,11 @@ def render(folders: Sequence[Path], out: Path) -> tuple[str, list[Path]]:
     from ..viz.accuracy_matrix import write_accuracy_matrix
 
     parts, pictures = [], []
-    for folder in folders:
-        exp = load(folder)
-        section = _section(exp)
+    exps = [load(folder) for folder in folders]
+    labels = [e.label for e in exps]
+    for folder, exp in zip(folders, exps):
+        twin = labels.count(exp.label) > 1  # two runs of one setting (another base model): named by folder
+        section = _section(exp, f"{exp.label} ({Path(folder).name})" if twin else exp.label)
         notes = Path(folder) / NOTES
         if notes.is_file():  # what a person found in these numbers, after the section's heading
             head, _, rest = section.partition("\n")
@@ -87,7 +89,8 @@ def render(folders: Sequence[Path], out: Path) -> tuple[str, list[Path]]:
         h = exp.header
         for method in MATRIX_METHODS:
             if method in exp.finished():
-                png = out.with_name(f"{out.stem}-{h['setting']}-{h['size']['name']}-seed{h['seed']}-{method}.png")
+                run = Path(folder).name if twin else f"{h['setting']}-{h['size']['name']}-seed{h['seed']}"
+                png = out.with_name(f"{out.stem}-{run}-{method}.png")
                 write_accuracy_matrix(accuracy_matrix(exp, method), png, exp.base.classes,
                                       f"{TITLES[method]}: mAP_f (%) after each step ({exp.label})")
                 pictures.append(png)
@@ -95,12 +98,12 @@ def render(folders: Sequence[Path], out: Path) -> tuple[str, list[Path]]:
     return "\n".join(parts), pictures
 
 
-def _section(exp: Experiment) -> str:
+def _section(exp: Experiment, heading: str) -> str:
     h, sz = exp.header, exp.header["size"]
     steps = h["split"]["steps"]
     order = " → ".join(f"{s['name']}" + (f" ({', '.join(s['classes'])})" if len(s["classes"]) > 1 else "")
                        for s in steps)
-    lines = [f"## {exp.label}", "",
+    lines = [f"## {heading}", "",
              f"Steps: {order}. Step 0 is the base model; each later step has N_S = {sz['sequences']} sequences of "
              f"{sz['keyframes']} keyframes labelled for its classes only, N_replay = {sz['replay']}, epochs "
              f"{sz['epochs'][0]} + {sz['epochs'][1]} (stage 1 + stage 2) for every row, scored on "

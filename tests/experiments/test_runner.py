@@ -113,6 +113,18 @@ def test_a_results_folders_notes_open_its_section(tiny_run, tmp_path):
     assert text.count("OMEN forgot least here.") == 1 and "### Forecasting after step 2 (Table I)" in text
 
 
+
+def test_two_runs_of_one_setting_get_sections_and_pictures_of_their_own(tiny_run, tmp_path):
+    """A rerun on another base model sits beside the first in one report: same label, so each is
+    named by its folder, and neither's pictures overwrite the other's."""
+    root, _ = tiny_run
+    for name in ("run-a", "run-b"):
+        shutil.copytree(root / "results", tmp_path / name)
+    text, pictures = rep.render([tmp_path / "run-a", tmp_path / "run-b"], tmp_path / "results.md")
+    assert "## per-class, size tiny, seed 0 (run-a)\n" in text and "## per-class, size tiny, seed 0 (run-b)\n" in text
+    assert [p.name for p in pictures] == ["results-run-a-omen.png", "results-run-a-forgetting.png",
+                                          "results-run-b-omen.png", "results-run-b-forgetting.png"]
+
 def test_a_rerun_redoes_only_the_step_whose_json_is_gone(tiny_run, tmp_path):
     root, _ = tiny_run
     results = tmp_path / "results"
