@@ -236,18 +236,18 @@ class SequenceWriter:
         return self
 
     def __exit__(self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None) -> None:
-        if et is None and not self.keep_torn:
-            try:
-                self.close()
-            except BaseException:
-                self.discard()
-                raise
-        elif et is None:
-            self.close()
-        elif self.keep_torn:
+        if et is not None and self.keep_torn:
             self.abandon()
-        else:
+            return
+        if et is not None:
             self.discard()
+            return
+        try:
+            self.close()
+        except BaseException:
+            if not self.keep_torn:
+                self.discard()
+            raise
 
     # --- internals -------------------------------------------------------------------------------
 
