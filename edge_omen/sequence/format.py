@@ -20,9 +20,9 @@ from google.protobuf import descriptor_pb2
 from google.protobuf.descriptor import FileDescriptor
 
 from ..errors import BadInput, UnsupportedVersion
-from .records import Box3D, CameraCalibration, CanFrame, Pose, SequenceMeta
+from .records import Box3D, CameraCalibration, CanFrame, Lane, LaneMap, Pose, SequenceMeta
 
-FORMAT_VERSION = "1.0"  # major.minor: minor adds topics or fields readers may ignore
+FORMAT_VERSION = "1.1"  # major.minor: minor adds topics or fields readers may ignore
 METADATA_NAME = "edge_omen.sequence"
 EGO_FRAME = "base_link"
 MAP_FRAME = "map"
@@ -53,6 +53,10 @@ TOPICS: tuple[Topic, ...] = (
           "labelled 3D boxes per keyframe (the sequence's annotated classes only)"),
     Topic("/annotations/scene", "foxglove.SceneUpdate", "protobuf", False,
           "the same boxes as cubes, for viewing in Foxglove / Lichtblick"),
+    Topic("/map", "edge_omen.LaneMap", "json", False,
+          "lane, pavement and crosswalk centre lines in the map frame, at the start and on change (1.1; where the source has a map)"),
+    Topic("/map/scene", "foxglove.SceneUpdate", "protobuf", False,
+          "the same lines, for viewing in Foxglove / Lichtblick (1.1)"),
     Topic("/keyframe", "edge_omen.Keyframe", "json", False,
           "keyframe marker, written after the data it refers to"),
     Topic("/gt/instances", "edge_omen.Box3DList", "json", False,
@@ -270,6 +274,48 @@ def encode_scene(t_ns: int, boxes: tuple[Box3D, ...] | list[Box3D]) -> bytes:
         text.pose.position.z = b.center[2] + b.size[2] / 2 + 0.3
         text.pose.orientation.w = 1.0
         text.color.r = text.color.g = text.color.b = text.color.a = 1.0
+    return m.SerializeToString()
+
+
+MAP_DECIMALS = 2  # centimetres: finer than any map's accuracy, and half the bytes of full floats
+
+
+def encode_lane_map(t_ns: int, lane_map: LaneMap) -> bytes:
+    return _json({"timestamp_ns": t_ns, "frame_id": MAP_FRAME, "lanes": [
+        {"id": ln.lane_id, "kind": ln.kind,
+         "points": [[round(x, MAP_DECIMALS), round(y, MAP_DECIMALS)] for x, y in ln.points]}
+        for ln in lane_map.lanes]})
+
+
+def decode_lane_map(data: bytes) -> tuple[int, LaneMap]:
+    d = _load(data, "edge_omen.LaneMap")
+    try:
+        lanes = []
+        for ln in d["lanes"]:
+            if ln["kind"] not in ("lane", "pavement", "crosswalk"):
+                raise ValueError(f"lane kind {ln['kind']!r} is not lane, pavement or crosswalk")
+            lanes.append(Lane(int(ln["id"]), ln["kind"], tuple((float(x), float(y)) for x, y in ln["points"])))
+        return int(d["timestamp_ns"]), LaneMap(tuple(lanes))
+    except (KeyError, TypeError, ValueError) as e:
+        raise BadInput(f"malformed edge_omen.LaneMap message: {e!r}") from None
+
+
+_LANE_COLOURS = {"lane": (0.9, 0.9, 0.9), "pavement": (0.5, 0.5, 0.5), "crosswalk": (1.0, 1.0, 0.4)}
+
+
+def encode_map_scene(t_ns: int, lane_map: LaneMap) -> bytes:
+    m = PbSceneUpdate()
+    d = m.deletions.add(type=1)  # ALL: a new map replaces the old one
+    _stamp(d, t_ns)
+    e = m.entities.add(frame_id=MAP_FRAME, id="map")
+    _stamp(e, t_ns)
+    for ln in lane_map.lanes:
+        line = e.lines.add(type=0, thickness=2, scale_invariant=True)  # LINE_STRIP, in pixels
+        line.pose.orientation.w = 1.0
+        for x, y in ln.points:
+            line.points.add(x=x, y=y, z=0.0)
+        line.color.r, line.color.g, line.color.b = _LANE_COLOURS[ln.kind]
+        line.color.a = 1.0
     return m.SerializeToString()
 
 

@@ -19,7 +19,7 @@ from mcap.records import Channel, Message, Metadata, Schema
 
 from ..errors import BadInput, InputMissing, TruncatedInput, unreadable
 from . import format as fmt
-from .records import Box3D, CameraCalibration, Keyframe, Pose, SequenceMeta
+from .records import Box3D, CameraCalibration, Keyframe, LaneMap, Pose, SequenceMeta
 from .scan import ScanState, scan
 
 log = logging.getLogger("edge_omen.sequence")
@@ -130,7 +130,7 @@ class SequenceReader:
     def keyframes(self, *, with_images: bool = True, with_gt: bool = True) -> Iterator[Keyframe]:
         """Keyframes in order, each with everything it refers to."""
         cams = self.meta.cameras
-        topics = {"/tf", "/tf_static", "/annotations", "/keyframe"} | {f"/calibration/{c}" for c in cams}
+        topics = {"/tf", "/tf_static", "/annotations", "/keyframe", "/map"} | {f"/calibration/{c}" for c in cams}
         if with_images:
             topics |= {f"/camera/{c}/image" for c in cams}
         if with_gt:
@@ -142,11 +142,16 @@ class SequenceReader:
         poses: list[tuple[int, Pose]] = []
         boxes: dict[int, tuple[Box3D, ...]] = {}
         gt_boxes: dict[int, tuple[Box3D, ...]] = {}
+        lane_map: LaneMap | None = None
         for m in self.messages(topics):
             t = m.log_time_ns
             if m.topic == "/keyframe":
-                yield self._assemble(m.data, intrinsics, extrinsics, images, poses, boxes, gt_boxes, masks,
-                                     with_images)
+                kf = self._assemble(m.data, intrinsics, extrinsics, images, poses, boxes, gt_boxes, masks,
+                                    with_images)
+                kf.lane_map = lane_map
+                yield kf
+            elif m.topic == "/map":
+                lane_map = fmt.decode_lane_map(m.data)[1]
             elif m.topic.startswith("/camera/"):
                 frame_id, _, data, _ = fmt.decode_image(m.data)
                 images[frame_id][t] = data

@@ -167,6 +167,42 @@ class CanFrame:
         )
 
 
+LaneKind = Literal["lane", "pavement", "crosswalk"]
+
+
+@dataclass(frozen=True)
+class Lane:
+    """One centre line of a map: a lane in its driving direction, or a pavement or crosswalk."""
+
+    lane_id: int
+    kind: LaneKind
+    points: tuple[tuple[float, float], ...]  # (x, y) metres in the map frame, in order; at least two
+
+    def __post_init__(self) -> None:
+        if len(self.points) < 2:
+            raise ValueError(f"lane {self.lane_id} needs at least two points")
+        if not all(math.isfinite(v) for p in self.points for v in p):
+            raise ValueError(f"lane {self.lane_id} has a non-finite point")
+
+
+@dataclass(frozen=True)
+class LaneMap:
+    """The map around a drive (an HD map's lane graph, or the simulated world's roads): what tells a
+    forecaster where agents can go, which their boxes and history alone do not."""
+
+    lanes: tuple[Lane, ...]
+
+    def in_ego_frame(self, ego_pose: Pose, kinds: tuple[LaneKind, ...] = ("lane",)) -> list[np.ndarray]:
+        """Each lane of the given kinds as an (N, 2) array in the ego frame of `ego_pose` (base_link in map)."""
+        m = np.linalg.inv(ego_pose.matrix())
+        out = []
+        for lane in self.lanes:
+            if lane.kind in kinds:
+                xy = np.asarray(lane.points, np.float64)
+                out.append(xy @ m[:2, :2].T + m[:2, 3])
+        return out
+
+
 @dataclass(frozen=True)
 class SequenceMeta:
     """Who wrote a sequence and what it is; stored as the file's `edge_omen.sequence` metadata record."""
@@ -196,6 +232,7 @@ class Keyframe:
     boxes: tuple[Box3D, ...] | None  # annotations; None when this keyframe is not labelled
     gt_boxes: tuple[Box3D, ...] | None = None  # ground truth of every object (simulated data only)
     gt_masks: dict[str, bytes] | None = None  # camera -> 16-bit PNG, pixel = track id, 0 = none
+    lane_map: LaneMap | None = None  # the sequence's map as of this keyframe, where it has one
 
     def image(self, camera: str) -> np.ndarray:
         """Decoded BGR image (H, W, 3) of one camera."""

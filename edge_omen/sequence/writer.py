@@ -25,7 +25,7 @@ from mcap.writer import CompressionType, Writer
 from .. import __version__, durable
 from ..errors import BadInput, OutputError
 from . import format as fmt
-from .records import Box3D, CameraCalibration, CanFrame, Pose, SequenceMeta
+from .records import Box3D, CameraCalibration, CanFrame, LaneMap, Pose, SequenceMeta
 from .write_behind import WriteBehindFile
 
 HAND_OFFS_PER_FLUSH = 2  # chunks handed to disk (each fsynced) per flush interval: see the module docstring
@@ -118,6 +118,11 @@ class SequenceWriter:
     def write_pose(self, t_ns: int, pose: Pose) -> None:
         """Ego pose: base_link in map."""
         self._add("/tf", t_ns, fmt.encode_transforms(t_ns, [(fmt.MAP_FRAME, fmt.EGO_FRAME, pose)]))
+
+    def write_map(self, t_ns: int, lane_map: LaneMap) -> None:
+        """The map from `t_ns` on: once at the start, again only if it changes (a reader keeps the latest)."""
+        self._add("/map", t_ns, fmt.encode_lane_map(t_ns, lane_map))
+        self._add("/map/scene", t_ns, fmt.encode_map_scene(t_ns, lane_map))
 
     def write_can(self, frame: CanFrame) -> None:
         self._add("/can", frame.timestamp_ns, fmt.encode_can(frame))

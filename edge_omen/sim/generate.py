@@ -32,6 +32,7 @@ from .ego import CENTRE_AHEAD_M, EgoState
 from .fingerprint import world_fingerprint
 from .render import Frame, Renderer
 from .rig import Preset
+from .roads import lane_map
 from .scene import SceneOptions, sample_world
 from .vehicle_can import VehicleCan
 from .world import WorldState
@@ -133,6 +134,7 @@ def generate_sequence(path: str | os.PathLike[str], spec: DatasetSpec, index: in
         now_ns = t0
         prev = world.ego.snapshot(world.t)
         w.write_pose(now_ns, _pose(prev))
+        w.write_map(now_ns, lane_map(world.scene.roadmap))
         for k in range(keyframes):
             if k:
                 for _ in range(ticks_per_kf):

@@ -11,8 +11,10 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+import cv2
 import numpy as np
 
+from ..sequence.records import Lane, LaneKind, LaneMap
 from .paths import Path, arc, bezier, join, line
 
 Layout = Literal["straight", "curve", "intersection"]
@@ -25,6 +27,7 @@ STOP_LINE_GAP_M = 0.8  # between the stop line and the crosswalk
 JUNCTION_NO_PARKING_M = 14.0  # beyond the crosswalk
 LANE_CHANGE_CLEAR_M = 25.0  # no lane changes this close to a stop line or just after the junction
 STRAIGHT_KAPPA = 1.0 / 250.0  # slots and bus stops only where the road is about straight
+MAP_TOLERANCE_M = 0.05  # how far a recorded map line may stray from the world's own path
 
 
 @dataclass(frozen=True)
@@ -289,3 +292,15 @@ def _turns(roads: tuple[Road, Road], L: float) -> list[Route]:
             windows = ((exit_start + LANE_CHANGE_CLEAR_M, path.length - 20.0),)
             out.append(Route(path, r, i, turn, stop, r, windows, _change_targets(exit_road, j), _kerb_d(exit_road, j)))
     return out
+
+
+def lane_map(roadmap: RoadMap) -> LaneMap:
+    """The layout as an HD map would give it: every route's centre line in its driving direction, then
+    every walkway's, each simplified to within MAP_TOLERANCE_M (a straight lane becomes two points)."""
+    lines: list[tuple[LaneKind, Path]] = [("lane", r.path) for r in roadmap.routes]
+    lines += [(w.kind, w.path) for w in roadmap.walkways]
+    lanes = []
+    for i, (kind, path) in enumerate(lines, start=1):
+        xy = cv2.approxPolyDP(path.xy.astype(np.float32)[:, None, :], MAP_TOLERANCE_M, closed=False)[:, 0]
+        lanes.append(Lane(i, kind, tuple((float(x), float(y)) for x, y in xy)))
+    return LaneMap(tuple(lanes))

@@ -183,3 +183,53 @@ def test_writer_summary_equals_what_a_reader_finds(tmp_path):
         w.write_keyframe(t, {c.name: t for c in cams}, boxes=[Box3D(1, "car", (1, 2, 0.5), (4, 2, 1.5), 0.0)] * i)
     w.close()
     assert w.summary() == _describe(path)
+
+
+def test_a_map_is_read_back_to_the_centimetre_with_every_keyframe_and_views_as_lines(tmp_path):
+    from edge_omen.sequence.records import Lane, LaneMap
+
+    cams = sample_cameras(32, 24)
+    meta = SequenceMeta(sequence_id="map", source="drive", cameras=tuple(c.name for c in cams))
+    first = LaneMap((Lane(1, "lane", ((0.0, 0.0), (50.123456, 1.0), (90.0, 8.5))),
+                     Lane(2, "crosswalk", ((10.0, -6.0), (10.0, 6.0)))))
+    second = LaneMap((Lane(7, "pavement", ((-1.0, 3.0), (4.0, 3.0))),))
+    jpg = cv2.imencode(".jpg", np.zeros((24, 32, 3), np.uint8))[1].tobytes()
+    with SequenceWriter(tmp_path / "map.mcap", meta, cams) as w:
+        w.write_map(0, first)
+        for i, t in enumerate((10, 20, 30)):
+            if i == 2:
+                w.write_map(25, second)
+            for c in cams:
+                w.write_image(c.name, t, jpg)
+            w.write_pose(t, Pose.from_xy_yaw(float(i), 0.0, 0.0))
+            w.write_keyframe(t, {c.name: t for c in cams})
+    kfs = list(SequenceReader(tmp_path / "map.mcap").keyframes())
+    assert [len(k.lane_map.lanes) for k in kfs] == [2, 2, 1]  # the latest map at or before each keyframe
+    got = kfs[0].lane_map.lanes[0]
+    assert (got.lane_id, got.kind) == (1, "lane") and got.points[1] == (50.12, 1.0)
+    assert kfs[2].lane_map.lanes[0].kind == "pavement"
+    # in the ego frame of the second keyframe (1 m ahead along x), the lane starts 1 m behind
+    assert np.allclose(kfs[1].lane_map.in_ego_frame(kfs[1].ego_pose)[0][0], (-1.0, 0.0))
+    with open(tmp_path / "map.mcap", "rb") as f:
+        scenes = [PbSceneUpdate.FromString(m.data) for _, ch, m in make_reader(f).iter_messages()
+                  if ch.topic == "/map/scene"]
+    assert [[len(line.points) for line in s.entities[0].lines] for s in scenes] == [[3, 2], [2]]
+    assert scenes[0].entities[0].frame_id == "map"
+
+
+def test_without_a_map_keyframes_have_none(tmp_path):
+    kfs = list(SequenceReader(write_sample_sequence(tmp_path / "s.mcap", keyframes=3)).keyframes(with_images=False))
+    assert len(kfs) == 3 and all(k.lane_map is None for k in kfs)
+
+
+@pytest.mark.parametrize("lanes, problem", [
+    ('[{"id":1,"kind":"road","points":[[0,0],[1,1]]}]', "kind 'road'"),
+    ('[{"id":1,"kind":"lane","points":[[0,0]]}]', "at least two points"),
+    ('[{"id":1,"kind":"lane","points":[[0,0],[1]]}]', "malformed edge_omen.LaneMap"),
+    ('[{"kind":"lane","points":[[0,0],[1,1]]}]', "'id'"),
+    ('[{"id":1,"kind":"lane","points":[[0,0],[NaN,1]]}]', "non-finite"),
+])
+def test_a_malformed_map_message_is_named(lanes, problem):
+    with pytest.raises(BadInput, match="malformed edge_omen.LaneMap") as e:
+        fmt.decode_lane_map(('{"timestamp_ns":0,"frame_id":"map","lanes":%s}' % lanes).encode())
+    assert problem in str(e.value)
