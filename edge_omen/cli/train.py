@@ -97,6 +97,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="the motion head samples image features at this many points of each mode's path (0: off; "
                         "with --init the part is added with its output at 0, so stage 3 can train it alone; "
                         "default: the --init model's, else off)")
+    p.add_argument("--map-context", type=number(int, least=0), metavar="POINTS",
+                   help="the motion head reads the sequences' recorded map (/map) at this many points of each mode's "
+                        "path (0: off; added as --mode-context is; default: the --init model's, else off)")
     p.add_argument("--log", type=Path, metavar="FILE", help="also append the JSON-line records to FILE")
     p.add_argument("--log-every", type=count, default=DEFAULTS.log_every, metavar="STEPS", help="steps between step records")
     add_json_flag(p)
@@ -143,7 +146,7 @@ def command_line(args: argparse.Namespace) -> list[str]:
     cmd = ["edge-omen", "train", "--data", *map(str, args.data), "--classes", ",".join(args.classes), "--out", str(args.out)]
     for flag in ("init", "stage", "stage0_epochs", "stage0_share", "epochs", "lr", "batch_size", "clip_length",
                  "max_minutes", "max_steps", "clock", "snapshot_every", "model_preset", "model_config", "image_size", "seed", "threads", "cache_mb", "micro_batch_size",
-                 "memory_budget_mb", "checkpoint_every", "assign_k", "nms_radius", "mode_context"):
+                 "memory_budget_mb", "checkpoint_every", "assign_k", "nms_radius", "mode_context", "map_context"):
         value = getattr(args, flag)
         if value is not None:
             cmd += [f"--{flag.replace('_', '-')}", "auto" if flag == "threads" and value == 0 else str(value)]
@@ -213,7 +216,8 @@ def _train(args: argparse.Namespace, classes: list[str], stages: list[int], cfg:
                        model=model_config_from_args(args), init=args.init, cache_mb=args.cache_mb,
                        snapshot_dir=args.out.with_name(args.out.name + ".snapshots") if args.snapshot_every else None,
                        half=args.half, nms_radius_m=args.nms_radius,
-                       mode_context_points=args.mode_context, command=command_line(args))
+                       mode_context_points=args.mode_context, map_context_points=args.map_context,
+                       command=command_line(args))
     if args.plan_memory:
         return _plan_memory(req, log, args, dist)
     stop = threading.Event()

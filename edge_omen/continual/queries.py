@@ -64,7 +64,7 @@ def sequence_queries(model: SparseDrive, index: SequenceIndex, with_features: bo
     for pos, kf in enumerate(SequenceReader(index.path).keyframes(with_gt=False)):
         if pos >= len(index) or index.timestamps_ns[pos] != kf.timestamp_ns:
             raise BadInput(f"{index.path}: keyframe {kf.index} does not match the sequence's label index")
-        frame = frame_input(kf, cams, model.image_hw, str(index.path))
+        frame = frame_input(kf, cams, model.image_hw, str(index.path), model.map_range_m)
         out, state = model(frame, state)
         targets = frame_targets(index, pos, model.classes, steps, max_range)
         keep = targets.weights > 0

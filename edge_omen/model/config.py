@@ -48,6 +48,7 @@ class ModelConfig:
     motion_layers: int = 2  # blocks of (history attention, agent-agent attention, FFN)
     motion_interaction_agents: int = 32  # every agent attends to the top-M agents by score
     mode_context_points: int = 0  # image features sampled at this many points of each mode's path (0: off)
+    map_context_points: int = 0  # the recorded map read at this many points of each mode's path (0: off)
     # --- training-only ---------------------------------------------------------------------------------
     dense_aux: bool = True  # the dense heatmap + depth head on the image features (auxiliary.py)
     # --- inference ---------------------------------------------------------------------------------
@@ -118,9 +119,9 @@ class ModelConfig:
             raise BadInput("num_decoder_layers must be at least 2 (one single-frame + one temporal)")
         if not self.nms_radius_m >= 0:
             raise BadInput(f"nms_radius_m must be at least 0, got {self.nms_radius_m}")
-        if not 0 <= self.mode_context_points <= self.future_steps:
-            raise BadInput(f"mode_context_points must be in [0, future_steps={self.future_steps}], "
-                           f"got {self.mode_context_points}")
+        for name in ("mode_context_points", "map_context_points"):
+            if not 0 <= getattr(self, name) <= self.future_steps:
+                raise BadInput(f"{name} must be in [0, future_steps={self.future_steps}], got {getattr(self, name)}")
         if max(self.fpn_levels) >= len(self.encoder_channels):
             raise BadInput(f"fpn_levels {self.fpn_levels} refer to missing encoder stages")
 

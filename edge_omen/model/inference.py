@@ -104,7 +104,7 @@ class Tracker:
 
     @torch.no_grad()
     def step(self, kf: Keyframe, where: str = "") -> tuple[list[Prediction], FrameOutput]:
-        frame = frame_input(kf, self.cameras, self.model.image_hw, where)
+        frame = frame_input(kf, self.cameras, self.model.image_hw, where, self.model.map_range_m)
         out, self.state = self.model(frame, self.state)
         return decode(out, self.model.classes, 0, self.min_score, self.max_detections, self.nms_radius_m), out
 

@@ -1,6 +1,6 @@
 """Keyframe -> model input: decode each camera's JPEG (OpenCV), resize to the model's input size, and scale
-the camera's ego->image matrix (lidar2img) to match. Shared by training and inference so both see the
-same pixels.
+the camera's ego->image matrix (lidar2img) to match; the keyframe's map as points (map_input.py). Shared
+by training and inference so both see the same pixels.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import torch
 
 from ..errors import BadInput
 from ..sequence.records import Keyframe
+from .map_input import map_points, pad_points, points_in_ego
 from .sparse_drive import FrameInput
 
 
@@ -46,12 +47,18 @@ def keyframe_arrays(kf: Keyframe, cameras: tuple[str, ...], size_hw: tuple[int, 
     return np.stack(images), np.stack(mats).astype(np.float32)
 
 
-def frame_input(kf: Keyframe, cameras: tuple[str, ...], size_hw: tuple[int, int], where: str = "") -> FrameInput:
-    """One keyframe as a batch of one."""
+def frame_input(kf: Keyframe, cameras: tuple[str, ...], size_hw: tuple[int, int], where: str = "",
+                map_range_m: float | None = None) -> FrameInput:
+    """One keyframe as a batch of one; with map_range_m (for a model that reads the map), its map's points
+    within that range."""
     images, lidar2img = keyframe_arrays(kf, cameras, size_hw, where)
-    return FrameInput(
+    frame = FrameInput(
         images=torch.from_numpy(images)[None],
         lidar2img=torch.from_numpy(lidar2img)[None],
         timestamp=torch.tensor([kf.timestamp_ns / 1e9], dtype=torch.float64),
         ego_pose=torch.from_numpy(kf.ego_pose.matrix())[None].double(),
     )
+    if map_range_m is not None and kf.lane_map is not None:
+        pts, valid = pad_points([points_in_ego(map_points(kf.lane_map), kf.ego_pose.matrix(), map_range_m)])
+        frame.map_points, frame.map_valid = torch.from_numpy(pts), torch.from_numpy(valid)
+    return frame

@@ -10,7 +10,8 @@ For every detector instance (slot) of the current frame:
   3. mode expansion: the agent's class picks K motion anchors (agent frame, per class, k-means), rotated by
      the detected yaw into the ego frame; the sine embedding of each anchor's end point is the mode query,
      added to the motion query -> (B, N, K, D); with `mode_context_points`, plus the image features along
-     each anchor's path (mode_context.py: our addition, SparseDrive attends to map instances instead).
+     each anchor's path (mode_context.py: our addition, SparseDrive attends to map instances instead);
+     with `map_context_points`, plus where the recorded map's lanes are along it (map_context.py).
   4. per mode: one logit, and T x 2 step offsets (ego frame) whose cumulative sum is added to the rotated
      anchor (our choice: residual to the anchor, so modes specialise from the first step) -> positions
      relative to the agent's centre. Absolute positions = box centre + these.
@@ -27,6 +28,7 @@ import torch.nn as nn
 from .box import COS_YAW, SIN_YAW
 from .config import ModelConfig
 from .decoder import FFN, mlp
+from .map_context import MapContext
 from .mode_context import ModeContext
 
 
@@ -90,6 +92,7 @@ class MotionHead(nn.Module):
         self.blocks = nn.ModuleList(MotionBlock(cfg) for _ in range(cfg.motion_layers))
         self.mode_encoder = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d))
         self.context = ModeContext(cfg) if cfg.mode_context_points else None
+        self.map_context = MapContext(cfg) if cfg.map_context_points else None
         self.cls = mlp(d, 1)
         self.reg = mlp(d, t * 2)
         nn.init.zeros_(self.reg[-1].weight)  # start at the anchors
@@ -98,11 +101,13 @@ class MotionHead(nn.Module):
     def forward(self, feature: torch.Tensor, embed: torch.Tensor, box: torch.Tensor, score: torch.Tensor,
                 cls: torch.Tensor, hist_feature: torch.Tensor, hist_embed: torch.Tensor, hist_valid: torch.Tensor,
                 strips: list[torch.Tensor] | None = None, lidar2img: torch.Tensor | None = None,
-                image_hw: tuple[int, int] = (0, 0)) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                image_hw: tuple[int, int] = (0, 0), map_points: torch.Tensor | None = None,
+                map_valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """-> mode logits (B, N, K), positions relative to the box centre (B, N, K, T, 2), motion query (B, N, D).
 
         feature/embed (B, N, D): final detector features and anchor embeddings; box (B, N, 11) the final
-        boxes; score (B, N) detection scores; cls (B, N, C) class logits; hist_* from the instance bank.
+        boxes; score (B, N) detection scores; cls (B, N, C) class logits; hist_* from the instance bank;
+        map_points (B, Q, 5) / map_valid (B, Q): the map in the ego frame (map_input.py), None without one.
         """
         b, n, d = feature.shape
         k, t = self.cfg.num_modes, self.cfg.future_steps
@@ -122,6 +127,8 @@ class MotionHead(nn.Module):
             if strips is None or lidar2img is None:
                 raise ValueError("this motion head samples image features along its modes: pass strips and lidar2img")
             query = query + self.context(anchors, box, strips, lidar2img, image_hw)
+        if self.map_context is not None:
+            query = query + self.map_context(anchors, box, sin, cos, map_points, map_valid)
         logits = self.cls(query).squeeze(-1)  # (B, N, K)
         steps = self.reg(query).reshape(b, n, k, t, 2)  # (B, N, K, T, 2)
         positions = anchors + steps.cumsum(dim=3)

@@ -28,6 +28,7 @@ from .config import ModelConfig
 from .decoder import CNS, PRIOR_LOGIT, DecoderLayer
 from .encoder import ImageEncoder
 from .instance_bank import BankState, InstanceBank
+from .map_context import MapContext
 from .mode_context import ModeContext
 from .motion import MotionHead
 
@@ -43,10 +44,14 @@ class FrameInput:
     lidar2img: torch.Tensor  # (B, N_cam, 4, 4) float32: ego point -> (u*d, v*d, d, 1) in input pixels
     timestamp: torch.Tensor  # (B,) float64 seconds
     ego_pose: torch.Tensor  # (B, 4, 4) float64: base_link in map
+    map_points: torch.Tensor | None = None  # (B, Q, 5) float32 ego frame (map_input.py); None: no map
+    map_valid: torch.Tensor | None = None  # (B, Q) bool
 
     def select(self, rows: torch.Tensor | list[int]) -> FrameInput:
         """Some batch elements only (a micro-batch)."""
-        return FrameInput(self.images[rows], self.lidar2img[rows], self.timestamp[rows], self.ego_pose[rows])
+        has_map = self.map_points is not None and self.map_valid is not None
+        return FrameInput(self.images[rows], self.lidar2img[rows], self.timestamp[rows], self.ego_pose[rows],
+                          self.map_points[rows] if has_map else None, self.map_valid[rows] if has_map else None)
 
 
 @dataclass
@@ -95,6 +100,11 @@ class SparseDrive(nn.Module):
     @property
     def image_hw(self) -> tuple[int, int]:
         return self.cfg.image_height, self.cfg.image_width
+
+    @property
+    def map_range_m(self) -> float | None:
+        """How far around the ego this model reads the map (None: it reads none)."""
+        return self.cfg.max_range_m if self.cfg.map_context_points else None
 
     def forward(self, frame: FrameInput, state: BankState | None = None, with_motion: bool = True,
                 denoising: Denoising | None = None, dense: bool = False) -> tuple[FrameOutput, BankState]:
@@ -148,20 +158,23 @@ class SparseDrive(nn.Module):
             hist_embed = self.anchor_encoder(hist_anchor)  # (B, N, H, D)
             out.mode_logits, out.trajectories, out.motion_query = self.motion(
                 feature, anchor_embed, final_box, score, clss[-1], hist_feature, hist_embed, hist_valid,
-                strips, lidar2img, self.image_hw)
+                strips, lidar2img, self.image_hw, frame.map_points, frame.map_valid)
         new_state, out.track_id = self.bank.cache(feature, final_box, score, state, carried, history,
                                                   frame.timestamp, frame.ego_pose)
         return out, new_state
 
-    def set_mode_context(self, points: int) -> None:
-        """Give the motion head image features at `points` points of each mode's path (0: take them away).
-        A new part's output starts at 0, so the model forecasts exactly as before until it is trained."""
-        if points == self.cfg.mode_context_points:
-            return
-        cfg = replace(self.cfg, mode_context_points=points)
+    def set_motion_context(self, *, mode_points: int | None = None, map_points: int | None = None) -> None:
+        """Give the motion head image features (mode_context.py) or the recorded map (map_context.py) at this
+        many points of each mode's path (0: take it away; None: leave it). A new part's output starts at 0,
+        so the model forecasts exactly as before until it is trained."""
+        cfg = replace(self.cfg, mode_context_points=self.cfg.mode_context_points if mode_points is None else mode_points,
+                      map_context_points=self.cfg.map_context_points if map_points is None else map_points)
         cfg.validate()
+        if cfg.mode_context_points != self.cfg.mode_context_points:
+            self.motion.context = ModeContext(cfg) if cfg.mode_context_points else None
+        if cfg.map_context_points != self.cfg.map_context_points:
+            self.motion.map_context = MapContext(cfg) if cfg.map_context_points else None
         self.cfg = self.motion.cfg = cfg
-        self.motion.context = ModeContext(cfg) if points else None
 
     # --- class-incremental surgery -----------------------------------------------------------------
 

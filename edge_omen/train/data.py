@@ -8,6 +8,8 @@
   i+1..i+T (same label source), moved from their ego frames into keyframe i's with the recorded poses,
   relative to the label's centre. A step is invalid (masked) where the track is absent, the keyframe is
   missing or the sequence has ended.
+* The map, where a sequence has one (`/map`): resampled once into the index, moved into each keyframe's
+  ego frame for its clip (map_input.py); a model that does not read it ignores it.
 * Streaming with a bounded cache: per sequence, only a light index (timestamps, poses, labels) is built
   (one pass without images, kept in a small LRU); decoded, resized images live in an LRU bounded in bytes,
   filled by reading a sequence front to back from the first keyframe a clip needs. Memory does not grow
@@ -20,7 +22,7 @@ import logging
 import math
 import os
 from collections import OrderedDict
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, NamedTuple, Sequence
 
@@ -30,6 +32,7 @@ import torch
 from ..errors import BadInput
 from ..model.box import encode_boxes
 from ..model.inputs import keyframe_arrays
+from ..model.map_input import map_points, pad_points, points_in_ego
 from ..model.losses import Targets
 from ..model.sparse_drive import FrameInput
 from ..sequence.reader import SequenceReader
@@ -82,6 +85,7 @@ class SequenceIndex:
     timestamps_s: np.ndarray  # (n,) float64
     poses: np.ndarray  # (n, 4, 4) base_link in map
     labels: list[list[_Label]]  # per keyframe, already merged and restricted to the classes
+    maps: list[np.ndarray | None] = field(default_factory=list)  # per keyframe: its map's points (map frame)
 
     def __len__(self) -> int:
         return len(self.timestamps_s)
@@ -95,11 +99,16 @@ def build_index(path: Path, classes: Sequence[str], label_source: LabelSource | 
     extra = label_source(path, reader.meta) if label_source else None
     wanted = set(classes)
     kf_index, times, poses, labels = [], [], [], []
+    maps: list[np.ndarray | None] = []
+    resampled: dict[int, np.ndarray] = {}  # id of a LaneMap -> its points: keyframes share one map object
     invalid: list[str] = []  # labels with a non-finite number or a non-positive size: never trained on
     for kf in reader.keyframes(with_images=False, with_gt=False):
         kf_index.append(kf.index)
         times.append(kf.timestamp_ns)
         poses.append(kf.ego_pose.matrix())
+        if kf.lane_map is not None and id(kf.lane_map) not in resampled:
+            resampled[id(kf.lane_map)] = map_points(kf.lane_map)
+        maps.append(None if kf.lane_map is None else resampled[id(kf.lane_map)])
         frame = [_Label(ANNOTATION, b, None, None) for b in (kf.boxes or ())
                  if not (extra and b.label in extra.replace_classes)]
         for item in (extra.keyframes.get(kf.timestamp_ns) or ()) if extra else ():
@@ -120,7 +129,8 @@ def build_index(path: Path, classes: Sequence[str], label_source: LabelSource | 
     reader.warn_if_torn(len(times))
     if invalid:
         log.warning("event=invalid_labels_dropped path=%s count=%d first=%r", path, len(invalid), invalid[0])
-    return SequenceIndex(path, reader.meta, kf_index, times, np.asarray(times, np.float64) / 1e9, np.stack(poses), labels)
+    return SequenceIndex(path, reader.meta, kf_index, times, np.asarray(times, np.float64) / 1e9, np.stack(poses), labels,
+                         maps)
 
 
 def _as_label(item: Any, where: str) -> _Label:
@@ -195,6 +205,7 @@ class Clip:
     timestamps_s: np.ndarray  # (L,) float64
     poses: np.ndarray  # (L, 4, 4) float64
     targets: list[Targets]  # (L)
+    map_points: list[np.ndarray | None] = field(default_factory=list)  # (L) each (q, 5) ego frame, or None
 
 
 class _LRU:
@@ -302,6 +313,8 @@ class ClipDataset:
             timestamps_s=index.timestamps_s[start:start + n].copy(),
             poses=index.poses[start:start + n].copy(),
             targets=[self.targets(k, i) for i in range(start, start + n)],
+            map_points=[None if index.maps[i] is None else points_in_ego(index.maps[i], index.poses[i], self.max_range)
+                        for i in range(start, start + n)],
         )
 
     def _read_images(self, k: int, start: int) -> None:
@@ -358,4 +371,8 @@ def collate(clips: list[Clip], f: int) -> tuple[FrameInput, list[Targets]]:
         timestamp=torch.tensor([c.timestamps_s[f] for c in clips], dtype=torch.float64),
         ego_pose=torch.from_numpy(np.stack([c.poses[f] for c in clips])).double(),
     )
+    per_clip = [c.map_points[f] if c.map_points else None for c in clips]
+    if any(p is not None for p in per_clip):
+        pts, valid = pad_points(per_clip)
+        frame.map_points, frame.map_valid = torch.from_numpy(pts), torch.from_numpy(valid)
     return frame, [c.targets[f] for c in clips]

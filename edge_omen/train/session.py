@@ -44,6 +44,7 @@ class TrainRequest:
     half: bool = False  # store float16 weights (shipping)
     nms_radius_m: float | None = None  # decode-time NMS stored in the checkpoint's config (None: keep)
     mode_context_points: int | None = None  # the motion head's scene context (None: keep the model's)
+    map_context_points: int | None = None  # the motion head's reading of the recorded map (None: keep the model's)
     command: list[str] = field(default_factory=list)  # recorded in the checkpoint
 
 
@@ -91,8 +92,7 @@ def _prepare(req: TrainRequest, log: Log) -> tuple[SparseDrive, ClipDataset, Che
                                                 f"the data is sim {dataset.sim_version}"})
     if req.nms_radius_m is not None:  # decode-only: no weight depends on it
         model.cfg = replace(model.cfg, nms_radius_m=req.nms_radius_m)
-    if req.mode_context_points is not None:
-        model.set_mode_context(req.mode_context_points)
+    model.set_motion_context(mode_points=req.mode_context_points, map_points=req.map_context_points)
     return model, dataset, init_meta
 
 
