@@ -21,6 +21,7 @@ from ..errors import BadInput, DiskError, OutputError, UnsupportedVersion
 
 PIN_REASONS = ("replay", "pack", "validation", "job", "operator")
 FINISHED_JOB_STATES = ("done", "failed", "cancelled")  # a job in one of them never runs again
+_EVICTABLE = "state = 'complete' AND NOT EXISTS (SELECT 1 FROM pins p WHERE p.sequence_id = sequences.id)"
 OWNER_HINT = ("run as the user that owns the store (the daemon's: `sudo -u edge-omen edge-omen ...`), or fix the "
               "owner and mode of the store's folder and its catalog files")
 RECOVER_HINT = ("`edge-omen store recover` moves it to quarantine/ and rebuilds the catalog from the files, "
@@ -302,8 +303,11 @@ class Catalog:
 
     def eviction_candidates(self, limit: int) -> list[SequenceRow]:
         """Oldest complete, unpinned sequences first (walks the start_ns index, no directory scan)."""
-        return self.sequences("state = 'complete' AND NOT EXISTS (SELECT 1 FROM pins p WHERE p.sequence_id = "
-                              "sequences.id)", limit=limit)
+        return self.sequences(_EVICTABLE, limit=limit)
+
+    def evictable_bytes(self) -> int:
+        """What evicting every candidate would free."""
+        return int(self.db.execute(f"SELECT COALESCE(SUM(bytes), 0) FROM sequences WHERE {_EVICTABLE}").fetchone()[0])
 
     def total_bytes(self) -> int:
         return int(self.db.execute("SELECT COALESCE(SUM(bytes), 0) FROM sequences WHERE state != 'deleting'"

@@ -2,7 +2,10 @@
 
 Eviction starts when the store holds more than its quota, or the filesystem has less free space than
 the low watermark; it deletes the oldest complete, unpinned sequences (from the catalog's index) until
-the store is within its quota and, if free space was low, until the high watermark is free again.
+the store is within its quota and, if free space was low, until the high watermark is free again. When
+evicting everything it may would still not free the high watermark (something else filled the disk), it
+frees only what the low one needs and keeps the rest: the newest drives stay, the oldest go one by one as
+new ones come, instead of all of them for a mark that cannot be had back.
 Pinned and open sequences are never evicted: if they alone break a bound, an alarm is raised instead.
 Files set aside in quarantine/ (unreadable recordings, a damaged catalog) count toward the quota and go
 first, oldest first: an unreadable file is worth less than any drive. On a disk that something else
@@ -45,14 +48,19 @@ def enforce(store: Store) -> EvictionReport:
     free = free_bytes(store.statvfs, store.root)
     report = EvictionReport(used_before=used, free_before=free)
     low_space = store.free_low_bytes > 0 and free < store.free_low_bytes
+    want_free = store.free_high_bytes
     if low_space:  # the catalog's WAL first: its space costs no drive
         store.catalog.give_back_wal()
         free = free_bytes(store.statvfs, store.root)
         low_space = free < store.free_low_bytes
+    if low_space and free + store.catalog.evictable_bytes() + sum(n for _, _, n in aside) < want_free:
+        want_free = store.free_low_bytes
+        log.warning("event=retention_low_mark_only free=%d high=%d (the disk is full of other data: evicting "
+                    "only what the low watermark needs)", free, store.free_high_bytes)
 
     def satisfied() -> bool:
         over_quota = used - report.freed_bytes > store.quota_bytes
-        short = low_space and free + report.freed_bytes < store.free_high_bytes
+        short = low_space and free + report.freed_bytes < want_free
         return not over_quota and not short
 
     def evict() -> None:

@@ -2,7 +2,7 @@ import pytest
 
 from edge_omen.errors import DiskError
 from edge_omen.store.retention import enforce
-from edge_omen.store.store import Store
+from edge_omen.store.store import Store, free_bytes
 
 from store_helpers import FakeDisk, assert_consistent, record
 
@@ -135,3 +135,29 @@ def test_an_eviction_that_meets_a_full_disk_spends_the_reserve_and_goes_on(tmp_p
     with pytest.raises(DiskError):
         enforce(s)
     assert sorted(r.id for r in s.catalog.sequences()) == ["seq-02", "seq-03"]
+
+
+def test_a_disk_full_of_other_data_keeps_the_newest_drives_above_the_low_mark(tmp_path, caplog):
+    """The high mark cannot be had back (pins and other data hold the disk): evicting every unpinned
+    drive for it would leave none, so retention frees only what the low mark needs, oldest first."""
+    s = _store(tmp_path, 10, quota_bytes=10**9)
+    size = s.get("seq-00").bytes
+    for i in range(7):
+        s.pin(f"seq-{i:02d}", "replay", "b1", mirrored=False)
+    disk = FakeDisk(s.root, capacity=s.catalog.total_bytes() + 100 * size)
+    s.statvfs = disk
+    s.free_low_bytes, s.free_high_bytes = 2 * size, 5 * size
+    disk.other = 100 * size - int(1.5 * size)  # 1.5 free; the three unpinned would make 4.5, short of 5
+    report = enforce(s)
+    assert report.evicted == ["seq-07"] and report.alarm is None
+    assert 2 * size <= free_bytes(disk, s.root) < 5 * size
+    assert "event=retention_low_mark_only" in caplog.text
+    record(s, "seq-10", 10, keyframes=2)  # the next drive takes the room: the oldest unpinned one goes
+    assert enforce(s).evicted == ["seq-08"]
+    assert [r.id for r in s.catalog.eviction_candidates(10)] == ["seq-09", "seq-10"]
+    for i in range(3):  # with more to evict the high mark can be had back, and hysteresis holds again
+        s.unpin(f"seq-{i:02d}", mirrored=False)
+    disk.other += free_bytes(disk, s.root) - int(1.5 * size)
+    assert enforce(s).evicted == ["seq-00", "seq-01", "seq-02", "seq-09"]
+    assert free_bytes(disk, s.root) >= 5 * size
+    assert_consistent(s)
