@@ -53,10 +53,16 @@ def enforce(store: Store) -> EvictionReport:
         store.catalog.give_back_wal()
         free = free_bytes(store.statvfs, store.root)
         low_space = free < store.free_low_bytes
-    if low_space and free + store.catalog.evictable_bytes() + sum(n for _, _, n in aside) < want_free:
-        want_free = store.free_low_bytes
-        log.warning("event=retention_low_mark_only free=%d high=%d (the disk is full of other data: evicting "
-                    "only what the low watermark needs)", free, store.free_high_bytes)
+    if low_space:
+        low_only = free + store.catalog.evictable_bytes() + sum(n for _, _, n in aside) < want_free
+        if low_only != store.low_mark_only:  # said when it starts and when it ends, not at every pass
+            store.low_mark_only = low_only
+            log.log(logging.WARNING if low_only else logging.INFO,
+                    "event=retention_low_mark_only on=%s free=%d high=%d (%s)", str(low_only).lower(), free,
+                    store.free_high_bytes, "other data fills the disk: evicting only what the low watermark "
+                    "needs" if low_only else "the high watermark is within reach again")
+        if low_only:
+            want_free = store.free_low_bytes
 
     def satisfied() -> bool:
         over_quota = used - report.freed_bytes > store.quota_bytes

@@ -96,6 +96,7 @@ class Store:
         self.free_low_bytes = free_low_bytes
         self.free_high_bytes = max(free_high_bytes, free_low_bytes)
         self.reserve_bytes = reserve_bytes  # kept by retention (reserve.py)
+        self.low_mark_only = False  # retention's last low-space pass could free only the low watermark
         self.statvfs = statvfs
         self.clock = clock
         self.catalog_moved_aside: dict[str, str] | None = None  # {"file", "reason"} when rebuilt

@@ -140,6 +140,7 @@ def test_an_eviction_that_meets_a_full_disk_spends_the_reserve_and_goes_on(tmp_p
 def test_a_disk_full_of_other_data_keeps_the_newest_drives_above_the_low_mark(tmp_path, caplog):
     """The high mark cannot be had back (pins and other data hold the disk): evicting every unpinned
     drive for it would leave none, so retention frees only what the low mark needs, oldest first."""
+    caplog.set_level("INFO", "edge_omen.store")
     s = _store(tmp_path, 10, quota_bytes=10**9)
     size = s.get("seq-00").bytes
     for i in range(7):
@@ -151,13 +152,16 @@ def test_a_disk_full_of_other_data_keeps_the_newest_drives_above_the_low_mark(tm
     report = enforce(s)
     assert report.evicted == ["seq-07"] and report.alarm is None
     assert 2 * size <= free_bytes(disk, s.root) < 5 * size
-    assert "event=retention_low_mark_only" in caplog.text
+    assert "event=retention_low_mark_only on=true" in caplog.text and s.low_mark_only
+    caplog.clear()
     record(s, "seq-10", 10, keyframes=2)  # the next drive takes the room: the oldest unpinned one goes
     assert enforce(s).evicted == ["seq-08"]
+    assert "retention_low_mark_only" not in caplog.text  # said once, not at every pass
     assert [r.id for r in s.catalog.eviction_candidates(10)] == ["seq-09", "seq-10"]
     for i in range(3):  # with more to evict the high mark can be had back, and hysteresis holds again
         s.unpin(f"seq-{i:02d}", mirrored=False)
     disk.other += free_bytes(disk, s.root) - int(1.5 * size)
     assert enforce(s).evicted == ["seq-00", "seq-01", "seq-02", "seq-09"]
     assert free_bytes(disk, s.root) >= 5 * size
+    assert "event=retention_low_mark_only on=false" in caplog.text and not s.low_mark_only
     assert_consistent(s)
