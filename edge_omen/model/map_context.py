@@ -56,17 +56,17 @@ class MapContext(nn.Module):
             return out
         flat = at.reshape(b, n * k * s, 2)  # (B, M, 2)
         dist = torch.cdist(flat, map_points[..., :2].to(flat.dtype))  # (B, M, Q)
+        sn, cs = sin[:, :, None, None], cos[:, :, None, None]  # into the agent's frame: rotate by -heading
+        local = lambda v: torch.stack([cs * v[..., 0] + sn * v[..., 1], -sn * v[..., 0] + cs * v[..., 1]], -1)  # noqa: E731
         for kind in range(KINDS):
             usable = map_valid & ((map_points[..., 4] > 0.5) == bool(kind))  # (B, Q)
-            d = dist.masked_fill(~usable[:, None, :], float("inf"))
-            near, idx = d.min(dim=-1)  # (B, M)
+            penalty = torch.zeros(usable.shape, dtype=dist.dtype).masked_fill_(~usable, float("inf"))
+            near, idx = (dist + penalty[:, None, :]).min(dim=-1)  # (B, M): one pass, not a masked copy
             hit = map_points.gather(1, idx[..., None].expand(-1, -1, 5)).to(flat.dtype)  # (B, M, 5)
-            present = near <= REACH_M  # (B, M)
+            present = (near <= REACH_M).view(b, n, k, s, 1)
             offset = (hit[..., :2] - flat).view(b, n, k, s, 2)
             tangent = hit[..., 2:4].view(b, n, k, s, 2)
-            sn, cs = sin[:, :, None, None], cos[:, :, None, None]  # into the agent's frame: rotate by -heading
-            local = lambda v: torch.stack([cs * v[..., 0] + sn * v[..., 1], -sn * v[..., 0] + cs * v[..., 1]], -1)  # noqa: E731
-            feat = torch.cat([local(offset) / REACH_M, local(tangent), (near.view(b, n, k, s, 1) / REACH_M),
-                              present.view(b, n, k, s, 1).to(flat.dtype)], dim=-1)  # (B, N, K, S, 6)
-            out[:, :, :, :, kind] = torch.where(present.view(b, n, k, s, 1), feat, 0.0)  # inf * 0 would be NaN
+            feat = torch.cat([local(offset) / REACH_M, local(tangent), near.view(b, n, k, s, 1) / REACH_M,
+                              present.to(flat.dtype)], dim=-1)  # (B, N, K, S, 6)
+            out[:, :, :, :, kind] = torch.where(present, feat, 0.0)  # inf * 0 would be NaN
         return out
