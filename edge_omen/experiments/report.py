@@ -80,7 +80,8 @@ def render(folders: Sequence[Path], out: Path) -> tuple[str, list[Path]]:
     labels = [e.label for e in exps]
     for folder, exp in zip(folders, exps):
         twin = labels.count(exp.label) > 1  # two runs of one setting (another base model): named by folder
-        section = _section(exp, f"{exp.label} ({Path(folder).name})" if twin else exp.label)
+        label = f"{exp.label} ({Path(folder).name})" if twin else exp.label
+        section = _section(exp, label)
         notes = Path(folder) / NOTES
         if notes.is_file():  # what a person found in these numbers, after the section's heading
             head, _, rest = section.partition("\n")
@@ -92,7 +93,7 @@ def render(folders: Sequence[Path], out: Path) -> tuple[str, list[Path]]:
                 run = Path(folder).name if twin else f"{h['setting']}-{h['size']['name']}-seed{h['seed']}"
                 png = out.with_name(f"{out.stem}-{run}-{method}.png")
                 write_accuracy_matrix(accuracy_matrix(exp, method), png, exp.base.classes,
-                                      f"{TITLES[method]}: mAP_f (%) after each step ({exp.label})")
+                                      f"{TITLES[method]}: mAP_f (%) after each step ({label})")
                 pictures.append(png)
                 parts.append(f"![{TITLES[method]} accuracy matrix]({png.name})\n")
     return "\n".join(parts), pictures

@@ -114,13 +114,20 @@ def test_a_results_folders_notes_open_its_section(tiny_run, tmp_path):
 
 
 
-def test_two_runs_of_one_setting_get_sections_and_pictures_of_their_own(tiny_run, tmp_path):
+def test_two_runs_of_one_setting_get_sections_and_pictures_of_their_own(tiny_run, tmp_path, monkeypatch):
     """A rerun on another base model sits beside the first in one report: same label, so each is
-    named by its folder, and neither's pictures overwrite the other's."""
+    named by its folder, in its heading and its pictures' titles, and neither's pictures overwrite the other's."""
     root, _ = tiny_run
     for name in ("run-a", "run-b"):
         shutil.copytree(root / "results", tmp_path / name)
+    import edge_omen.viz.accuracy_matrix as picture
+
+    titles = []
+    draw = picture.write_accuracy_matrix
+    monkeypatch.setattr(picture, "write_accuracy_matrix", lambda *a: (titles.append(a[-1]), draw(*a))[1])
     text, pictures = rep.render([tmp_path / "run-a", tmp_path / "run-b"], tmp_path / "results.md")
+    assert [t.split("step ", 1)[1] for t in titles] == ["(per-class, size tiny, seed 0 (run-a))"] * 2 + \
+        ["(per-class, size tiny, seed 0 (run-b))"] * 2
     assert "## per-class, size tiny, seed 0 (run-a)\n" in text and "## per-class, size tiny, seed 0 (run-b)\n" in text
     assert [p.name for p in pictures] == ["results-run-a-omen.png", "results-run-a-forgetting.png",
                                           "results-run-b-omen.png", "results-run-b-forgetting.png"]
