@@ -354,6 +354,7 @@ def _pictures(workdir: Path, models: dict[str, Path], test: list[Path]) -> list[
     tracker reports), and the views side by side (`bev.png`)."""
     from .model.checkpoint import load_checkpoint
     from .model.inference import predict_sequence
+    from .sequence.map_points import keyframe_points
     from .viz.bev import draw_bev
 
     seq, pos = _busiest_keyframe(test)
@@ -362,7 +363,8 @@ def _pictures(workdir: Path, models: dict[str, Path], test: list[Path]) -> list[
         for j, (kf, preds) in enumerate(predict_sequence(load_checkpoint(path)[0], seq)):
             if j == pos:  # the tracker has seen the keyframes before
                 break
-        img = draw_bev(kf.boxes or (), preds, title=f"{name}: {seq.stem} keyframe {kf.index}")
+        img = draw_bev(kf.boxes or (), preds, title=f"{name}: {seq.stem} keyframe {kf.index}",
+                       map_points=keyframe_points(kf, 60.0))
         out = workdir / f"bev-{i}.png"
         write_picture(out, img)
         pictures.append(str(out))

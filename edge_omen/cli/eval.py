@@ -116,6 +116,7 @@ def _pictures(out: Path, paths: list[Path], preds: dict[str, Any], classes: list
               min_score: float = 0.3) -> list[str]:
     """Bird's-eye views (edge_omen.viz) of the middle keyframe of the first `limit` sequences: ground truth
     with its future, predictions above `min_score` with their top-3 modes."""
+    from ..sequence.map_points import points_in_ego
     from ..viz.bev import draw_bev
 
     out.mkdir(parents=True, exist_ok=True)
@@ -128,7 +129,9 @@ def _pictures(out: Path, paths: list[Path], preds: dict[str, Any], classes: list
         futures = {int(t.track_id[m]): (t.future[m][t.future_valid[m]].numpy() + np.asarray(boxes[m].center[:2]))
                    for m in range(len(boxes))}
         shown = [p for p in preds.get(index.meta.sequence_id, {}).get(index.timestamps_ns[i], []) if p.score >= min_score]
-        img = draw_bev(boxes, shown, futures, title=f"{index.meta.sequence_id} keyframe {i}: score >= {min_score:g}")
+        lanes = None if index.maps[i] is None else points_in_ego(index.maps[i], index.poses[i], 60.0)
+        img = draw_bev(boxes, shown, futures, title=f"{index.meta.sequence_id} keyframe {i}: score >= {min_score:g}",
+                       map_points=lanes)
         target = out / f"{index.meta.sequence_id}_kf{i:03d}.png"
         write_picture(target, img)
         files.append(str(target))

@@ -1,5 +1,5 @@
 """Keyframe -> model input: decode each camera's JPEG (OpenCV), resize to the model's input size, and scale
-the camera's ego->image matrix (lidar2img) to match; the keyframe's map as points (map_input.py). Shared
+the camera's ego->image matrix (lidar2img) to match; the keyframe's map as points (sequence/map_points.py). Shared
 by training and inference so both see the same pixels.
 """
 
@@ -11,7 +11,7 @@ import torch
 
 from ..errors import BadInput
 from ..sequence.records import Keyframe
-from .map_input import map_points, pad_points, points_in_ego
+from ..sequence.map_points import keyframe_points, pad_points
 from .sparse_drive import FrameInput
 
 
@@ -58,7 +58,8 @@ def frame_input(kf: Keyframe, cameras: tuple[str, ...], size_hw: tuple[int, int]
         timestamp=torch.tensor([kf.timestamp_ns / 1e9], dtype=torch.float64),
         ego_pose=torch.from_numpy(kf.ego_pose.matrix())[None].double(),
     )
-    if map_range_m is not None and kf.lane_map is not None:
-        pts, valid = pad_points([points_in_ego(map_points(kf.lane_map), kf.ego_pose.matrix(), map_range_m)])
+    points = None if map_range_m is None else keyframe_points(kf, map_range_m)
+    if points is not None:
+        pts, valid = pad_points([points])
         frame.map_points, frame.map_valid = torch.from_numpy(pts), torch.from_numpy(valid)
     return frame

@@ -107,7 +107,7 @@ class MotionHead(nn.Module):
 
         feature/embed (B, N, D): final detector features and anchor embeddings; box (B, N, 11) the final
         boxes; score (B, N) detection scores; cls (B, N, C) class logits; hist_* from the instance bank;
-        map_points (B, Q, 5) / map_valid (B, Q): the map in the ego frame (map_input.py), None without one.
+        map_points (B, Q, 5) / map_valid (B, Q): the map in the ego frame (sequence/map_points.py), None without one.
         """
         b, n, d = feature.shape
         k, t = self.cfg.num_modes, self.cfg.future_steps

@@ -44,7 +44,7 @@ class FrameInput:
     lidar2img: torch.Tensor  # (B, N_cam, 4, 4) float32: ego point -> (u*d, v*d, d, 1) in input pixels
     timestamp: torch.Tensor  # (B,) float64 seconds
     ego_pose: torch.Tensor  # (B, 4, 4) float64: base_link in map
-    map_points: torch.Tensor | None = None  # (B, Q, 5) float32 ego frame (map_input.py); None: no map
+    map_points: torch.Tensor | None = None  # (B, Q, 5) float32 ego frame (sequence/map_points.py); None: no map
     map_valid: torch.Tensor | None = None  # (B, Q) bool
 
     def select(self, rows: torch.Tensor | list[int]) -> FrameInput:

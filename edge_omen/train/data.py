@@ -9,7 +9,7 @@
   relative to the label's centre. A step is invalid (masked) where the track is absent, the keyframe is
   missing or the sequence has ended.
 * The map, where a sequence has one (`/map`): resampled once into the index, moved into each keyframe's
-  ego frame for its clip (map_input.py); a model that does not read it ignores it.
+  ego frame for its clip (sequence/map_points.py); a model that does not read it ignores it.
 * Streaming with a bounded cache: per sequence, only a light index (timestamps, poses, labels) is built
   (one pass without images, kept in a small LRU); decoded, resized images live in an LRU bounded in bytes,
   filled by reading a sequence front to back from the first keyframe a clip needs. Memory does not grow
@@ -32,7 +32,7 @@ import torch
 from ..errors import BadInput
 from ..model.box import encode_boxes
 from ..model.inputs import keyframe_arrays
-from ..model.map_input import map_points, pad_points, points_in_ego
+from ..sequence.map_points import lane_points, pad_points, points_in_ego
 from ..model.losses import Targets
 from ..model.sparse_drive import FrameInput
 from ..sequence.reader import SequenceReader
@@ -107,7 +107,7 @@ def build_index(path: Path, classes: Sequence[str], label_source: LabelSource | 
         times.append(kf.timestamp_ns)
         poses.append(kf.ego_pose.matrix())
         if kf.lane_map is not None and id(kf.lane_map) not in resampled:
-            resampled[id(kf.lane_map)] = map_points(kf.lane_map)
+            resampled[id(kf.lane_map)] = lane_points(kf.lane_map)
         maps.append(None if kf.lane_map is None else resampled[id(kf.lane_map)])
         frame = [_Label(ANNOTATION, b, None, None) for b in (kf.boxes or ())
                  if not (extra and b.label in extra.replace_classes)]

@@ -1,8 +1,9 @@
 """Bird's-eye view of one keyframe: ground-truth boxes, predicted boxes with their top modes, trajectories.
 
 Everything is in the keyframe's ego frame (base_link): the ego sits in the middle facing up (x forward
-is up, y left is left). Ground truth is drawn filled and translucent; predictions as outlines with
-their id and score, and their first `modes` modes (sorted by score, the best brightest) as lines.
+is up, y left is left). The map, where the sequence has one, underneath as dashes along its lanes and
+walkways; ground truth filled and translucent; predictions as outlines with their id and score, and
+their first `modes` modes (sorted by score, the best brightest) as lines.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from .colours import EGO, UNLABELLED, class_colour
 
 BACKGROUND = (30, 30, 34)
 RING = (70, 70, 76)
+LANE, WALKWAY = (96, 96, 104), (120, 104, 72)
 TEXT = (220, 220, 220)
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 SHIFT = 3
@@ -96,6 +98,16 @@ def _polyline(cv: _Canvas, xy: np.ndarray, colour: tuple[int, int, int], thickne
         cv2.addWeighted(layer, alpha, cv.img, 1.0 - alpha, 0.0, dst=cv.img)
 
 
+def _map(cv: _Canvas, points: np.ndarray) -> None:
+    """Map points (q, 5) of sequence.map_points.points_in_ego as dashes along their direction: 2 m apart, 1.2 m long."""
+    for walk, colour in ((False, LANE), (True, WALKWAY)):
+        p = points[(points[:, 4] > 0.5) == walk]
+        if len(p):
+            ends = np.stack([p[:, :2] - 0.6 * p[:, 2:4], p[:, :2] + 0.6 * p[:, 2:4]], axis=1)  # (q, 2, 2)
+            cv2.polylines(cv.img, list(cv.px(ends.reshape(-1, 2)).reshape(-1, 2, 2)), False, colour, 1, cv2.LINE_AA,
+                          SHIFT)
+
+
 def draw_bev(
     gt_boxes: Sequence[Box3D] = (),
     predictions: Sequence[Prediction] = (),
@@ -108,16 +120,20 @@ def draw_bev(
     unlabelled: Sequence[str] = (),
     show_ids: bool = True,
     title: str | None = None,
+    map_points: np.ndarray | None = None,
 ) -> np.ndarray:
     """A (size_px, size_px, 3) BGR picture.
 
     `trajectories`: track id -> (T, 2) future centre positions (ground truth), ego frame; `past` the same
     for where the track came from. `unlabelled`: classes drawn grey (present but not annotated).
+    `map_points`: the keyframe's map in its ego frame (sequence.map_points.points_in_ego), or None.
     """
     if not range_m > 0 or size_px < 64:
         raise ValueError(f"draw_bev needs range_m > 0 and size_px >= 64, got {range_m}, {size_px}")
     cv = _Canvas(size_px, range_m)
     _rings(cv, range_m)
+    if map_points is not None:
+        _map(cv, map_points)
     labels = {b.track_id: b.label for b in gt_boxes}
     colour_of = lambda label: UNLABELLED if label in unlabelled else class_colour(label)  # noqa: E731
     for tid, xy in (past or {}).items():

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from ..errors import UsageError
+from ..sequence.map_points import keyframe_points
 from ..sequence.reader import SequenceReader
 from ..sequence.records import Box3D
 from .bev import draw_bev
@@ -67,7 +68,8 @@ def render_preview(path: str | os.PathLike[str], keyframe: int = 0, *, scale: fl
     past = _tracks(frames, keyframe, range(keyframe - PAST_KEYFRAMES, keyframe + 1))
     near = [b for b in boxes if abs(b.center[0]) < range_m * 1.5 and abs(b.center[1]) < range_m * 1.5]
     bev = draw_bev(near, trajectories=future, past=past, range_m=range_m, size_px=sheet.shape[0],
-                   unlabelled=unlabelled, title="bird's-eye view, 6 s futures")
+                   unlabelled=unlabelled, title="bird's-eye view, 6 s futures",
+                   map_points=keyframe_points(chosen, range_m * 1.5))
     body = np.hstack([sheet, bev])
     bar = np.full((TITLE_BAR, body.shape[1], 3), 18, np.uint8)
     extra = meta.extra

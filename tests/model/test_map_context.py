@@ -10,37 +10,12 @@ from edge_omen.errors import BadInput
 from edge_omen.model import SparseDrive
 from edge_omen.model.box import BOX_DIM, COS_YAW, SIN_YAW
 from edge_omen.model.map_context import REACH_M, MapContext
-from edge_omen.model.map_input import MAP_SPACING_M, map_points, pad_points, points_in_ego
+from edge_omen.sequence.map_points import lane_points, pad_points, points_in_ego
 from edge_omen.sequence.records import Lane, LaneMap, Pose
 
 MAP = LaneMap((Lane(1, "lane", ((0.0, 0.0), (100.0, 0.0))),  # along +x
                Lane(2, "lane", ((50.0, 0.0), (50.0, 40.0))),  # turning off it to the left at x = 50
                Lane(3, "crosswalk", ((20.0, -4.0), (20.0, 6.0)))))
-
-
-def test_map_points_lie_on_the_lines_every_two_metres_with_their_direction():
-    pts = map_points(MAP)
-    assert pts.shape == (51 + 21 + 6, 5)
-    first = pts[:51]
-    assert np.allclose(first[:, 0], np.arange(51) * MAP_SPACING_M) and np.allclose(first[:, 1], 0.0)
-    assert np.allclose(first[:, 2:4], (1.0, 0.0)) and not first[:, 4].any()
-    assert np.allclose(pts[51:72, 2:4], (0.0, 1.0)) and np.allclose(pts[51:72, 0], 50.0)
-    assert pts[72:, 4].all()  # the crosswalk is a walkway
-
-
-def test_points_in_ego_move_turn_and_keep_the_nearest_within_range():
-    pts = map_points(MAP)
-    ego = Pose.from_xy_yaw(50.0, 0.0, np.pi / 2).matrix()  # at the junction, facing +y (up the turn)
-    near = points_in_ego(pts, ego, max_range=10.0)
-    assert (np.hypot(near[:, 0], near[:, 1]) <= 10.0 + 1e-6).all()
-    assert np.all(np.diff(np.hypot(near[:, 0], near[:, 1])) >= -1e-6)  # nearest first
-    up = near[(near[:, 2] > 0.99)]  # the turn runs straight ahead of the ego now: tangent (1, 0)
-    assert len(up) and np.allclose(up[:, 1], 0.0, atol=1e-9) and (up[:, 0] >= -1e-6).all()
-    across = near[np.isclose(near[:, 3], -1.0)]  # the main lane runs from the ego's left to its right
-    assert len(across) and np.allclose(across[:, 0], 0.0, atol=1e-9)
-    assert len(points_in_ego(pts, ego, max_range=10.0, limit=3)) == 3
-    pad, valid = pad_points([near[:4], None])
-    assert pad.shape == (2, 4, 5) and valid.tolist() == [[True] * 4, [False] * 4]
 
 
 def _agent(yaw: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -53,7 +28,7 @@ def test_features_give_the_offset_and_direction_of_the_nearest_lane_in_the_agent
     cfg = replace(tiny_cfg, map_context_points=2, future_steps=4)
     ctx = MapContext(cfg)
     assert ctx.steps == [1, 3]
-    pts = torch.from_numpy(points_in_ego(map_points(MAP), np.eye(4), 200.0))[None]
+    pts = torch.from_numpy(points_in_ego(lane_points(MAP), np.eye(4), 200.0))[None]
     valid = torch.ones(pts.shape[:2], dtype=torch.bool)
     box, sin, cos = _agent()  # at the origin on lane 1, facing +x
     paths = torch.zeros(1, 1, 2, 4, 2)
@@ -88,7 +63,7 @@ def test_a_model_given_the_map_forecasts_what_it_did_until_trained(tiny_model, t
     missing, unexpected = with_map.load_state_dict(tiny_model.state_dict(), strict=False)
     assert not unexpected and missing and all(m.startswith("motion.map_context.") for m in missing)
     frame = make_frame(tiny_cfg, batch=2)
-    pts = points_in_ego(map_points(MAP), Pose.from_xy_yaw(30.0, 1.0, 0.1).matrix(), cfg.max_range_m)
+    pts = points_in_ego(lane_points(MAP), Pose.from_xy_yaw(30.0, 1.0, 0.1).matrix(), cfg.max_range_m)
     frame.map_points, frame.map_valid = (torch.from_numpy(a) for a in pad_points([pts, None]))
     before, _ = tiny_model.eval()(frame)
     after, _ = with_map.eval()(frame)

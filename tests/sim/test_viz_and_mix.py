@@ -38,6 +38,23 @@ def test_bev_puts_boxes_and_prediction_modes_where_they_are():
         draw_bev(range_m=0.0)
 
 
+def test_bev_draws_the_map_as_dashes_along_its_lanes_and_walkways():
+    from edge_omen.sequence.map_points import lane_points, points_in_ego
+    from edge_omen.sequence.records import Lane, LaneMap
+    from edge_omen.viz.bev import LANE, WALKWAY
+
+    lanes = LaneMap((Lane(1, "lane", ((-40.0, 15.0), (40.0, 15.0))), Lane(2, "crosswalk", ((25.0, -10.0), (25.0, 0.0)))))
+    pts = points_in_ego(lane_points(lanes), np.eye(4), 40.0)
+    img = draw_bev(range_m=40.0, size_px=400, map_points=pts)
+    plain = draw_bev(range_m=40.0, size_px=400)
+    drawn = lambda x, y, colour: np.abs(_pixel(img, x, y).astype(int) - colour).sum() < 40  # noqa: E731
+    on_lane = [drawn(x, 15.0, LANE) for x in np.arange(-30.0, 30.0, 0.5)]
+    assert 0.4 < np.mean(on_lane) < 0.9  # dashes: drawn along most of the lane, with gaps
+    assert drawn(25.0, -4.0, WALKWAY) and not drawn(25.0, -4.0, LANE)
+    assert not any(np.abs(_pixel(plain, x, 15.0).astype(int) - LANE).sum() < 40 for x in np.arange(-30.0, 30.0, 0.5))
+    assert np.array_equal(_pixel(img, 5.0, -30.0), _pixel(plain, 5.0, -30.0))  # nothing elsewhere
+
+
 def test_class_colours_are_distinct_and_unknown_classes_get_a_stable_one():
     assert len(set(CLASS_COLOURS.values())) == len(CLASS_COLOURS)
     assert class_colour("stroller") == class_colour("stroller") != class_colour("wheelchair")

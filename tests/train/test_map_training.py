@@ -9,7 +9,7 @@ import torch
 
 from edge_omen.cli import main
 from edge_omen.model import read_meta
-from edge_omen.model.map_input import MAP_POINTS
+from edge_omen.sequence.map_points import MAP_POINTS
 from edge_omen.sequence.sample import write_sample_sequence
 from edge_omen.sim.generate import DatasetSpec, generate_sequence
 from edge_omen.sim.rig import preset

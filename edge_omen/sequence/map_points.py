@@ -1,23 +1,24 @@
-"""A sequence's map -> model input: its centre lines as points with their direction, in the ego frame.
+"""A sequence's map as points: its centre lines, each point with its direction, in a keyframe's ego frame.
 
-The model reads the map as a set of points, not as polylines: each is (x, y, tangent x, tangent y,
-walkway), 2 m apart along every line, the nearest MAP_POINTS to the ego within range. Lines are
-resampled once per map (in the map frame: `map_points`) and moved into each keyframe's ego frame
-(`points_in_ego`); shared by training and inference so both see the same points.
+The model reads the map as a set of points, not as polylines (model/map_context.py), and the bird's-eye
+views draw it from the same points: each is (x, y, tangent x, tangent y, walkway), 2 m apart along every
+line, the nearest MAP_POINTS to the ego within range. Lines are resampled once per map (in the map
+frame: `lane_points`) and moved into each keyframe's ego frame (`points_in_ego`); training, inference
+and the pictures share it, so all see the same points. numpy only: readers that draw need no torch.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..sequence.records import LaneMap
+from ..sequence.records import Keyframe, LaneMap
 
 MAP_SPACING_M = 2.0
 MAP_POINTS = 1024  # at most this many, nearest first: a four-way junction within 60 m holds ~900
 POINT_FEATURES = 5  # x, y, tx, ty, walkway (0: lane, 1: pavement or crosswalk)
 
 
-def map_points(lane_map: LaneMap) -> np.ndarray:
+def lane_points(lane_map: LaneMap) -> np.ndarray:
     """(Q, 5) float64 in the map frame: every line resampled at MAP_SPACING_M, with its unit tangent."""
     out = []
     for lane in lane_map.lanes:
@@ -52,6 +53,13 @@ def points_in_ego(points: np.ndarray, ego_pose: np.ndarray, max_range: float, li
     near = np.flatnonzero(dist <= max_range)
     near = near[np.argsort(dist[near], kind="stable")[:limit]]
     return np.concatenate([xy[near], tangent[near], points[near, 4:5]], axis=1).astype(np.float32)
+
+
+def keyframe_points(kf: Keyframe, max_range: float) -> np.ndarray | None:
+    """A keyframe's map in its ego frame (points_in_ego), or None when its sequence has no map."""
+    if kf.lane_map is None:
+        return None
+    return points_in_ego(lane_points(kf.lane_map), kf.ego_pose.matrix(), max_range)
 
 
 def pad_points(per_frame: list[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:
