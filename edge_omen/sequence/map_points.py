@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..sequence.records import Keyframe, LaneMap
+from .records import Keyframe, LaneMap
 
 MAP_SPACING_M = 2.0
 MAP_POINTS = 1024  # at most this many, nearest first: a four-way junction within 60 m holds ~900
