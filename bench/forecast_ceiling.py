@@ -17,6 +17,10 @@ forecasts change:
   is forecast.
 The gap between `model` and `labelled_future` is the motion head's; the gap between `labelled_future`
 and detection AP is the detector's (boxes too far off, or moving objects missed).
+`final_error` says what kind of gap it is: for detections of a moving labelled box (at least MOVING_M
+over its complete 6 s future), the final-step error of the mode nearest that future, split along the
+labelled path's direction at its end (how far the agent gets: speed) and across it (where it goes: the
+road's shape, a turn), mean absolute metres, for the model's modes and for the labelled velocity's.
 
     .venv/bin/python bench/forecast_ceiling.py [--model CKPT] [--data VAL | --sequences 12] [--classes car] [--radius 2]
 
@@ -46,6 +50,7 @@ from edge_omen.metrics.evaluate import SequenceFrames, read_sequence  # noqa: E4
 from edge_omen.prediction import Prediction  # noqa: E402
 
 KEYFRAME_S = 0.5
+MOVING_M = 2.0  # an agent that moves less over its future has no direction to split an error along
 
 
 def constant_velocity(p: Prediction) -> Prediction:
@@ -117,6 +122,30 @@ def labelled_futures(seq: SequenceFrames, frames: dict[int, list[Prediction]], r
     return out
 
 
+def final_errors(seq: SequenceFrames, detections: dict[int, list[Prediction]],
+                 forecasts: dict[int, list[Prediction]], radius_m: float) -> list[tuple[float, float]]:
+    """(along, across) final-step error in metres of the forecast's mode nearest the labelled future, for
+    every detection with a labelled box within radius_m whose future moves at least MOVING_M.
+    `forecasts`: the same detections, in the same order, with the modes to judge."""
+    truth = labelled_futures(seq, detections, radius_m)
+    out = []
+    for t, preds in detections.items():
+        for d, g, p in zip(preds, truth[t], forecasts[t]):
+            if g is d:  # no labelled box near: labelled_futures left it as it was
+                continue
+            path = g.modes[0]  # (T, 2)
+            if np.hypot(*(path[-1] - np.asarray(p.center[:2]))) < MOVING_M:
+                continue
+            heading = path[-1] - path[-2]
+            if np.hypot(*heading) < 1e-3:  # stopped at the end (or its labels ran out): no direction there
+                continue
+            along_dir = heading / np.hypot(*heading)
+            err = p.modes[:, -1] - path[-1]  # (K, 2)
+            e = err[np.argmin(np.hypot(err[:, 0], err[:, 1]))]
+            out.append((float(e @ along_dir), float(e[0] * -along_dir[1] + e[1] * along_dir[0])))
+    return out
+
+
 @contextmanager
 def history_hidden(model):  # noqa: ANN001, ANN201
     """The model's motion head sees no earlier frames: the instance bank reports every history slot empty.
@@ -184,6 +213,12 @@ def main() -> None:
             summary = evaluate_model(model, paths, classes, predictions=variant).summary()
             row = summary["All"] if len(classes) > 1 else summary[classes[0]]
             out[name] = {k: round(v, 4) for k, v in row.items()}
+        for name in ("model", "labelled_velocity"):
+            split = np.array([e for s in preds for e in final_errors(seqs[s], preds[s], variants[name][s],
+                                                                       args.radius)])
+            out.setdefault("final_error", {})[name] = {  # type: ignore[union-attr]
+                "agents": len(split), "along_m": round(float(np.abs(split[:, 0]).mean()), 3),
+                "across_m": round(float(np.abs(split[:, 1]).mean()), 3)}
     out["detection_AP"] = out["model"]["AP"]  # type: ignore[index]
     out["motion_head_share_of_ceiling"] = round(out["model"]["mAP_f"] / max(out["labelled_future"]["mAP_f"], 1e-9), 3)  # type: ignore[index]
     out["carried_slots_with_history"] = round(sum(shares) / max(len(shares), 1), 3)

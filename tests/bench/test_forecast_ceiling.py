@@ -95,3 +95,31 @@ def test_a_folder_without_sequences_is_one_line_and_the_bad_input_exit(tmp_path)
                         "--threads", "1"], capture_output=True, text=True, timeout=300)
     assert p.returncode == EXIT_BAD_INPUT and p.stdout == ""
     assert p.stderr.strip().splitlines() == [f"forecast_ceiling: error: no sequence files (*.mcap) in {tmp_path / 'empty'}"]
+
+
+def test_final_errors_split_along_and_across_the_labelled_path(sim_sequence):
+    seq = read_sequence(sim_sequence)
+    frames = _labels_as_detections(seq)
+    truth = ceiling.labelled_futures(seq, frames, 2.0)
+    exact = ceiling.final_errors(seq, frames, truth, 2.0)
+    assert len(exact) > 20 and np.allclose(exact, 0.0, atol=1e-4)  # the labelled future itself: no error
+
+    def moved(by_along: float, by_across: float):
+        """Every mode of every forecast: the labelled future, its end moved along / across the path's direction."""
+        out = {}
+        for t, ps in truth.items():
+            out[t] = []
+            for p in ps:
+                modes = p.modes.copy()
+                d = modes[0, -1] - modes[0, -2]
+                d = d / max(np.hypot(*d), 1e-9)
+                modes[:, -1] += by_along * d + by_across * np.array([-d[1], d[0]])
+                out[t].append(dataclasses.replace(p, modes=modes))
+        return out
+
+    ahead = np.array(ceiling.final_errors(seq, frames, moved(3.0, 0.0), 2.0))
+    left = np.array(ceiling.final_errors(seq, frames, moved(0.0, -1.5), 2.0))
+    assert len(ahead) == len(exact) and np.allclose(ahead, (3.0, 0.0), atol=1e-3)
+    assert np.allclose(left, (0.0, -1.5), atol=1e-3)
+    far = _labels_as_detections(seq, shift=(0.0, 300.0))
+    assert ceiling.final_errors(seq, far, far, 2.0) == []  # no labelled box near any detection: nothing to judge
