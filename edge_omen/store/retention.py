@@ -3,9 +3,9 @@
 Eviction starts when the store holds more than its quota, or the filesystem has less free space than
 the low watermark; it deletes the oldest complete, unpinned sequences (from the catalog's index) until
 the store is within its quota and, if free space was low, until the high watermark is free again. When
-evicting everything it may would still not free the high watermark (something else filled the disk), it
-frees only what the low one needs and keeps the rest: the newest drives stay, the oldest go one by one as
-new ones come, instead of all of them for a mark that cannot be had back.
+evicting every sequence it may would still not free the high watermark (something else filled the
+disk), it frees only what the low one needs and keeps the rest: the newest drives stay, the oldest go one
+by one as new ones come, instead of all of them for a mark that cannot be had back.
 Pinned and open sequences are never evicted: if they alone break a bound, an alarm is raised instead.
 Files set aside in quarantine/ (unreadable recordings, a damaged catalog) count toward the quota and go
 first, oldest first: an unreadable file is worth less than any drive. On a disk that something else
@@ -53,16 +53,15 @@ def enforce(store: Store) -> EvictionReport:
         store.catalog.give_back_wal()
         free = free_bytes(store.statvfs, store.root)
         low_space = free < store.free_low_bytes
-    if low_space:
-        low_only = free + store.catalog.evictable_bytes() + sum(n for _, _, n in aside) < want_free
-        if low_only != store.low_mark_only:  # said when it starts and when it ends, not at every pass
-            store.low_mark_only = low_only
-            log.log(logging.WARNING if low_only else logging.INFO,
-                    "event=retention_low_mark_only on=%s free=%d high=%d (%s)", str(low_only).lower(), free,
-                    store.free_high_bytes, "other data fills the disk: evicting only what the low watermark "
-                    "needs" if low_only else "the high watermark is within reach again")
-        if low_only:
-            want_free = store.free_low_bytes
+    low_only = low_space and free + store.catalog.evictable_bytes() + sum(n for _, _, n in aside) < want_free
+    if low_only != store.low_mark_only:  # said when it starts and when it ends, not at every pass
+        store.low_mark_only = low_only
+        log.log(logging.WARNING if low_only else logging.INFO,
+                "event=retention_low_mark_only on=%s free=%d high=%d (%s)", str(low_only).lower(), free,
+                store.free_high_bytes, "other data fills the disk: evicting only what the low watermark "
+                "needs" if low_only else "the high watermark is within reach again, or space is not low")
+    if low_only:
+        want_free = store.free_low_bytes
 
     def satisfied() -> bool:
         over_quota = used - report.freed_bytes > store.quota_bytes

@@ -164,4 +164,10 @@ def test_a_disk_full_of_other_data_keeps_the_newest_drives_above_the_low_mark(tm
     assert enforce(s).evicted == ["seq-00", "seq-01", "seq-02", "seq-09"]
     assert free_bytes(disk, s.root) >= 5 * size
     assert "event=retention_low_mark_only on=false" in caplog.text and not s.low_mark_only
+    disk.other += free_bytes(disk, s.root) - int(1.5 * size)  # low again, and one drive short of the high mark
+    caplog.clear()
+    assert enforce(s).evicted == ["seq-10"] and s.low_mark_only and "on=true" in caplog.text
+    disk.other = 0  # the other data is gone: space is not low at all, and the state ends with it
+    caplog.clear()
+    assert enforce(s).evicted == [] and not s.low_mark_only and "on=false" in caplog.text
     assert_consistent(s)
