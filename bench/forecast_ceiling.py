@@ -122,12 +122,11 @@ def labelled_futures(seq: SequenceFrames, frames: dict[int, list[Prediction]], r
     return out
 
 
-def final_errors(seq: SequenceFrames, detections: dict[int, list[Prediction]],
-                 forecasts: dict[int, list[Prediction]], radius_m: float) -> list[tuple[float, float]]:
+def final_errors(detections: dict[int, list[Prediction]], truth: dict[int, list[Prediction]],
+                 forecasts: dict[int, list[Prediction]]) -> list[tuple[float, float]]:
     """(along, across) final-step error in metres of the forecast's mode nearest the labelled future, for
-    every detection with a labelled box within radius_m whose future moves at least MOVING_M.
-    `forecasts`: the same detections, in the same order, with the modes to judge."""
-    truth = labelled_futures(seq, detections, radius_m)
+    every detection that `truth` (labelled_futures of the detections) gave a future moving at least
+    MOVING_M. `forecasts`: the same detections, in the same order, with the modes to judge."""
     out = []
     for t, preds in detections.items():
         for d, g, p in zip(preds, truth[t], forecasts[t]):
@@ -214,8 +213,8 @@ def main() -> None:
             row = summary["All"] if len(classes) > 1 else summary[classes[0]]
             out[name] = {k: round(v, 4) for k, v in row.items()}
         for name in ("model", "labelled_velocity"):
-            split = np.array([e for s in preds for e in final_errors(seqs[s], preds[s], variants[name][s],
-                                                                       args.radius)])
+            split = np.array([e for s in preds for e in final_errors(preds[s], variants["labelled_future"][s],
+                                                                       variants[name][s])])
             out.setdefault("final_error", {})[name] = {  # type: ignore[union-attr]
                 "agents": len(split), "along_m": round(float(np.abs(split[:, 0]).mean()), 3),
                 "across_m": round(float(np.abs(split[:, 1]).mean()), 3)}

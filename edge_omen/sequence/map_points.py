@@ -9,6 +9,8 @@ and the pictures share it, so all see the same points. numpy only: readers that 
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .records import Keyframe, LaneMap
@@ -18,8 +20,10 @@ MAP_POINTS = 1024  # at most this many, nearest first: a four-way junction withi
 POINT_FEATURES = 5  # x, y, tx, ty, walkway (0: lane, 1: pavement or crosswalk)
 
 
+@functools.lru_cache(maxsize=8)
 def lane_points(lane_map: LaneMap) -> np.ndarray:
-    """(Q, 5) float64 in the map frame: every line resampled at MAP_SPACING_M, with its unit tangent."""
+    """(Q, 5) float64 in the map frame: every line resampled at MAP_SPACING_M, with its unit tangent.
+    Cached, read-only: every keyframe of a sequence carries the same map, and inference asks per keyframe."""
     out = []
     for lane in lane_map.lanes:
         xy = np.asarray(lane.points, np.float64)
@@ -37,7 +41,9 @@ def lane_points(lane_map: LaneMap) -> np.ndarray:
         t = (xy[piece + 1] - xy[piece]) / (s[piece + 1] - s[piece])[:, None]
         walk = np.full((len(at), 1), float(lane.kind != "lane"))
         out.append(np.concatenate([p, t, walk], axis=1))
-    return np.concatenate(out) if out else np.zeros((0, POINT_FEATURES))
+    points = np.concatenate(out) if out else np.zeros((0, POINT_FEATURES))
+    points.flags.writeable = False
+    return points
 
 
 def points_in_ego(points: np.ndarray, ego_pose: np.ndarray, max_range: float, limit: int = MAP_POINTS

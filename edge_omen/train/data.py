@@ -100,15 +100,12 @@ def build_index(path: Path, classes: Sequence[str], label_source: LabelSource | 
     wanted = set(classes)
     kf_index, times, poses, labels = [], [], [], []
     maps: list[np.ndarray | None] = []
-    resampled: dict[int, np.ndarray] = {}  # id of a LaneMap -> its points: keyframes share one map object
     invalid: list[str] = []  # labels with a non-finite number or a non-positive size: never trained on
     for kf in reader.keyframes(with_images=False, with_gt=False):
         kf_index.append(kf.index)
         times.append(kf.timestamp_ns)
         poses.append(kf.ego_pose.matrix())
-        if kf.lane_map is not None and id(kf.lane_map) not in resampled:
-            resampled[id(kf.lane_map)] = lane_points(kf.lane_map)
-        maps.append(None if kf.lane_map is None else resampled[id(kf.lane_map)])
+        maps.append(None if kf.lane_map is None else lane_points(kf.lane_map))
         frame = [_Label(ANNOTATION, b, None, None) for b in (kf.boxes or ())
                  if not (extra and b.label in extra.replace_classes)]
         for item in (extra.keyframes.get(kf.timestamp_ns) or ()) if extra else ():

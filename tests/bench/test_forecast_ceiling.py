@@ -101,7 +101,7 @@ def test_final_errors_split_along_and_across_the_labelled_path(sim_sequence):
     seq = read_sequence(sim_sequence)
     frames = _labels_as_detections(seq)
     truth = ceiling.labelled_futures(seq, frames, 2.0)
-    exact = ceiling.final_errors(seq, frames, truth, 2.0)
+    exact = ceiling.final_errors(frames, truth, truth)
     assert len(exact) > 20 and np.allclose(exact, 0.0, atol=1e-4)  # the labelled future itself: no error
 
     def moved(by_along: float, by_across: float):
@@ -117,9 +117,9 @@ def test_final_errors_split_along_and_across_the_labelled_path(sim_sequence):
                 out[t].append(dataclasses.replace(p, modes=modes))
         return out
 
-    ahead = np.array(ceiling.final_errors(seq, frames, moved(3.0, 0.0), 2.0))
-    left = np.array(ceiling.final_errors(seq, frames, moved(0.0, -1.5), 2.0))
+    ahead = np.array(ceiling.final_errors(frames, truth, moved(3.0, 0.0)))
+    left = np.array(ceiling.final_errors(frames, truth, moved(0.0, -1.5)))
     assert len(ahead) == len(exact) and np.allclose(ahead, (3.0, 0.0), atol=1e-3)
     assert np.allclose(left, (0.0, -1.5), atol=1e-3)
     far = _labels_as_detections(seq, shift=(0.0, 300.0))
-    assert ceiling.final_errors(seq, far, far, 2.0) == []  # no labelled box near any detection: nothing to judge
+    assert ceiling.final_errors(far, ceiling.labelled_futures(seq, far, 2.0), far) == []  # no labelled box near any detection: nothing to judge
