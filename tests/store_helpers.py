@@ -43,6 +43,7 @@ def assert_consistent(store: Store) -> None:
     assert files == {r.file for r in rows}, files ^ {r.file for r in rows}
     labels = {str(p.relative_to(store.root)) for p in store.labels_dir.rglob("*") if p.is_file()}
     assert labels == {ls.file for ls in store.label_sets()}
+    assert all(ls.bytes == (store.root / ls.file).stat().st_size for ls in store.label_sets())
     leftovers = [p for p in store.root.rglob("*") if p.name.endswith((".tmp", ".part", ".recovering"))]
     assert not [p for p in leftovers if p.parent != store.quarantine_dir], leftovers
 

@@ -71,7 +71,7 @@ def _text(s: dict[str, Any]) -> str:
         lines.append("parked: " + ("yes, ready to train" if p["ready"] else ("yes" if p["parked"] else "no"))
                      + (f" ({', '.join(p['why_not'])})" if p["why_not"] else ""))
     st = s["store"]
-    lines.append(f"store: {st['sequences']} sequences, {human_bytes(st['bytes'])} of {human_bytes(st['quota_bytes'])}"
+    lines.append(f"store: {st['sequences']} sequences, {human_bytes(st['held_bytes'])} of {human_bytes(st['quota_bytes'])}"
                  f" ({human_bytes(st['pinned_bytes'])} pinned"
                  + (f", {human_bytes(st['quarantine_bytes'])} in quarantine/" if st.get("quarantine_bytes") else "")
                  + f"), {human_bytes(st['free_bytes'])} free"

@@ -102,10 +102,11 @@ def cmd_du(args: argparse.Namespace) -> int:
             "SELECT source, COUNT(*), SUM(bytes) FROM sequences GROUP BY source ORDER BY source")}
     result = dataclasses.asdict(u) | {"by_source": by_source, "root": str(store.root)}
     emit(args, result, lambda d: "\n".join([
-        f"{d['root']}: {d['sequences']} sequences, {human_bytes(d['bytes'])} of {human_bytes(d['quota_bytes'])} "
-        f"quota ({human_bytes(d['pinned_bytes'])} pinned"
-        + (f", {human_bytes(d['quarantine_bytes'])} more in quarantine/" if d["quarantine_bytes"] else "")
-        + f"); {human_bytes(d['free_bytes'])} free on the filesystem",
+        f"{d['root']}: {human_bytes(d['held_bytes'])} of {human_bytes(d['quota_bytes'])} quota "
+        f"({human_bytes(d['pinned_bytes'])} pinned); {human_bytes(d['free_bytes'])} free on the filesystem",
+        f"  {d['sequences']} sequences {human_bytes(d['bytes'])}, label sets {human_bytes(d['label_bytes'])}, "
+        f"pack files {human_bytes(d['pack_bytes'])}, quarantine/ {human_bytes(d['quarantine_bytes'])}; "
+        f"outside the quota: catalog and reserve {human_bytes(d['bookkeeping_bytes'])}",
         *(f"  {k}: {v['sequences']} sequences, {human_bytes(v['bytes'])}" for k, v in d["by_source"].items()),
         *(f"  ALARM {k}: {v}" for k, v in d["alarms"].items())]))
     return 0

@@ -3,23 +3,10 @@
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
 from typing import Any
 
 from ..packs.quarantine import Quarantine
-
-
-def folder_bytes(path: Path) -> int:
-    """Bytes of the files under `path` (0 if it is not there); a file that goes meanwhile is skipped."""
-    total = 0
-    for dirpath, _, names in os.walk(path):
-        for n in names:
-            try:
-                total += os.lstat(os.path.join(dirpath, n)).st_size
-            except OSError:
-                pass
-    return total
+from ..store.store import folder_bytes
 
 
 def footprint(cfg: Any) -> dict[str, Any]:

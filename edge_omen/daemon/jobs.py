@@ -119,7 +119,8 @@ class Jobs:
                        ("done" if state == "done" else "failed", fields["result"], job.pack_id))
             released = self.store.release_pins("pack", job.pack_id)
         self.store.write_mirror()
-        pack_files.tidy(self.store)
+        if pack_files.tidy(self.store):
+            self.store.settle_pin_alarm()
         finished = [j for j in self.all() if j.state in FINISHED]
         kept = max((j.id for j in finished if j.state == "failed"), default=None)
         for old in finished:

@@ -461,8 +461,9 @@ class Daemon:
                                                   (("why", "camera_missing"),): s.keyframes_incomplete}),
             "recorder_disk_errors_total": ("write failures while recording", s.disk_errors),
             "recorder_paused": ("1 while recording is paused (the vehicle stands in park)", s.paused is not None),
-            "store_bytes": ("bytes held by the store", usage.bytes),
-            "store_pinned_bytes": ("bytes held by pinned sequences", usage.pinned_bytes),
+            "store_bytes": ("bytes the store holds within its quota (sequences, label sets, pack files, "
+                            "quarantine)", usage.held_bytes),
+            "store_pinned_bytes": ("bytes held by pinned sequences and their label sets", usage.pinned_bytes),
             "store_quota_bytes": ("the store's byte quota", usage.quota_bytes),
             "store_free_bytes": ("free bytes on the store's filesystem", usage.free_bytes),
             "store_alarms": ("active store alarms", len(usage.alarms)),

@@ -18,7 +18,7 @@ log = logging.getLogger("edge_omen.packs")
 
 
 def pack_dir(store: Store, pack_id: str) -> Path:
-    return store.root / "packs" / pack_id
+    return store.packs_dir / pack_id
 
 
 def newest_segmenter(store: Store) -> Path | None:

@@ -97,6 +97,7 @@ class LabelSetRow:
     classes: tuple[str, ...]
     boxes: int
     created_ns: int
+    bytes: int | None = None  # the file's size; None in a catalog from before schema 5 until reconciliation
 
     @classmethod
     def from_sql(cls, r: sqlite3.Row) -> LabelSetRow:
@@ -306,16 +307,30 @@ class Catalog:
         return self.sequences(_EVICTABLE, limit=limit)
 
     def evictable_bytes(self) -> int:
-        """What evicting every candidate would free."""
-        return int(self.db.execute(f"SELECT COALESCE(SUM(bytes), 0) FROM sequences WHERE {_EVICTABLE}").fetchone()[0])
+        """What evicting every candidate would free, their label sets included."""
+        return self._bytes(_EVICTABLE)
 
     def total_bytes(self) -> int:
+        """The sequence files' bytes (label sets: label_bytes)."""
         return int(self.db.execute("SELECT COALESCE(SUM(bytes), 0) FROM sequences WHERE state != 'deleting'"
                                    ).fetchone()[0])
 
+    def label_bytes(self) -> int:
+        return int(self.db.execute("SELECT COALESCE(SUM(bytes), 0) FROM label_sets").fetchone()[0])
+
     def pinned_bytes(self) -> int:
-        return int(self.db.execute(
-            "SELECT COALESCE(SUM(bytes), 0) FROM sequences WHERE id IN (SELECT sequence_id FROM pins)").fetchone()[0])
+        """Pinned sequences' bytes, their label sets included: what retention can never free."""
+        return self._bytes("id IN (SELECT sequence_id FROM pins)")
+
+    def held_bytes(self, sequence_id: str) -> int:
+        """One sequence's file and its label sets: what deleting it frees."""
+        return self._bytes("id = ?", (sequence_id,))
+
+    def _bytes(self, where: str, params: tuple[Any, ...] = ()) -> int:
+        files = self.db.execute(f"SELECT COALESCE(SUM(bytes), 0) FROM sequences WHERE {where}", params).fetchone()[0]
+        labels = self.db.execute("SELECT COALESCE(SUM(bytes), 0) FROM label_sets WHERE sequence_id IN "
+                                 f"(SELECT id FROM sequences WHERE {where})", params).fetchone()[0]
+        return int(files) + int(labels)
 
     def count(self) -> int:
         return int(self.db.execute("SELECT COUNT(*) FROM sequences").fetchone()[0])
@@ -338,9 +353,9 @@ class Catalog:
     # --- label sets ------------------------------------------------------------------------------
 
     def insert_label_set(self, row: LabelSetRow) -> None:
-        self.db.execute("INSERT INTO label_sets VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+        self.db.execute("INSERT INTO label_sets VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                         (row.sequence_id, row.name, row.version, row.file, json.dumps(row.producer, sort_keys=True),
-                         json.dumps(list(row.classes)), row.boxes, row.created_ns))
+                         json.dumps(list(row.classes)), row.boxes, row.created_ns, row.bytes))
 
     def label_sets(self, sequence_id: str | None = None, name: str | None = None) -> list[LabelSetRow]:
         clauses, params = [], []

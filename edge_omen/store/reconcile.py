@@ -173,10 +173,14 @@ def _adopt(store: Store, path: Path, rep: ReconcileReport, integrity: str = "ok"
 def _reconcile_label_sets(store: Store, rep: ReconcileReport) -> None:
     cat = store.catalog
     for row in cat.label_sets():
-        if not (store.root / row.file).exists():
+        path = store.root / row.file
+        if not path.exists():
             with cat.transaction():
                 cat.db.execute("DELETE FROM label_sets WHERE file = ?", (row.file,))
             rep.label_sets_dropped.append(row.file)
+        elif row.bytes is None:  # catalogued before schema 5, which made the quota count label sets
+            with cat.transaction():
+                cat.db.execute("UPDATE label_sets SET bytes = ? WHERE file = ?", (path.stat().st_size, row.file))
     known = cat.label_set_files()
     for path in sorted(store.labels_dir.glob("*/*.json")):
         rel = str(path.relative_to(store.root))
@@ -195,7 +199,7 @@ def _reconcile_label_sets(store: Store, rep: ReconcileReport) -> None:
         with cat.transaction():
             cat.insert_label_set(LabelSetRow(sequence_id=ls.sequence_id, name=ls.name, version=ls.version,
                                              file=rel, producer=ls.producer, classes=ls.classes, boxes=ls.boxes,
-                                             created_ns=store.clock()))
+                                             created_ns=store.clock(), bytes=path.stat().st_size))
         rep.label_sets_adopted.append(rel)
 
 

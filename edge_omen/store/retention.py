@@ -7,8 +7,10 @@ evicting every sequence it may would still not free the high watermark (somethin
 disk), it frees only what the low one needs and keeps the rest: the newest drives stay, the oldest go one
 by one as new ones come, instead of all of them for a mark that cannot be had back.
 Pinned and open sequences are never evicted: if they alone break a bound, an alarm is raised instead.
-Files set aside in quarantine/ (unreadable recordings, a damaged catalog) count toward the quota and go
-first, oldest first: an unreadable file is worth less than any drive. On a disk that something else
+The quota bounds what the store holds (store.Usage): sequence files with their label sets, pack files,
+and quarantine/. Files set aside there (unreadable recordings, a damaged catalog) go first, oldest
+first: an unreadable file is worth less than any drive. Pack files are freed when their step ends, not
+here. On a disk that something else
 filled to the last byte, the store's reserve (reserve.py) gives the catalog room to record evictions.
 """
 
@@ -41,10 +43,11 @@ class EvictionReport:
 
 
 def enforce(store: Store) -> EvictionReport:
-    """One retention pass. Cheap when nothing is to be done (two catalog sums, one statvfs, one listing
-    of quarantine/)."""
+    """One retention pass. Cheap when nothing is to be done (three catalog sums, one statvfs, listings of
+    quarantine/ and packs/)."""
     aside = store.quarantined()
-    used = store.catalog.total_bytes() + sum(n for _, _, n in aside)
+    packs = store.pack_bytes()
+    used = store.catalog.total_bytes() + store.catalog.label_bytes() + sum(n for _, _, n in aside) + packs
     free = free_bytes(store.statvfs, store.root)
     report = EvictionReport(used_before=used, free_before=free)
     low_space = store.free_low_bytes > 0 and free < store.free_low_bytes
@@ -99,8 +102,8 @@ def enforce(store: Store) -> EvictionReport:
         store.catalog.clear_alarm("store_over_bounds")
     else:
         used_after = used - report.freed_bytes
-        report.alarm = (f"nothing left to evict: store holds {used_after} B (quota {store.quota_bytes} B), "
-                        f"{store.catalog.pinned_bytes()} B of it pinned; "
+        fixed = f"{store.catalog.pinned_bytes()} B of it pinned" + (f", {packs} B pack files" if packs else "")
+        report.alarm = (f"nothing left to evict: store holds {used_after} B (quota {store.quota_bytes} B), {fixed}; "
                         f"{free + report.freed_bytes} B free (low watermark {store.free_low_bytes} B)")
         with store.catalog.transaction():
             store.catalog.raise_alarm("store_over_bounds", report.alarm, store.clock())

@@ -33,7 +33,7 @@ from .. import durable
 from ..errors import BadInput, InputMissing, OutputError, ResourceLimit
 from ..sequence import format as fmt
 from ..sequence.info import sequence_info
-from . import mirror
+from . import mirror, reserve
 from .catalog import PIN_REASONS, RECOVER_HINT, Catalog, LabelSetRow, Pin, SequenceRow, damage
 from .labels import LabelSet, read_label_set, to_json, validate
 from .lock import RecordingLock
@@ -53,13 +53,21 @@ class PinRefused(ResourceLimit):
 
 @dataclass(frozen=True)
 class Usage:
+    """What the store holds. The quota bounds `held_bytes`: the sequence files, their label sets, the
+    files of accepted packs and what quarantine/ holds. The catalog, its WAL and mirror and the reserve
+    (`bookkeeping_bytes`) are outside it, bounded by the number of sequences and by store.reserve_bytes;
+    the free-space watermarks cover the whole disk."""
     sequences: int
-    bytes: int
-    pinned_bytes: int
+    bytes: int  # the sequence files
+    pinned_bytes: int  # pinned sequences and their label sets
     quota_bytes: int
     free_bytes: int
     alarms: dict[str, str]
     quarantine_bytes: int = 0  # files set aside (quarantine/): within the quota, the first to go
+    label_bytes: int = 0
+    pack_bytes: int = 0  # packs/: models, segmenters and masks that accepted packs brought
+    held_bytes: int = 0
+    bookkeeping_bytes: int = 0
 
 
 def file_sha256(path: Path) -> str:
@@ -68,6 +76,18 @@ def file_sha256(path: Path) -> str:
         while chunk := f.read(HASH_CHUNK_BYTES):
             h.update(chunk)
     return h.hexdigest()
+
+
+def folder_bytes(path: Path) -> int:
+    """Bytes of the files under `path` (0 if it is not there); a file that goes meanwhile is skipped."""
+    total = 0
+    for dirpath, _, names in os.walk(path):
+        for n in names:
+            try:
+                total += os.lstat(os.path.join(dirpath, n)).st_size
+            except OSError:
+                pass
+    return total
 
 
 def free_bytes(statvfs: Callable[[str], os.statvfs_result], root: Path) -> int:
@@ -92,6 +112,7 @@ class Store:
         self.sequences_dir = folder(self.root / "sequences")
         self.labels_dir = folder(self.root / "labels")
         self.quarantine_dir = folder(self.root / "quarantine")
+        self.packs_dir = self.root / "packs"  # made by the first pack ingested (packs/files.py)
         self.quota_bytes = quota_bytes
         self.free_low_bytes = free_low_bytes
         self.free_high_bytes = max(free_high_bytes, free_low_bytes)
@@ -281,10 +302,24 @@ class Store:
         return self.catalog.sequence_by_hash(sha256)
 
     def usage(self) -> Usage:
-        return Usage(sequences=self.catalog.count(), bytes=self.catalog.total_bytes(),
-                     pinned_bytes=self.catalog.pinned_bytes(), quota_bytes=self.quota_bytes,
-                     free_bytes=free_bytes(self.statvfs, self.root), alarms=self.catalog.alarms(),
-                     quarantine_bytes=sum(n for _, _, n in self.quarantined()))
+        files, labels = self.catalog.total_bytes(), self.catalog.label_bytes()
+        aside, packs = sum(n for _, _, n in self.quarantined()), self.pack_bytes()
+        return Usage(sequences=self.catalog.count(), bytes=files, pinned_bytes=self.catalog.pinned_bytes(),
+                     quota_bytes=self.quota_bytes, free_bytes=free_bytes(self.statvfs, self.root),
+                     alarms=self.catalog.alarms(), quarantine_bytes=aside, label_bytes=labels, pack_bytes=packs,
+                     held_bytes=files + labels + aside + packs, bookkeeping_bytes=self.bookkeeping_bytes())
+
+    def pack_bytes(self) -> int:
+        """Held until a pack's step ends (packs/files.py tidies them); retention cannot free them."""
+        return folder_bytes(self.packs_dir)
+
+    def bookkeeping_bytes(self) -> int:
+        names = (CATALOG_NAME, f"{CATALOG_NAME}-wal", f"{CATALOG_NAME}-shm", mirror.MIRROR_NAME, reserve.RESERVE_NAME)
+        total = 0
+        for name in names:
+            with contextlib.suppress(OSError):
+                total += (self.root / name).stat().st_size
+        return total
 
     # --- pins ------------------------------------------------------------------------------------
 
@@ -298,11 +333,12 @@ class Store:
             raise BadInput(f"sequence {sequence_id} is being deleted")
         with self.catalog.transaction():
             already = bool(self.catalog.pins(sequence_id))
-            pinned = self.catalog.pinned_bytes() + (0 if already else row.bytes)
-            refused = pinned > self.quota_bytes
+            pinned = self.catalog.pinned_bytes() + (0 if already else self.catalog.held_bytes(sequence_id))
+            packs = self.pack_bytes()
+            refused = pinned + packs > self.quota_bytes
             if refused:
-                msg = (f"pinning {sequence_id} would make pinned data {pinned} B exceed the quota "
-                       f"{self.quota_bytes} B")
+                msg = (f"pinning {sequence_id} would make pinned data {pinned} B"
+                       + (f" and pack files {packs} B" if packs else "") + f" exceed the quota {self.quota_bytes} B")
                 self.catalog.raise_alarm("pins_exceed_quota", msg, self.clock())
             else:
                 self.catalog.add_pin(Pin(sequence_id, reason, ref, self.clock()))
@@ -328,8 +364,13 @@ class Store:
         self._settle_pin_alarm()
         return n
 
+    def settle_pin_alarm(self) -> None:
+        """After pack files were removed (a finished job's), which may make the pins fit again."""
+        with self.catalog.transaction():
+            self._settle_pin_alarm()
+
     def _settle_pin_alarm(self) -> None:
-        if self.catalog.pinned_bytes() <= self.quota_bytes:
+        if self.catalog.pinned_bytes() + self.pack_bytes() <= self.quota_bytes:
             self.catalog.clear_alarm("pins_exceed_quota")
 
     # --- label sets ------------------------------------------------------------------------------
@@ -347,7 +388,7 @@ class Store:
         durable.atomic_write_json(path, to_json(stamped))
         row = LabelSetRow(sequence_id=ls.sequence_id, name=ls.name, version=version,
                           file=str(path.relative_to(self.root)), producer=ls.producer, classes=ls.classes,
-                          boxes=ls.boxes, created_ns=self.clock())
+                          boxes=ls.boxes, created_ns=self.clock(), bytes=path.stat().st_size)
         with self.catalog.transaction():
             self.catalog.insert_label_set(row)
         return row
@@ -371,10 +412,11 @@ class Store:
             raise BadInput(f"sequence {sequence_id} is being recorded")
         if self.catalog.pins(sequence_id) and not force:
             raise BadInput(f"sequence {sequence_id} is pinned", "unpin it first")
+        freed = self.catalog.held_bytes(sequence_id)
         with self.catalog.transaction():
             self.catalog.update_sequence(sequence_id, state="deleting")
         self._remove_files(row)
-        return row.bytes
+        return freed
 
     def _remove_files(self, row: SequenceRow) -> None:
         for ls in self.catalog.label_sets(row.id):

@@ -80,7 +80,8 @@ def test_a_failed_jobs_work_directory_stays_until_another_job_fails(tmp_path):
 def test_releasing_pack_pins_clears_the_alarm_once_the_pins_fit(tmp_path):
     store, jobs = _vehicle(tmp_path)
     with store:
-        store.quota_bytes = store.get("b").bytes + store.get("d").bytes  # what stays pinned
+        kept = len(b"onnx")  # the newest segmenter stays in packs/, held within the quota too
+        store.quota_bytes = store.get("b").bytes + store.get("d").bytes + kept  # what stays pinned
         with store.catalog.transaction():
             store.catalog.raise_alarm("pins_exceed_quota", "pinning e would exceed the quota", 0)
         jobs.finish(jobs.create("p2").id, "done", {})

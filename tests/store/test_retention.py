@@ -171,3 +171,43 @@ def test_a_disk_full_of_other_data_keeps_the_newest_drives_above_the_low_mark(tm
     caplog.clear()
     assert enforce(s).evicted == [] and not s.low_mark_only and "on=false" in caplog.text
     assert_consistent(s)
+
+
+def _labels(s, sequence_id, n):
+    from edge_omen.sequence.records import Box3D
+    from edge_omen.store.labels import Label, LabelSet
+
+    t = s.get(sequence_id).start_ns
+    boxes = tuple(Label(Box3D(i + 1, "car", (5.0 + i, 1.0, 0.8), (4.0, 1.8, 1.5), 0.3, (1.0, 0.0), 1.0, 0.0), score=0.8)
+                  for i in range(n))
+    return s.write_label_set(LabelSet(sequence_id, "pseudo", ("car",), {"kind": "pseudo"}, {t: boxes}))
+
+
+def test_label_sets_and_pack_files_count_toward_the_quota(tmp_path):
+    """The quota bounds what the store holds, not only its sequence files: a sequence's label sets go
+    with it (and count in what evicting it frees), and the files accepted packs keep are held too."""
+    from edge_omen.store.store import PinRefused
+
+    s = _store(tmp_path, 4, quota_bytes=10**9)
+    sizes = [s.get(f"seq-{i:02d}").bytes for i in range(4)]
+    fat = _labels(s, "seq-00", 400)  # pseudo-labels bigger than a sequence
+    assert fat.bytes == (s.root / fat.file).stat().st_size > sizes[0]
+    pack = sizes[0]
+    (s.packs_dir / "p1").mkdir(parents=True)
+    (s.packs_dir / "p1" / "segmenter.onnx").write_bytes(b"\0" * pack)
+    u = s.usage()
+    assert (u.bytes, u.label_bytes, u.pack_bytes) == (sum(sizes), fat.bytes, pack)
+    assert u.held_bytes == sum(sizes) + fat.bytes + pack
+    assert u.bookkeeping_bytes >= (s.root / "catalog.sqlite").stat().st_size > 0  # outside the quota
+    s.quota_bytes = sum(sizes)  # the sequence files alone fit; with the labels and the pack they do not
+    report = enforce(s)
+    assert report.evicted == ["seq-00"] and report.freed_bytes == sizes[0] + fat.bytes
+    assert not (s.root / fat.file).exists() and s.usage().held_bytes == sum(sizes[1:]) + pack <= s.quota_bytes
+    assert_consistent(s)
+    s.quota_bytes = sizes[1] + pack - 1  # one pinned sequence and the pack file do not fit
+    with pytest.raises(PinRefused, match=f"pinned data {sizes[1]} B and pack files {pack} B exceed"):
+        s.pin("seq-01", "replay", "b1")
+    assert "pins_exceed_quota" in s.usage().alarms and not s.catalog.pins("seq-01")
+    s.quota_bytes = pack - 1  # the pack file alone is over it, and not retention's to free: every drive goes
+    report = enforce(s)
+    assert report.evicted == ["seq-01", "seq-02", "seq-03"] and f"{pack} B pack files" in report.alarm

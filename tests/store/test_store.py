@@ -150,9 +150,28 @@ def test_a_catalog_from_an_older_build_is_migrated_in_place(tmp_path):
         db.execute("INSERT INTO jobs (pack_id, state, attempts, workdir, created_ns, updated_ns) "
                    "VALUES ('p', 'preempted', 2, 'w', 0, 0)")
     with Store(tmp_path / "s", quota_bytes=1) as s:
-        assert s.catalog.schema_version == len(_migrations()) == 4
+        assert s.catalog.schema_version == len(_migrations()) == 5
         row = dict(s.catalog.db.execute("SELECT * FROM jobs").fetchone())
         assert row["state"] == "preempted" and row["attempts"] == 2 and row["crashes"] == 0
+
+
+def test_label_sets_of_a_schema_4_catalog_are_measured_at_start_up(tmp_path):
+    """Schema 5 made the quota count label sets: a catalog from before it has their rows without sizes,
+    and reconciliation (the daemon's and recorder's start-up) measures the files."""
+    from edge_omen.store.reconcile import reconcile
+
+    with Store(tmp_path / "s", quota_bytes=10**9) as s:
+        record(s, "a", keyframes=2)
+        box = Box3D(7, "car", (5.0, 1.0, 0.8), (4.0, 1.8, 1.5), 0.3, (1.0, 0.0), 1.0, 0.0)
+        row = s.write_label_set(LabelSet("a", "pseudo", ("car",), {}, {s.get("a").start_ns: (Label(box),)}))
+        s.catalog.db.execute("ALTER TABLE label_sets DROP COLUMN bytes")
+        s.catalog.db.execute("UPDATE meta SET value = '4' WHERE key = 'schema_version'")
+    with Store(tmp_path / "s", quota_bytes=10**9) as s:
+        assert s.catalog.schema_version == 5 and s.label_sets()[0].bytes is None and s.usage().label_bytes == 0
+        reconcile(s)
+        assert s.label_sets()[0].bytes == row.bytes == (s.root / row.file).stat().st_size
+        assert s.usage().label_bytes == row.bytes
+        assert_consistent(s)
 
 
 def test_garbage_catalog_is_a_named_error(tmp_path):
