@@ -9,6 +9,9 @@ which the idle writer blocks on. A new sequence starts every `duration_s` and af
 before each, a retention pass keeps the store in bounds. If a write fails (disk full), the torn file
 is salvaged, eviction runs, and recording goes on in a new sequence. While paused (the vehicle stands
 in park: pause.py) samples are counted and let go, and no sequence is open.
+A source that knows the map the poses are in (the simulated vehicle; a localiser on an HD map) hands it
+over with `submit_map`: each sequence then starts with the map in force at its start, and a new map
+that takes effect while one is open is written into it at the first camera frame of its time.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 
 from ..errors import DiskError, OutputError
-from ..sequence.records import CameraCalibration, CanFrame, SequenceMeta
+from ..sequence.records import CameraCalibration, CanFrame, LaneMap, SequenceMeta
 from ..sequence.writer import SequenceWriter
 from ..store.catalog import SequenceRow
 from ..store.reconcile import recover_recording
@@ -115,6 +118,9 @@ class Recorder:
         self._open_failures = 0  # attempts in a row that could not start a sequence
         self._last_error_logged: str | None = None
         self._paused: str | None = None
+        self._maps: deque[tuple[int, LaneMap]] = deque()  # submitted, not yet in force (from time, map)
+        self._map: LaneMap | None = None  # in force at the samples being written
+        self._map_written = False  # the open sequence holds self._map
 
     # --- called by sources, from any thread; never block -------------------------------------------
 
@@ -126,6 +132,10 @@ class Recorder:
 
     def submit_pose(self, s: PoseSample) -> bool:
         return self._append(self._pose_q, s, "poses")
+
+    def submit_map(self, from_ns: int, lane_map: LaneMap) -> None:
+        """The map poses are in from sample time `from_ns` on (kept while paused: it holds after)."""
+        self._maps.append((from_ns, lane_map))
 
     def pause(self, why: str) -> None:
         """Let samples go from now on; the writer finishes the open sequence. Called from a source thread;
@@ -263,6 +273,7 @@ class Recorder:
         self._last_frame_ns = f.t_ns
         if not self._open_for(f.t_ns) or self._selector is None:
             return
+        self._map_for(f.t_ns)
         self._emit([self._selector.add_frame(f)])
         self._emit(self._selector.poll())
 
@@ -286,6 +297,17 @@ class Recorder:
         if self._writer is None:
             self._open(t_ns)
         return self._writer is not None
+
+    def _map_for(self, t_ns: int) -> None:
+        """Write the map in force at `t_ns` if the open sequence does not hold it yet. Only at a sequence's
+        start and at camera frames: keyframes are what a map serves, and CAN and pose run ahead of the
+        camera queue (a simulated world's next map must not land in the tail of the last one's drive)."""
+        while self._maps and self._maps[0][0] <= t_ns:
+            self._map = self._maps.popleft()[1]
+            self._map_written = False
+        if self._map is not None and not self._map_written:
+            self._map_written = True
+            self._guard(lambda w, m=self._map: w.write_map(t_ns, m))
 
     def _open(self, t_ns: int) -> None:
         if t_ns < self._retry_ns:
@@ -320,6 +342,8 @@ class Recorder:
             log.warning("event=sequence_open_recovered id=%s failed_attempts=%d", seq_id, self._open_failures)
             self._open_failures = 0
         self._seq_id, self._seq_start = seq_id, t_ns
+        self._map_written = False
+        self._map_for(t_ns)
         self._last_frame_ns = None
         self._selector = KeyframeSelector(names, int(1e9 / self.s.keyframe_hz), int(1e9 / self.s.frame_hz),
                                           stall_ns=int(self.s.gap_s * 1e9))

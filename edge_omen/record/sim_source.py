@@ -5,7 +5,9 @@ they happen, and renders the cameras at the recorder's frame rate. A drive lasts
 `sim.scenario` scripts: "drive:60,parked:900,drive:60"); then a new world is sampled after a pause
 longer than the recorder's gap, so each drive is its own sequence. While the recorder is paused (in
 park) the cameras are not rendered (their frames would only be let go) and only the ego moves: unseen
-traffic is not simulated; and time may run at `sim.parked_speed` instead of `sim.speed`. The bus of a
+traffic is not simulated; and time may run at `sim.parked_speed` instead of `sim.speed`. Each world's
+map (its lanes and walkways) goes to the recorder as the world begins, so live drives carry /map as
+generated sequences do. The bus of a
 parked car still talks at its own rate, so at 20 times real time the parked sim decoded 20 times the
 CAN a parked car sends, and took most of a core from the step it was parked for.
 Vehicle state reaches the daemon the way a real vehicle's does: decoded from the CAN frames.
@@ -23,11 +25,12 @@ import numpy as np
 
 from ..config import Config, scenario_items
 from ..errors import OutputError
-from ..sequence.records import CanFrame, Pose
+from ..sequence.records import CanFrame, LaneMap, Pose
 from ..sim import SIM_VERSION
 from ..sim.generate import TICK_NS
 from ..sim.render import Renderer
 from ..sim.rig import preset as sim_preset
+from ..sim.roads import lane_map
 from ..sim.scene import SceneOptions, sample_world
 from ..sim.vehicle_can import VehicleCan
 from ..store.reconcile import ReconcileReport
@@ -41,8 +44,10 @@ SEED_DOMAIN = 0x5EED  # live worlds never repeat a generated dataset's worlds
 class SimulatedVehicle:
     def __init__(self, cfg: Config, on_frame: Callable[[CameraFrame], object], on_can: Callable[[CanFrame], object],
                  on_pose: Callable[[PoseSample], object], clock: Callable[[], int] = time.time_ns,
-                 wants_frames: Callable[[], bool] = lambda: True) -> None:
+                 wants_frames: Callable[[], bool] = lambda: True,
+                 on_map: Callable[[int, LaneMap], object] = lambda t_ns, m: None) -> None:
         self.cfg = cfg
+        self.on_map = on_map
         self.wants_frames = wants_frames  # False while the recorder is paused: rendering is the sim's cost
         self.preset = sim_preset(cfg.sim.preset)
         self.on_frame, self.on_can, self.on_pose = on_frame, on_can, on_pose
@@ -82,6 +87,7 @@ class SimulatedVehicle:
             world = sample_world(world_rng, options)
             renderer = Renderer(world.scene, self.preset.calibrations(), render_rng)
             can = VehicleCan(can_rng)
+            self.on_map(t_ns, lane_map(world.scene.roadmap))
             while world.t < options.warmup_s - 1e-9:
                 world.step(TICK_NS / 1e9)
             prev = world.ego.snapshot(world.t)
@@ -138,5 +144,5 @@ def sim_session(cfg: Config, store: Store, startup: ReconcileReport):  # type: i
         pause.feed(decoder.feed(frame))
 
     vehicle = SimulatedVehicle(cfg, recorder.submit_frame, on_can, recorder.submit_pose,
-                               wants_frames=lambda: not recorder.paused)
+                               wants_frames=lambda: not recorder.paused, on_map=recorder.submit_map)
     return Session(store, recorder, {"sim": vehicle}, startup, decoder)

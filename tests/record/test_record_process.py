@@ -7,6 +7,9 @@ import subprocess
 import sys
 import time
 
+import numpy as np
+
+from edge_omen.sequence.map_points import lane_points
 from edge_omen.sequence.reader import SequenceReader
 from edge_omen.store.reconcile import reconcile
 from edge_omen.store.store import Store
@@ -33,6 +36,12 @@ def test_record_for_a_while_then_stop_cleanly(tmp_path):
     assert rows[0].source == "sim" and rows[0].sim_version is not None
     kf = next(iter(SequenceReader(store.path_of(rows[0])).keyframes()))
     assert set(kf.images) == {"CAM_FRONT", "CAM_BACK"}
+    for row in rows:  # the simulated world's map comes with every drive, and the ego is on its roads
+        for kf in SequenceReader(store.path_of(row)).keyframes(with_images=False):
+            points = lane_points(kf.lane_map)
+            assert len(points) > 10
+            ego = np.asarray(kf.ego_pose.translation[:2])
+            assert np.linalg.norm(points[:, :2] - ego, axis=1).min() < 4.0  # lane spacing 2 m; a kerb 3 m off
     assert_consistent(store)
 
 

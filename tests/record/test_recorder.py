@@ -210,3 +210,45 @@ def test_an_error_that_repeats_every_step_is_logged_once_and_counted_every_time(
         rec.submit_can(CanFrame(T0 + k, k, b"\x00", channel="can0"))
     rec.run(stop)
     assert rec.stats.errors == 80 and caplog.text.count("event=recorder_error") == 1
+
+
+def test_each_sequence_starts_with_the_map_in_force_and_a_new_map_is_written_when_it_takes_effect(tmp_path):
+    from edge_omen.sequence.records import Lane, LaneMap
+
+    def lanes(y):
+        return LaneMap((Lane(1, "lane", ((0.0, y), (100.0, y))), Lane(2, "pavement", ((0.0, y + 4), (100.0, y + 4)))))
+
+    store = Store(tmp_path / "s", quota_bytes=10**9)
+    rec = Recorder(store, CAMS, RecorderSettings(duration_s=20.0))
+    rec.submit_map(T0, lanes(0.0))
+    rec.submit_map(T0 + 30 * 10**9, lanes(3.5))  # mid-way through the second sequence
+    drive(rec, 45.0)
+    rec.close()
+    rows = store.catalog.sequences()
+    assert len(rows) == 3
+    got = []
+    for row in rows:
+        r = SequenceReader(store.path_of(row))
+        got.append([(m.log_time_ns, fmt.decode_lane_map(m.data)[1]) for m in r.messages({"/map"})])
+        assert len(list(r.messages({"/map/scene"}))) == len(got[-1])  # and its picture, for Foxglove
+        for kf in r.keyframes(with_images=False):
+            assert kf.lane_map == lanes(0.0 if kf.timestamp_ns < T0 + 30 * 10**9 else 3.5), (row.id, kf.timestamp_ns)
+    assert [len(g) for g in got] == [1, 2, 1]
+    assert [t for t, _ in got[0]] == [rows[0].start_ns] and got[1][0][0] == rows[1].start_ns
+    assert T0 + 30 * 10**9 <= got[1][1][0] < T0 + 30 * 10**9 + 10**8  # at the first sample it holds for
+    assert got[2] == [(rows[2].start_ns, lanes(3.5))]
+
+
+def test_a_map_given_while_paused_holds_for_the_drive_after(tmp_path):
+    from edge_omen.sequence.records import Lane, LaneMap
+
+    store = Store(tmp_path / "s", quota_bytes=10**9)
+    rec = Recorder(store, CAMS, RecorderSettings(duration_s=60.0))
+    rec.pause("parked")
+    here = LaneMap((Lane(1, "lane", ((0.0, 0.0), (50.0, 0.0))),))
+    rec.submit_map(T0, here)
+    rec.resume()
+    drive(rec, 3.0)
+    rec.close()
+    (row,) = store.catalog.sequences()
+    assert {kf.lane_map for kf in SequenceReader(store.path_of(row)).keyframes(with_images=False)} == {here}
