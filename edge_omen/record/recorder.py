@@ -216,6 +216,9 @@ class Recorder:
         """Paused: finish the open sequence, and let go of what was queued before the pause (its last moments
         of the drive, or samples a source sent as the pause began)."""
         self.close()
+        while len(self._maps) > 1:  # maps of a parked day's worlds: only the newest can still be in force
+            self._map = self._maps.popleft()[1]
+            self._map_written = False
         n = 0
         for dq in (self._can_q, self._pose_q):
             while dq:

@@ -6,12 +6,12 @@ the store is within its quota and, if free space was low, until the high waterma
 evicting every sequence it may would still not free the high watermark (something else filled the
 disk), it frees only what the low one needs and keeps the rest: the newest drives stay, the oldest go one
 by one as new ones come, instead of all of them for a mark that cannot be had back.
-Pinned and open sequences are never evicted: if they alone break a bound, an alarm is raised instead.
 The quota bounds what the store holds (store.Usage): sequence files with their label sets, pack files,
-and quarantine/. Files set aside there (unreadable recordings, a damaged catalog) go first, oldest
-first: an unreadable file is worth less than any drive. Pack files are freed when their step ends, not
-here. On a disk that something else
-filled to the last byte, the store's reserve (reserve.py) gives the catalog room to record evictions.
+and quarantine/. Pinned and open sequences are never evicted, and pack files go when their step ends,
+not here: if these alone break a bound, an alarm is raised instead. Files set aside in quarantine/
+(unreadable recordings, a damaged catalog) go first, oldest first: an unreadable file is worth less
+than any drive. On a disk that something else filled to the last byte, the store's reserve
+(reserve.py) gives the catalog room to record evictions.
 """
 
 from __future__ import annotations

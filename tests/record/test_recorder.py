@@ -246,7 +246,12 @@ def test_a_map_given_while_paused_holds_for_the_drive_after(tmp_path):
     rec = Recorder(store, CAMS, RecorderSettings(duration_s=60.0))
     rec.pause("parked")
     here = LaneMap((Lane(1, "lane", ((0.0, 0.0), (50.0, 0.0))),))
+    for i in range(1000):  # a parked day of simulated worlds: the recorder keeps only the newest
+        rec.submit_map(T0 - 1000 + i, LaneMap((Lane(1, "lane", ((0.0, float(i)), (50.0, float(i)))),)))
+        rec.step()
     rec.submit_map(T0, here)
+    rec.step()
+    assert len(rec._maps) == 1
     rec.resume()
     drive(rec, 3.0)
     rec.close()
