@@ -5,8 +5,8 @@ One writer thread (`run`) owns the open sequence: it takes CAN and pose samples 
 frames after, so when the disk is slow it is camera frames that queue up and are dropped first (the
 CAN queue is far larger). CAN and pose wait in deques (append and popleft are atomic, and a thousand
 frames a second through queue.Queue's locks cost more than encoding them); camera frames in a Queue,
-which the idle writer blocks on. A new sequence starts every `duration_s` and after a gap in camera frames;
-before each, a retention pass keeps the store in bounds. If a write fails (disk full), the torn file
+which the idle writer blocks on. A new sequence starts every `duration_s` and after a gap in camera frames
+or in all samples (whichever kind comes first after a silence opens the next one); before each, a retention pass keeps the store in bounds. If a write fails (disk full), the torn file
 is salvaged, eviction runs, and recording goes on in a new sequence. While paused (the vehicle stands
 in park: pause.py) samples are counted and let go, and no sequence is open.
 A source that knows the map the poses are in (the simulated vehicle; a localiser on an HD map) hands it
@@ -114,6 +114,7 @@ class Recorder:
         self._seq_id: str | None = None
         self._seq_start = 0
         self._last_frame_ns: int | None = None
+        self._last_sample_ns: int | None = None  # the newest sample of any kind in the open sequence
         self._retry_ns = 0
         self._open_failures = 0  # attempts in a row that could not start a sequence
         self._last_error_logged: str | None = None
@@ -297,8 +298,16 @@ class Recorder:
         """Make sure a sequence is open that sample time `t_ns` belongs to. False if none could be."""
         if self._writer is not None and t_ns - self._seq_start >= self.s.duration_s * 1e9:
             self.close()
+        last = self._last_sample_ns
+        if self._writer is not None and last is not None and t_ns - last > self.s.gap_s * 1e9:
+            # every source fell silent (the rig was off, or the simulated vehicle moved to a new world): the
+            # drive after it is another sequence, whichever source speaks first (CAN runs ahead of cameras)
+            log.info("event=recording_gap gap_s=%.1f", (t_ns - last) / 1e9)
+            self.close()
         if self._writer is None:
             self._open(t_ns)
+        if self._writer is not None and (last is None or t_ns > last):
+            self._last_sample_ns = t_ns
         return self._writer is not None
 
     def _map_for(self, t_ns: int) -> None:
@@ -345,6 +354,7 @@ class Recorder:
             log.warning("event=sequence_open_recovered id=%s failed_attempts=%d", seq_id, self._open_failures)
             self._open_failures = 0
         self._seq_id, self._seq_start = seq_id, t_ns
+        self._last_sample_ns = None
         self._map_written = False
         self._map_for(t_ns)
         self._last_frame_ns = None

@@ -315,16 +315,16 @@ class Catalog:
         return int(self.db.execute("SELECT COALESCE(SUM(bytes), 0) FROM sequences WHERE state != 'deleting'"
                                    ).fetchone()[0])
 
-    def label_bytes(self) -> int:
-        return int(self.db.execute("SELECT COALESCE(SUM(bytes), 0) FROM label_sets").fetchone()[0])
+    def label_bytes(self, sequence_id: str | None = None) -> int:
+        """All label sets' bytes, or one sequence's."""
+        if sequence_id is None:
+            return int(self.db.execute("SELECT COALESCE(SUM(bytes), 0) FROM label_sets").fetchone()[0])
+        return int(self.db.execute("SELECT COALESCE(SUM(bytes), 0) FROM label_sets WHERE sequence_id = ?",
+                                   (sequence_id,)).fetchone()[0])
 
     def pinned_bytes(self) -> int:
         """Pinned sequences' bytes, their label sets included: what retention can never free."""
         return self._bytes("id IN (SELECT sequence_id FROM pins)")
-
-    def held_bytes(self, sequence_id: str) -> int:
-        """One sequence's file and its label sets: what deleting it frees."""
-        return self._bytes("id = ?", (sequence_id,))
 
     def _bytes(self, where: str, params: tuple[Any, ...] = ()) -> int:
         files = self.db.execute(f"SELECT COALESCE(SUM(bytes), 0) FROM sequences WHERE {where}", params).fetchone()[0]

@@ -333,7 +333,7 @@ class Store:
             raise BadInput(f"sequence {sequence_id} is being deleted")
         with self.catalog.transaction():
             already = bool(self.catalog.pins(sequence_id))
-            pinned = self.catalog.pinned_bytes() + (0 if already else self.catalog.held_bytes(sequence_id))
+            pinned = self.catalog.pinned_bytes() + (0 if already else row.bytes + self.catalog.label_bytes(sequence_id))
             packs = self.pack_bytes()
             refused = pinned + packs > self.quota_bytes
             if refused:
@@ -412,7 +412,7 @@ class Store:
             raise BadInput(f"sequence {sequence_id} is being recorded")
         if self.catalog.pins(sequence_id) and not force:
             raise BadInput(f"sequence {sequence_id} is pinned", "unpin it first")
-        freed = self.catalog.held_bytes(sequence_id)
+        freed = row.bytes + self.catalog.label_bytes(sequence_id)
         with self.catalog.transaction():
             self.catalog.update_sequence(sequence_id, state="deleting")
         self._remove_files(row)

@@ -257,3 +257,22 @@ def test_a_map_given_while_paused_holds_for_the_drive_after(tmp_path):
     rec.close()
     (row,) = store.catalog.sequences()
     assert {kf.lane_map for kf in SequenceReader(store.path_of(row)).keyframes(with_images=False)} == {here}
+
+
+def test_after_every_source_fell_silent_the_first_sample_of_any_kind_starts_the_next_sequence(tmp_path):
+    """CAN and pose are taken before camera frames, so after a silence (the rig off; the simulated vehicle
+    moving to a new world) the next drive's first CAN frames came before its first image: they must not
+    land in the tail of the last drive."""
+    store = Store(tmp_path / "s", quota_bytes=10**9)
+    rec = Recorder(store, CAMS, RecorderSettings(duration_s=60.0, gap_s=2.0))
+    first = drive(rec, 5.0)
+    second_start = T0 + 8 * 10**9  # 3 s of silence after the first drive
+    second = drive(rec, 5.0, start=second_start)
+    rec.close()
+    rows = store.catalog.sequences()
+    assert len(rows) == 2
+    assert rows[0].end_ns < second_start <= rows[1].start_ns < second_start + 10**8
+    back = [[fmt.decode_can(m.data) for m in SequenceReader(store.path_of(r)).messages({"/can"})] for r in rows]
+    assert back == [first["can"], second["can"]]
+    poses = [m.log_time_ns for m in SequenceReader(store.path_of(rows[0])).messages({"/tf"})]
+    assert max(poses) < second_start
