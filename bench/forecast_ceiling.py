@@ -20,7 +20,9 @@ and detection AP is the detector's (boxes too far off, or moving objects missed)
 `final_error` says what kind of gap it is: for detections of a moving labelled box (at least MOVING_M
 over its complete 6 s future), the final-step error of the mode nearest that future, split along the
 labelled path's direction at its end (how far the agent gets: speed) and across it (where it goes: the
-road's shape, a turn), mean absolute metres, for the model's modes and for the labelled velocity's.
+road's shape, a turn), mean absolute metres, for the model's modes and for the labelled velocity's;
+and the along error apart for agents whose labelled speed falls, holds or rises by more than
+SPEED_CHANGE_MPS over the future, with its signed mean (does the forecast overshoot a car that stops?).
 
     .venv/bin/python bench/forecast_ceiling.py [--model CKPT] [--data VAL | --sequences 12] [--classes car] [--radius 2]
 
@@ -51,6 +53,7 @@ from edge_omen.prediction import Prediction  # noqa: E402
 
 KEYFRAME_S = 0.5
 MOVING_M = 2.0  # an agent that moves less over its future has no direction to split an error along
+SPEED_CHANGE_MPS = 2.0  # a labelled speed change over the future beyond this: slowing or speeding up
 
 
 def constant_velocity(p: Prediction) -> Prediction:
@@ -122,26 +125,63 @@ def labelled_futures(seq: SequenceFrames, frames: dict[int, list[Prediction]], r
     return out
 
 
-def final_errors(detections: dict[int, list[Prediction]], truth: dict[int, list[Prediction]],
-                 forecasts: dict[int, list[Prediction]]) -> list[tuple[float, float]]:
-    """(along, across) final-step error in metres of the forecast's mode nearest the labelled future, for
-    every detection that `truth` (labelled_futures of the detections) gave a future moving at least
-    MOVING_M. `forecasts`: the same detections, in the same order, with the modes to judge."""
-    out = []
+def _judged(detections: dict[int, list[Prediction]], truth: dict[int, list[Prediction]]):  # noqa: ANN202
+    """(keyframe, index, labelled path (T, 2)) of every detection that `truth` (labelled_futures of the
+    detections) gave a future moving at least MOVING_M, with a direction at its end."""
     for t, preds in detections.items():
-        for d, g, p in zip(preds, truth[t], forecasts[t]):
+        for i, (d, g) in enumerate(zip(preds, truth[t])):
             if g is d:  # no labelled box near: labelled_futures left it as it was
                 continue
             path = g.modes[0]  # (T, 2)
-            if np.hypot(*(path[-1] - np.asarray(p.center[:2]))) < MOVING_M:
+            if np.hypot(*(path[-1] - np.asarray(d.center[:2]))) < MOVING_M:
                 continue
-            heading = path[-1] - path[-2]
-            if np.hypot(*heading) < 1e-3:  # stopped at the end (or its labels ran out): no direction there
+            if np.hypot(*(path[-1] - path[-2])) < 1e-3:  # stopped at the end (or its labels ran out)
                 continue
-            along_dir = heading / np.hypot(*heading)
-            err = p.modes[:, -1] - path[-1]  # (K, 2)
-            e = err[np.argmin(np.hypot(err[:, 0], err[:, 1]))]
-            out.append((float(e @ along_dir), float(e[0] * -along_dir[1] + e[1] * along_dir[0])))
+            yield t, i, path
+
+
+def final_errors(detections: dict[int, list[Prediction]], truth: dict[int, list[Prediction]],
+                 forecasts: dict[int, list[Prediction]]) -> list[tuple[float, float]]:
+    """(along, across) final-step error in metres of the forecast's mode nearest the labelled future, for
+    every detection _judged picks. `forecasts`: the same detections, in the same order, with the modes
+    to judge."""
+    out = []
+    for t, i, path in _judged(detections, truth):
+        p = forecasts[t][i]
+        heading = path[-1] - path[-2]
+        along_dir = heading / np.hypot(*heading)
+        err = p.modes[:, -1] - path[-1]  # (K, 2)
+        e = err[np.argmin(np.hypot(err[:, 0], err[:, 1]))]
+        out.append((float(e @ along_dir), float(e[0] * -along_dir[1] + e[1] * along_dir[0])))
+    return out
+
+
+def speed_changes(detections: dict[int, list[Prediction]], truth: dict[int, list[Prediction]]) -> list[float]:
+    """For the same agents as final_errors, in the same order: the labelled speed over the future's last
+    step minus over its first (m/s): below 0 the agent slows (behind another, at a red light), above 0
+    it speeds up (pulling away from a stop)."""
+    out = []
+    for t, i, path in _judged(detections, truth):
+        first = np.hypot(*(path[0] - np.asarray(detections[t][i].center[:2]))) / KEYFRAME_S
+        last = np.hypot(*(path[-1] - path[-2])) / KEYFRAME_S
+        out.append(float(last - first))
+    return out
+
+
+SPEED_CHANGE_GROUPS = (("slowing", -np.inf, -SPEED_CHANGE_MPS), ("steady", -SPEED_CHANGE_MPS, SPEED_CHANGE_MPS),
+                       ("speeding_up", SPEED_CHANGE_MPS, np.inf))
+
+
+def error_summary(errors: np.ndarray, dv: np.ndarray) -> dict[str, object]:
+    """Mean absolute along / across error, and per group of labelled speed change the along error with
+    its sign's mean (above 0: the forecast ends ahead of where the agent got)."""
+    out: dict[str, object] = {"agents": len(errors), "along_m": round(float(np.abs(errors[:, 0]).mean()), 3),
+                              "across_m": round(float(np.abs(errors[:, 1]).mean()), 3)}
+    for name, lo, hi in SPEED_CHANGE_GROUPS:
+        pick = (dv > lo) & (dv <= hi)
+        e = errors[pick, 0]
+        out[name] = {"agents": int(pick.sum()), "along_m": round(float(np.abs(e).mean()), 3) if len(e) else None,
+                     "along_bias_m": round(float(e.mean()), 3) if len(e) else None}
     return out
 
 
@@ -212,12 +252,11 @@ def main() -> None:
             summary = evaluate_model(model, paths, classes, predictions=variant).summary()
             row = summary["All"] if len(classes) > 1 else summary[classes[0]]
             out[name] = {k: round(v, 4) for k, v in row.items()}
+        truth = variants["labelled_future"]
+        dv = np.array([v for s in preds for v in speed_changes(preds[s], truth[s])])
         for name in ("model", "labelled_velocity"):
-            split = np.array([e for s in preds for e in final_errors(preds[s], variants["labelled_future"][s],
-                                                                       variants[name][s])])
-            out.setdefault("final_error", {})[name] = {  # type: ignore[union-attr]
-                "agents": len(split), "along_m": round(float(np.abs(split[:, 0]).mean()), 3),
-                "across_m": round(float(np.abs(split[:, 1]).mean()), 3)}
+            split = np.array([e for s in preds for e in final_errors(preds[s], truth[s], variants[name][s])])
+            out.setdefault("final_error", {})[name] = error_summary(split, dv)  # type: ignore[union-attr]
     out["detection_AP"] = out["model"]["AP"]  # type: ignore[index]
     out["motion_head_share_of_ceiling"] = round(out["model"]["mAP_f"] / max(out["labelled_future"]["mAP_f"], 1e-9), 3)  # type: ignore[index]
     out["carried_slots_with_history"] = round(sum(shares) / max(len(shares), 1), 3)

@@ -123,3 +123,31 @@ def test_final_errors_split_along_and_across_the_labelled_path(sim_sequence):
     assert np.allclose(left, (0.0, -1.5), atol=1e-3)
     far = _labels_as_detections(seq, shift=(0.0, 300.0))
     assert ceiling.final_errors(far, ceiling.labelled_futures(seq, far, 2.0), far) == []  # no labelled box near any detection: nothing to judge
+
+
+def test_speed_changes_and_the_error_split_by_them():
+    def agent(path, center=(0.0, 0.0)):
+        modes = np.asarray(path, np.float32)[None].repeat(2, 0)  # (K, T, 2)
+        return Prediction(1, "car", 1.0, (*center, 0.0), (4.0, 2.0, 1.5), 0.0, (0.0, 0.0), modes, np.array([0.6, 0.4]))
+
+    t = np.arange(1, 13)
+    braking = agent(np.stack([np.minimum(t, 6) * 4.0, 0 * t], 1))  # 8 m/s, stopped after 3 s: no end direction
+    slowing = agent(np.stack([4.0 * t - 0.15 * t**2, 0 * t], 1))  # 8 -> 1.4 m/s over 6 s
+    rising = agent(np.stack([0.1 * t**2 + 0.5 * t, 0 * t], 1))  # from 1.2 to 5.8 m/s
+    steady = agent(np.stack([0 * t, 5.0 * t], 1))  # 10 m/s north
+    detections = {0: [agent(np.zeros((12, 2))) for _ in range(4)]}
+    truth = {0: [braking, slowing, rising, steady]}
+    dv = ceiling.speed_changes(detections, truth)
+    assert len(dv) == 3  # the car that stopped has no direction at its end: not judged
+    first = [np.hypot(*p.modes[0, 0]) / 0.5 for p in (slowing, rising, steady)]
+    last = [np.hypot(*(p.modes[0, -1] - p.modes[0, -2])) / 0.5 for p in (slowing, rising, steady)]
+    assert np.allclose(dv, np.subtract(last, first))
+    assert dv[0] < -2 < 2 < dv[1] and abs(dv[2]) < 1e-6
+    shift = {1: (3.0, 0.0), 3: (0.0, 1.0)}  # the slowing car's forecast 3 m too far, the steady one's 1 m
+    ahead = {0: [dataclasses.replace(p, modes=p.modes + np.array(shift.get(i, (0.0, 0.0)), np.float32))
+                 for i, p in enumerate(truth[0])]}
+    errors = np.array(ceiling.final_errors(detections, truth, ahead))
+    s = ceiling.error_summary(errors, np.array(dv))
+    assert s["agents"] == 3 and s["slowing"] == {"agents": 1, "along_m": 3.0, "along_bias_m": 3.0}
+    assert s["speeding_up"] == {"agents": 1, "along_m": 0.0, "along_bias_m": 0.0}
+    assert s["steady"]["agents"] == 1 and s["steady"]["along_m"] == 1.0  # steady heads north: +1 in y is along
