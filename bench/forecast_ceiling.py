@@ -20,7 +20,7 @@ and detection AP is the detector's (boxes too far off, or moving objects missed)
 `final_error` says what kind of gap it is: for detections of a moving labelled box (at least MOVING_M
 over its complete 6 s future), the final-step error of the mode nearest that future, split along the
 labelled path's direction at its end (how far the agent gets: speed) and across it (where it goes: the
-road's shape, a turn), mean absolute metres, for the model's modes and for the labelled velocity's;
+road's shape, a turn), mean absolute metres, for the model's modes, the detected and the labelled velocity's;
 and the along error apart for agents whose labelled speed falls, holds or rises by more than
 SPEED_CHANGE_MPS over the future, with its signed mean (does the forecast overshoot a car that stops?).
 
@@ -254,7 +254,7 @@ def main() -> None:
             out[name] = {k: round(v, 4) for k, v in row.items()}
         truth = variants["labelled_future"]
         dv = np.array([v for s in preds for v in speed_changes(preds[s], truth[s])])
-        for name in ("model", "labelled_velocity"):
+        for name in ("model", "constant_velocity", "labelled_velocity"):
             split = np.array([e for s in preds for e in final_errors(preds[s], truth[s], variants[name][s])])
             out.setdefault("final_error", {})[name] = error_summary(split, dv)  # type: ignore[union-attr]
     out["detection_AP"] = out["model"]["AP"]  # type: ignore[index]
