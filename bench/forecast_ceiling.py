@@ -23,6 +23,9 @@ labelled path's direction at its end (how far the agent gets: speed) and across 
 road's shape, a turn), mean absolute metres, for the model's modes, the detected and the labelled velocity's;
 and the along error apart for agents whose labelled speed falls, holds or rises by more than
 SPEED_CHANGE_MPS over the future, with its signed mean (does the forecast overshoot a car that stops?).
+`velocity_error`: the detected velocity against the nearest labelled box's, for boxes moving at least
+MOVING_MPS, along and across the labelled velocity (m/s, with the along error's signed mean), for all
+detections and apart for those whose track was already detected a keyframe before and those new in it.
 
     .venv/bin/python bench/forecast_ceiling.py [--model CKPT] [--data VAL | --sequences 12] [--classes car] [--radius 2]
 
@@ -54,6 +57,7 @@ from edge_omen.prediction import Prediction  # noqa: E402
 KEYFRAME_S = 0.5
 MOVING_M = 2.0  # an agent that moves less over its future has no direction to split an error along
 SPEED_CHANGE_MPS = 2.0  # a labelled speed change over the future beyond this: slowing or speeding up
+MOVING_MPS = 1.0  # a labelled box slower than this has no direction to split a velocity error along
 
 
 def constant_velocity(p: Prediction) -> Prediction:
@@ -168,6 +172,38 @@ def speed_changes(detections: dict[int, list[Prediction]], truth: dict[int, list
     return out
 
 
+def velocity_errors(seq: SequenceFrames, frames: dict[int, list[Prediction]], radius_m: float
+                    ) -> list[tuple[float, float, bool]]:
+    """(along, across, carried) error in m/s of the detected velocity against the nearest labelled box
+    of its class within radius_m, for labelled boxes moving at least MOVING_MPS: along the labelled
+    velocity (below 0: estimated too slow) and across it; carried: the detection's track id was also
+    detected in the keyframe before (its box came through the instance bank), not new in this one."""
+    boxes_at = dict(zip(seq.timestamps_ns, seq.boxes))
+    out, before = [], set()
+    for t in sorted(frames):
+        preds = frames[t]
+        for p in preds:
+            b = _nearest_label(p, list(boxes_at[t] or ()), radius_m)
+            speed = 0.0 if b is None else float(np.hypot(*b.velocity))
+            if speed < MOVING_MPS:
+                continue
+            u = np.asarray(b.velocity) / speed
+            e = np.asarray(p.velocity) - np.asarray(b.velocity)
+            out.append((float(e @ u), float(e[0] * -u[1] + e[1] * u[0]), p.track_id in before))
+        before = {p.track_id for p in preds}
+    return out
+
+
+def velocity_summary(errors: list[tuple[float, float, bool]]) -> dict[str, object]:
+    out: dict[str, object] = {}
+    for name, pick in (("all", lambda c: True), ("carried", bool), ("new", lambda c: not c)):
+        e = np.array([(a, x) for a, x, c in errors if pick(c)]).reshape(-1, 2)
+        out[name] = {"detections": len(e)} | ({} if not len(e) else {
+            "along_mps": round(float(np.abs(e[:, 0]).mean()), 3), "along_bias_mps": round(float(e[:, 0].mean()), 3),
+            "across_mps": round(float(np.abs(e[:, 1]).mean()), 3)})
+    return out
+
+
 SPEED_CHANGE_GROUPS = (("slowing", -np.inf, -SPEED_CHANGE_MPS), ("steady", -SPEED_CHANGE_MPS, SPEED_CHANGE_MPS),
                        ("speeding_up", SPEED_CHANGE_MPS, np.inf))
 
@@ -257,6 +293,8 @@ def main() -> None:
         for name in ("model", "constant_velocity", "labelled_velocity"):
             split = np.array([e for s in preds for e in final_errors(preds[s], truth[s], variants[name][s])])
             out.setdefault("final_error", {})[name] = error_summary(split, dv)  # type: ignore[union-attr]
+        out["velocity_error"] = velocity_summary([e for s in preds for e in velocity_errors(seqs[s], preds[s],
+                                                                                             args.radius)])
     out["detection_AP"] = out["model"]["AP"]  # type: ignore[index]
     out["motion_head_share_of_ceiling"] = round(out["model"]["mAP_f"] / max(out["labelled_future"]["mAP_f"], 1e-9), 3)  # type: ignore[index]
     out["carried_slots_with_history"] = round(sum(shares) / max(len(shares), 1), 3)

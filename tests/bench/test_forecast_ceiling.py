@@ -151,3 +151,24 @@ def test_speed_changes_and_the_error_split_by_them():
     assert s["agents"] == 3 and s["slowing"] == {"agents": 1, "along_m": 3.0, "along_bias_m": 3.0}
     assert s["speeding_up"] == {"agents": 1, "along_m": 0.0, "along_bias_m": 0.0}
     assert s["steady"]["agents"] == 1 and s["steady"]["along_m"] == 1.0  # steady heads north: +1 in y is along
+
+
+def test_velocity_errors_split_along_and_across_and_by_track_age(sim_sequence):
+    seq = read_sequence(sim_sequence)
+    frames = _labels_as_detections(seq)  # the labels themselves: no velocity error
+    exact = ceiling.velocity_errors(seq, frames, 2.0)
+    assert len(exact) > 20 and np.allclose([e[:2] for e in exact], 0.0, atol=1e-6)
+    slow = {t: [dataclasses.replace(p, velocity=(0.8 * p.velocity[0], 0.8 * p.velocity[1])) for p in ps]
+            for t, ps in frames.items()}
+    errors = ceiling.velocity_errors(seq, slow, 2.0)
+    speeds = []
+    for t in sorted(frames):
+        boxes = [b for b in seq.boxes[seq.timestamps_ns.index(t)] or () if b.label == "car"]
+        speeds += [np.hypot(*b.velocity) for b in boxes if np.hypot(*b.velocity) >= ceiling.MOVING_MPS]
+    assert np.allclose([e[0] for e in errors], -0.2 * np.array(speeds), atol=1e-5)  # 20 % too slow, along
+    assert np.allclose([e[1] for e in errors], 0.0, atol=1e-5)
+    s = ceiling.velocity_summary(errors)
+    assert s["all"]["detections"] == len(errors) == s["carried"]["detections"] + s["new"]["detections"]
+    assert s["all"]["along_bias_mps"] == pytest.approx(-0.2 * np.mean(speeds), abs=1e-3)
+    # a track is new in the first keyframe it is seen, carried after: every labelled car is seen again
+    assert 0 < s["new"]["detections"] < s["carried"]["detections"]
