@@ -6,8 +6,9 @@ frames after, so when the disk is slow it is camera frames that queue up and are
 CAN queue is far larger). CAN and pose wait in deques (append and popleft are atomic, and a thousand
 frames a second through queue.Queue's locks cost more than encoding them); camera frames in a Queue,
 which the idle writer blocks on. A new sequence starts every `duration_s` and after a gap in camera frames
-or in all samples (whichever kind comes first after a silence opens the next one); before each, a retention pass keeps the store in bounds. If a write fails (disk full), the torn file
-is salvaged, eviction runs, and recording goes on in a new sequence. While paused (the vehicle stands
+or in all samples (whichever kind comes first after a silence opens the next one); before each, a
+retention pass keeps the store in bounds. If a write fails (disk full), the torn file is salvaged,
+eviction runs, and recording goes on in a new sequence. While paused (the vehicle stands
 in park: pause.py) samples are counted and let go, and no sequence is open.
 A source that knows the map the poses are in (the simulated vehicle; a localiser on an HD map) hands it
 over with `submit_map`: each sequence then starts with the map in force at its start, and a new map
@@ -302,6 +303,8 @@ class Recorder:
         if self._writer is not None and last is not None and t_ns - last > self.s.gap_s * 1e9:
             # every source fell silent (the rig was off, or the simulated vehicle moved to a new world): the
             # drive after it is another sequence, whichever source speaks first (CAN runs ahead of cameras)
+            self._catch_up(t_ns - int(self.s.gap_s * 1e9))
+            last = self._last_sample_ns or last
             log.info("event=recording_gap gap_s=%.1f", (t_ns - last) / 1e9)
             self.close()
         if self._writer is None:
@@ -309,6 +312,18 @@ class Recorder:
         if self._writer is not None and (last is None or t_ns > last):
             self._last_sample_ns = t_ns
         return self._writer is not None
+
+    def _catch_up(self, until_ns: int) -> None:
+        """Before a silence ends the open file: the camera frames and poses from before it (at or before
+        `until_ns`) that still wait behind the CAN frame that broke it go into that file, not the next
+        (this thread alone takes from the queues)."""
+        while self._pose_q and self._pose_q[0].t_ns <= until_ns:
+            self._on_pose(self._pose_q.popleft())
+        while True:
+            with self._cam_q.mutex:
+                if not self._cam_q.queue or self._cam_q.queue[0].t_ns > until_ns:
+                    return
+            self._on_frame(self._cam_q.get_nowait())
 
     def _map_for(self, t_ns: int) -> None:
         """Write the map in force at `t_ns` if the open sequence does not hold it yet. Only at a sequence's

@@ -276,3 +276,27 @@ def test_after_every_source_fell_silent_the_first_sample_of_any_kind_starts_the_
     assert back == [first["can"], second["can"]]
     poses = [m.log_time_ns for m in SequenceReader(store.path_of(rows[0])).messages({"/tf"})]
     assert max(poses) < second_start
+
+
+def test_frames_still_queued_from_before_a_silence_go_into_the_file_it_ends(tmp_path):
+    """The writer takes CAN first: when the next drive's first CAN frame breaks the silence, the last
+    drive's final images and poses may still be waiting in their queues; they belong to its file."""
+    store = Store(tmp_path / "s", quota_bytes=10**9)
+    rec = Recorder(store, CAMS, RecorderSettings(duration_s=60.0, gap_s=2.0, frame_hz=10.0))  # every late frame kept
+    drive(rec, 5.0)
+    late = [T0 + 5 * 10**9 + k * 10**8 for k in range(5)]  # the drive's last half second, not taken yet
+    for t in late:
+        for cam in CAMS:
+            rec.submit_frame(CameraFrame(cam.name, t, JPG))
+        rec.submit_pose(PoseSample(t, Pose.from_xy_yaw(50.0, 0.0, 0.0), "odometry"))
+    rec.submit_can(CanFrame(T0 + 8 * 10**9, 0x100, b"\x01", channel="can0"))  # the next drive speaks
+    rec.step()
+    drive(rec, 3.0, start=T0 + 8 * 10**9 + 10**7)
+    rec.close()
+    rows = store.catalog.sequences()
+    assert len(rows) == 2 and rows[1].start_ns == T0 + 8 * 10**9
+    images = [sorted({m.log_time_ns for m in SequenceReader(store.path_of(r)).messages({"/camera/CAM_FRONT/image"})})
+              for r in rows]
+    assert set(late) <= set(images[0]) and min(images[1]) > T0 + 8 * 10**9
+    poses = [m.log_time_ns for m in SequenceReader(store.path_of(rows[1])).messages({"/tf"})]
+    assert min(poses) > T0 + 8 * 10**9
