@@ -181,9 +181,9 @@ def velocity_errors(seq: SequenceFrames, frames: dict[int, list[Prediction]], ra
     boxes_at = dict(zip(seq.timestamps_ns, seq.boxes))
     out, before = [], set()
     for t in sorted(frames):
-        preds = frames[t]
+        preds, boxes = frames[t], list(boxes_at[t] or ())
         for p in preds:
-            b = _nearest_label(p, list(boxes_at[t] or ()), radius_m)
+            b = _nearest_label(p, boxes, radius_m)
             speed = 0.0 if b is None else float(np.hypot(*b.velocity))
             if speed < MOVING_MPS:
                 continue

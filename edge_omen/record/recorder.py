@@ -303,14 +303,14 @@ class Recorder:
         if self._writer is not None and last is not None and t_ns - last > self.s.gap_s * 1e9:
             # every source fell silent (the rig was off, or the simulated vehicle moved to a new world): the
             # drive after it is another sequence, whichever source speaks first (CAN runs ahead of cameras)
-            self._catch_up(t_ns - int(self.s.gap_s * 1e9))
-            last = self._last_sample_ns or last
+            self._catch_up(t_ns - int(self.s.gap_s * 1e9))  # the file's last samples may still wait behind
+            last = max(last, self._last_sample_ns or 0)  # what catch-up wrote only moves it forward
             log.info("event=recording_gap gap_s=%.1f", (t_ns - last) / 1e9)
             self.close()
         if self._writer is None:
-            self._open(t_ns)
-        if self._writer is not None and (last is None or t_ns > last):
-            self._last_sample_ns = t_ns
+            self._open(t_ns)  # a new file starts with no samples (_last_sample_ns None)
+        if self._writer is not None:
+            self._last_sample_ns = t_ns if self._last_sample_ns is None else max(self._last_sample_ns, t_ns)
         return self._writer is not None
 
     def _catch_up(self, until_ns: int) -> None:
