@@ -76,6 +76,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--half", action="store_true", help="store float16 weights (half the size, for shipping)")
     p.add_argument("--seed", type=int, default=0)
     add_threads_flag(p)
+    p.add_argument("--device", default="cpu", metavar="DEVICE",
+                   help="cpu, cuda (under torchrun: the GPU of LOCAL_RANK, over NCCL), cuda:N, or auto (a GPU if "
+                        "torch sees one); checkpoints are written with CPU tensors either way")
     p.add_argument("--cache-mb", type=number(int, least=0), default=256, help="decoded-image cache (a memory budget may lower it)")
     p.add_argument("--micro-batch-size", type=number(int, least=0), default=0, metavar="N",
                    help="gradient accumulation: forward N clips at a time (same result; 0: the whole batch)")
@@ -145,7 +148,7 @@ def command_line(args: argparse.Namespace) -> list[str]:
     """The run as a complete command (every option spelled out), for the checkpoint's provenance."""
     cmd = ["edge-omen", "train", "--data", *map(str, args.data), "--classes", ",".join(args.classes), "--out", str(args.out)]
     for flag in ("init", "stage", "stage0_epochs", "stage0_share", "epochs", "lr", "batch_size", "clip_length",
-                 "max_minutes", "max_steps", "clock", "snapshot_every", "model_preset", "model_config", "image_size", "seed", "threads", "cache_mb", "micro_batch_size",
+                 "max_minutes", "max_steps", "clock", "snapshot_every", "model_preset", "model_config", "image_size", "seed", "threads", "device", "cache_mb", "micro_batch_size",
                  "memory_budget_mb", "checkpoint_every", "assign_k", "nms_radius", "mode_context", "map_context"):
         value = getattr(args, flag)
         if value is not None:
@@ -154,6 +157,7 @@ def command_line(args: argparse.Namespace) -> list[str]:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from ..train.device import resolve_device
     from ..train.distributed import init_from_env, shutdown
     from ..train.threads import use_threads
 
@@ -184,7 +188,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                       micro_batch_size=args.micro_batch_size,
                       memory_budget_mb=args.memory_budget_mb, checkpoint_every=args.checkpoint_every,
                       log_every=max(1, args.log_every), assign_k=args.assign_k, adaptive_threads=adaptive)
-    dist = init_from_env()
+    device = resolve_device(args.device)
+    dist = init_from_env(device)
     try:
         code = _train(args, classes, stages, cfg, dist)
     except BaseException:
@@ -217,7 +222,7 @@ def _train(args: argparse.Namespace, classes: list[str], stages: list[int], cfg:
                        snapshot_dir=args.out.with_name(args.out.name + ".snapshots") if args.snapshot_every else None,
                        half=args.half, nms_radius_m=args.nms_radius,
                        mode_context_points=args.mode_context, map_context_points=args.map_context,
-                       command=command_line(args))
+                       command=command_line(args), device=dist.device)
     if args.plan_memory:
         return _plan_memory(req, log, args, dist)
     stop = threading.Event()

@@ -45,12 +45,13 @@ def _level_targets(centres: torch.Tensor, radius_m: torch.Tensor, weights: torch
     heat (C, h, w) in [0, 1], peak mask (C, h, w), depth target (C, h, w), ignore mask (C, h, w)."""
     c = lidar2img.shape[0]
     h, w = hw
-    heat = torch.zeros(c, h * w)
-    peak = torch.zeros(c, h * w, dtype=torch.bool)
-    depth = torch.zeros(c, h * w)
-    ignore = torch.zeros(c, h * w, dtype=torch.bool)
+    dev = centres.device
+    heat = torch.zeros(c, h * w, device=dev)
+    peak = torch.zeros(c, h * w, dtype=torch.bool, device=dev)
+    depth = torch.zeros(c, h * w, device=dev)
+    ignore = torch.zeros(c, h * w, dtype=torch.bool, device=dev)
     if len(centres):
-        homo = torch.cat([centres, torch.ones(len(centres), 1)], dim=1)  # (M, 4)
+        homo = torch.cat([centres, centres.new_ones(len(centres), 1)], dim=1)  # (M, 4)
         cam = torch.einsum("cij,mj->cmi", lidar2img.float(), homo)  # (C, M, 4)
         d = cam[..., 2]
         # pixel u (centres at integers) -> cell coordinate (centres at integers) of a stride-s map
@@ -59,7 +60,8 @@ def _level_targets(centres: torch.Tensor, radius_m: torch.Tensor, weights: torch
         focal = lidar2img[:, 0, 0].float()[:, None] / stride  # (C, 1) cells per metre at depth 1 (approx.)
         sigma = (focal * radius_m[None] / d.clamp(min=1e-3) / 3).clamp(min=0.5)  # (C, M)
         inside = (d > MIN_DEPTH_M) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
-        ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+        ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32, device=dev),
+                                torch.arange(w, dtype=torch.float32, device=dev), indexing="ij")
         du = xs.flatten()[None, None] - u[..., None]  # (C, M, h*w)
         dv = ys.flatten()[None, None] - v[..., None]
         g = torch.exp(-(du ** 2 + dv ** 2) / (2 * sigma[..., None] ** 2)) * inside[..., None]  # (C, M, h*w)

@@ -62,14 +62,25 @@ def save_checkpoint(path: str | os.PathLike[str], model: SparseDrive, meta: Chec
     meta.classes = list(model.classes)
     meta.model_config = model.cfg.to_dict()
     meta.created_unix = meta.created_unix or time.time()
-    state = {k: (v.detach().half() if half and v.is_floating_point() else v.detach()).contiguous()
-             for k, v in model.state_dict().items()}
+    state = {k: (v.detach().half() if half and v.is_floating_point() else v.detach()).cpu().contiguous()
+             for k, v in model.state_dict().items()}  # CPU tensors: a checkpoint loads on any machine
     meta_json = json.dumps(meta.__dict__, sort_keys=True)
-    payload = {"format": FORMAT, "version": VERSION, "meta": meta_json, "state_dict": state, "extra": extra or {},
+    payload = {"format": FORMAT, "version": VERSION, "meta": meta_json, "state_dict": state, "extra": _on_cpu(extra or {}),
                "sha256": content_digest(meta_json, state)}
     buf = io.BytesIO()
     torch.save(payload, buf)
     atomic_write(path, buf.getvalue())
+
+
+def _on_cpu(obj: Any) -> Any:
+    """Every tensor in nested dicts / lists (an optimiser's state of a GPU run) as a CPU tensor."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, dict):
+        return {k: _on_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_on_cpu(v) for v in obj)
+    return obj
 
 
 def content_digest(meta_json: str, state: dict[str, torch.Tensor]) -> str:

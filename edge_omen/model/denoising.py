@@ -38,8 +38,8 @@ class Denoising:
         group sees the normal queries and itself only."""
         q, n = self.num_queries, num_normal
         size = q // self.groups
-        group = torch.arange(q) // size  # (Q,)
-        mask = torch.zeros(n + q, n + q, dtype=torch.bool)
+        group = torch.arange(q, device=self.anchors.device) // size  # (Q,)
+        mask = torch.zeros(n + q, n + q, dtype=torch.bool, device=self.anchors.device)
         mask[:n, n:] = True
         mask[n:, n:] = group[:, None] != group[None, :]
         return mask
@@ -67,12 +67,12 @@ def make_denoising(targets: list[Targets], groups: int, max_labels: int = MAX_DN
     if groups < 1 or m == 0:
         return None
     m = max(m, pad_to)
-    b = len(targets)
-    scale = torch.tensor(NOISE_SCALE)
+    b, dev = len(targets), targets[0].boxes.device
+    scale = torch.tensor(NOISE_SCALE, device=dev)
     q = groups * 2 * m
-    anchors = torch.zeros(b, q, BOX_DIM)
-    target = torch.full((b, q), -1, dtype=torch.long)
-    valid = torch.zeros(b, q, dtype=torch.bool)
+    anchors = torch.zeros(b, q, BOX_DIM, device=dev)
+    target = torch.full((b, q), -1, dtype=torch.long, device=dev)
+    valid = torch.zeros(b, q, dtype=torch.bool, device=dev)
     for i, (t, idx) in enumerate(zip(targets, picks)):
         k = len(idx)
         if k == 0:
@@ -81,10 +81,11 @@ def make_denoising(targets: list[Targets], groups: int, max_labels: int = MAX_DN
         gt = t.boxes[idx]  # (k, 11)
         for g in range(groups):
             base = g * 2 * m
-            u = torch.rand(k, BOX_DIM, generator=gen) * 2 - 1  # (k, 11) in [-1, 1]
+            # drawn on the CPU generators, then moved: the same noise on every device
+            u = torch.rand(k, BOX_DIM, generator=gen).to(dev) * 2 - 1  # (k, 11) in [-1, 1]
             pos = gt + u * scale
-            r = torch.rand(k, BOX_DIM, generator=gen) + 1  # [1, 2]
-            sign = torch.where(torch.rand(k, BOX_DIM, generator=gen) > 0.5, 1.0, -1.0)
+            r = torch.rand(k, BOX_DIM, generator=gen).to(dev) + 1  # [1, 2]
+            sign = torch.where(torch.rand(k, BOX_DIM, generator=gen).to(dev) > 0.5, 1.0, -1.0)
             neg = gt + r * sign * scale
             anchors[i, base:base + k] = pos
             anchors[i, base + m:base + m + k] = neg

@@ -46,12 +46,20 @@ def circle_nms(centres: np.ndarray, labels: np.ndarray, radius_m: float) -> np.n
 
 def decode(out: FrameOutput, classes: list[str], b: int = 0, min_score: float = DEFAULT_MIN_SCORE,
            max_detections: int = DEFAULT_MAX_DETECTIONS, nms_radius_m: float = 0.0) -> list[Prediction]:
-    """Batch element b of a frame's output -> predictions, best score first."""
-    score = out.score[b]  # (N,)
+    """Batch element b of a frame's output -> predictions, best score first (decoded on the host, whatever
+    device ran the model)."""
+    def host(t: torch.Tensor) -> torch.Tensor:
+        return t[b].detach().cpu()
+
+    score = host(out.score)  # (N,)
     order = torch.argsort(score, descending=True)
     order = order[score[order] >= min_score]
-    labels = out.cls[-1][b].argmax(dim=-1)  # (N,)
-    boxes = out.boxes[-1][b].detach().numpy()
+    labels = host(out.cls[-1]).argmax(dim=-1)  # (N,)
+    boxes = host(out.boxes[-1]).numpy()
+    track_id, keypoints = host(out.track_id), host(out.keypoints)
+    motion_query = None if out.motion_query is None else host(out.motion_query).numpy()
+    trajectories = None if out.trajectories is None else host(out.trajectories).numpy()
+    mode_logits = None if out.mode_logits is None else host(out.mode_logits)
     if nms_radius_m > 0:
         kept = circle_nms(boxes[order.numpy(), :2].astype(np.float64), labels[order].numpy(), nms_radius_m)
         order = order[torch.from_numpy(kept)]
@@ -60,15 +68,15 @@ def decode(out: FrameOutput, classes: list[str], b: int = 0, min_score: float = 
     for i in order.tolist():
         fields = decode_box(boxes[i])
         centre = np.asarray(fields["center"][:2])
-        if out.trajectories is not None and out.mode_logits is not None:
-            probs = out.mode_logits[b, i].detach().softmax(dim=-1).numpy()  # (K,)
+        if trajectories is not None and mode_logits is not None:
+            probs = mode_logits[i].softmax(dim=-1).numpy()  # (K,)
             rank = np.argsort(-probs, kind="stable")
-            modes = out.trajectories[b, i].detach().numpy()[rank] + centre  # (K, T, 2)
+            modes = trajectories[i][rank] + centre  # (K, T, 2)
             mode_scores = probs[rank]
         else:
             modes, mode_scores = np.zeros((0, 0, 2)), np.zeros(0)
         preds.append(Prediction(
-            track_id=int(out.track_id[b, i]),
+            track_id=int(track_id[i]),
             label=classes[int(labels[i])],
             score=float(score[i]),
             center=fields["center"],  # type: ignore[arg-type]
@@ -77,8 +85,8 @@ def decode(out: FrameOutput, classes: list[str], b: int = 0, min_score: float = 
             velocity=fields["velocity"],  # type: ignore[arg-type]
             modes=modes.astype(np.float32),
             mode_scores=mode_scores.astype(np.float32),
-            keypoints=out.keypoints[b, i].detach().numpy().astype(np.float32),
-            motion_query=None if out.motion_query is None else out.motion_query[b, i].detach().numpy().astype(np.float32),
+            keypoints=keypoints[i].numpy().astype(np.float32),
+            motion_query=None if motion_query is None else motion_query[i].astype(np.float32),
         ))
     return preds
 
@@ -98,6 +106,7 @@ class Tracker:
         self.max_detections = max_detections
         self.nms_radius_m = model.cfg.nms_radius_m if nms_radius_m is None else nms_radius_m
         self.state: BankState | None = None
+        self.device = next(model.parameters()).device
 
     def reset(self) -> None:
         self.state = None
@@ -105,7 +114,7 @@ class Tracker:
     @torch.no_grad()
     def step(self, kf: Keyframe, where: str = "") -> tuple[list[Prediction], FrameOutput]:
         frame = frame_input(kf, self.cameras, self.model.image_hw, where, self.model.map_range_m)
-        out, self.state = self.model(frame, self.state)
+        out, self.state = self.model(frame.to(self.device), self.state)
         return decode(out, self.model.classes, 0, self.min_score, self.max_detections, self.nms_radius_m), out
 
 

@@ -69,7 +69,7 @@ class InstanceBank(nn.Module):
         """-> fresh features (B, N, D), anchors (B, N, 11), the carried instances or None, dt (B,) seconds."""
         feature = self.feature[None].expand(batch_size, -1, -1)
         anchor = self.anchor[None].expand(batch_size, -1, -1)
-        default_dt = torch.full((batch_size,), self.cfg.default_time_interval_s, dtype=torch.float32)
+        default_dt = self.feature.new_full((batch_size,), self.cfg.default_time_interval_s)
         if state is None:
             return feature, anchor, None, default_dt
         dt = (timestamp.double() - state.timestamp).float()  # (B,)
@@ -100,11 +100,11 @@ class InstanceBank(nn.Module):
         n, h, d = self.cfg.num_anchors, self.cfg.history_length, self.cfg.embed_dim
         feat = self.feature.new_zeros(batch_size, n, h, d)
         anchor = self.feature.new_zeros(batch_size, n, h, BOX_DIM)
-        valid = torch.zeros(batch_size, n, h, dtype=torch.bool)
+        valid = torch.zeros(batch_size, n, h, dtype=torch.bool, device=feat.device)
         if state is None or carried is None:
             return feat, anchor, valid
         nt = self.cfg.num_temporal
-        moved = propagate_boxes(state.hist_anchor.flatten(1, 2), torch.zeros(batch_size), carried.prev_to_cur)
+        moved = propagate_boxes(state.hist_anchor.flatten(1, 2), feat.new_zeros(batch_size), carried.prev_to_cur)
         feat[:, :nt] = state.hist_feature
         anchor[:, :nt] = moved.reshape(batch_size, nt, h, BOX_DIM)  # (B, N_t, H, 11)
         valid[:, :nt] = state.hist_valid & carried.valid[:, None, None]
@@ -117,9 +117,10 @@ class InstanceBank(nn.Module):
         """Keep the top N_t instances of this frame -> (state for the next frame, track id of every slot (B, N))."""
         b, n, _ = feature.shape
         nt = self.cfg.num_temporal
-        track_id = torch.full((b, n), -1, dtype=torch.long)
+        dev = feature.device
+        track_id = torch.full((b, n), -1, dtype=torch.long, device=dev)
         confidence = score.detach().clone()  # (B, N)
-        next_id = torch.ones(b, dtype=torch.long) if state is None else state.next_track_id.clone()
+        next_id = torch.ones(b, dtype=torch.long, device=dev) if state is None else state.next_track_id.clone()
         if state is not None and carried is not None:
             v = carried.valid
             track_id[:, :nt] = torch.where(v[:, None], state.track_id, track_id[:, :nt])
@@ -136,7 +137,7 @@ class InstanceBank(nn.Module):
             return x.gather(1, idx.view(b, nt, *([1] * (x.dim() - 2))).expand(-1, -1, *x.shape[2:]))
 
         h_feat, h_anchor, h_valid = history  # (B, N, H, ...)
-        cur_valid = torch.ones(b, n, 1, dtype=torch.bool)
+        cur_valid = torch.ones(b, n, 1, dtype=torch.bool, device=dev)
         new_state = BankState(
             feature=take(feature.detach()),
             anchor=take(anchor.detach()),
@@ -149,6 +150,6 @@ class InstanceBank(nn.Module):
             ego_pose=ego_pose.double().clone(),
             next_track_id=next_id,
             source_slot=idx,
-            gt_track=torch.full((b, nt), -1, dtype=torch.long),
+            gt_track=torch.full((b, nt), -1, dtype=torch.long, device=dev),
         )
         return new_state, track_id

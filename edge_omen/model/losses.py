@@ -52,6 +52,10 @@ class Targets:
     track_id: torch.Tensor  # (M,) int64
     from_annotation: torch.Tensor | None = None  # (M,) bool: annotated (not a label set); None = all are
 
+    def to(self, device: torch.device) -> Targets:
+        return dataclasses.replace(self, **{f.name: getattr(self, f.name).to(device, non_blocking=True)
+                                            for f in dataclasses.fields(self) if getattr(self, f.name) is not None})
+
     @classmethod
     def empty(cls, steps: int) -> Targets:
         return cls(torch.zeros(0, 11), torch.zeros(0, dtype=torch.long), torch.zeros(0),
@@ -98,9 +102,9 @@ def _gather_matches(matches: list[tuple[torch.Tensor, torch.Tensor]]) -> tuple[t
 
 def _cat_targets(targets: list[Targets], b: torch.Tensor, g: torch.Tensor, field: str) -> torch.Tensor:
     """Field `field` of label g[i] of batch element b[i], for every i -> (K, ...)."""
-    counts = torch.tensor([len(t.labels) for t in targets], dtype=torch.long)
-    offsets = torch.cumsum(counts, 0) - counts  # (B,)
     flat = torch.cat([getattr(t, field) for t in targets])  # (sum M, ...)
+    counts = torch.tensor([len(t.labels) for t in targets], dtype=torch.long, device=flat.device)
+    offsets = torch.cumsum(counts, 0) - counts  # (B,)
     return flat[offsets[b] + g]
 
 
@@ -123,7 +127,7 @@ def detection_loss(out: FrameOutput, targets: list[Targets], norm: LossNorm,
         b, p, g = _gather_matches(matches)
         w = _cat_targets(targets, b, g, "weights")  # (K,)
         target = torch.zeros_like(cls)  # (B, N, C)
-        pred_weight = torch.ones(cls.shape[:2], dtype=cls.dtype)  # (B, N): unmatched predictions are background
+        pred_weight = cls.new_ones(cls.shape[:2])  # (B, N): unmatched predictions are background
         if len(b):
             target[b, p, _cat_targets(targets, b, g, "labels")] = 1.0
             pred_weight[b, p] = w.to(cls.dtype)
@@ -164,7 +168,7 @@ def motion_loss(out: FrameOutput, targets: list[Targets], matches: list[tuple[to
     dist = (traj - gt[:, None]).norm(dim=-1)  # (A, K, T)
     ade = (dist * m[:, None]).sum(-1) / m.sum(-1, keepdim=True)  # (A, K)
     best = ade.detach().argmin(dim=1)  # (A,)
-    best_traj = traj[torch.arange(len(best)), best]  # (A, T, 2)
+    best_traj = traj[torch.arange(len(best), device=best.device), best]  # (A, T, 2)
     reg = ((best_traj - gt).abs().sum(-1) * m).sum(-1)  # (A,)
     onehot = F.one_hot(best, logits.shape[1]).to(logits.dtype)
     cls = sigmoid_focal(logits, onehot).sum(-1)  # (A,)

@@ -60,7 +60,7 @@ class MapContext(nn.Module):
         local = lambda v: torch.stack([cs * v[..., 0] + sn * v[..., 1], -sn * v[..., 0] + cs * v[..., 1]], -1)  # noqa: E731
         for kind in range(KINDS):
             usable = map_valid & ((map_points[..., 4] > 0.5) == bool(kind))  # (B, Q)
-            penalty = torch.zeros(usable.shape, dtype=dist.dtype).masked_fill_(~usable, float("inf"))
+            penalty = dist.new_zeros(usable.shape).masked_fill_(~usable, float("inf"))
             near, idx = (dist + penalty[:, None, :]).min(dim=-1)  # (B, M): one pass, not a masked copy
             hit = map_points.gather(1, idx[..., None].expand(-1, -1, 5)).to(flat.dtype)  # (B, M, 5)
             present = (near <= REACH_M).view(b, n, k, s, 1)

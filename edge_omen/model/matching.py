@@ -47,14 +47,15 @@ def hungarian(logits: torch.Tensor, boxes: torch.Tensor, labels: torch.Tensor, g
 
     forced: (prediction idx, label idx) pairs that must be assigned (disjoint), e.g. carried instances
     and the tracks they were matched to in the previous frame."""
+    dev = logits.device
     if len(labels) == 0:
-        empty = torch.empty(0, dtype=torch.long)
+        empty = torch.empty(0, dtype=torch.long, device=dev)
         return empty, empty
-    cost = cost_matrix(logits.float(), boxes.float(), labels, gt_boxes.float())
+    cost = cost_matrix(logits.float(), boxes.float(), labels, gt_boxes.float()).cpu()  # scipy solves on the host
     if forced is not None and len(forced[0]):
-        cost[forced[0], forced[1]] = FORCED
+        cost[forced[0].cpu(), forced[1].cpu()] = FORCED
     rows, cols = linear_sum_assignment(cost.numpy())
-    return torch.as_tensor(rows, dtype=torch.long), torch.as_tensor(cols, dtype=torch.long)
+    return torch.as_tensor(rows, dtype=torch.long, device=dev), torch.as_tensor(cols, dtype=torch.long, device=dev)
 
 
 @torch.no_grad()
@@ -66,7 +67,7 @@ def one_to_many(logits: torch.Tensor, boxes: torch.Tensor, labels: torch.Tensor,
     m = len(labels)
     if m == 0 or k <= 1:
         return hungarian(logits, boxes, labels, gt_boxes, forced)
-    cost = cost_matrix(logits.float(), boxes.float(), labels, gt_boxes.float()).repeat(1, k)  # (N, k*M)
+    cost = cost_matrix(logits.float(), boxes.float(), labels, gt_boxes.float()).repeat(1, k).cpu()  # (N, k*M)
     if forced is not None and len(forced[0]):
         copy = torch.zeros(m, dtype=torch.long)
         for slot, label in zip(forced[0].tolist(), forced[1].tolist()):
@@ -74,7 +75,8 @@ def one_to_many(logits: torch.Tensor, boxes: torch.Tensor, labels: torch.Tensor,
                 cost[slot, copy[label] * m + label] = FORCED
                 copy[label] += 1
     rows, cols = linear_sum_assignment(cost.numpy())
-    return torch.as_tensor(rows, dtype=torch.long), torch.as_tensor(cols % m, dtype=torch.long)
+    dev = logits.device
+    return torch.as_tensor(rows, dtype=torch.long, device=dev), torch.as_tensor(cols % m, dtype=torch.long, device=dev)
 
 
 def match_batch(logits: torch.Tensor, boxes: torch.Tensor, labels: list[torch.Tensor],
@@ -114,7 +116,7 @@ def forced_pairs(carried_tracks: torch.Tensor, carried_valid: torch.Tensor, keys
 
 def matched_keys(matches: list[tuple[torch.Tensor, torch.Tensor]], keys: list[torch.Tensor], n: int) -> torch.Tensor:
     """Per element, the track key each of the N slots was matched to (-1: none) -> (B, N)."""
-    out = torch.full((len(matches), n), -1, dtype=torch.long)
+    out = torch.full((len(matches), n), -1, dtype=torch.long, device=keys[0].device if keys else None)
     for b, (p, g) in enumerate(matches):
         out[b, p] = keys[b][g]
     return out

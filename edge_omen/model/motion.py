@@ -36,7 +36,7 @@ def sine_embedding(xy: torch.Tensor, dim: int, scale: float = 2 * math.pi, tempe
                    ) -> torch.Tensor:
     """(..., 2) positions (roughly in [-1, 1]) -> (..., dim) sine/cosine features [DAB-DETR]."""
     half = dim // 2
-    freq = temperature ** (2 * (torch.arange(half // 2, dtype=xy.dtype) / half))  # (dim/4,)
+    freq = temperature ** (2 * (torch.arange(half // 2, dtype=xy.dtype, device=xy.device) / half))  # (dim/4,)
     parts = []
     for c in range(2):
         a = xy[..., c:c + 1] * scale / freq  # (..., dim/4)
@@ -68,7 +68,7 @@ class MotionBlock(nn.Module):
         q = (feature + embed).reshape(b * n, 1, d)  # (B*N, 1, D)
         keys = torch.cat([(feature + embed)[:, :, None], hist_feature + hist_embed], dim=2)  # (B, N, 1+H, D)
         values = torch.cat([feature[:, :, None], hist_feature], dim=2)  # (B, N, 1+H, D)
-        pad = ~torch.cat([torch.ones(b, n, 1, dtype=torch.bool), hist_valid], dim=2)  # (B, N, 1+H)
+        pad = ~torch.cat([hist_valid.new_ones(b, n, 1), hist_valid], dim=2)  # (B, N, 1+H)
         attn, _ = self.history_attn(q, keys.reshape(b * n, 1 + h, d), values.reshape(b * n, 1 + h, d),
                                     key_padding_mask=pad.reshape(b * n, 1 + h), need_weights=False)
         feature = self.norm1(feature + attn.reshape(b, n, d))  # (B, N, D)

@@ -47,6 +47,11 @@ class FrameInput:
     map_points: torch.Tensor | None = None  # (B, Q, 5) float32 ego frame (sequence/map_points.py); None: no map
     map_valid: torch.Tensor | None = None  # (B, Q) bool
 
+    def to(self, device: torch.device) -> FrameInput:
+        """On the model's device (the training loop's batches are built on the CPU)."""
+        return FrameInput(*(None if t is None else t.to(device, non_blocking=True) for t in (
+            self.images, self.lidar2img, self.timestamp, self.ego_pose, self.map_points, self.map_valid)))  # type: ignore[arg-type]
+
     def select(self, rows: torch.Tensor | list[int]) -> FrameInput:
         """Some batch elements only (a micro-batch)."""
         has_map = self.map_points is not None and self.map_valid is not None
@@ -204,11 +209,12 @@ class SparseDrive(nn.Module):
             raise ValueError(f"motion anchors for {new_names} must be ({len(new_names)}, {k}, {t}, 2), got {table.shape}")
         for layer in self.layers:
             old = layer.refine.cls[-1]
-            new = nn.Linear(old.in_features, old.out_features + len(new_names))
+            new = nn.Linear(old.in_features, old.out_features + len(new_names), device=old.weight.device)
             new.weight.zero_()
             new.weight[:old.out_features] = old.weight
             new.bias.fill_(PRIOR_LOGIT)
             new.bias[:old.out_features] = old.bias
             layer.refine.cls[-1] = new
-        self.motion.anchors = torch.cat([self.motion.anchors, torch.as_tensor(table, dtype=torch.float32)])
+        self.motion.anchors = torch.cat([self.motion.anchors, torch.as_tensor(table, dtype=torch.float32,
+                                                                              device=self.motion.anchors.device)])
         self.classes += new_names

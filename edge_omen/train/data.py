@@ -360,8 +360,8 @@ def clip_starts(n: int, length: int) -> list[int]:
     return starts
 
 
-def collate(clips: list[Clip], f: int) -> tuple[FrameInput, list[Targets]]:
-    """Frame f of every clip -> one batched model input and its targets."""
+def collate(clips: list[Clip], f: int, device: torch.device | None = None) -> tuple[FrameInput, list[Targets]]:
+    """Frame f of every clip -> one batched model input and its targets (on `device`, if given)."""
     frame = FrameInput(
         images=torch.from_numpy(np.stack([c.images[f] for c in clips])),
         lidar2img=torch.from_numpy(np.stack([c.lidar2img[f] for c in clips])),
@@ -372,4 +372,7 @@ def collate(clips: list[Clip], f: int) -> tuple[FrameInput, list[Targets]]:
     if any(p is not None for p in per_clip):
         pts, valid = pad_points(per_clip)
         frame.map_points, frame.map_valid = torch.from_numpy(pts), torch.from_numpy(valid)
-    return frame, [c.targets[f] for c in clips]
+    targets = [c.targets[f] for c in clips]
+    if device is None or device.type == "cpu":
+        return frame, targets
+    return frame.to(device), [t.to(device) for t in targets]

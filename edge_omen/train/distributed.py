@@ -7,8 +7,8 @@ searches. Instead, once per keyframe: the loss normalisers of the *global* batch
 before the forward (so every rank's losses are shares of one global loss), and after the backward one
 flat all-reduce sums the gradients (plus a flag per parameter saying whether any rank has one, and the
 stop / non-finite flags, so all ranks skip or stop at the same step). Summed gradients of shares of one
-loss are that loss's gradient: a world of 2 x batch 1 trains as 1 x batch 2. The backend is gloo: the
-model runs on CPU (the model has no device placement yet).
+loss are that loss's gradient: a world of 2 x batch 1 trains as 1 x batch 2. The backend is NCCL when
+the ranks train on GPUs (one each, device.py) and gloo on CPUs; collectives run on the training device.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import torch
 class Dist:
     rank: int = 0
     world_size: int = 1
+    device: torch.device = torch.device("cpu")
 
     @property
     def enabled(self) -> bool:
@@ -34,36 +35,41 @@ class Dist:
         return self.rank == 0
 
     def sum_(self, t: torch.Tensor) -> torch.Tensor:
-        if self.enabled:
-            torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.SUM)
-        return t
+        """The sum over ranks, on t's device (reduced on the training device, which NCCL needs)."""
+        return self._reduce(t, torch.distributed.ReduceOp.SUM)
 
     def max_(self, t: torch.Tensor) -> torch.Tensor:
-        if self.enabled:
-            torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MAX)
-        return t
+        return self._reduce(t, torch.distributed.ReduceOp.MAX)
+
+    def _reduce(self, t: torch.Tensor, op: Any) -> torch.Tensor:
+        if not self.enabled:
+            return t
+        x = t.to(self.device)
+        torch.distributed.all_reduce(x, op=op)
+        return x.to(t.device)
 
     def broadcast_module(self, module: torch.nn.Module) -> None:
         """Every rank starts from rank 0's weights."""
         if self.enabled:
             for t in module.state_dict().values():
-                torch.distributed.broadcast(t, src=0)
+                torch.distributed.broadcast(t, src=0)  # the module lives on the training device
 
     def sync_gradients(self, params: list[torch.nn.Parameter], flags: list[float]) -> list[float]:
         """Sum gradients (and `flags`) over ranks in one all-reduce; a parameter no rank has a gradient
         for keeps None (AdamW then leaves it alone, as in a single process). Returns the summed flags."""
         if not self.enabled:
             return flags
-        grads = [p.grad.reshape(-1) if p.grad is not None else torch.zeros(p.numel()) for p in params]
-        has = torch.tensor([p.grad is not None for p in params], dtype=torch.float32)
-        flat = torch.cat([*grads, has, torch.tensor(flags, dtype=torch.float32)])
-        self.sum_(flat)
+        dev = self.device
+        grads = [p.grad.reshape(-1) if p.grad is not None else torch.zeros(p.numel(), device=dev) for p in params]
+        has = torch.tensor([p.grad is not None for p in params], dtype=torch.float32, device=dev)
+        flat = torch.cat([*grads, has, torch.tensor(flags, dtype=torch.float32, device=dev)])
+        torch.distributed.all_reduce(flat, op=torch.distributed.ReduceOp.SUM)
         offset = 0
         for p in params:
             n = p.numel()
             p.grad = flat[offset:offset + n].view_as(p).clone()
             offset += n
-        present = flat[offset:offset + len(params)]
+        present = flat[offset:offset + len(params)].tolist()  # one copy to the host, not one per parameter
         for p, h in zip(params, present):
             if h == 0:
                 p.grad = None
@@ -82,14 +88,15 @@ class Dist:
             torch.distributed.barrier()
 
 
-def init_from_env() -> Dist:
-    """Join the process group torchrun describes (RANK, WORLD_SIZE, MASTER_ADDR/PORT); alone otherwise."""
+def init_from_env(device: torch.device = torch.device("cpu")) -> Dist:
+    """Join the process group torchrun describes (RANK, WORLD_SIZE, MASTER_ADDR/PORT); alone otherwise.
+    `device`: where this rank trains (device.resolve_device): NCCL for a GPU, gloo for the CPU."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
-        return Dist()
+        return Dist(device=device)
     if not torch.distributed.is_initialized():
-        torch.distributed.init_process_group("gloo")
-    return Dist(torch.distributed.get_rank(), torch.distributed.get_world_size())
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return Dist(torch.distributed.get_rank(), torch.distributed.get_world_size(), device)
 
 
 def shutdown(d: Dist, wait: bool = True) -> None:

@@ -375,18 +375,19 @@ def fit_memory_budget(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig
     with_motion, dense = max(stages) >= 2, cfg.dense_aux and (0 in stages or 1 in stages)  # the full model: an upper bound
     dn_groups = cfg.denoising_groups if 1 in stages else 0
     probe_model = copy.deepcopy(model)  # the probe trains a copy: the model, its RNG and buffers stay as they are
+    device = next(model.parameters()).device
     probe_model.train()
     opt = torch.optim.AdamW(stage_parameters(probe_model, max(stages)), lr=0.0, fused=True)
 
     def warm_up() -> None:
         with torch.no_grad():
-            frame, _ = collate([clip], 0)
+            frame, _ = collate([clip], 0, device)
             probe_model(frame, None, with_motion=with_motion, dense=dense)
 
     def one_sample() -> None:  # as training does it: forward, backward, clipping and AdamW step
         states: list[BankState | None] = [None]
         for f in range(min(2, cfg.clip_length)):
-            frame, targets = collate([clip], f)
+            frame, targets = collate([clip], f, device)
             forward_backward(probe_model, frame, targets, [[0]], states, LossNorm.of(targets, dn_groups),
                              with_motion=with_motion, dn_groups=dn_groups, dense=dense,
                              noise=row_noise(cfg.seed, (0, f), 0, 1))  # stage 0: no training step's noise
@@ -417,6 +418,7 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
     shows progress and writes the resume file. `cfg.memory_budget_mb`: see fit_memory_budget and memory.py.
     """
     check_data(model, dataset, cfg, stages)
+    device = next(model.parameters()).device  # the caller placed the model (device.py); batches follow it
     dist = dist or Dist()
     if not dist.is_main:
         log, progress = (lambda record: None), False
@@ -494,7 +496,7 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
                         for group in opt.param_groups:
                             group["lr"] = lr
                         t_step = time.monotonic()
-                        frame, targets = collate(clips, f)
+                        frame, targets = collate(clips, f, device)
                         norm, dn_pad = _global_norm(targets, dn_groups, dist)
                         noise = row_noise(cfg.seed, (stage, epoch, bi, f), dist.rank * cfg.batch_size, len(targets)) \
                             if dn_groups else None
@@ -596,7 +598,8 @@ def _load_resume(path: Path, fingerprint: str, model: SparseDrive, rank: int
     model.load_state_dict(saved.state_dict())
     mine = extra["ranks"][rank]
     set_rng_state(mine["rng"])
-    return _Position.from_json(extra["position"]), extra["optimizer"], bank_from_dict(mine["bank"])
+    return (_Position.from_json(extra["position"]), extra["optimizer"],
+            bank_from_dict(mine["bank"], next(model.parameters()).device))
 
 
 class _progress:

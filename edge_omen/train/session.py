@@ -46,6 +46,7 @@ class TrainRequest:
     mode_context_points: int | None = None  # the motion head's scene context (None: keep the model's)
     map_context_points: int | None = None  # the motion head's reading of the recorded map (None: keep the model's)
     command: list[str] = field(default_factory=list)  # recorded in the checkpoint
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))  # device.resolve_device
 
 
 def _load_init(req: TrainRequest) -> tuple[SparseDrive | None, CheckpointMeta | None]:
@@ -93,7 +94,7 @@ def _prepare(req: TrainRequest, log: Log) -> tuple[SparseDrive, ClipDataset, Che
     if req.nms_radius_m is not None:  # decode-only: no weight depends on it
         model.cfg = replace(model.cfg, nms_radius_m=req.nms_radius_m)
     model.set_motion_context(mode_points=req.mode_context_points, map_points=req.map_context_points)
-    return model, dataset, init_meta
+    return model.to(req.device), dataset, init_meta
 
 
 def plan_memory(req: TrainRequest, log: Log, world_size: int = 1) -> MemoryPlan:
@@ -136,7 +137,7 @@ def run_training(req: TrainRequest, log: Log, progress: bool = True, stop: threa
         "train_minutes": minutes, "clock": req.train.clock,
         "wall_minutes": history[-1]["wall_minutes"] if history else 0.0,
         "cpu_minutes": history[-1]["cpu_minutes"] if history else 0.0, "prepare_s": round(prep_s, 1), "peak_rss_mb": round(peak_rss_mb(), 1),
-        "steps": sum(h["steps"] for h in history), "config": req.train.__dict__,
+        "steps": sum(h["steps"] for h in history), "config": req.train.__dict__, "device": str(req.device),
     }
     prev_stages = init_meta.stages if init_meta else []
     prev_history = init_meta.history if init_meta else []

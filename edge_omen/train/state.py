@@ -3,7 +3,8 @@
 Both training loops (train/loop.py, continual/trainer.py) stop between two keyframes of a clip, so the
 instance-bank state the last keyframe left must be saved and handed to the next one. A resume file is a
 checkpoint (tensors and plain data only, loaded with weights_only=True), so the states go in as dicts
-of tensors and the numpy / Python RNG states as JSON.
+of CPU tensors (whatever device trained: ranks exchange them, and a resume may run elsewhere) and the
+numpy / Python RNG states as JSON.
 """
 
 from __future__ import annotations
@@ -19,11 +20,11 @@ from ..model.instance_bank import BankState
 
 
 def bank_to_dict(s: BankState | None) -> dict[str, torch.Tensor]:
-    return {} if s is None else {k: v.clone() for k, v in s.__dict__.items()}
+    return {} if s is None else {k: v.detach().to("cpu", copy=True) for k, v in s.__dict__.items()}
 
 
-def bank_from_dict(d: dict[str, torch.Tensor]) -> BankState | None:
-    return BankState(**d) if d else None
+def bank_from_dict(d: dict[str, torch.Tensor], device: torch.device | None = None) -> BankState | None:
+    return BankState(**{k: v.to(device) for k, v in d.items()}) if d else None
 
 
 def merge_banks(states: list[BankState | None]) -> BankState | None:
@@ -37,19 +38,24 @@ def split_bank(state: BankState | None, micro_rows: list[list[int]]) -> list[Ban
     """A whole batch's state cut into micro-batches (any split: each row's state is its own)."""
     if state is None:
         return [None] * len(micro_rows)
-    return [state.select(torch.tensor(rows)) for rows in micro_rows]
+    return [state.select(torch.tensor(rows, device=state.feature.device)) for rows in micro_rows]
 
 
 def rng_state() -> dict[str, Any]:
-    """torch, numpy and Python's global RNG states."""
+    """torch (CPU, and CUDA once a GPU was used: dropout draws there), numpy and Python's global RNG states."""
     kind, keys, pos, has_gauss, gauss = np.random.get_state()  # type: ignore[misc]
-    return {"torch": torch.get_rng_state(),
-            "numpy": json.dumps([kind, [int(k) for k in keys], int(pos), int(has_gauss), float(gauss)]),
-            "python": json.dumps(random.getstate())}
+    out = {"torch": torch.get_rng_state(),
+           "numpy": json.dumps([kind, [int(k) for k in keys], int(pos), int(has_gauss), float(gauss)]),
+           "python": json.dumps(random.getstate())}
+    if torch.cuda.is_initialized():
+        out["cuda"] = torch.cuda.get_rng_state()  # the current device's: one GPU per rank
+    return out
 
 
 def set_rng_state(d: dict[str, Any]) -> None:
     torch.set_rng_state(d["torch"])
+    if "cuda" in d and torch.cuda.is_initialized():
+        torch.cuda.set_rng_state(d["cuda"])
     kind, keys, pos, has_gauss, gauss = json.loads(d["numpy"])
     np.random.set_state((kind, np.asarray(keys, np.uint32), pos, has_gauss, gauss))
     version, internal, gauss_next = json.loads(d["python"])
