@@ -46,8 +46,8 @@ def enforce(store: Store) -> EvictionReport:
     """One retention pass. Cheap when nothing is to be done (three catalog sums, one statvfs, listings of
     quarantine/ and packs/)."""
     aside = store.quarantined()
-    packs = store.pack_bytes()
-    used = store.catalog.total_bytes() + store.catalog.label_bytes() + sum(n for _, _, n in aside) + packs
+    held = store.held(aside)
+    used, packs = held.total, held.packs
     free = free_bytes(store.statvfs, store.root)
     report = EvictionReport(used_before=used, free_before=free)
     low_space = store.free_low_bytes > 0 and free < store.free_low_bytes

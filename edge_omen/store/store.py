@@ -70,6 +70,19 @@ class Usage:
     bookkeeping_bytes: int = 0
 
 
+@dataclass(frozen=True)
+class Held:
+    """What the quota counts, by part (Store.held): the one sum retention and `store du` both report."""
+    files: int  # the sequence files
+    labels: int  # their label sets
+    quarantine: int  # quarantine/
+    packs: int  # packs/
+
+    @property
+    def total(self) -> int:
+        return self.files + self.labels + self.quarantine + self.packs
+
+
 def file_sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -302,12 +315,17 @@ class Store:
         return self.catalog.sequence_by_hash(sha256)
 
     def usage(self) -> Usage:
-        files, labels = self.catalog.total_bytes(), self.catalog.label_bytes()
-        aside, packs = sum(n for _, _, n in self.quarantined()), self.pack_bytes()
-        return Usage(sequences=self.catalog.count(), bytes=files, pinned_bytes=self.catalog.pinned_bytes(),
+        held = self.held()
+        return Usage(sequences=self.catalog.count(), bytes=held.files, pinned_bytes=self.catalog.pinned_bytes(),
                      quota_bytes=self.quota_bytes, free_bytes=free_bytes(self.statvfs, self.root),
-                     alarms=self.catalog.alarms(), quarantine_bytes=aside, label_bytes=labels, pack_bytes=packs,
-                     held_bytes=files + labels + aside + packs, bookkeeping_bytes=self.bookkeeping_bytes())
+                     alarms=self.catalog.alarms(), quarantine_bytes=held.quarantine, label_bytes=held.labels,
+                     pack_bytes=held.packs, held_bytes=held.total, bookkeeping_bytes=self.bookkeeping_bytes())
+
+    def held(self, quarantined: list[tuple[float, Path, int]] | None = None) -> Held:
+        """What the quota counts now; `quarantined`: quarantined()'s listing, when the caller has it."""
+        aside = self.quarantined() if quarantined is None else quarantined
+        return Held(self.catalog.total_bytes(), self.catalog.label_bytes(), sum(n for _, _, n in aside),
+                    self.pack_bytes())
 
     def pack_bytes(self) -> int:
         """Held until a pack's step ends (packs/files.py tidies them); retention cannot free them."""
