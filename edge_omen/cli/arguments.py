@@ -42,3 +42,10 @@ def number(kind: type = float, *, least: float | None = None, above: float | Non
 count = number(int, least=1)  # how many of something: 1 or more
 fraction = number(float, least=0.0, most=1.0)
 positive = number(float, above=0.0)
+
+
+def add_device_flag(p: argparse.ArgumentParser, what: str) -> None:
+    """`--device`, resolved by train/device.py when the command runs (a missing GPU: exit 69)."""
+    p.add_argument("--device", default="cpu", metavar="DEVICE",
+                   help=f"where {what}: cpu, cuda (under torchrun: the GPU of LOCAL_RANK), cuda:N, or auto (a GPU "
+                        "if torch sees one)")

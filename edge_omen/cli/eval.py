@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from ..durable import atomic_write, check_folder, check_target
 from ..errors import BadInput, UsageError
@@ -17,7 +18,7 @@ from ..sequence.reader import SequenceReader
 from ..train.data import build_index, frame_targets
 from ..train.evaluation import evaluate_model, predict_sequences
 from ..viz.picture import check_picture_target, write_picture
-from .arguments import class_list, count, fraction, number
+from .arguments import add_device_flag, class_list, count, fraction, number
 from .output import add_json_flag, emit, table
 
 NAME = "eval"
@@ -42,16 +43,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="drop a detection within M metres (bird's-eye) of a better one of its class "
                         "(default: the model's own, train --nms-radius; 0: off)")
     p.add_argument("--threads", type=count, default=2, help="torch threads")
+    add_device_flag(p, "the model runs")
     add_json_flag(p)
     p.set_defaults(func=cmd_eval)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    import torch
+    from ..train.device import resolve_device
 
     if args.nms_radius is not None and args.nms_radius < 0:
         raise UsageError(f"--nms-radius must be at least 0, got {args.nms_radius:g}")
     torch.set_num_threads(max(1, args.threads))
+    device = resolve_device(args.device)
     if args.out:
         check_target(args.out)
     if args.curve:
@@ -61,8 +64,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     paths = find_sequences(args.data)
     _require_keyframes(args.data, paths)
     if args.snapshots:
-        return _curve(args, paths)
+        return _curve(args, paths, device)
     model, meta, _ = load_checkpoint(args.model)
+    model.to(device)
     classes = list(args.classes) if args.classes else list(model.classes)
     preds = predict_sequences(model, paths, args.min_score, nms_radius_m=args.nms_radius)
     report = evaluate_model(model, paths, classes, predictions=preds)
@@ -88,13 +92,14 @@ def _require_keyframes(data: list[str], paths: list[Path]) -> None:
                    "the files are empty or torn before their first keyframe; `edge-omen seq info FILE` says which")
 
 
-def _curve(args: argparse.Namespace, data: list[Path]) -> int:
+def _curve(args: argparse.Namespace, data: list[Path], device: torch.device) -> int:
     from ..model.checkpoint import read_meta
     from ..train import curve
 
     runs = [curve.snapshot_paths(d) for d in args.snapshots]
     classes = list(args.classes) if args.classes else read_meta(runs[0][0]).classes
-    rows = curve.continued([curve.score_snapshots(p, data, classes, nms_radius_m=args.nms_radius) for p in runs])
+    rows = curve.continued([curve.score_snapshots(p, data, classes, nms_radius_m=args.nms_radius, device=device)
+                            for p in runs])
     if args.out:
         atomic_write(args.out, curve.markdown_table(rows, classes))
     if args.curve:

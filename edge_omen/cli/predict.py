@@ -13,7 +13,7 @@ from ..durable import atomic_write, check_target
 from ..model.checkpoint import load_checkpoint
 from ..model.inference import DEFAULT_MAX_DETECTIONS, DEFAULT_MIN_SCORE
 from ..train.evaluation import predict_sequences
-from .arguments import count, fraction
+from .arguments import add_device_flag, count, fraction
 from .output import add_json_flag, emit
 
 NAME = "predict"
@@ -30,6 +30,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--min-score", type=fraction, default=DEFAULT_MIN_SCORE, help="lowest detection score written")
     p.add_argument("--max-detections", type=count, default=DEFAULT_MAX_DETECTIONS, help="per keyframe")
     p.add_argument("--threads", type=count, default=2, help="torch threads")
+    add_device_flag(p, "the model runs")
     add_json_flag(p)
     p.set_defaults(func=cmd_predict)
 
@@ -50,11 +51,14 @@ def cmd_predict(args: argparse.Namespace) -> int:
     import torch
 
     from ..metrics.evaluate import prediction_layout, read_sequence
+    from ..train.device import resolve_device
 
     torch.set_num_threads(max(1, args.threads))
+    device = resolve_device(args.device)
     if args.out:
         check_target(args.out)
     model, meta, _ = load_checkpoint(args.model)
+    model.to(device)
     preds = predict_sequences(model, [args.sequence], args.min_score, args.max_detections)
     frames = read_sequence(args.sequence)
     layout = prediction_layout([frames], preds, model.cfg.future_steps)

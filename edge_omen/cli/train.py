@@ -26,7 +26,7 @@ from ..model.config import PRESETS, ModelConfig, preset
 from ..train.distributed import Dist
 from ..train.loop import TrainConfig
 from ..train.session import TrainRequest, run_training
-from .arguments import class_list, count, fraction, number
+from .arguments import add_device_flag, class_list, count, fraction, number
 from .output import add_json_flag, emit
 from .signals import stop_on_signals
 from .threads import add_threads_flag
@@ -76,9 +76,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--half", action="store_true", help="store float16 weights (half the size, for shipping)")
     p.add_argument("--seed", type=int, default=0)
     add_threads_flag(p)
-    p.add_argument("--device", default="cpu", metavar="DEVICE",
-                   help="cpu, cuda (under torchrun: the GPU of LOCAL_RANK, over NCCL), cuda:N, or auto (a GPU if "
-                        "torch sees one); checkpoints are written with CPU tensors either way")
+    add_device_flag(p, "the model trains (NCCL between GPU ranks); checkpoints hold CPU tensors either way")
     p.add_argument("--cache-mb", type=number(int, least=0), default=256, help="decoded-image cache (a memory budget may lower it)")
     p.add_argument("--micro-batch-size", type=number(int, least=0), default=0, metavar="N",
                    help="gradient accumulation: forward N clips at a time (same result; 0: the whole batch)")

@@ -13,6 +13,7 @@ from typing import Callable, Sequence
 
 import cv2
 import numpy as np
+import torch
 
 from ..errors import BadInput, InputMissing
 from ..model.checkpoint import load_checkpoint, read_meta
@@ -38,12 +39,13 @@ def _minutes(train: dict) -> float:
 
 
 def score_snapshots(paths: Sequence[Path], data: list[Path], classes: list[str],
-                    on_done: Callable[[dict[str, float]], None] | None = None, nms_radius_m: float | None = None
-                    ) -> list[dict[str, float]]:
+                    on_done: Callable[[dict[str, float]], None] | None = None, nms_radius_m: float | None = None,
+                    device: torch.device | None = None) -> list[dict[str, float]]:
     """One row per checkpoint: its minutes (as trained, wall, CPU), stage, step, and per-class AP / mAP_f."""
     rows = []
     for path in paths:
         model, meta, _ = load_checkpoint(path)
+        model.to(device)
         summary = evaluate_model(model, data, classes, nms_radius_m=nms_radius_m).summary()
         row: dict[str, float] = {k: meta.train[k] for k in ("wall_minutes", "cpu_minutes", "stage", "step")
                                  if k in meta.train}

@@ -16,6 +16,7 @@ import torch
 
 from edge_omen.cli import main
 from edge_omen.errors import EXIT_INTERRUPTED, EXIT_UNAVAILABLE, Unavailable, UsageError
+from edge_omen.model.checkpoint import load_checkpoint, save_checkpoint
 from edge_omen.sim.generate import DatasetSpec, generate_sequence
 from edge_omen.sim.rig import preset
 from edge_omen.sim.scene import SceneOptions
@@ -76,6 +77,26 @@ def test_a_run_on_the_device_stopped_and_resumed_ends_where_an_uninterrupted_one
     assert p.returncode == 0, p.stderr[-3000:]
     assert _records(p.stdout)[0]["event"] == "resume"
 
+    seq = sorted(sample_dir.glob("*.mcap"))[0]
+    model, meta, _ = load_checkpoint(whole)
+    with torch.no_grad():  # eight steps detect nothing yet; these logits make the model detect and track
+        model.layers[-1].refine.cls[-1].bias.fill_(3.0)
+    save_checkpoint(tmp_path / "detects.pt", model, meta)
+    for device, preds in (("fakegpu:0", tmp_path / "device.json"), ("cpu", tmp_path / "cpu.json")):
+        p = subprocess.run([sys.executable, str(CHILD), "cli", "predict", "--model", str(tmp_path / "detects.pt"),
+                            "--sequence", str(seq),
+                            "--device", device, "--min-score", "0.1", "--out", str(preds), "--json"],
+                           capture_output=True, text=True, env=child_env(), timeout=300)
+        assert p.returncode == 0, p.stderr[-3000:]
+    on_device, on_cpu = (json.loads((tmp_path / f).read_text()) for f in ("device.json", "cpu.json"))
+    [frames] = on_cpu.values()
+    agents = lambda layout: [a for seq in layout.values() for t in sorted(seq) for a in seq[t]]  # noqa: E731
+    assert on_device.keys() == on_cpu.keys() and len(frames) == 20 and len(agents(on_cpu)) > 100
+    assert [(a["name"], a["track_id"]) for a in agents(on_device)] == [(a["name"], a["track_id"]) for a in agents(on_cpu)]
+    for a, b in zip(agents(on_device), agents(on_cpu)):
+        assert abs(a["detection_score"] - b["detection_score"]) < 1e-5
+        assert torch.allclose(torch.tensor(a["prediction_m"]), torch.tensor(b["prediction_m"]), atol=1e-3)
+
     a = torch.load(whole, weights_only=True)["state_dict"]  # a checkpoint holds CPU tensors: loads anywhere
     b = torch.load(out, weights_only=True)["state_dict"]
     assert {v.device.type for v in a.values()} == {"cpu"}
@@ -108,10 +129,15 @@ def test_a_gpu_beyond_the_nodes_count_is_refused(monkeypatch):
         resolve_device("cuda", rank=2)
 
 
-def test_train_on_a_missing_gpu_exits_with_one_line(monkeypatch, capsys, tmp_path):
+@pytest.mark.parametrize("command", [
+    ["train", "--data", "{d}", "--classes", "car", "--out", "{d}/m.pt"],
+    ["eval", "--model", "{d}/m.pt", "--data", "{d}", "--out", "{d}/report.md"],
+    ["predict", "--model", "{d}/m.pt", "--sequence", "{d}/s.mcap", "--out", "{d}/p.json"],
+])
+def test_a_command_on_a_missing_gpu_exits_with_one_line_before_it_reads_anything(monkeypatch, capsys, tmp_path,
+                                                                                   command):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    code = main(["train", "--data", str(tmp_path), "--classes", "car", "--out", str(tmp_path / "m.pt"),
-                 "--device", "cuda"])
+    code = main([a.format(d=tmp_path) for a in command] + ["--device", "cuda"])
     err = capsys.readouterr().err
-    assert code == EXIT_UNAVAILABLE and "no CUDA GPU is usable here" in err and "--device cpu" in err
-    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "m.pt").exists()
+    assert code == EXIT_UNAVAILABLE and "no CUDA GPU is usable here" in err and "--device cpu" in err, err
+    assert len(err.strip().splitlines()) == 1 and list(tmp_path.iterdir()) == []
