@@ -1,4 +1,4 @@
-"""Which torch device a training run uses: `--device auto|cpu|cuda|cuda:N` (config `train.device`).
+"""Which torch device a run uses: `--device auto|cpu|cuda|cuda:N` (train, eval, predict).
 
 The vehicle trains on its CPU; a fleet backend trains the joint upper bound or a new base model on GPUs
 with the same command. Under torchrun there is one process per GPU, as NCCL wants: a bare `cuda` (or
@@ -41,7 +41,7 @@ def resolve_device(name: str, rank: int | None = None) -> torch.device:
     if dev.type == "cpu":
         return torch.device("cpu")
     if dev.type != "cuda":
-        raise UsageError(f"--device {name!r}: edge-omen trains on the CPU or on CUDA GPUs", f"use {CHOICES}")
+        raise UsageError(f"--device {name!r}: edge-omen runs its model on the CPU or on CUDA GPUs", f"use {CHOICES}")
     if not torch.cuda.is_available():
         build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
         raise Unavailable(f"--device {name}: no CUDA GPU is usable here (torch {torch.__version__} is {build}, "

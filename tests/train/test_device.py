@@ -49,10 +49,11 @@ def test_gradients_and_predictions_on_the_device_equal_the_cpus(sample_dir, tmp_
     assert got["stage2_context"]["map_points"] > 100  # the map reaches the motion head
     for stage, n_params in (("stage1", 192), ("stage2", 230), ("stage2_context", 238)):
         g = got[stage]
-        assert g["parameters"] == n_params and g["on_device"], g
-        assert g["max_abs_diff"] <= 1e-5 * max(g["max_abs_grad"], 1.0) * 10, g  # float32 sums in another order
+        assert g["parameters"] == n_params and g["same_parameters"] and g["devices"] == ["fakegpu:0"], g
+        assert g["max_abs_grad"] > 1 and g["relative"] <= 1e-4, g  # float32 sums in another order
+    assert got["stage1"]["wrapped"] and got["stage2"]["wrapped"]
     pred = got["predictions"]
-    assert pred["cpu"] == pred["device"] > 100 and pred["same_tracks"], pred
+    assert pred["want"] == pred["got"] > 100 and pred["same_tracks"], pred
     assert pred["max_score_diff"] < 1e-5 and pred["max_mode_diff"] < 1e-3, pred
 
 
@@ -114,7 +115,7 @@ def test_auto_and_cpu_resolve_to_the_cpu_here(monkeypatch):
     ("cuda", Unavailable, "no CUDA GPU is usable here"),
     ("cuda:1", Unavailable, "no CUDA GPU is usable here"),
     ("tpu", UsageError, "not a device"),
-    ("mps", UsageError, "trains on the CPU or on CUDA GPUs"),
+    ("mps", UsageError, "runs its model on the CPU or on CUDA GPUs"),
 ])
 def test_a_device_this_machine_cannot_train_on_is_refused(monkeypatch, name, error, says):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)

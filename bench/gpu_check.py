@@ -1,0 +1,167 @@
+"""The GPU check, for a session lent a GPU: the model on `--device` against the CPU. Prints ONE JSON line.
+
+- parity: gradients of two keyframes (stage 1 with denoising and the dense head; stage 2 with the motion
+  head) on the device against the CPU's, as a fraction of the largest gradient (train/device_check.py);
+  predictions of a sequence: same classes and track ids, the largest score and mode differences;
+- speed, side by side in the same run: optimiser steps per second of stage 2 (forward, backward, AdamW)
+  on each, and inference per keyframe, with their ratios; the GPU's peak memory;
+- the command: `edge-omen train --device DEVICE --max-steps N` in a child, its checkpoint loaded here and
+  all of it CPU tensors.
+
+Here (CPU only) `--device cpu` runs it as a smoke test; on the device machine, whose image lacks some of
+edge-omen's dependencies (docs/training.md, "On GPUs"):
+
+    make gpu-wheels        # here, once: .whl/ for the machine's Python 3.12
+    python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl && \\
+        PYTHONPATH=/tmp/site:. python3 bench/gpu_check.py --device cuda     # there, with carry [".whl"]
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from edge_omen.errors import EdgeOmenError  # noqa: E402
+from edge_omen.model.checkpoint import load_checkpoint  # noqa: E402
+from edge_omen.model.config import preset  # noqa: E402
+from edge_omen.model.inference import Tracker  # noqa: E402
+from edge_omen.model.losses import LossNorm  # noqa: E402
+from edge_omen.sequence.reader import SequenceReader  # noqa: E402
+from edge_omen.sequence.sample import write_sample_sequence  # noqa: E402
+from edge_omen.train import ClipDataset, build_model, collate  # noqa: E402
+from edge_omen.train.device import resolve_device  # noqa: E402
+from edge_omen.train.device_check import grad_parity, keyframe_grads, prediction_parity  # noqa: E402
+from edge_omen.train.loop import forward_backward, stage_parameters  # noqa: E402
+
+CLASSES = ["car", "pedestrian"]
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _timed(device: torch.device, fn: Callable[[], None], repeats: int) -> float:
+    """Seconds per call after one warm-up call."""
+    fn()
+    _sync(device)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    _sync(device)
+    return (time.perf_counter() - t0) / repeats
+
+
+def steps_per_s(model: torch.nn.Module, dataset: ClipDataset, steps: int) -> float:
+    """Stage 2 optimiser steps (two keyframes of a batch of two clips each) per second."""
+    device = next(model.parameters()).device
+    clips = [dataset.load_clip(*c) for c in dataset.clips[:2]]
+    frames = [collate(clips, f, device) for f in range(2)]
+    params = stage_parameters(model, 2)  # type: ignore[arg-type]
+    opt = torch.optim.AdamW(params, lr=1e-5, fused=True)
+    model.train()
+
+    def step() -> None:
+        states: list = [None]
+        for frame, targets in frames:
+            forward_backward(model, frame, targets, [[0, 1]], states, LossNorm.of(targets),  # type: ignore[arg-type]
+                             with_motion=True, dn_groups=0, dense=False)
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+
+    return 2 / _timed(device, step, steps)
+
+
+def inference_s(model: torch.nn.Module, sequence: Path, repeats: int) -> float:
+    """Seconds per keyframe (model and decoding; the sequence's images decoded beforehand)."""
+    reader = SequenceReader(sequence)
+    keyframes = list(reader.keyframes(with_gt=False))
+    tracker = Tracker(model, tuple(reader.meta.cameras))  # type: ignore[arg-type]
+
+    def run() -> None:
+        tracker.reset()
+        for kf in keyframes:
+            tracker.step(kf)
+
+    return _timed(tracker.device, run, repeats) / len(keyframes)
+
+
+def the_command(data: Path, out: Path, device: str, model_preset: str, steps: int) -> dict[str, Any]:
+    cmd = [sys.executable, "-m", "edge_omen", "train", "--data", str(data), "--classes", ",".join(CLASSES),
+           "--out", str(out), "--model-preset", model_preset, "--epochs", "1", "--clip-length", "2",
+           "--max-steps", str(steps), "--device", device, "--json"]
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(ROOT), os.environ.get("PYTHONPATH", "")])}, check=False)
+    took = time.perf_counter() - t0
+    if p.returncode != 0:
+        return {"rc": p.returncode, "error": p.stderr.strip().splitlines()[-1:] or [""]}
+    done = [json.loads(line) for line in p.stdout.splitlines() if line.startswith("{")][-1]
+    model, _, _ = load_checkpoint(out)
+    return {"rc": 0, "seconds": round(took, 1), "steps": done["steps"], "device": done["device"],
+            "checkpoint_devices": sorted({str(t.device) for t in model.state_dict().values()})}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--device", default="cuda", help="the device to check against the CPU")
+    ap.add_argument("--preset", default="default", help="model preset (tiny: a quick smoke run)")
+    ap.add_argument("--steps", type=int, default=10, help="timed optimiser steps on each device")
+    ap.add_argument("--keyframes", type=int, default=8, help="keyframes per generated sequence")
+    args = ap.parse_args()
+    try:
+        device = resolve_device(args.device)
+    except EdgeOmenError as e:
+        print(json.dumps({"bench": "gpu_check", "device": args.device, "skipped": str(e)}))
+        return e.exit_code
+    cfg = preset(args.preset)
+    with tempfile.TemporaryDirectory() as d:
+        data = Path(d) / "data"
+        data.mkdir()
+        for i in range(2):
+            write_sample_sequence(data / f"seq{i}.mcap", keyframes=args.keyframes, seed=i)
+        dataset = ClipDataset(data, CLASSES, (cfg.image_height, cfg.image_width), clip_length=2,
+                              future_steps=cfg.future_steps)
+        torch.manual_seed(0)
+        on_cpu = build_model(dataset, cfg)
+        with torch.no_grad():  # an untrained model detects nothing; these logits make it detect and track
+            on_cpu.layers[-1].refine.cls[-1].bias.fill_(3.0)
+        on_device = copy.deepcopy(on_cpu).to(device)
+        out: dict[str, Any] = {"bench": "gpu_check", "device": str(device), "torch": torch.__version__,
+                               "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+                               "preset": args.preset}
+        for stage in (1, 2):
+            out[f"grads_stage{stage}"] = grad_parity(keyframe_grads(on_cpu, dataset, stage),
+                                                     keyframe_grads(on_device, dataset, stage))
+        sequence = data / "seq0.mcap"
+        out["predictions"] = prediction_parity(on_cpu.eval(), on_device.eval(), sequence)
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
+        speed = {"cpu": steps_per_s(on_cpu, dataset, args.steps), "device": steps_per_s(on_device, dataset, args.steps)}
+        out["train_steps_per_s"] = {**{k: round(v, 3) for k, v in speed.items()},
+                                    "device_over_cpu": round(speed["device"] / speed["cpu"], 2)}
+        ms = {"cpu": 1e3 * inference_s(on_cpu, sequence, 1), "device": 1e3 * inference_s(on_device, sequence, 3)}
+        out["inference_ms_per_keyframe"] = {**{k: round(v, 1) for k, v in ms.items()},
+                                            "cpu_over_device": round(ms["cpu"] / ms["device"], 2)}
+        if device.type == "cuda":
+            out["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated(device) / 2**20, 1)
+        out["command"] = the_command(data, Path(d) / "m.pt", args.device, args.preset, args.steps)
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
