@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
-from torch.utils._pytree import tree_map
+from torch.utils._pytree import tree_flatten, tree_map, tree_unflatten
 from torch.utils.backend_registration import _setup_privateuseone_for_python_backend
 
 CPU = torch.device("cpu")
@@ -96,36 +96,23 @@ ANY_DEVICE = {aten.copy_.default, aten._to_copy.default, aten._local_scalar_dens
 INDEXING = {aten.index.Tensor, aten.index_put_.default, aten.index_put.default, aten._index_put_impl_.default}
 
 
-def _devices(tree: Any) -> list[tuple[bool, int]]:
-    """(on the device, ndim) of every tensor in `tree`."""
-    out: list[tuple[bool, int]] = []
-    tree_map(lambda x: out.append((isinstance(x, OnDevice), x.dim())) if isinstance(x, torch.Tensor) else None, tree)
-    return out
-
-
-def _check(func: Any, args: Any, kwargs: Any) -> bool:
-    """Raise as a CUDA kernel would on mixed devices; -> whether the op's inputs live on the device."""
-    if func in INDEXING:  # indices may stay on the CPU; values must be on self's device or a CPU scalar
-        seen = _devices((args[:1], args[2:], kwargs))
-    else:
-        seen = _devices((args, kwargs))
-    on_device = any(d for d, _ in seen)
-    on_cpu = any(not d and n > 0 for d, n in seen)
-    if on_device and on_cpu and func not in ANY_DEVICE:
+def _run(func: Any, args: Any, kwargs: dict[str, Any]) -> Any:
+    """Check the devices as a CUDA kernel would, run the op on the CPU values, wrap what it returns."""
+    leaves, spec = tree_flatten((args, kwargs))
+    # indices may stay on the CPU; values must be on self's device or a CPU scalar
+    checked = tree_flatten((args[:1], args[2:], kwargs))[0] if func in INDEXING else leaves
+    on_device = any(isinstance(x, OnDevice) for x in checked)
+    if on_device and func not in ANY_DEVICE and any(
+            isinstance(x, torch.Tensor) and not isinstance(x, OnDevice) and x.dim() > 0 for x in checked):
         raise DeviceMismatch(f"Expected all tensors to be on the same device, but found at least two devices, "
                              f"fakegpu:0 and cpu! ({func})")
-    return on_device
-
-
-def _run(func: Any, args: Any, kwargs: dict[str, Any]) -> Any:
-    out_on_device = _check(func, args, kwargs)
-    inputs = {id(x.elem): x for x in _leaves(args, kwargs) if isinstance(x, OnDevice)}
-    args, kwargs = tree_map(lambda x: x.elem if isinstance(x, OnDevice) else x, (args, kwargs))
+    inputs = {id(x.elem): x for x in leaves if isinstance(x, OnDevice)}
+    args, kwargs = tree_unflatten([x.elem if isinstance(x, OnDevice) else x for x in leaves], spec)
     if kwargs.get("device") is not None:  # factories and .to(): the device they name
-        out_on_device = torch.device(kwargs["device"]).type == DEVICE.type
+        on_device = torch.device(kwargs["device"]).type == DEVICE.type
         kwargs = dict(kwargs, device=CPU)
     if func is aten.copy_.default:
-        out_on_device = id(args[0]) in inputs
+        on_device = id(args[0]) in inputs
     out = func(*args, **kwargs)
 
     def wrap(o: Any) -> Any:
@@ -133,15 +120,9 @@ def _run(func: Any, args: Any, kwargs: dict[str, Any]) -> Any:
             return o
         if id(o) in inputs:  # an in-place op returns its argument: the same wrapper
             return inputs[id(o)]
-        return OnDevice(o) if out_on_device else o
+        return OnDevice(o) if on_device else o
 
-    return tree_map(wrap, out)
-
-
-def _leaves(*tree: Any) -> list[Any]:
-    out: list[Any] = []
-    tree_map(out.append, tree)
-    return out
+    return wrap(out) if isinstance(out, torch.Tensor) else tree_map(wrap, out)
 
 
 class FakeGpu(TorchDispatchMode):

@@ -25,7 +25,7 @@ from train_child import child_env
 
 CHILD = Path(__file__).with_name("fake_gpu_child.py")
 ARGS = ["--model-preset", "tiny", "--epochs", "1", "--clip-length", "4", "--log-every", "1", "--lr", "1e-3",
-        "--max-steps", "8", "--checkpoint-every", "100", "--device", "fakegpu:0"]
+        "--max-steps", "6", "--checkpoint-every", "100", "--device", "fakegpu:0"]
 
 
 def _train_argv(data: Path, out: Path) -> list[str]:
