@@ -28,7 +28,7 @@ def local_rank() -> int:
 
 
 def resolve_device(name: str, rank: int | None = None) -> torch.device:
-    """`name` -> the device to train on. A name that is no device: UsageError; a GPU this machine does not
+    """`name` -> the device to run on. A name that is no device: UsageError; a GPU this machine does not
     have: Unavailable (exit 69), each saying what to do."""
     rank = local_rank() if rank is None else rank
     text = name.strip().lower()
@@ -45,12 +45,12 @@ def resolve_device(name: str, rank: int | None = None) -> torch.device:
     if not torch.cuda.is_available():
         build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
         raise Unavailable(f"--device {name}: no CUDA GPU is usable here (torch {torch.__version__} is {build}, "
-                         f"{torch.cuda.device_count()} GPU(s) visible)",
-                         "train with --device cpu, or on a GPU node with a CUDA build of torch")
+                          f"{torch.cuda.device_count()} GPU(s) visible)",
+                          "use --device cpu, or a GPU node with a CUDA build of torch")
     index = rank if dev.index is None else dev.index
     if index >= torch.cuda.device_count():
         raise Unavailable(f"--device {name}: GPU {index} asked for (LOCAL_RANK {rank}), but this node has "
-                         f"{torch.cuda.device_count()}",
-                         "start at most one torchrun process per GPU (--nproc-per-node), or name the GPU")
+                          f"{torch.cuda.device_count()}",
+                          "start at most one torchrun process per GPU (--nproc-per-node), or name the GPU")
     torch.cuda.set_device(index)  # NCCL and all_gather_object use the current device
     return torch.device("cuda", index)

@@ -50,7 +50,7 @@ def test_gradients_and_predictions_on_the_device_equal_the_cpus(sample_dir, tmp_
     for stage, n_params in (("stage1", 192), ("stage2", 230), ("stage2_context", 238)):
         g = got[stage]
         assert g["parameters"] == n_params and g["same_parameters"] and g["devices"] == ["fakegpu:0"], g
-        assert g["max_abs_grad"] > 1 and g["relative"] <= 1e-4, g  # float32 sums in another order
+        assert g["max_abs_grad"] > 1 and g["relative"] <= 1e-4, g  # composite ops decompose otherwise there
     assert got["stage1"]["wrapped"] and got["stage2"]["wrapped"]
     pred = got["predictions"]
     assert pred["want"] == pred["got"] > 100 and pred["same_tracks"], pred
