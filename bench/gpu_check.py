@@ -39,11 +39,12 @@ from edge_omen.model.checkpoint import load_checkpoint  # noqa: E402
 from edge_omen.model.config import preset  # noqa: E402
 from edge_omen.model.inference import Tracker  # noqa: E402
 from edge_omen.model.losses import LossNorm  # noqa: E402
+from edge_omen.model.sparse_drive import SparseDrive  # noqa: E402
 from edge_omen.sequence.reader import SequenceReader  # noqa: E402
 from edge_omen.sequence.sample import write_sample_sequence  # noqa: E402
 from edge_omen.train import ClipDataset, build_model, collate  # noqa: E402
 from edge_omen.train.device import resolve_device  # noqa: E402
-from edge_omen.train.device_check import grad_parity, keyframe_grads, prediction_parity  # noqa: E402
+from edge_omen.train.device_check import grad_parity, keyframe_grads, make_detect, prediction_parity  # noqa: E402
 from edge_omen.train.loop import forward_backward, stage_parameters  # noqa: E402
 
 CLASSES = ["car", "pedestrian"]
@@ -65,19 +66,19 @@ def _timed(device: torch.device, fn: Callable[[], None], repeats: int) -> float:
     return (time.perf_counter() - t0) / repeats
 
 
-def steps_per_s(model: torch.nn.Module, dataset: ClipDataset, steps: int) -> float:
+def steps_per_s(model: SparseDrive, dataset: ClipDataset, steps: int) -> float:
     """Stage 2 optimiser steps (two keyframes of a batch of two clips each) per second."""
-    device = next(model.parameters()).device
+    device = model.device
     clips = [dataset.load_clip(*c) for c in dataset.clips[:2]]
     frames = [collate(clips, f, device) for f in range(2)]
-    params = stage_parameters(model, 2)  # type: ignore[arg-type]
+    params = stage_parameters(model, 2)
     opt = torch.optim.AdamW(params, lr=1e-5, fused=True)
     model.train()
 
     def step() -> None:
         states: list = [None]
         for frame, targets in frames:
-            forward_backward(model, frame, targets, [[0, 1]], states, LossNorm.of(targets),  # type: ignore[arg-type]
+            forward_backward(model, frame, targets, [[0, 1]], states, LossNorm.of(targets),
                              with_motion=True, dn_groups=0, dense=False)
             opt.step()
             opt.zero_grad(set_to_none=True)
@@ -85,18 +86,18 @@ def steps_per_s(model: torch.nn.Module, dataset: ClipDataset, steps: int) -> flo
     return 2 / _timed(device, step, steps)
 
 
-def inference_s(model: torch.nn.Module, sequence: Path, repeats: int) -> float:
+def inference_s(model: SparseDrive, sequence: Path, repeats: int) -> float:
     """Seconds per keyframe (model and decoding; the sequence's images decoded beforehand)."""
     reader = SequenceReader(sequence)
     keyframes = list(reader.keyframes(with_gt=False))
-    tracker = Tracker(model, tuple(reader.meta.cameras))  # type: ignore[arg-type]
+    tracker = Tracker(model, tuple(reader.meta.cameras))
 
     def run() -> None:
         tracker.reset()
         for kf in keyframes:
             tracker.step(kf)
 
-    return _timed(tracker.device, run, repeats) / len(keyframes)
+    return _timed(model.device, run, repeats) / len(keyframes)
 
 
 def the_command(data: Path, out: Path, device: str, model_preset: str, steps: int) -> dict[str, Any]:
@@ -136,9 +137,7 @@ def main() -> int:
         dataset = ClipDataset(data, CLASSES, (cfg.image_height, cfg.image_width), clip_length=2,
                               future_steps=cfg.future_steps)
         torch.manual_seed(0)
-        on_cpu = build_model(dataset, cfg)
-        with torch.no_grad():  # an untrained model detects nothing; these logits make it detect and track
-            on_cpu.layers[-1].refine.cls[-1].bias.fill_(3.0)
+        on_cpu = make_detect(build_model(dataset, cfg))
         on_device = copy.deepcopy(on_cpu).to(device)
         out: dict[str, Any] = {"bench": "gpu_check", "device": str(device), "torch": torch.__version__,
                                "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,

@@ -106,7 +106,6 @@ class Tracker:
         self.max_detections = max_detections
         self.nms_radius_m = model.cfg.nms_radius_m if nms_radius_m is None else nms_radius_m
         self.state: BankState | None = None
-        self.device = next(model.parameters()).device
 
     def reset(self) -> None:
         self.state = None
@@ -114,7 +113,7 @@ class Tracker:
     @torch.no_grad()
     def step(self, kf: Keyframe, where: str = "") -> tuple[list[Prediction], FrameOutput]:
         frame = frame_input(kf, self.cameras, self.model.image_hw, where, self.model.map_range_m)
-        out, self.state = self.model(frame.to(self.device), self.state)
+        out, self.state = self.model(frame.to(self.model.device), self.state)
         return decode(out, self.model.classes, 0, self.min_score, self.max_detections, self.nms_radius_m), out
 
 

@@ -54,8 +54,13 @@ def hungarian(logits: torch.Tensor, boxes: torch.Tensor, labels: torch.Tensor, g
     cost = cost_matrix(logits.float(), boxes.float(), labels, gt_boxes.float()).cpu()  # scipy solves on the host
     if forced is not None and len(forced[0]):
         cost[forced[0].cpu(), forced[1].cpu()] = FORCED
+    return _solve(cost, dev)
+
+
+def _solve(cost: torch.Tensor, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The assignment of a host cost matrix -> (rows, columns) on `device`."""
     rows, cols = linear_sum_assignment(cost.numpy())
-    return torch.as_tensor(rows, dtype=torch.long, device=dev), torch.as_tensor(cols, dtype=torch.long, device=dev)
+    return torch.as_tensor(rows, dtype=torch.long, device=device), torch.as_tensor(cols, dtype=torch.long, device=device)
 
 
 @torch.no_grad()
@@ -74,9 +79,8 @@ def one_to_many(logits: torch.Tensor, boxes: torch.Tensor, labels: torch.Tensor,
             if copy[label] < k:
                 cost[slot, copy[label] * m + label] = FORCED
                 copy[label] += 1
-    rows, cols = linear_sum_assignment(cost.numpy())
-    dev = logits.device
-    return torch.as_tensor(rows, dtype=torch.long, device=dev), torch.as_tensor(cols % m, dtype=torch.long, device=dev)
+    rows, cols = _solve(cost, logits.device)
+    return rows, cols % m
 
 
 def match_batch(logits: torch.Tensor, boxes: torch.Tensor, labels: list[torch.Tensor],

@@ -103,6 +103,11 @@ class SparseDrive(nn.Module):
         self.dense = DenseHead(cfg) if cfg.dense_aux else None  # training only
 
     @property
+    def device(self) -> torch.device:
+        """Where its weights are (the caller places the model; inputs follow it)."""
+        return self.bank.anchor.device
+
+    @property
     def image_hw(self) -> tuple[int, int]:
         return self.cfg.image_height, self.cfg.image_width
 

@@ -373,6 +373,6 @@ def collate(clips: list[Clip], f: int, device: torch.device | None = None) -> tu
         pts, valid = pad_points(per_clip)
         frame.map_points, frame.map_valid = torch.from_numpy(pts), torch.from_numpy(valid)
     targets = [c.targets[f] for c in clips]
-    if device is None or device.type == "cpu":
+    if device is None:
         return frame, targets
     return frame.to(device), [t.to(device) for t in targets]

@@ -21,7 +21,7 @@ from .loop import forward_backward, row_noise
 def keyframe_grads(model: SparseDrive, dataset: ClipDataset, stage: int, clips: int = 2) -> dict[str, torch.Tensor]:
     """Gradients of two consecutive keyframes of the first `clips` clips, the second with the bank
     carried (forced pairs, history), as stage `stage` (1 or 2) takes them, on the model's device."""
-    device = next(model.parameters()).device
+    device = model.device
     batch = [dataset.load_clip(*c) for c in dataset.clips[:clips]]
     states: list = [None]
     model.train()
@@ -33,6 +33,14 @@ def keyframe_grads(model: SparseDrive, dataset: ClipDataset, stage: int, clips: 
                          with_motion=stage >= 2, dn_groups=dn_groups, dense=stage == 1 and model.dense is not None,
                          noise=row_noise(0, (stage, f), 0, len(batch)) if dn_groups else None)
     return {n: p.grad for n, p in model.named_parameters() if p.grad is not None}
+
+
+def make_detect(model: SparseDrive) -> SparseDrive:
+    """An untrained model detects nothing; these logits make it detect and track, so prediction_parity
+    has detections to compare."""
+    with torch.no_grad():
+        model.layers[-1].refine.cls[-1].bias.fill_(3.0)
+    return model
 
 
 def grad_parity(want: dict[str, torch.Tensor], got: dict[str, torch.Tensor]) -> dict[str, Any]:

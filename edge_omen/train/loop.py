@@ -375,7 +375,7 @@ def fit_memory_budget(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig
     with_motion, dense = max(stages) >= 2, cfg.dense_aux and (0 in stages or 1 in stages)  # the full model: an upper bound
     dn_groups = cfg.denoising_groups if 1 in stages else 0
     probe_model = copy.deepcopy(model)  # the probe trains a copy: the model, its RNG and buffers stay as they are
-    device = next(model.parameters()).device
+    device = model.device
     probe_model.train()
     opt = torch.optim.AdamW(stage_parameters(probe_model, max(stages)), lr=0.0, fused=True)
 
@@ -418,7 +418,7 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
     shows progress and writes the resume file. `cfg.memory_budget_mb`: see fit_memory_budget and memory.py.
     """
     check_data(model, dataset, cfg, stages)
-    device = next(model.parameters()).device  # the caller placed the model (device.py); batches follow it
+    device = model.device  # the caller placed the model (device.py); batches follow it
     dist = dist or Dist()
     if not dist.is_main:
         log, progress = (lambda record: None), False
@@ -599,7 +599,7 @@ def _load_resume(path: Path, fingerprint: str, model: SparseDrive, rank: int
     mine = extra["ranks"][rank]
     set_rng_state(mine["rng"])
     return (_Position.from_json(extra["position"]), extra["optimizer"],
-            bank_from_dict(mine["bank"], next(model.parameters()).device))
+            bank_from_dict(mine["bank"], model.device))
 
 
 class _progress:

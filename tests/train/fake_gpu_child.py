@@ -21,7 +21,7 @@ import fake_gpu  # noqa: E402
 from edge_omen.model.config import preset  # noqa: E402
 from edge_omen.train import ClipDataset, build_model  # noqa: E402
 from edge_omen.train import device as train_device  # noqa: E402
-from edge_omen.train.device_check import grad_parity, keyframe_grads, prediction_parity  # noqa: E402
+from edge_omen.train.device_check import grad_parity, keyframe_grads, make_detect, prediction_parity  # noqa: E402
 
 TINY = preset("tiny")
 
@@ -62,9 +62,7 @@ def compare(data: Path, mapped: Path) -> dict:
     dataset = ClipDataset(data, ["car", "pedestrian"], (TINY.image_height, TINY.image_width), clip_length=2,
                           future_steps=TINY.future_steps)
     torch.manual_seed(0)
-    model = build_model(dataset, TINY)
-    with torch.no_grad():  # an untrained model detects nothing; these logits make it detect and track
-        model.layers[-1].refine.cls[-1].bias.fill_(3.0)
+    model = make_detect(build_model(dataset, TINY))
     on_cpu = copy.deepcopy(model)
     with fake_gpu.FakeGpu():
         model.to(fake_gpu.DEVICE)

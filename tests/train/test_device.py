@@ -21,6 +21,7 @@ from edge_omen.sim.generate import DatasetSpec, generate_sequence
 from edge_omen.sim.rig import preset
 from edge_omen.sim.scene import SceneOptions
 from edge_omen.train.device import resolve_device
+from edge_omen.train.device_check import make_detect
 from train_child import child_env
 
 CHILD = Path(__file__).with_name("fake_gpu_child.py")
@@ -80,9 +81,7 @@ def test_a_run_on_the_device_stopped_and_resumed_ends_where_an_uninterrupted_one
 
     seq = sorted(sample_dir.glob("*.mcap"))[0]
     model, meta, _ = load_checkpoint(whole)
-    with torch.no_grad():  # eight steps detect nothing yet; these logits make the model detect and track
-        model.layers[-1].refine.cls[-1].bias.fill_(3.0)
-    save_checkpoint(tmp_path / "detects.pt", model, meta)
+    save_checkpoint(tmp_path / "detects.pt", make_detect(model), meta)  # six steps detect nothing yet
     for device, preds in (("fakegpu:0", tmp_path / "device.json"), ("cpu", tmp_path / "cpu.json")):
         p = subprocess.run([sys.executable, str(CHILD), "cli", "predict", "--model", str(tmp_path / "detects.pt"),
                             "--sequence", str(seq),
