@@ -51,14 +51,17 @@ def run(argv: list[str]) -> dict:
     p.add_argument("--base-model", type=Path, help="the step-0 car model (default: the shipped one)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--jobs", type=int, default=2, help="simulator processes")
+    p.add_argument("--device", default="cpu", help="where the steps and the scoring run: cpu, cuda, cuda:N or auto")
     args = p.parse_args(argv)
 
     import torch
 
+    from edge_omen.train.device import resolve_device
+
     torch.set_num_threads(max(1, args.threads))
     cfg = RunConfig(args.setting, size(args.size), args.seed, tuple(args.methods.split(",")), args.workdir,
                     args.results or results_folder(args.setting, args.size, args.seed), args.base_model,
-                    max(1, args.jobs))
+                    max(1, args.jobs), resolve_device(args.device))
     stop = threading.Event()
     undo = stop_on_signals(stop)
     try:

@@ -6,7 +6,9 @@
 - speed, side by side in the same run: optimiser steps per second of stage 2 (forward, backward, AdamW)
   on each, and inference per keyframe, with their ratios; the GPU's peak memory;
 - the command: `edge-omen train --device DEVICE --max-steps N` in a child, its checkpoint loaded here and
-  all of it CPU tensors.
+  all of it CPU tensors;
+- the step: `edge-omen step --device DEVICE` (OMEN) against the same step on the CPU: seconds side by side,
+  the filter's counts and the buffer, and how far the weights are apart.
 
 Here (CPU only) `--device cpu` runs it as a smoke test; on the device machine, whose image lacks some of
 edge-omen's dependencies (docs/training.md, "On GPUs"):
@@ -116,6 +118,48 @@ def the_command(data: Path, out: Path, device: str, model_preset: str, steps: in
             "checkpoint_devices": sorted({str(t.device) for t in model.state_dict().values()})}
 
 
+def the_step(d: Path, device: str, model_preset: str, keyframes: int) -> dict[str, Any]:
+    """`edge-omen step` (OMEN, filtered with the simulator's own masks) from one car model, on the CPU and
+    on the device: seconds on each, and how far the device's result is from the CPU's."""
+    from edge_omen.continual.masks import ground_truth_masks
+    from edge_omen.model.checkpoint import CheckpointMeta, save_checkpoint
+    from edge_omen.sim.generate import DatasetSpec, generate_dataset
+    from edge_omen.sim.rig import preset as rig
+
+    new, masks = d / "step-new", d / "step-masks"
+    masks.mkdir()
+    for s in generate_dataset(DatasetSpec(new, 2, 202, rig("tiny"), classes=("pedestrian",), keyframes=keyframes)):
+        ground_truth_masks(s.path, ["car"], masks / f"{SequenceReader(s.path).meta.sequence_id}.npz")
+    torch.manual_seed(0)
+    save_checkpoint(d / "car.pt", make_detect(SparseDrive(preset(model_preset), ["car"])), CheckpointMeta(["car"], {}))
+    runs: list[dict[str, Any]] = []
+    for i, name in enumerate(("cpu", device)):
+        out = d / f"step-{i}" / "s.pt"
+        out.parent.mkdir()
+        cmd = [sys.executable, "-m", "edge_omen", "step", "--model", str(d / "car.pt"), "--new", str(new),
+               "--classes", "pedestrian", "--masks", str(masks), "--out", str(out), "--epochs", "1",
+               "--clip-length", "4", "--replay-size", "2", "--threads", "2", "--device", name, "--json"]
+        t0 = time.perf_counter()
+        p = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": os.pathsep.join(
+            [str(ROOT), os.environ.get("PYTHONPATH", "")])}, check=False)
+        if p.returncode != 0:
+            return {"rc": p.returncode, "on": name, "error": p.stderr.strip().splitlines()[-1:] or [""]}
+        runs.append({"seconds": time.perf_counter() - t0, "report": json.loads(p.stdout),
+                     "weights": load_checkpoint(out)[0].state_dict()})
+    a, b = runs
+    base = load_checkpoint(d / "car.pt")[0].state_dict()
+    rel = sorted(float((a["weights"][k] - b["weights"][k]).norm() / (a["weights"][k] - base[k]).norm())
+                 for k in base if a["weights"][k].shape == base[k].shape and (a["weights"][k] - base[k]).any())
+    return {"rc": 0, "seconds": {"cpu": round(a["seconds"], 1), "device": round(b["seconds"], 1)},
+            "cpu_over_device": round(a["seconds"] / b["seconds"], 2), "device": b["report"]["device"],
+            "phase_seconds": {"cpu": a["report"]["phase_seconds"], "device": b["report"]["phase_seconds"]},
+            "same_filter_stats": a["report"]["filter_stats"] == b["report"]["filter_stats"],
+            "same_buffer": [e["sequence_id"] for e in a["report"]["buffer"]] == [e["sequence_id"] for e in b["report"]["buffer"]],
+            # a few AdamW steps carry rounding far: tests/continual/test_step_device.py measured 0.04 / 0.26
+            # on the fake device, as much as the CPU's own result moves for weights nudged by 1e-6
+            "weights_relative": {"median": round(rel[len(rel) // 2], 4), "max": round(rel[-1], 4)}}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--device", default="cuda", help="the device to check against the CPU")
@@ -158,6 +202,7 @@ def main() -> int:
         if device.type == "cuda":
             out["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated(device) / 2**20, 1)
         out["command"] = the_command(data, Path(d) / "m.pt", args.device, args.preset, args.steps)
+        out["step"] = the_step(Path(d), args.device, args.preset, args.keyframes)
     print(json.dumps(out))
     return 0
 

@@ -15,6 +15,7 @@ import datetime
 import errno
 import math
 import os
+import re
 import stat
 import sys
 import tomllib
@@ -229,9 +230,17 @@ class DaemonConfig:
     trial_sequences: int = _bounded(3, 1, 100, "recent drives the trial runs both models on")
     keep_models: int = _bounded(3, 0, 100, "earlier models kept for a rollback besides the active one")
     replay_size: int = _bounded(30, 1, 1000, "sequences in the replay buffer")
+    # where the trainer runs the models (step, gate, trial): cpu, cuda, cuda:N, or auto (a GPU if torch sees
+    # one). Parked, a vehicle's GPU is free of the driving stack; the segmenter runs on the CPU either way
+    trainer_device: str = "cpu"
     notify_command: str = ""  # run after a model switch with (version, path), e.g. to tell the driving stack
     socket_group: str = ""  # group allowed on the control socket (default: the service's own)
     metrics_file: Path = Path("~/.local/state/edge-omen/edge_omen.prom")  # node_exporter textfile
+
+    def __post_init__(self) -> None:
+        if not re.fullmatch(r"auto|cpu|cuda(:[0-9]+)?", self.trainer_device.strip().lower()):
+            raise ConfigError(f"daemon.trainer_device {self.trainer_device!r} is not a device",
+                              "use auto, cpu, cuda or cuda:N")
 
 
 @dataclass(frozen=True)

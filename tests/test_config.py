@@ -51,6 +51,7 @@ def test_config_file_from_environment(tmp_path):
     ("[daemon]\nrequire_park_gear = 'true'\n", r"daemon.require_park_gear = 'true' is invalid .*true or false"),
     ("sequence = 3\n", r"must be a \[section\] table"),
     ("[sequence\n", r"is not valid TOML"),
+    ("[daemon]\ntrainer_device = 'gpu'\n", r"daemon.trainer_device 'gpu' is not a device .*auto, cpu, cuda or cuda:N"),
 ])
 def test_bad_files_name_key_value_and_what_is_accepted(tmp_path, text, message):
     refused(tmp_path, text, message)

@@ -19,7 +19,7 @@ from typing import Any
 
 from .. import durable
 from ..errors import UsageError
-from .arguments import class_list, count, fraction, positive
+from .arguments import add_device_flag, class_list, count, fraction, positive
 from .output import add_json_flag, emit, table
 from .signals import stop_on_signals
 from .threads import add_threads_flag
@@ -62,6 +62,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--memory-budget-mb", type=count, metavar="N", help="train with micro-batches and a smaller cache")
     p.add_argument("--workdir", type=Path, metavar="DIR", help="intermediate state (default OUT.work/)")
     p.add_argument("--seed", type=int, default=0)
+    add_device_flag(p, "every phase runs the models (the segmenter stays on the CPU)")
     add_threads_flag(p)
     add_json_flag(p)
     p.set_defaults(func=cmd_step)
@@ -132,8 +133,10 @@ def cmd_step(args: argparse.Namespace) -> int:
     from ..continual.masks import masks_directory
     from ..continual.step import StepSpec, run_step
     from ..model.checkpoint import read_meta
+    from ..train.device import resolve_device
     from ..train.threads import use_threads
 
+    device = resolve_device(args.device)
     adaptive = use_threads(args.threads)
     new_classes = args.classes
     out: Path = args.out
@@ -151,7 +154,7 @@ def cmd_step(args: argparse.Namespace) -> int:
         epochs_stage1=e1, epochs_stage2=e2, lr_scale=args.lr_scale, memory_budget_mb=args.memory_budget_mb,
         seed=args.seed, filter=args.filter, replay_strategy=args.replay_strategy,
         replay_fraction=args.replay_fraction, batch_size=args.batch_size, clip_length=args.clip_length,
-        segment=load_config(args.config, overrides=args.overrides).segment, adaptive_threads=adaptive)
+        segment=load_config(args.config, overrides=args.overrides).segment, adaptive_threads=adaptive, device=device)
     stop = threading.Event()
     undo = stop_on_signals(stop)
     try:
@@ -183,7 +186,7 @@ def cmd_step(args: argparse.Namespace) -> int:
               "buffer_manifest": str(buffer_file) if buffer else None,
               "buffer": [b.to_json(out.parent) for b in buffer],
               "theta": result.theta, "filter_stats": result.filter_stats, "phase_seconds": result.phase_seconds,
-              "peak_rss_mb": result.peak_rss_mb, "workdir": str(spec.workdir)}
+              "peak_rss_mb": result.peak_rss_mb, "device": str(device), "workdir": str(spec.workdir)}
     durable.atomic_write_json(out.with_name(out.stem + ".step.json"), report)
     emit(args, report, _text)
     return 0

@@ -39,16 +39,17 @@ def with_teacher_labels(targets: list[Targets], teacher: FrameOutput, theta: flo
         idx = torch.nonzero(teacher.score[b] > theta).flatten()  # (P,)
         boxes = teacher.boxes[-1][b, idx].detach()  # (P, 11)
         labels = teacher.cls[-1][b, idx].argmax(dim=-1)  # (P,) old classes only: the teacher knows no others
-        p = len(idx)
-        annotated = t.from_annotation if t.from_annotation is not None else torch.ones(len(t.labels), dtype=torch.bool)
+        p, dev = len(idx), t.boxes.device
+        annotated = t.from_annotation if t.from_annotation is not None else \
+            torch.ones(len(t.labels), dtype=torch.bool, device=dev)
         out.append(Targets(
             boxes=torch.cat([t.boxes, boxes.to(t.boxes.dtype)]),
             labels=torch.cat([t.labels, labels]),
-            weights=torch.cat([t.weights, torch.zeros(p)]),
-            future=torch.cat([t.future, torch.zeros(p, steps, 2)]),
-            future_valid=torch.cat([t.future_valid, torch.zeros(p, steps, dtype=torch.bool)]),
-            track_id=torch.cat([t.track_id, torch.full((p,), -1, dtype=torch.long)]),
-            from_annotation=torch.cat([annotated, torch.zeros(p, dtype=torch.bool)]),  # never denoised
+            weights=torch.cat([t.weights, torch.zeros(p, device=dev)]),
+            future=torch.cat([t.future, torch.zeros(p, steps, 2, device=dev)]),
+            future_valid=torch.cat([t.future_valid, torch.zeros(p, steps, dtype=torch.bool, device=dev)]),
+            track_id=torch.cat([t.track_id, torch.full((p,), -1, dtype=torch.long, device=dev)]),
+            from_annotation=torch.cat([annotated, torch.zeros(p, dtype=torch.bool, device=dev)]),  # never denoised
         ))
         rows.append(PseudoRows(len(t.labels), idx))
     return out, rows
@@ -61,16 +62,17 @@ def distill_loss(out: FrameOutput, teacher: FrameOutput, targets: list[Targets],
     targets/rows: of this micro-batch's elements; batch_rows: their rows in the teacher's (full) batch;
     pairs_in_batch: the whole batch's pseudo-label count, so micro-batches add up to the full batch."""
     matches = match_batch(out.cls[-1], out.boxes[-1], [t.labels for t in targets], [t.boxes for t in targets])
+    dev = out.boxes[-1].device
     sb, sp, tb, ti = [], [], [], []
     for b, ((pred, gt), r) in enumerate(zip(matches, rows)):
         keep = gt >= r.first
-        sb.append(torch.full((int(keep.sum()),), b, dtype=torch.long))
+        sb.append(torch.full((int(keep.sum()),), b, dtype=torch.long, device=dev))
         sp.append(pred[keep])
-        tb.append(torch.full((int(keep.sum()),), batch_rows[b], dtype=torch.long))
+        tb.append(torch.full((int(keep.sum()),), batch_rows[b], dtype=torch.long, device=dev))
         ti.append(r.teacher_index[gt[keep] - r.first])
     zero = out.boxes[-1].new_zeros(())
     parts = {"lwf_cls": zero, "lwf_box": zero}
-    s_b, s_p, t_b, t_i = (torch.cat(x) if x else torch.zeros(0, dtype=torch.long) for x in (sb, sp, tb, ti))
+    s_b, s_p, t_b, t_i = (torch.cat(x) if x else torch.zeros(0, dtype=torch.long, device=dev) for x in (sb, sp, tb, ti))
     denom = max(pairs_in_batch, 1.0)
     if len(s_b):
         c_old = teacher.cls[-1].shape[-1]

@@ -64,19 +64,19 @@ def sequence_queries(model: SparseDrive, index: SequenceIndex, with_features: bo
     for pos, kf in enumerate(SequenceReader(index.path).keyframes(with_gt=False)):
         if pos >= len(index) or index.timestamps_ns[pos] != kf.timestamp_ns:
             raise BadInput(f"{index.path}: keyframe {kf.index} does not match the sequence's label index")
-        frame = frame_input(kf, cams, model.image_hw, str(index.path), model.map_range_m)
+        frame = frame_input(kf, cams, model.image_hw, str(index.path), model.map_range_m).to(model.device)
         out, state = model(frame, state)
-        targets = frame_targets(index, pos, model.classes, steps, max_range)
+        targets = frame_targets(index, pos, model.classes, steps, max_range).to(model.device)
         keep = targets.weights > 0
         if keep.any():
             objects.update(model.classes[int(c)] for c in targets.labels[keep])
             pred, gt = hungarian(out.cls[-1][0], out.boxes[-1][0], targets.labels[keep], targets.boxes[keep])
             assert out.motion_query is not None
-            queries.append(out.motion_query[0, pred].numpy().astype(np.float32))  # (m, D)
+            queries.append(out.motion_query[0, pred].cpu().numpy().astype(np.float32))  # (m, D)
             labels.extend(model.classes[int(c)] for c in targets.labels[keep][gt])
         if with_features:
             coarse = model.encoder(frame.images)[-1]  # (N_cam, F, h, w)
-            features.append(coarse.mean(dim=(-2, -1)).reshape(-1).numpy().astype(np.float32))
+            features.append(coarse.mean(dim=(-2, -1)).reshape(-1).cpu().numpy().astype(np.float32))
         if on_keyframe:
             on_keyframe()
     if pos + 1 != len(index):

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import numpy as np
+import torch
 
 from .. import __version__, durable
 from ..config import SegmentConfig
@@ -95,6 +96,9 @@ class StepSpec:
     segment: SegmentConfig = field(default_factory=SegmentConfig)  # runtime, thresholds, threads
     new_labels: LabelSource | None = None  # new-class labels delivered beside the new sequences (a labels pack)
     adaptive_threads: bool = False  # training follows the cores other processes leave free (train/threads.py)
+    # where every phase runs the models (train/device.py resolves it); not in the fingerprint: a step
+    # stopped on one device resumes on another (resume files hold CPU tensors), close but not bit-equal
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
 
 
 @dataclass
@@ -386,7 +390,7 @@ def _train(st: _Step, label_sets: dict[Path, LabelSet], stats: dict[str, dict[st
 
     teacher = None
     if method.distill:
-        teacher_model = load_checkpoint(spec.model)[0]
+        teacher_model = _load(spec.model, spec.device)
         teacher_model.requires_grad_(False)
         teacher = Teacher(teacher_model, spec.theta)
     new_abs = {p.resolve() for p in st.new}
@@ -406,7 +410,7 @@ def _train(st: _Step, label_sets: dict[Path, LabelSet], stats: dict[str, dict[st
     with state.timed("stage2"):
         uses_replay = bool(method.replay or method.fresh) and bool(st.replay)
         data = dataset(st.new + st.replay if uses_replay else st.new)
-        model = load_checkpoint(work / "stage1.pt")[0]
+        model = _load(work / "stage1.pt", spec.device)
         report("stage2", 0.0)
         if uses_replay and not method.fresh:
             is_new = [p.resolve() in new_abs for p in data.sequences]
@@ -424,7 +428,8 @@ def _train(st: _Step, label_sets: dict[Path, LabelSet], stats: dict[str, dict[st
                       "base_lr": list(base_lr), "lr": list(lr), "epochs": [e1, e2], "batch_size": spec.batch_size,
                       "clip_length": spec.clip_length, "seed": spec.seed, "new": [str(p) for p in st.new],
                       "replay": [str(p) for p in st.replay], "filter_stats": stats, "edge_omen": __version__,
-                      "phase_seconds": dict(state.doc["seconds"]), "peak_rss_mb": round(peak_rss_mb(), 1)}
+                      "phase_seconds": dict(state.doc["seconds"]), "peak_rss_mb": round(peak_rss_mb(), 1),
+                      "device": str(spec.device)}
         stages = [] if method.fresh else list(st.prev_meta.stages) + [1, 2]
         history = ([] if method.fresh else list(st.prev_meta.history)) + state.doc["info"]["stage1"]["history"] + hist
         save_checkpoint(work / "model.pt", model, CheckpointMeta([], {}, data.sim_version, stages, history, {}, train_info))
@@ -441,7 +446,8 @@ def _buffer(st: _Step, label_sets: dict[Path, LabelSet]) -> list[BufferEntry]:
         with st.phase("replay_selection"):
             choices = choose_buffer(st.work / "model.pt", st.replay + st.new, _label_source(st, label_sets), st.classes,
                                     st.spec.new_classes, st.spec.replay_size, st.method.replay, st.spec.seed,
-                                    lambda f: st.report("replay_selection", f), lambda: st.between_keyframes("replay selection"))
+                                    lambda f: st.report("replay_selection", f), lambda: st.between_keyframes("replay selection"),
+                                    st.spec.device)
             new_set = {p.resolve() for p in st.new}
             entries = [BufferEntry(Path(c.sequence), c.sequence_id, c.cls, c.score,
                                    tuple(st.spec.new_classes) if Path(c.sequence).resolve() in new_set else (), None,
@@ -453,10 +459,11 @@ def _buffer(st: _Step, label_sets: dict[Path, LabelSet]) -> list[BufferEntry]:
 
 def choose_buffer(model_path: Path, candidates: list[Path], labels_of: LabelSource | None, classes: list[str],
                   latest: tuple[str, ...] | list[str], size: int, strategy: str = "variance", seed: int = 0,
-                  progress: Callable[[float], None] | None = None, tick: Callable[[], None] | None = None) -> list[Choice]:
+                  progress: Callable[[float], None] | None = None, tick: Callable[[], None] | None = None,
+                  device: torch.device | None = None) -> list[Choice]:
     """A replay buffer from candidate sequences and their labels, with a model that knows `classes` (also
     the fleet's first buffer from D^0 and the base model)."""
-    model = load_checkpoint(model_path)[0]
+    model = _load(model_path, device or torch.device("cpu"))
     if list(model.classes) != list(classes):
         raise BadInput(f"{model_path} knows {model.classes}, the buffer is for {classes}")
     queries = []
@@ -485,10 +492,14 @@ def _merge(given: Any, pseudo: Any) -> dict[int, tuple[Any, ...]]:
     return out
 
 
+def _load(path: Path, device: torch.device) -> SparseDrive:
+    return load_checkpoint(path)[0].to(device)
+
+
 # --- the phases ---------------------------------------------------------------------------------
 
 def _pseudo_label(st: _Step, files: dict[Path, Path]) -> None:
-    model = load_checkpoint(st.spec.model)[0]
+    model = _load(st.spec.model, st.spec.device)
     with st.phase("pseudo_label"):
         calibrating = st.spec.calibrate_theta and "theta" not in st.state.doc
         sizes = st.keyframes | ({p: SequenceReader(p).keyframe_count() for p in st.replay} if calibrating else {})
@@ -589,9 +600,9 @@ def _initial_model(spec: StepSpec, method: Method, data: ClipDataset) -> SparseD
     """The model stage 1 starts from: the old one with the new classes appended, or a fresh one (joint)."""
     prev = load_checkpoint(spec.model)[0]
     if method.fresh:
-        return build_model(data, prev.cfg, spec.seed)
+        return build_model(data, prev.cfg, spec.seed).to(spec.device)
     stats = data.statistics()  # new classes' motion anchors: k-means over their ground-truth futures
     anchors = np.stack([kmeans_motion_anchors(stats[c]["futures"], prev.cfg.num_modes, prev.cfg.future_steps, spec.seed)
                         for c in spec.new_classes])
-    prev.expand_classes(list(spec.new_classes), motion_anchors=anchors)
-    return prev
+    prev.expand_classes(list(spec.new_classes), motion_anchors=anchors)  # on the CPU, then moved whole
+    return prev.to(spec.device)

@@ -6,7 +6,8 @@ the training loop's (edge_omen.train.loop): one step per keyframe, B clips per b
 frame f-1 (detached) feeding frame f and reset at each clip, the model's losses with per-label weights,
 AdamW with weight decay, linear warm-up then cosine decay, gradient clipping, and in stage 1 query denoising from annotated labels only (model/denoising.py: never
 from pseudo-labels or label sets) and the dense auxiliary head (model/auxiliary.py). What this adds:
-any batch plan (a sampler's `batches(epoch)`), a teacher for LwF, and a resume file.
+any batch plan (a sampler's `batches(epoch)`), a teacher for LwF, and a resume file. Batches go to
+the device the model's weights are on (the teacher's must be the same).
 
 Resume file (`save_checkpoint` format, written atomically every `checkpoint_every` steps and when
 `stop` is set): weights, optimiser state, position (epoch, batch, frame, step), the bank states of the
@@ -36,7 +37,7 @@ from ..train.data import ClipDataset, collate
 from ..train.loop import (MAX_BAD_STEPS, Stage, TrainingDiverged, forward_backward, lr_factor, micro_batches,
                           stage_parameters)
 from ..train.sampler import ClipId
-from ..train.state import bank_from_dict, bank_to_dict
+from ..train.state import bank_from_dict, bank_to_dict, rng_state, set_rng_state
 from ..train.threads import ThreadChange, adaptive_threads
 from .distill import distill_loss, with_teacher_labels
 
@@ -111,16 +112,20 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
         epoch, bi, f0, step, bad, n_steps = (int(pos[k]) for k in ("epoch", "batch", "frame", "step", "bad", "n_steps"))
         history = json.loads(extra["history"])
         sums = defaultdict(float, json.loads(extra["sums"]))
-        torch.set_rng_state(extra["rng"])
+        if isinstance(extra["rng"], dict):
+            set_rng_state(extra["rng"])
+        else:  # a resume file from before steps ran on GPUs: the CPU generator's state alone
+            torch.set_rng_state(extra["rng"])
         noise.set_state(extra["noise_rng"])
-        resumed_states = ([bank_from_dict(d) for d in extra["bank"]], bank_from_dict(extra["teacher_bank"]))
+        resumed_states = ([bank_from_dict(d, model.device) for d in extra["bank"]],
+                          bank_from_dict(extra["teacher_bank"], model.device))
     model.train()
 
     def save(states: list[BankState | None], t_state: BankState | None, e: int, b: int, f: int) -> None:
         pos = {"epoch": e, "batch": b, "frame": f, "step": step, "bad": bad, "n_steps": n_steps}
         extra = {"fingerprint": fingerprint, "optimizer": opt.state_dict(), "position": pos,
                  "bank": [bank_to_dict(s) for s in states], "teacher_bank": bank_to_dict(t_state),
-                 "history": json.dumps(history), "sums": json.dumps(dict(sums)), "rng": torch.get_rng_state(),
+                 "history": json.dumps(history), "sums": json.dumps(dict(sums)), "rng": rng_state(),
                  "noise_rng": noise.get_state()}
         save_checkpoint(resume, model, CheckpointMeta([], {}, stages=[stage]), extra=extra)
 
@@ -140,7 +145,7 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
                     lr = cfg.lr * lr_factor(step / total, step, warmup)
                     for group in opt.param_groups:
                         group["lr"] = lr
-                    frame, targets = collate(clips, f)
+                    frame, targets = collate(clips, f, model.device)
                     rows = None
                     t_out = None
                     if teacher is not None:

@@ -58,13 +58,15 @@ def _union(groups: list[list[Path]]) -> list[Path]:
 
 
 def gate(active: Path, staged: Path, validation: list[Path], cfg: DaemonConfig,
-         progress: Callable[[float], None] | None = None) -> GateResult:
+         progress: Callable[[float], None] | None = None, device: torch.device | None = None) -> GateResult:
     """Each model predicts each validation sequence once; every class is scored on its own set from
     those predictions. `progress(fraction)` after each keyframe (it may raise to stop: a gate is cheap
     next to the step, so a stopped one starts over)."""
     t0 = time.perf_counter()
     old_model, old_meta, _ = load_checkpoint(active)
     new_model, new_meta, _ = load_checkpoint(staged)
+    old_model.to(device)
+    new_model.to(device)
     old_classes = tuple(old_meta.classes)
     new_classes = tuple(c for c in new_meta.classes if c not in old_classes)
     res = GateResult(passed=True)

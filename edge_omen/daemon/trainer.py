@@ -62,6 +62,7 @@ def _manifest(store: Store, pack_id: str) -> dict[str, Any]:
 def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
     from ..continual.masks import masks_directory
     from ..continual.step import StepSpec, run_step
+    from ..train.device import resolve_device
     from ..train.threads import phase_threads
 
     adaptive = cfg.daemon.trainer_threads == 0  # follow the cores the vehicle's other processes leave free
@@ -93,6 +94,7 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
         return tick
 
     try:
+        device = resolve_device(cfg.daemon.trainer_device, 0, "daemon.trainer_device")  # none there: the job fails
         if job.phase in (None, *STEP_PHASES):
             labelled = views.select(store, label_set=f"pack-{job.pack_id}", require_label_set=True)
             relabelled = {i.path for i in labelled}  # pinned for the pack too, but labelled by its label set
@@ -110,7 +112,7 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
                             epochs_stage2=t.get("epochs_stage2"), lr_scale=0.5 * t.get("lr_scale", 1.0),
                             memory_budget_mb=cfg.daemon.memory_budget_mb,
                             new_labels=views.label_source(store, labelled) if labelled else None,
-                            adaptive_threads=adaptive)
+                            adaptive_threads=adaptive, device=device)
             result = run_step(spec, progress=progress, stop=stop)
             for ls in result.label_sets:
                 seq = store.get(ls.sequence_id)
@@ -140,7 +142,7 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
                 continue
             with phase_threads(adaptive, phase) as between:
                 res = check(registry.model_path(active.version), registry.model_path(version), inputs(), cfg.daemon,
-                            checked(phase, between))
+                            checked(phase, between), device)
             summary[phase] = res.to_dict()
             if not res.passed:
                 why = f"{phase}: " + "; ".join(res.reasons)

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+import torch
 from scipy.optimize import linear_sum_assignment
 
 from ..config import DaemonConfig
@@ -84,11 +85,13 @@ def agreement(active: list[list[Prediction]], new: list[list[Prediction]], class
 
 
 def trial(active: Path, staged: Path, recent: list[Path], cfg: DaemonConfig,
-          progress: Callable[[float], None] | None = None) -> TrialResult:
+          progress: Callable[[float], None] | None = None, device: torch.device | None = None) -> TrialResult:
     """`progress(fraction)` after each keyframe (it may raise to stop; a stopped trial starts over)."""
     t0 = time.perf_counter()
     old_model, old_meta, _ = load_checkpoint(active)
     new_model, _, _ = load_checkpoint(staged)
+    old_model.to(device)
+    new_model.to(device)
     res = TrialResult(passed=True)
     if not recent:
         res.reasons.append("no recent drives recorded: trial skipped")

@@ -26,6 +26,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
 
+import torch
+
 from .. import durable
 from ..continual.buffer import BufferEntry, buffer_label_source, read_manifest, write_manifest
 from ..errors import InputMissing
@@ -49,6 +51,7 @@ class RunConfig:
     results: Path  # the JSON files: small, committed
     base_model: Path | None = None  # None: the size's (the shipped car model, or an untrained tiny one)
     jobs: int = 1  # simulator processes
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))  # where the steps and scoring run
 
 
 @dataclass
@@ -128,7 +131,7 @@ class _Runs:
             spec = StepSpec(model=base, new=self.files.steps[0], new_classes=tuple(extra), replay=[],
                             replay_labels=None, workdir=self.work / res.BASE / "step-0", method="joint",
                             epochs_stage1=e1, epochs_stage2=e2, clip_length=self.cfg.size.clip_length,
-                            seed=self.cfg.seed)
+                            seed=self.cfg.seed, device=self.cfg.device)
             result = run_step(spec, progress=self.bar.phase, stop=self.stop)
             model, seconds = result.checkpoint, result.phase_seconds
         if not res.record_path(self.cfg.results, res.BASE, 0).is_file():
@@ -172,7 +175,8 @@ class _Runs:
             classes = self.split.learned(0)
             self.bar.note(f"choosing the first replay buffer ({strategy}, {n} of {len(self.files.steps[0])} step-0 "
                           "sequences)")
-            picks = choose_buffer(step0, self.files.steps[0], None, classes, classes, n, strategy, self.cfg.seed)
+            picks = choose_buffer(step0, self.files.steps[0], None, classes, classes, n, strategy, self.cfg.seed,
+                                  device=self.cfg.device)
             durable.make_dirs(path.parent)
             write_manifest(path, [BufferEntry(p.sequence, p.sequence_id, p.cls, p.score, tuple(classes)) for p in picks],
                            classes=classes, size=n, model=str(step0), strategy=strategy)
@@ -200,7 +204,8 @@ class _Runs:
                         theta=StepSpec.theta if row.theta is None else row.theta, calibrate_theta=row.calibrate_theta,
                         replay_size=self._buffer_size(row),
                         epochs_stage1=sz.epochs[0], epochs_stage2=sz.epochs[1], clip_length=sz.clip_length,
-                        seed=self.cfg.seed, filter=row.filter, replay_strategy=row.replay_strategy)
+                        seed=self.cfg.seed, filter=row.filter, replay_strategy=row.replay_strategy,
+                        device=self.cfg.device)
         result = run_step(spec, progress=self.bar.phase, stop=self.stop)
         buffer = _next_buffer(result.buffer, result.label_sets, replay, work / "buffer-labels")
         uses_replay = bool(method.replay) and bool(replay)
@@ -231,7 +236,8 @@ class _Runs:
         self.bar.phase("evaluate", 0.0)
         t0 = time.monotonic()
         classes = self.split.learned(i)
-        summary = evaluate_model(load_checkpoint(checkpoint)[0], self.files.validation, classes=classes).summary()
+        model = load_checkpoint(checkpoint)[0].to(self.cfg.device)
+        summary = evaluate_model(model, self.files.validation, classes=classes).summary()
         counts: dict[str, int] = {}
         for e in buffer:
             counts[e.cls] = counts.get(e.cls, 0) + 1

@@ -27,29 +27,31 @@ def local_rank() -> int:
                          "start distributed runs with torchrun, which sets it") from None
 
 
-def resolve_device(name: str, rank: int | None = None) -> torch.device:
+def resolve_device(name: str, rank: int | None = None, setting: str = "--device") -> torch.device:
     """`name` -> the device to run on. A name that is no device: UsageError; a GPU this machine does not
-    have: Unavailable (exit 69), each saying what to do."""
+    have: Unavailable (exit 69), each saying what to do. `setting`: where the name came from (a flag, or a
+    configuration key such as daemon.trainer_device), for the messages."""
     rank = local_rank() if rank is None else rank
+    to_cpu = f"use {setting} cpu" if setting.startswith("--") else f'set {setting} = "cpu" (or "auto")'
     text = name.strip().lower()
     if text == "auto":
         text = "cuda" if torch.cuda.is_available() else "cpu"
     try:
         dev = torch.device(text)
     except RuntimeError:
-        raise UsageError(f"--device {name!r} is not a device", f"use {CHOICES}") from None
+        raise UsageError(f"{setting} {name!r} is not a device", f"use {CHOICES}") from None
     if dev.type == "cpu":
         return torch.device("cpu")
     if dev.type != "cuda":
-        raise UsageError(f"--device {name!r}: edge-omen runs its model on the CPU or on CUDA GPUs", f"use {CHOICES}")
+        raise UsageError(f"{setting} {name!r}: edge-omen runs its model on the CPU or on CUDA GPUs", f"use {CHOICES}")
     if not torch.cuda.is_available():
         build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
-        raise Unavailable(f"--device {name}: no CUDA GPU is usable here (torch {torch.__version__} is {build}, "
+        raise Unavailable(f"{setting} {name}: no CUDA GPU is usable here (torch {torch.__version__} is {build}, "
                           f"{torch.cuda.device_count()} GPU(s) visible)",
-                          "use --device cpu, or a GPU node with a CUDA build of torch")
+                          f"{to_cpu}, or a GPU node with a CUDA build of torch")
     index = rank if dev.index is None else dev.index
     if index >= torch.cuda.device_count():
-        raise Unavailable(f"--device {name}: GPU {index} asked for (LOCAL_RANK {rank}), but this node has "
+        raise Unavailable(f"{setting} {name}: GPU {index} asked for (LOCAL_RANK {rank}), but this node has "
                           f"{torch.cuda.device_count()}",
                           "start at most one torchrun process per GPU (--nproc-per-node), or name the GPU")
     torch.cuda.set_device(index)  # NCCL and all_gather_object use the current device

@@ -143,3 +143,19 @@ def test_a_stop_request_during_the_gate_or_trial_preempts_it_and_the_job_starts_
         assert code == 1 and job.result["gate"]["keyframes"] == 6 + 12  # active: the car set; new: car + pedestrian
     else:  # the relaxed trial of one recorded sequence passes
         assert code == 0 and job.state == "done" and job.result["trial"]["keyframes"] == 6
+
+
+def test_a_configured_gpu_the_vehicle_lacks_fails_the_job_and_keeps_the_model(vehicle, monkeypatch):
+    import torch
+
+    cfg, store, reg, jobs, job, staged = vehicle
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    gpu = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, trainer_device="cuda"))
+    jobs.update(job.id, phase="gate", model=staged.version, result={"step": {"buffer": []}})
+    assert run_job(gpu, job.id, threading.Event()) == 1
+    job = jobs.get(job.id)
+    reason = job.result["reason"]
+    assert job.state == "failed" and reason.startswith("daemon.trainer_device cuda: no CUDA GPU is usable here"), reason
+    assert 'set daemon.trainer_device = "cpu"' in reason
+    assert "gate" not in job.result and reg.active_version() == "v0001"
+    assert json.loads((cfg.packs.outbox / "ped-1.json").read_text())["state"] == "failed"
