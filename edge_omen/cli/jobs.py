@@ -78,7 +78,8 @@ def job_text(d: dict[str, Any]) -> str:
     if seconds:
         lines += ["", table([[k, f"{v:.1f}"] for k, v in seconds.items()], ["phase", "seconds"])]
     if step.get("peak_rss_mb"):
-        lines.append(f"peak RSS of the step: {step['peak_rss_mb']:.0f} MB")
+        lines.append(f"peak RSS of the step: {step['peak_rss_mb']:.0f} MB"
+                     + (f", on {step['device']}" if step.get("device") else ""))
     if step.get("filter"):
         keys = list(next(iter(step["filter"].values())))
         lines += ["", "pseudo-labels of the old classes (the filter):",

@@ -59,7 +59,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--replay-fraction", type=fraction, default=0.25, help="share of stage-2 samples from the buffer")
     p.add_argument("--batch-size", type=count, default=2)
     p.add_argument("--clip-length", type=count, default=8, help="consecutive keyframes per clip")
-    p.add_argument("--memory-budget-mb", type=count, metavar="N", help="train with micro-batches and a smaller cache")
+    p.add_argument("--memory-budget-mb", type=count, metavar="N",
+                   help="peak RSS stays under N: micro-batches and image cache planned from a measured probe before "
+                        "each stage (exit 79 when even one clip does not fit)")
     p.add_argument("--workdir", type=Path, metavar="DIR", help="intermediate state (default OUT.work/)")
     p.add_argument("--seed", type=int, default=0)
     add_device_flag(p, "every phase runs the models (the segmenter stays on the CPU)")
@@ -186,7 +188,8 @@ def cmd_step(args: argparse.Namespace) -> int:
               "buffer_manifest": str(buffer_file) if buffer else None,
               "buffer": [b.to_json(out.parent) for b in buffer],
               "theta": result.theta, "filter_stats": result.filter_stats, "phase_seconds": result.phase_seconds,
-              "peak_rss_mb": result.peak_rss_mb, "device": str(device), "workdir": str(spec.workdir)}
+              "peak_rss_mb": result.peak_rss_mb, "memory_plan": result.memory, "device": str(device),
+              "workdir": str(spec.workdir)}
     durable.atomic_write_json(out.with_name(out.stem + ".step.json"), report)
     emit(args, report, _text)
     return 0

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import re
 import threading
 import time
@@ -44,8 +45,8 @@ from ..sequence.records import SequenceMeta
 from ..store.labels import LabelSet, read_label_set, to_json
 from ..store.store import file_sha256
 from ..train.data import DEFAULT_MIN_VISIBILITY, ClipDataset, ExtraLabels, LabelSource, build_index
-from ..train.loop import TrainConfig, build_model
-from ..train.memory import peak_rss_mb, reset_peak_rss
+from ..train.loop import TrainConfig, build_model, cache_bytes_for, fit_memory_budget
+from ..train.memory import MemoryGuard, peak_rss_mb, release_free_memory, reset_peak_rss
 from ..train.sampler import ClipSampler
 from ..train.threads import phase_threads
 from . import proposals as props
@@ -59,6 +60,8 @@ from .queries import sequence_queries
 from .replay import Choice, select
 from .trainer import StageConfig, Teacher, train_stage
 from .voting import filter_sequence
+
+log = logging.getLogger("edge_omen.step")
 
 MIN_BUDGET_MB = 512  # torch, the model and one micro-batch clip of the default model (peak RSS measured ~0.4-1 GB)
 PHASES = ("pseudo_label", "filter", "stage1", "stage2", "replay_selection")
@@ -112,6 +115,7 @@ class StepResult:
     method: str = ""
     peak_rss_mb: float = 0.0  # since run_step began (VmHWM restarted there)
     theta: dict[str, float] = field(default_factory=dict)  # the proposal threshold each old class had
+    memory: dict[str, Any] = field(default_factory=dict)  # per stage, a memory budget's plan (MemoryPlan.to_json)
 
 
 # --- the work directory's state -----------------------------------------------------------------
@@ -231,6 +235,19 @@ class _Step:
     stop: threading.Event | None
 
     between: Callable[[], None] = lambda: None  # the running phase's thread count follows the load
+    earlier_peak_mb: float = 0.0  # VmHWM before a memory probe restarted it (the step's peak is the larger)
+    trained: bool = False  # a stage trained in this process (torch's first-step allocations are made)
+
+    def peak_mb(self) -> float:
+        return round(max(self.earlier_peak_mb, peak_rss_mb()), 1)
+
+    def restart_peak(self) -> None:
+        """Before a stage's memory probe: VmHWM from the current RSS, since what earlier phases and stage 1
+        left in the high-water mark says nothing of what this stage needs (and would hide what one sample
+        adds). The step still reports its overall peak."""
+        self.earlier_peak_mb = self.peak_mb()
+        release_free_memory()
+        reset_peak_rss()
 
     @contextmanager
     def phase(self, name: str) -> Iterator[None]:
@@ -315,7 +332,7 @@ def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: threadin
     buffer = _buffer(st, label_sets)
     return StepResult(st.work / "model.pt", [label_sets[p.resolve()] for p in st.new if p.resolve() in label_sets],
                       buffer, stats, {k: float(st.state.doc["seconds"][k]) for k in PHASES}, st.classes, st.method.name,
-                      round(peak_rss_mb(), 1), dict(st.state.doc.get("theta") or {}))
+                      st.peak_mb(), dict(st.state.doc.get("theta") or {}), dict(st.state.doc.get("memory") or {}))
 
 
 def pseudo_label_sets(spec: StepSpec, *, progress: Progress | None = None, stop: threading.Event | None = None
@@ -375,15 +392,27 @@ def _train(st: _Step, label_sets: dict[Path, LabelSet], stats: dict[str, dict[st
     base_lr = _base_lrs(st.prev_meta)
     scale = 1.0 if method.fresh else spec.lr_scale
     lr = (base_lr[0] * scale, base_lr[1] * scale)
-    cache_mb = 256 if spec.memory_budget_mb is None else int(min(256, max(32, spec.memory_budget_mb // 4)))
-    micro = 1 if spec.memory_budget_mb is not None else 0  # accumulation: same gradient, less memory
 
     def dataset(paths: list[Path]) -> ClipDataset:
         cfg = st.prev_meta.model_config
         return ClipDataset(paths, st.classes, (cfg["image_height"], cfg["image_width"]), spec.clip_length,
-                           cfg["future_steps"], cfg["max_range_m"], labels_of, cache_bytes=cache_mb * 1024 ** 2)
+                           cfg["future_steps"], cfg["max_range_m"], labels_of, cache_bytes=256 * 1024 ** 2)
 
-    def stage_cfg(stage: int, epochs: int) -> StageConfig:
+    def budgeted(stage: int, model: SparseDrive, data: ClipDataset) -> tuple[int, MemoryGuard | None]:
+        """The micro-batch (0: the whole batch) and the guard of a memory budget: the training loop's plan,
+        measured with its one-sample probe on this stage's model and data (train/memory.py)."""
+        if spec.memory_budget_mb is None:
+            return 0, None
+        cfg = TrainConfig(batch_size=spec.batch_size, clip_length=spec.clip_length, seed=spec.seed,
+                          denoising_groups=spec.denoising_groups, memory_budget_mb=spec.memory_budget_mb)
+        st.restart_peak()
+        plan = fit_memory_budget(model, data, cfg, [stage], warm=st.trained)  # type: ignore[list-item]
+        _log_memory({"event": "memory_plan", "stage": stage, **plan.to_json()})
+        state.doc.setdefault("memory", {})[f"stage{stage}"] = plan.to_json()
+        state.save()
+        return plan.micro_batch_size, MemoryGuard(plan, lambda mb: data.set_cache_bytes(cache_bytes_for(mb)), _log_memory)
+
+    def stage_cfg(stage: int, epochs: int, micro: int) -> StageConfig:
         return StageConfig(stage, epochs, lr[stage - 1], spec.batch_size, micro, spec.clip_length,  # type: ignore[arg-type]
                            checkpoint_every=spec.checkpoint_every, denoising_groups=spec.denoising_groups,
                            seed=spec.seed, adaptive_threads=spec.adaptive_threads)
@@ -400,8 +429,12 @@ def _train(st: _Step, label_sets: dict[Path, LabelSet], stats: dict[str, dict[st
             model = _initial_model(spec, method, data)
             report("stage1", 0.0)
             sampler = ClipSampler(data.clips, spec.batch_size, spec.seed)
-            hist = train_stage(model, data, stage_cfg(1, e1), sampler.batches, work / "stage1.resume.pt",
-                               teacher=teacher, stop=st.stop, progress=lambda f: report("stage1", f)) if e1 else []
+            hist = []
+            if e1:
+                micro, guard = budgeted(1, model, data)
+                hist = train_stage(model, data, stage_cfg(1, e1, micro), sampler.batches, work / "stage1.resume.pt",
+                                   teacher=teacher, stop=st.stop, progress=lambda f: report("stage1", f), guard=guard)
+                st.trained = True
             save_checkpoint(work / "stage1.pt", model, CheckpointMeta([], {}, data.sim_version, history=hist))
         (work / "stage1.resume.pt").unlink(missing_ok=True)
         state.finish("stage1", history=hist)
@@ -418,8 +451,11 @@ def _train(st: _Step, label_sets: dict[Path, LabelSet], stats: dict[str, dict[st
                                     spec.batch_size, spec.replay_fraction, spec.seed).batches
         else:
             plan = ClipSampler(data.clips, spec.batch_size, spec.seed).batches
-        hist = train_stage(model, data, stage_cfg(2, e2), plan, work / "stage2.resume.pt", teacher=teacher,
-                           stop=st.stop, progress=lambda f: report("stage2", f)) if e2 else []
+        hist = []
+        if e2:
+            micro, guard = budgeted(2, model, data)
+            hist = train_stage(model, data, stage_cfg(2, e2, micro), plan, work / "stage2.resume.pt", teacher=teacher,
+                               stop=st.stop, progress=lambda f: report("stage2", f), guard=guard)
         train_info = {"kind": "step", "method": method.name, "init": str(spec.model), "init_sha256": st.model_sha,
                       "new_classes": list(spec.new_classes), "classes": st.classes,
                       "theta": state.doc.get("theta") or spec.theta,
@@ -428,7 +464,7 @@ def _train(st: _Step, label_sets: dict[Path, LabelSet], stats: dict[str, dict[st
                       "base_lr": list(base_lr), "lr": list(lr), "epochs": [e1, e2], "batch_size": spec.batch_size,
                       "clip_length": spec.clip_length, "seed": spec.seed, "new": [str(p) for p in st.new],
                       "replay": [str(p) for p in st.replay], "filter_stats": stats, "edge_omen": __version__,
-                      "phase_seconds": dict(state.doc["seconds"]), "peak_rss_mb": round(peak_rss_mb(), 1),
+                      "phase_seconds": dict(state.doc["seconds"]), "peak_rss_mb": st.peak_mb(),
                       "device": str(spec.device)}
         stages = [] if method.fresh else list(st.prev_meta.stages) + [1, 2]
         history = ([] if method.fresh else list(st.prev_meta.history)) + state.doc["info"]["stage1"]["history"] + hist
@@ -490,6 +526,10 @@ def _merge(given: Any, pseudo: Any) -> dict[int, tuple[Any, ...]]:
                       for lab in labels)
         out[t] = out.get(t, ()) + moved
     return out
+
+
+def _log_memory(record: dict[str, Any]) -> None:
+    log.info(" ".join(f"{k}={v}" for k, v in record.items()))
 
 
 def _load(path: Path, device: torch.device) -> SparseDrive:

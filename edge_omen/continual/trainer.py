@@ -37,7 +37,8 @@ from ..train.data import ClipDataset, collate
 from ..train.loop import (MAX_BAD_STEPS, Stage, TrainingDiverged, forward_backward, lr_factor, micro_batches,
                           stage_parameters)
 from ..train.sampler import ClipId
-from ..train.state import bank_from_dict, bank_to_dict, rng_state, set_rng_state
+from ..train.memory import MemoryGuard
+from ..train.state import bank_from_dict, bank_to_dict, merge_banks, rng_state, set_rng_state, split_bank
 from ..train.threads import ThreadChange, adaptive_threads
 from .distill import distill_loss, with_teacher_labels
 
@@ -78,9 +79,10 @@ def _check_divergence(bad: int, stage: int, step: int) -> None:
 
 def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan: Plan, resume: Path, *,
                 teacher: Teacher | None = None, stop: threading.Event | None = None,
-                progress: Callable[[float], None] | None = None) -> list[dict[str, Any]]:
+                progress: Callable[[float], None] | None = None, guard: MemoryGuard | None = None) -> list[dict[str, Any]]:
     """Train `model` in place for one stage; returns its per-epoch history. Raises Interrupted when
-    `stop` (a threading.Event) is set, after the current optimiser step and a resume file."""
+    `stop` (a threading.Event) is set, after the current optimiser step and a resume file. `guard` (a
+    memory budget's, train/memory.py) may shrink the micro-batch or the image cache after any step."""
     if list(model.classes) != list(dataset.classes):
         raise BadInput(f"model classes {model.classes} differ from the data's {dataset.classes}")
     stage, length = cfg.stage, cfg.clip_length
@@ -101,7 +103,7 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
     history: list[dict[str, Any]] = []
     sums: dict[str, float] = defaultdict(float)
     n_steps = 0
-    resumed_states: tuple[list[BankState | None], BankState | None] | None = None
+    resumed_states: tuple[BankState | None, BankState | None] | None = None  # the whole batch's, the teacher's
     if resume.exists():
         saved, _, extra = load_checkpoint(resume)
         if extra.get("fingerprint") != fingerprint:
@@ -117,14 +119,16 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
         else:  # a resume file from before steps ran on GPUs: the CPU generator's state alone
             torch.set_rng_state(extra["rng"])
         noise.set_state(extra["noise_rng"])
-        resumed_states = ([bank_from_dict(d, model.device) for d in extra["bank"]],
+        # the whole batch's bank state (an older file holds one per micro-batch: merged in row order)
+        resumed_states = (merge_banks([bank_from_dict(d, model.device) for d in extra["bank"]]),
                           bank_from_dict(extra["teacher_bank"], model.device))
     model.train()
 
     def save(states: list[BankState | None], t_state: BankState | None, e: int, b: int, f: int) -> None:
+        """The bank goes in as the whole batch's, so a resume may split it into other micro-batches."""
         pos = {"epoch": e, "batch": b, "frame": f, "step": step, "bad": bad, "n_steps": n_steps}
         extra = {"fingerprint": fingerprint, "optimizer": opt.state_dict(), "position": pos,
-                 "bank": [bank_to_dict(s) for s in states], "teacher_bank": bank_to_dict(t_state),
+                 "bank": [bank_to_dict(merge_banks(states))], "teacher_bank": bank_to_dict(t_state),
                  "history": json.dumps(history), "sums": json.dumps(dict(sums)), "rng": rng_state(),
                  "noise_rng": noise.get_state()}
         save_checkpoint(resume, model, CheckpointMeta([], {}, stages=[stage]), extra=extra)
@@ -139,7 +143,7 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
                 states: list[BankState | None] = [None] * len(micro_rows)
                 t_state: BankState | None = None
                 if resumed_states is not None:
-                    states, t_state = resumed_states
+                    states, t_state = split_bank(resumed_states[0], micro_rows), resumed_states[1]
                     resumed_states = None
                 for f in range(f0, length):
                     lr = cfg.lr * lr_factor(step / total, step, warmup)
@@ -178,6 +182,9 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
                             sums[k] += v
                     if progress:
                         progress(min(step / total, 1.0))
+                    if guard is not None and (new := guard.check(micro)) != micro:
+                        micro, old_rows, micro_rows = new, micro_rows, micro_batches(len(batch), new)
+                        states = split_bank(merge_banks(states), micro_rows) if micro_rows != old_rows else states
                     stopping = stop is not None and stop.is_set()
                     if stopping or (step and step % cfg.checkpoint_every == 0 and finite):
                         nxt = (bi, f + 1) if f + 1 < length else (bi + 1, 0)

@@ -121,7 +121,8 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
                                                    {**ls.producer, "job": job.id}, ls.keyframes))
             slot = registry.stage(result.checkpoint, source={"job": job.id, "pack": job.pack_id}, parent=active.version)
             step_summary = {"filter": result.filter_stats, "phase_seconds": result.phase_seconds,
-                            "peak_rss_mb": result.peak_rss_mb, "buffer": [b.to_json() for b in result.buffer]}
+                            "peak_rss_mb": result.peak_rss_mb, "memory_plan": result.memory, "device": str(device),
+                            "buffer": [b.to_json() for b in result.buffer]}
             job = jobs.update(job.id, phase="gate", progress=0.0, model=slot.version,
                               result={"step": step_summary})
         version = job.model

@@ -355,22 +355,22 @@ def check_data(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stage
 
 
 def fit_memory_budget(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: list[Stage],
-                      world_size: int = 1) -> MemoryPlan:
+                      world_size: int = 1, warm: bool = False) -> MemoryPlan:
     """Measure the floor with a one-sample probe and plan micro-batch and cache (memory.py); raises
-    ResourceLimit, before any training, when micro-batch 1 with a one-clip cache does not fit."""
+    ResourceLimit, before any training, when micro-batch 1 with a one-clip cache does not fit. `warm`: this
+    process has trained before (a step's second stage), so torch's first-step allocations are in its RSS."""
     budget = float(cfg.memory_budget_mb)
     n_cams = len(dataset.cameras or ())
     h, w = dataset.image_hw
     clip_mb = cfg.clip_length * n_cams * (3 * h * w + 16 * 4) / MB
     params = sum(p.numel() for p in model.parameters())
     state_mb = params * 4 * (3 if world_size > 1 else 2) / MB  # AdamW moments (+ the all-reduce buffer)
-    now = peak_rss_mb()
-    if now + FIRST_STEP_MB + 2 * clip_mb + state_mb > budget * PLAN_FRACTION:  # refuse before the probe can pass it
-        raise too_small(budget, now + FIRST_STEP_MB + 2 * clip_mb + state_mb,
-                        f"{now:.0f} MB used before training + at least {FIRST_STEP_MB} MB for torch's first step, "
-                        "without a sample's activations")
+    now, first = peak_rss_mb(), 0 if warm else FIRST_STEP_MB
+    if now + first + 2 * clip_mb + state_mb > budget * PLAN_FRACTION:  # refuse before the probe can pass it
+        parts = f"{now:.0f} MB used before training" + (f" + at least {first} MB for torch's first step" if first else "")
+        raise too_small(budget, now + first + 2 * clip_mb + state_mb, parts + ", without a sample's activations")
     requested = dataset.cache_bytes / MB
-    dataset.set_cache_bytes(_cache_bytes(clip_mb))  # the probe reads one clip, not a cache full
+    dataset.set_cache_bytes(cache_bytes_for(clip_mb))  # the probe reads one clip, not a cache full
     clip = dataset.load_clip(*dataset.clips[0])
     with_motion, dense = max(stages) >= 2, cfg.dense_aux and (0 in stages or 1 in stages)  # the full model: an upper bound
     dn_groups = cfg.denoising_groups if 1 in stages else 0
@@ -398,11 +398,11 @@ def fit_memory_budget(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig
     with torch.random.fork_rng():
         probe, per_sample = measure_sample(warm_up, one_sample)
     plan = plan_memory(budget, cfg.batch_size, requested, probe, per_sample, clip_mb, state_mb)
-    dataset.set_cache_bytes(_cache_bytes(plan.cache_mb))
+    dataset.set_cache_bytes(cache_bytes_for(plan.cache_mb))
     return plan
 
 
-def _cache_bytes(mb: float) -> int:
+def cache_bytes_for(mb: float) -> int:
     return math.ceil(mb * MB) + 4096  # never a byte short of the clip it must hold
 
 
@@ -432,7 +432,7 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
     if cfg.memory_budget_mb:
         mem = fit_memory_budget(model, dataset, cfg, stages, dist.world_size)
         micro = min(micro, mem.micro_batch_size)
-        guard = MemoryGuard(mem, lambda mb: dataset.set_cache_bytes(_cache_bytes(mb)), log)
+        guard = MemoryGuard(mem, lambda mb: dataset.set_cache_bytes(cache_bytes_for(mb)), log)
         log({"event": "memory_plan", **mem.to_json()})
     fingerprint = _fingerprint(cfg, stages, dataset, dist.world_size, steps_planned)
     pos, saved_opt, saved_bank = _Position(), None, None

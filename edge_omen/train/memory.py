@@ -15,6 +15,7 @@ Micro-batches give the whole batch's gradient (loop.forward_backward), so none o
 
 from __future__ import annotations
 
+import ctypes
 import math
 import resource
 from dataclasses import dataclass
@@ -54,6 +55,16 @@ def reset_peak_rss() -> bool:
     except OSError:
         return False
     return True
+
+
+def release_free_memory() -> bool:
+    """Hand the allocator's free pages back to the kernel (glibc's malloc_trim), so that RSS is what is live:
+    memory a finished phase freed but the allocator kept would otherwise be reused unseen by a probe that
+    measures what one more sample adds. False where there is no glibc."""
+    try:
+        return bool(ctypes.CDLL("libc.so.6").malloc_trim(0))
+    except (OSError, AttributeError):
+        return False
 
 
 def rss_mb() -> float:

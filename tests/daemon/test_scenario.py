@@ -111,6 +111,7 @@ def test_drive_park_pack_step_commit_drive(tmp_path, fleet):
         wait_for("the commit", lambda: d.jobs.get(1).state in ("done", "failed"), timeout=600)
         job = d.jobs.get(1)
         assert job.state == "done", job.result
+        assert job.result["step"]["device"] == "cpu" and job.result["step"]["peak_rss_mb"] > 100
         assert d.registry.active_version() == job.model == "v0002"
         assert read_meta(d.registry.model_path("v0002")).classes == ["car", "pedestrian"]
         active = json.loads((state / "models" / "active.json").read_text())
