@@ -160,7 +160,10 @@ def _times(exp: Experiment) -> str:
             rows.append(f"| {step} | {title(m)} | {r.train_sequences} | {_min(s['stage1'] + s['stage2'])} | "
                         f"{_min(s['pseudo_label'] + s['filter'])} | {_min(s['replay_selection'])} | {_min(_total(r))} | "
                         f"{'–' if math.isnan(ratio) else f'{ratio:.2f}'} |")
-    return "\n".join(rows) + "\n\nMinutes of wall time on the machine that ran the step (see each JSON's load_avg_1m).\n"
+    devices = sorted({r.device for recs in exp.methods.values() for r in recs})
+    where = "" if devices == ["cpu"] else f"; the steps ran on {', '.join(devices)} (each JSON's device)"
+    return "\n".join(rows) + ("\n\nMinutes of wall time on the machine that ran the step (see each JSON's "
+                              f"load_avg_1m){where}.\n")
 
 
 def _total(r: StepRecord) -> float:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +49,7 @@ class StepRecord:
     checkpoint: str  # in the work directory, which is not committed
     load_avg_1m: float  # the machine's load when the step finished (2 cores shared with other work inflate times)
     finished_utc: str
+    device: str = "cpu"  # where the step and its scoring ran (records written before this field: the CPU)
 
     def to_json(self) -> dict[str, Any]:
         doc = asdict(self)
@@ -83,13 +84,13 @@ def read_record(path: Path) -> StepRecord:
     if doc.get("version") != VERSION:
         raise BadInput(f"{path}: result version {doc.get('version')!r} (this build reads {VERSION})", redo)
     names = [f.name for f in fields(StepRecord)]
-    missing = [n for n in names if n not in doc]
+    missing = [f.name for f in fields(StepRecord) if f.name not in doc and f.default is MISSING]
     if missing:
         raise BadInput(f"{path} lacks {', '.join(missing)}", redo)
     try:
         summary = {str(c): {str(k): float("nan") if v is None else float(v) for k, v in row.items()}
                    for c, row in doc["summary"].items()}
-        rec = StepRecord(**{**{n: doc[n] for n in names}, "summary": summary})
+        rec = StepRecord(**{**{n: doc[n] for n in names if n in doc}, "summary": summary})
         for c in [*rec.classes, "All"]:
             if c not in summary or "mAP_f" not in summary[c]:
                 raise ValueError(f"no mAP_f for {c}")

@@ -246,7 +246,7 @@ class _Runs:
                              list(self.split.steps[i].classes), classes, summary, dict(phase_seconds),
                              round(time.monotonic() - t0, 2), train_sequences, filter_stats or {}, counts,
                              peak_rss_mb, str(checkpoint), round(os.getloadavg()[0], 2),
-                             datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"))
+                             datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"), str(self.cfg.device))
         res.write_record(self.cfg.results, rec)
         self.report.ran.append((method, i))
         self.bar.phase("evaluate", 1.0)

@@ -25,7 +25,7 @@ CHILD = ROOT / "tests" / "train" / "fake_gpu_child.py"
 
 
 def _argv(world, base, masks, method: str, out: Path) -> list[str]:
-    return [str(a) for a in ("step", "--model", base, "--new", world["new"][0].parent, "--classes", "pedestrian",
+    return [str(a) for a in ("step", "--model", base, "--new", world["new"][0], "--classes", "pedestrian",
                              "--replay", world["base"][0].parent, "--masks", masks, "--method", method, "--out", out,
                              "--epochs", "1", "--clip-length", "4", "--replay-size", "3", "--threads", "1", "--json")]
 

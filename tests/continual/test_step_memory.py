@@ -33,7 +33,7 @@ def default_car(tmp_path_factory) -> Path:
 
 def _step(world, model: Path, masks: Path, out: Path, *extra: object) -> subprocess.CompletedProcess:
     """In a child process: its VmHWM is the step's own."""
-    argv = [sys.executable, "-m", "edge_omen", "step", "--model", model, "--new", world["new"][0].parent, "--classes",
+    argv = [sys.executable, "-m", "edge_omen", "step", "--model", model, "--new", world["new"][0], "--classes",
             "pedestrian", "--masks", masks, "--out", out, "--epochs", "1", "--clip-length", "2", "--batch-size", "4",
             "--replay-size", "2", "--threads", "1", "--json", *extra]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}

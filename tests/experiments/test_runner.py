@@ -114,6 +114,24 @@ def test_a_results_folders_notes_open_its_section(tiny_run, tmp_path):
 
 
 
+def test_a_record_says_where_its_step_ran_and_an_older_one_reads_as_the_cpu(tiny_run, tmp_path):
+    root, _ = tiny_run
+    results = tmp_path / "results"
+    shutil.copytree(root / "results", results)
+    older, on_gpu = record_path(results, "omen", 1), record_path(results, "lwf", 2)
+    assert read_record(older).device == "cpu"
+    doc = json.loads(older.read_text())
+    del doc["device"]  # as records were written before it
+    older.write_text(json.dumps(doc))
+    assert read_record(older).device == "cpu"
+    doc = json.loads(on_gpu.read_text())
+    on_gpu.write_text(json.dumps({**doc, "device": "cuda:0"}))
+    text, _ = rep.render([results], tmp_path / "results.md")
+    assert "(see each JSON's load_avg_1m); the steps ran on cpu, cuda:0 (each JSON's device).\n" in text
+    plain, _ = rep.render([root / "results"], tmp_path / "plain.md")
+    assert "(see each JSON's load_avg_1m).\n" in plain and "the steps ran on" not in plain
+
+
 def test_two_runs_of_one_setting_get_sections_and_pictures_of_their_own(tiny_run, tmp_path, monkeypatch):
     """A rerun on another base model sits beside the first in one report: same label, so each is
     named by its folder, in its heading and its pictures' titles, and neither's pictures overwrite the other's."""
