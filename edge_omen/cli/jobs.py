@@ -80,6 +80,10 @@ def job_text(d: dict[str, Any]) -> str:
     if step.get("peak_rss_mb"):
         lines.append(f"peak RSS of the step: {step['peak_rss_mb']:.0f} MB"
                      + (f", on {step['device']}" if step.get("device") else ""))
+    for stage, plan in (step.get("memory_plan") or {}).items():
+        lines.append(f"memory plan of {stage}: micro-batch {plan['micro_batch_size']} of {plan['batch_size']}, "
+                     f"floor {plan['floor_mb']:.0f} MB, predicted {plan['predicted_mb']:.0f} MB "
+                     f"of the {plan['budget_mb']:.0f} MB budget")
     if step.get("filter"):
         keys = list(next(iter(step["filter"].values())))
         lines += ["", "pseudo-labels of the old classes (the filter):",

@@ -50,7 +50,8 @@ def vehicle(tmp_path):
 def test_gate_failure_rolls_back(vehicle):
     cfg, store, reg, jobs, job, staged = vehicle
     jobs.update(job.id, phase="gate", model=staged.version,
-                result={"step": {"buffer": [], "peak_rss_mb": 812.4, "device": "cuda:0"}})
+                result={"step": {"buffer": [], "peak_rss_mb": 812.4, "device": "cuda:0", "memory_plan": {"stage1": {
+                    "micro_batch_size": 1, "batch_size": 2, "floor_mb": 700.2, "predicted_mb": 790.6, "budget_mb": 900.0}}}})
     assert run_job(cfg, job.id, threading.Event()) == 1
     job = jobs.get(job.id)
     assert job.state == "failed" and "gate:" in job.result["reason"] and "new class pedestrian" in job.result["reason"]
@@ -69,7 +70,8 @@ def test_gate_failure_rolls_back(vehicle):
     assert f"car               {g['old']['car']['before']:.3f}         {g['old']['car']['after']:.3f}" in shown
     assert f"pedestrian (new)  -             {g['new']['pedestrian']:.3f}" in shown
     assert f"gate   {g['seconds']:.1f}" in shown and "trial" not in shown
-    assert "peak RSS of the step: 812 MB, on cuda:0" in shown
+    assert "peak RSS of the step: 812 MB, on cuda:0\nmemory plan of stage1: micro-batch 1 of 2, floor 700 MB, " \
+           "predicted 791 MB of the 900 MB budget\n" in shown
 
 
 def _biased(path, classes, bias):
