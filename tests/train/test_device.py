@@ -58,7 +58,7 @@ def test_gradients_and_predictions_on_the_device_equal_the_cpus(sample_dir, tmp_
     assert pred["max_score_diff"] < 1e-5 and pred["max_mode_diff"] < 1e-3, pred
 
 
-def test_a_run_on_the_device_stopped_and_resumed_ends_where_an_uninterrupted_one_does(sample_dir, tmp_path):
+def test_a_run_on_the_device_stopped_and_resumed_ends_where_an_uninterrupted_one_does(sample_dir, tmp_path, capsys):
     whole = tmp_path / "whole.pt"
     p = subprocess.run(_train_argv(sample_dir, whole), capture_output=True, text=True, env=child_env(), timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
@@ -82,12 +82,11 @@ def test_a_run_on_the_device_stopped_and_resumed_ends_where_an_uninterrupted_one
     seq = sorted(sample_dir.glob("*.mcap"))[0]
     model, meta, _ = load_checkpoint(whole)
     save_checkpoint(tmp_path / "detects.pt", make_detect(model), meta)  # six steps detect nothing yet
-    for device, preds in (("fakegpu:0", tmp_path / "device.json"), ("cpu", tmp_path / "cpu.json")):
-        p = subprocess.run([sys.executable, str(CHILD), "cli", "predict", "--model", str(tmp_path / "detects.pt"),
-                            "--sequence", str(seq),
-                            "--device", device, "--min-score", "0.1", "--out", str(preds), "--json"],
-                           capture_output=True, text=True, env=child_env(), timeout=300)
-        assert p.returncode == 0, p.stderr[-3000:]
+    predict = ["predict", "--model", str(tmp_path / "detects.pt"), "--sequence", str(seq), "--min-score", "0.1", "--json"]
+    p = subprocess.run([sys.executable, str(CHILD), "cli", *predict, "--device", "fakegpu:0",
+                        "--out", str(tmp_path / "device.json")], capture_output=True, text=True, env=child_env(), timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert main([*predict, "--device", "cpu", "--out", str(tmp_path / "cpu.json")]) == 0  # the CPU needs no child
     on_device, on_cpu = (json.loads((tmp_path / f).read_text()) for f in ("device.json", "cpu.json"))
     [frames] = on_cpu.values()
     agents = lambda layout: [a for seq in layout.values() for t in sorted(seq) for a in seq[t]]  # noqa: E731
