@@ -102,13 +102,18 @@ def inference_s(model: SparseDrive, sequence: Path, repeats: int) -> float:
     return _timed(model.device, run, repeats) / len(keyframes)
 
 
+def _edge_omen(cmd: list[str]) -> subprocess.CompletedProcess:
+    """An edge-omen command in a child, this checkout ahead of what PYTHONPATH holds (the wheels there)."""
+    path = os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])
+    return subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": path}, check=False)
+
+
 def the_command(data: Path, out: Path, device: str, model_preset: str, steps: int) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "edge_omen", "train", "--data", str(data), "--classes", ",".join(CLASSES),
            "--out", str(out), "--model-preset", model_preset, "--epochs", "1", "--clip-length", "2",
            "--max-steps", str(steps), "--device", device, "--json"]
     t0 = time.perf_counter()
-    p = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": os.pathsep.join(
-        [str(ROOT), os.environ.get("PYTHONPATH", "")])}, check=False)
+    p = _edge_omen(cmd)
     took = time.perf_counter() - t0
     if p.returncode != 0:
         return {"rc": p.returncode, "error": p.stderr.strip().splitlines()[-1:] or [""]}
@@ -140,8 +145,7 @@ def the_step(d: Path, device: str, model_preset: str, keyframes: int) -> dict[st
                "--classes", "pedestrian", "--masks", str(masks), "--out", str(out), "--epochs", "1",
                "--clip-length", "4", "--replay-size", "2", "--threads", "2", "--device", name, "--json"]
         t0 = time.perf_counter()
-        p = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": os.pathsep.join(
-            [str(ROOT), os.environ.get("PYTHONPATH", "")])}, check=False)
+        p = _edge_omen(cmd)
         if p.returncode != 0:
             return {"rc": p.returncode, "on": name, "error": p.stderr.strip().splitlines()[-1:] or [""]}
         runs.append({"seconds": time.perf_counter() - t0, "report": json.loads(p.stdout),

@@ -407,8 +407,8 @@ def _train(st: _Step, label_sets: dict[Path, LabelSet], stats: dict[str, dict[st
                           denoising_groups=spec.denoising_groups, memory_budget_mb=spec.memory_budget_mb)
         st.restart_peak()
         plan = fit_memory_budget(model, data, cfg, [stage], warm=st.trained)  # type: ignore[list-item]
-        _log_memory({"event": "memory_plan", "stage": stage, **plan.to_json()})
-        state.doc.setdefault("memory", {})[f"stage{stage}"] = plan.to_json()
+        state.doc.setdefault("memory", {})[f"stage{stage}"] = planned = plan.to_json()
+        _log_memory({"event": "memory_plan", "stage": stage, **planned})
         state.save()
         return plan.micro_batch_size, MemoryGuard(plan, lambda mb: data.set_cache_bytes(cache_bytes_for(mb)), _log_memory)
 
@@ -499,7 +499,7 @@ def choose_buffer(model_path: Path, candidates: list[Path], labels_of: LabelSour
                   device: torch.device | None = None) -> list[Choice]:
     """A replay buffer from candidate sequences and their labels, with a model that knows `classes` (also
     the fleet's first buffer from D^0 and the base model)."""
-    model = _load(model_path, device or torch.device("cpu"))
+    model = _load(model_path, device)
     if list(model.classes) != list(classes):
         raise BadInput(f"{model_path} knows {model.classes}, the buffer is for {classes}")
     queries = []
@@ -532,8 +532,8 @@ def _log_memory(record: dict[str, Any]) -> None:
     log.info(" ".join(f"{k}={v}" for k, v in record.items()))
 
 
-def _load(path: Path, device: torch.device) -> SparseDrive:
-    return load_checkpoint(path)[0].to(device)
+def _load(path: Path, device: torch.device | None) -> SparseDrive:
+    return load_checkpoint(path)[0].to(device)  # None: where the checkpoint's tensors are, the CPU
 
 
 # --- the phases ---------------------------------------------------------------------------------

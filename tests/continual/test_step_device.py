@@ -6,7 +6,6 @@ stopped on the device resumes there exactly."""
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -19,8 +18,8 @@ from edge_omen.cli import main
 from edge_omen.errors import EXIT_INTERRUPTED, EXIT_UNAVAILABLE
 from edge_omen.model.checkpoint import load_checkpoint, save_checkpoint
 from edge_omen.store.labels import read_label_set
+from child_env import ROOT, child_env
 
-ROOT = Path(__file__).resolve().parents[2]
 CHILD = ROOT / "tests" / "train" / "fake_gpu_child.py"
 
 
@@ -66,7 +65,7 @@ def test_a_step_on_the_device_ends_where_the_same_step_on_the_cpu_does(world, co
     for model, out in ((confident_base, "cpu"), (tmp_path / "nudged.pt", "nudged")):
         assert main(_argv(world, model, mask_dir, method, tmp_path / out / "s.pt")) == 0
         reports[out] = json.loads(capsys.readouterr().out)
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
+    env = child_env()
     p = subprocess.run([sys.executable, str(CHILD), "cli", *_argv(world, confident_base, mask_dir, method,
                                                                   tmp_path / "dev" / "s.pt"), "--device", "fakegpu:0"],
                        capture_output=True, text=True, env=env, timeout=600)

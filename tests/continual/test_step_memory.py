@@ -5,7 +5,6 @@ stage trains, with one error line that says what to do (exit 79), and the phases
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -18,8 +17,8 @@ from edge_omen.model.checkpoint import CheckpointMeta, save_checkpoint
 from edge_omen.model.config import preset
 from edge_omen.model.sparse_drive import SparseDrive
 from edge_omen.train.device_check import make_detect
+from child_env import child_env
 
-ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +35,7 @@ def _step(world, model: Path, masks: Path, out: Path, *extra: object) -> subproc
     argv = [sys.executable, "-m", "edge_omen", "step", "--model", model, "--new", world["new"][0], "--classes",
             "pedestrian", "--masks", masks, "--out", out, "--epochs", "1", "--clip-length", "2", "--batch-size", "4",
             "--replay-size", "2", "--threads", "1", "--json", *extra]
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
+    env = child_env()
     return subprocess.run([str(a) for a in argv], capture_output=True, text=True, env=env, timeout=600)
 
 
