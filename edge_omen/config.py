@@ -233,6 +233,9 @@ class DaemonConfig:
     # where the trainer runs the models (step, gate, trial): cpu, cuda, cuda:N, or auto (a GPU if torch sees
     # one). Parked, a vehicle's GPU is free of the driving stack; the segmenter runs on the CPU either way
     trainer_device: str = "cpu"
+    # on a GPU, torch's share of its memory (step, gate and trial), so that whatever else runs there keeps the
+    # rest; a keyframe that does not fit trains again at half the micro-batch (train/device_memory.py)
+    trainer_device_memory_mb: int = _bounded(0, 0, 10_000_000, "GPU memory the trainer may allocate (0: all of it)")
     notify_command: str = ""  # run after a model switch with (version, path), e.g. to tell the driving stack
     socket_group: str = ""  # group allowed on the control socket (default: the service's own)
     metrics_file: Path = Path("~/.local/state/edge-omen/edge_omen.prom")  # node_exporter textfile

@@ -7,12 +7,20 @@ CPU index tensors, and copies between devices. So a tensor the code makes on the
 with the model's raises `DeviceMismatch` here as it would raise on a GPU, and `.numpy()` of a device
 tensor raises as CUDA's does. What this cannot see: CUDA's own numerics and streams; NCCL.
 
+Its memory is counted as a GPU's: the distinct storages of live device tensors, against a total of
+FAKE_GPU_MEMORY_MB (default 2048) and the cap `set_per_process_memory_fraction` sets, past which an
+allocation raises torch.OutOfMemoryError as CUDA's caching allocator does (which counts its cached
+blocks too, so a real GPU runs out a little earlier). FAKE_GPU_SCALE (default 1) counts each byte that
+many times: a test's tiny model then needs a share of whole megabytes, as a vehicle's does.
+
 Registering a backend cannot be undone, and makes torch.accelerator report one, so it happens only in
 processes that import this module (tests/train/fake_gpu_child.py), never in the pytest process.
 """
 
 from __future__ import annotations
 
+import os
+import weakref
 from typing import Any
 
 import torch
@@ -28,8 +36,48 @@ class DeviceMismatch(RuntimeError):
     pass
 
 
+MB = 1024 ** 2
+
+
+class _Memory:
+    """The bytes device tensors hold (a view shares its base's storage: counted once), peak and cap."""
+
+    def __init__(self, total: int) -> None:
+        self.total = self.limit = total
+        self.allocated = self.peak = 0
+        self.live: dict[int, list[int]] = {}  # storage address -> [bytes, device tensors on it]
+
+    def hold(self, tensor: torch.Tensor, elem: torch.Tensor) -> None:
+        storage = elem.untyped_storage()
+        ptr, size = storage.data_ptr(), storage.nbytes() * SCALE
+        if not ptr or not size:
+            return
+        entry = self.live.get(ptr)
+        if entry is None:
+            if self.allocated + size > self.limit:
+                raise torch.OutOfMemoryError(f"fakegpu out of memory. Tried to allocate {size / MB:.2f} MiB; "
+                                             f"{self.allocated / MB:.2f} MiB allocated of a {self.limit / MB:.2f} MiB cap")
+            entry = self.live[ptr] = [size, 0]
+            self.allocated += size
+            self.peak = max(self.peak, self.allocated)
+        entry[1] += 1
+        weakref.finalize(tensor, self._release, ptr)
+
+    def _release(self, ptr: int) -> None:
+        entry = self.live[ptr]
+        entry[1] -= 1
+        if not entry[1]:
+            del self.live[ptr]
+            self.allocated -= entry[0]
+
+
+SCALE = int(os.environ.get("FAKE_GPU_SCALE", "1"))
+MEMORY = _Memory(int(float(os.environ.get("FAKE_GPU_MEMORY_MB", "2048")) * MB))
+
+
 class _Module:
-    """torch.fakegpu: what torch asks of a device module (fork_rng asks for RNG state)."""
+    """torch.fakegpu: what torch asks of a device module (fork_rng asks for RNG state), and the memory calls
+    of torch.cuda that edge-omen makes (train/device_memory.py)."""
 
     _gen = torch.Generator()
 
@@ -59,6 +107,18 @@ class _Module:
     def set_rng_state(self, state: torch.Tensor, device: Any = None) -> None:
         self._gen.set_state(state)
 
+    def mem_get_info(self, device: Any = None) -> tuple[int, int]:
+        return MEMORY.total - MEMORY.allocated, MEMORY.total
+
+    def set_per_process_memory_fraction(self, fraction: float, device: Any = None) -> None:
+        MEMORY.limit = int(fraction * MEMORY.total)
+
+    def max_memory_allocated(self, device: Any = None) -> int:
+        return MEMORY.peak
+
+    def empty_cache(self) -> None:
+        pass
+
 
 _setup_privateuseone_for_python_backend(rename="fakegpu", backend_module=_Module())
 DEVICE = torch.device("fakegpu", 0)
@@ -75,6 +135,7 @@ class OnDevice(torch.Tensor):
                                                 storage_offset=elem.storage_offset(), dtype=elem.dtype,
                                                 layout=elem.layout, device=DEVICE, requires_grad=elem.requires_grad)
         r.elem = elem
+        MEMORY.hold(r, elem)
         return r
 
     def __repr__(self) -> str:  # type: ignore[override]

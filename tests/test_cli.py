@@ -8,7 +8,8 @@ import pytest
 from mcap.reader import make_reader
 
 from edge_omen.cli import main
-from edge_omen.errors import EXIT_BAD_INPUT, EXIT_CANT_CREATE, EXIT_CONFIG, EXIT_IO, EXIT_NO_INPUT, EXIT_USAGE
+from edge_omen.errors import (EXIT_BAD_INPUT, EXIT_CANT_CREATE, EXIT_CONFIG, EXIT_IO, EXIT_NO_INPUT, EXIT_RESOURCE,
+                              EXIT_USAGE)
 from edge_omen.sequence.sample import write_sample_sequence
 
 
@@ -235,6 +236,24 @@ def test_a_full_disk_or_an_io_error_on_the_catalog_is_named_not_a_traceback():
         e.sqlite_errorname = name
         err = _catalog_error(e)
         assert isinstance(err, DiskError) and err.exit_code == EXIT_IO and text in str(err)
+
+
+def test_a_gpu_out_of_memory_where_nothing_can_shrink_is_one_line_not_a_traceback(tmp_path, capsys, monkeypatch):
+    """predict, eval, or a gate on a GPU the driving stack fills: torch's first line and exit 79."""
+    import torch
+
+    import edge_omen.cli.predict as predict
+
+    def run(args):
+        raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB. GPU 0 has a total capacity of "
+                                     "7.60 GiB\nOf the allocated memory ...")
+
+    monkeypatch.setattr(predict, "cmd_predict", run)
+    code = main(["predict", "--model", "m.pt", "--sequence", "s.mcap"])
+    err = capsys.readouterr().err
+    assert code == EXIT_RESOURCE and err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith("edge-omen: error: out of memory: CUDA out of memory. Tried to allocate 2.00 GiB") and \
+        "--device-memory-mb" in err
 
 
 def test_a_minimum_score_below_the_models_track_threshold_is_a_usage_error(tmp_path, capsys):

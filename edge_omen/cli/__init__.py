@@ -142,7 +142,13 @@ def main(argv: list[str] | None = None) -> int:
         hint = "; check its owner and mode" if isinstance(e, PermissionError) else ""
         sys.stderr.write(f"edge-omen: error: {e.strerror or e}{where}{hint}\n")
         return EXIT_IO
-    except Exception:
+    except Exception as e:
+        if (torch := sys.modules.get("torch")) is not None and isinstance(e, torch.OutOfMemoryError):
+            from ..train.device_memory import out_of_memory
+
+            err = out_of_memory(e)
+            sys.stderr.write(f"edge-omen: error: {err}\n")
+            return err.exit_code
         import traceback
 
         traceback.print_exc()

@@ -79,7 +79,9 @@ def job_text(d: dict[str, Any]) -> str:
         lines += ["", table([[k, f"{v:.1f}"] for k, v in seconds.items()], ["phase", "seconds"])]
     if step.get("peak_rss_mb"):
         lines.append(f"peak RSS of the step: {step['peak_rss_mb']:.0f} MB"
-                     + (f", on {step['device']}" if step.get("device") else ""))
+                     + (f", on {step['device']}" if step.get("device") else "")
+                     + (f" (at most {step['device_peak_mb']:.0f} MB allocated there)" if step.get("device_peak_mb")
+                        else ""))
     for stage, plan in (step.get("memory_plan") or {}).items():
         lines.append(f"memory plan of {stage}: micro-batch {plan['micro_batch_size']} of {plan['batch_size']}, "
                      f"floor {plan['floor_mb']:.0f} MB, predicted {plan['predicted_mb']:.0f} MB "

@@ -19,7 +19,7 @@ from typing import Any
 
 from .. import durable
 from ..errors import UsageError
-from .arguments import add_device_flag, class_list, count, fraction, positive
+from .arguments import add_device_flag, class_list, count, fraction, number, positive
 from .output import add_json_flag, emit, table
 from .signals import stop_on_signals
 from .threads import add_threads_flag
@@ -62,6 +62,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--memory-budget-mb", type=count, metavar="N",
                    help="peak RSS stays under N: micro-batches and image cache planned from a measured probe before "
                         "each stage (exit 79 when even one clip does not fit)")
+    p.add_argument("--device-memory-mb", type=number(int, least=0), default=0, metavar="N",
+                   help="on a GPU: torch allocates at most N MB there; a keyframe that does not fit trains again at "
+                        "half the micro-batch (exit 79 at 1; default 0: the whole GPU)")
     p.add_argument("--workdir", type=Path, metavar="DIR", help="intermediate state (default OUT.work/)")
     p.add_argument("--seed", type=int, default=0)
     add_device_flag(p, "every phase runs the models (the segmenter stays on the CPU)")
@@ -156,7 +159,8 @@ def cmd_step(args: argparse.Namespace) -> int:
         epochs_stage1=e1, epochs_stage2=e2, lr_scale=args.lr_scale, memory_budget_mb=args.memory_budget_mb,
         seed=args.seed, filter=args.filter, replay_strategy=args.replay_strategy,
         replay_fraction=args.replay_fraction, batch_size=args.batch_size, clip_length=args.clip_length,
-        segment=load_config(args.config, overrides=args.overrides).segment, adaptive_threads=adaptive, device=device)
+        segment=load_config(args.config, overrides=args.overrides).segment, adaptive_threads=adaptive, device=device,
+        device_memory_mb=args.device_memory_mb)
     stop = threading.Event()
     undo = stop_on_signals(stop)
     try:
@@ -189,6 +193,7 @@ def cmd_step(args: argparse.Namespace) -> int:
               "buffer": [b.to_json(out.parent) for b in buffer],
               "theta": result.theta, "filter_stats": result.filter_stats, "phase_seconds": result.phase_seconds,
               "peak_rss_mb": result.peak_rss_mb, "memory_plan": result.memory, "device": str(device),
+              **({"device_peak_mb": result.device_peak_mb} if result.device_peak_mb is not None else {}),
               "workdir": str(spec.workdir)}
     durable.atomic_write_json(out.with_name(out.stem + ".step.json"), report)
     emit(args, report, _text)

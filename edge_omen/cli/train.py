@@ -83,6 +83,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--memory-budget-mb", type=number(int, least=0), default=0, metavar="N",
                    help="keep peak RSS under N MB: micro-batch and cache chosen from a measured floor (exit 79 if "
                         "it cannot fit); per process under torchrun")
+    p.add_argument("--device-memory-mb", type=number(int, least=0), default=0, metavar="N",
+                   help="on a GPU: torch allocates at most N MB there, leaving the rest to other users; a keyframe "
+                        "that does not fit trains again at half the micro-batch (exit 79 at 1; 0: the whole GPU)")
     p.add_argument("--plan-memory", action="store_true",
                    help="measure the memory floor and what --memory-budget-mb would choose (micro-batch, cache, "
                         "predicted peak), then exit: nothing is trained or written (exit 79 below the floor)")
@@ -147,7 +150,8 @@ def command_line(args: argparse.Namespace) -> list[str]:
     cmd = ["edge-omen", "train", "--data", *map(str, args.data), "--classes", ",".join(args.classes), "--out", str(args.out)]
     for flag in ("init", "stage", "stage0_epochs", "stage0_share", "epochs", "lr", "batch_size", "clip_length",
                  "max_minutes", "max_steps", "clock", "snapshot_every", "model_preset", "model_config", "image_size", "seed", "threads", "device", "cache_mb", "micro_batch_size",
-                 "memory_budget_mb", "checkpoint_every", "assign_k", "nms_radius", "mode_context", "map_context"):
+                 "memory_budget_mb", "device_memory_mb", "checkpoint_every", "assign_k", "nms_radius", "mode_context",
+                 "map_context"):
         value = getattr(args, flag)
         if value is not None:
             cmd += [f"--{flag.replace('_', '-')}", "auto" if flag == "threads" and value == 0 else str(value)]
@@ -184,8 +188,9 @@ def cmd_train(args: argparse.Namespace) -> int:
                       clip_length=args.clip_length, seed=args.seed, max_minutes=args.max_minutes,
                       max_steps=args.max_steps, snapshot_every_min=args.snapshot_every, clock=args.clock,
                       micro_batch_size=args.micro_batch_size,
-                      memory_budget_mb=args.memory_budget_mb, checkpoint_every=args.checkpoint_every,
-                      log_every=max(1, args.log_every), assign_k=args.assign_k, adaptive_threads=adaptive)
+                      memory_budget_mb=args.memory_budget_mb, device_memory_mb=args.device_memory_mb,
+                      checkpoint_every=args.checkpoint_every, log_every=max(1, args.log_every), assign_k=args.assign_k,
+                      adaptive_threads=adaptive)
     device = resolve_device(args.device)
     dist = init_from_env(device)
     try:

@@ -45,6 +45,7 @@ from ..sequence.records import SequenceMeta
 from ..store.labels import LabelSet, read_label_set, to_json
 from ..store.store import file_sha256
 from ..train.data import DEFAULT_MIN_VISIBILITY, ClipDataset, ExtraLabels, LabelSource, build_index
+from ..train.device_memory import cap_device_memory, device_peak_mb
 from ..train.loop import TrainConfig, build_model, cache_bytes_for, fit_memory_budget
 from ..train.memory import MemoryGuard, peak_rss_mb, release_free_memory, reset_peak_rss
 from ..train.sampler import ClipSampler
@@ -102,6 +103,8 @@ class StepSpec:
     # where every phase runs the models (train/device.py resolves it); not in the fingerprint: a step
     # stopped on one device resumes on another (resume files hold CPU tensors), close but not bit-equal
     device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+    device_memory_mb: int = 0  # on a GPU: torch allocates at most this much there (train/device_memory.py); 0: all
+    device_memory_setting: str = "--device-memory-mb"  # what sets it, for the messages (the daemon: its config key)
 
 
 @dataclass
@@ -116,6 +119,7 @@ class StepResult:
     peak_rss_mb: float = 0.0  # since run_step began (VmHWM restarted there)
     theta: dict[str, float] = field(default_factory=dict)  # the proposal threshold each old class had
     memory: dict[str, Any] = field(default_factory=dict)  # per stage, a memory budget's plan (MemoryPlan.to_json)
+    device_peak_mb: float | None = None  # on a GPU: the most torch held allocated there (this process, so far)
 
 
 # --- the work directory's state -----------------------------------------------------------------
@@ -194,6 +198,8 @@ def _validate(spec: StepSpec) -> None:
     for e in (spec.epochs_stage1, spec.epochs_stage2):
         if e is not None and e < 0:
             raise UsageError(f"epochs must not be negative, got {e}")
+    if spec.device_memory_mb < 0:
+        raise UsageError(f"{spec.device_memory_setting} must not be negative, got {spec.device_memory_mb}")
     if spec.memory_budget_mb is not None and spec.memory_budget_mb < MIN_BUDGET_MB:
         raise ResourceLimit(f"a memory budget of {spec.memory_budget_mb} MB is below what a step needs "
                             f"({MIN_BUDGET_MB} MB: the runtime and one clip)", "raise the budget")
@@ -327,12 +333,15 @@ def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: threadin
     """Run (or resume) one incremental step; see the module docstring."""
     reset_peak_rss()  # StepResult.peak_rss_mb is this step's, not the largest of earlier work in this process
     st = _open(spec, progress, stop)
+    if capped := cap_device_memory(spec.device, spec.device_memory_mb, spec.device_memory_setting):
+        _log_memory({"event": "device_memory", **capped})
     label_sets, stats = _labels(st)
     _train(st, label_sets, stats)
     buffer = _buffer(st, label_sets)
     return StepResult(st.work / "model.pt", [label_sets[p.resolve()] for p in st.new if p.resolve() in label_sets],
                       buffer, stats, {k: float(st.state.doc["seconds"][k]) for k in PHASES}, st.classes, st.method.name,
-                      st.peak_mb(), dict(st.state.doc.get("theta") or {}), dict(st.state.doc.get("memory") or {}))
+                      st.peak_mb(), dict(st.state.doc.get("theta") or {}), dict(st.state.doc.get("memory") or {}),
+                      device_peak_mb(spec.device))
 
 
 def pseudo_label_sets(spec: StepSpec, *, progress: Progress | None = None, stop: threading.Event | None = None
@@ -415,7 +424,8 @@ def _train(st: _Step, label_sets: dict[Path, LabelSet], stats: dict[str, dict[st
     def stage_cfg(stage: int, epochs: int, micro: int) -> StageConfig:
         return StageConfig(stage, epochs, lr[stage - 1], spec.batch_size, micro, spec.clip_length,  # type: ignore[arg-type]
                            checkpoint_every=spec.checkpoint_every, denoising_groups=spec.denoising_groups,
-                           seed=spec.seed, adaptive_threads=spec.adaptive_threads)
+                           seed=spec.seed, adaptive_threads=spec.adaptive_threads,
+                           device_memory_mb=spec.device_memory_mb, device_memory_setting=spec.device_memory_setting)
 
     teacher = None
     if method.distill:
@@ -465,7 +475,7 @@ def _train(st: _Step, label_sets: dict[Path, LabelSet], stats: dict[str, dict[st
                       "clip_length": spec.clip_length, "seed": spec.seed, "new": [str(p) for p in st.new],
                       "replay": [str(p) for p in st.replay], "filter_stats": stats, "edge_omen": __version__,
                       "phase_seconds": dict(state.doc["seconds"]), "peak_rss_mb": st.peak_mb(),
-                      "device": str(spec.device)}
+                      "device": str(spec.device), **_device_memory(st)}
         stages = [] if method.fresh else list(st.prev_meta.stages) + [1, 2]
         history = ([] if method.fresh else list(st.prev_meta.history)) + state.doc["info"]["stage1"]["history"] + hist
         save_checkpoint(work / "model.pt", model, CheckpointMeta([], {}, data.sim_version, stages, history, {}, train_info))
@@ -526,6 +536,13 @@ def _merge(given: Any, pseudo: Any) -> dict[int, tuple[Any, ...]]:
                       for lab in labels)
         out[t] = out.get(t, ()) + moved
     return out
+
+
+def _device_memory(st: _Step) -> dict[str, Any]:
+    """On a GPU: its cap and the most torch held there, for the checkpoint's record."""
+    if (peak := device_peak_mb(st.spec.device)) is None:
+        return {}
+    return {"device_peak_mb": peak, "device_memory_mb": st.spec.device_memory_mb}
 
 
 def _log_memory(record: dict[str, Any]) -> None:

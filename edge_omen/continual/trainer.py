@@ -19,12 +19,13 @@ of the step count, and the images are decoded again the same way (a test checks 
 from __future__ import annotations
 
 import json
+import logging
 import threading
 import time
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NoReturn
 
 import torch
 
@@ -34,8 +35,9 @@ from ..model.instance_bank import BankState
 from ..model.losses import LossNorm, Targets
 from ..model.sparse_drive import FrameOutput, SparseDrive
 from ..train.data import ClipDataset, collate
-from ..train.loop import (MAX_BAD_STEPS, Stage, TrainingDiverged, forward_backward, lr_factor, micro_batches,
-                          stage_parameters)
+from ..train.device_memory import out_of_device_memory
+from ..train.loop import (MAX_BAD_STEPS, Stage, TrainingDiverged, fit_keyframe, forward_backward, lr_factor,
+                          micro_batches, stage_parameters)
 from ..train.sampler import ClipId
 from ..train.memory import MemoryGuard
 from ..train.state import bank_from_dict, bank_to_dict, merge_banks, rng_state, set_rng_state, split_bank
@@ -61,6 +63,8 @@ class StageConfig:
     dense_aux: bool = True  # stage 1 dense heatmap + depth supervision of the image features (if the model has it)
     seed: int = 0  # of the denoising noise
     adaptive_threads: bool = False  # follow the cores other processes leave free (train/threads.py); not bit-repeatable
+    device_memory_mb: int = 0  # the GPU share torch was capped at (train/device_memory.py), for the message at its end
+    device_memory_setting: str = "--device-memory-mb"
 
 
 @dataclass(frozen=True)
@@ -69,6 +73,13 @@ class Teacher:
 
     model: SparseDrive
     theta: float
+
+
+log = logging.getLogger(__name__)
+
+
+def _log_device(record: dict[str, Any]) -> None:
+    log.info(" ".join(f"{k}={v}" for k, v in record.items()))
 
 
 def _check_divergence(bad: int, stage: int, step: int) -> None:
@@ -152,6 +163,7 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
                     frame, targets = collate(clips, f, model.device)
                     rows = None
                     t_out = None
+                    t_prev = t_state
                     if teacher is not None:
                         with torch.no_grad():
                             t_out, t_state = teacher.model(frame, t_state, with_motion=with_motion)
@@ -163,9 +175,24 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
                         assert t_out is not None and rows is not None
                         return distill_loss(out, t_out, sub, [rows[r] for r in mrows], mrows, with_motion, pairs)
 
-                    finite, parts = forward_backward(model, frame, targets, micro_rows, states, norm, with_motion=with_motion,
-                                                     dn_groups=dn_groups, dense=cfg.dense_aux and stage == 1, noise=noise,
-                                                     extra=lwf if t_out is not None else None)
+                    noise_at = noise.get_state()
+
+                    def keyframe(rows_: list[list[int]], states_: list[BankState | None]
+                                 ) -> tuple[bool, dict[str, float]]:
+                        noise.set_state(noise_at)  # a keyframe run again after the GPU ran out draws the same noise
+                        return forward_backward(model, frame, targets, rows_, states_, norm, with_motion=with_motion,
+                                                dn_groups=dn_groups, dense=cfg.dense_aux and stage == 1, noise=noise,
+                                                extra=lwf if t_out is not None else None)
+
+                    def give_up(before: list[BankState | None]) -> NoReturn:
+                        save(before, t_prev, epoch, bi, f)
+                        raise out_of_device_memory(model.device, cfg.device_memory_mb, cfg.device_memory_setting)
+
+                    (finite, parts), new_rows, states = fit_keyframe(
+                        keyframe, micro_rows, states, model.device, _log_device, {"stage": stage, "step": step},
+                        lambda: opt.zero_grad(set_to_none=True), give_up)
+                    if new_rows is not micro_rows:  # the smaller micro-batch from now on
+                        micro_rows, micro = new_rows, len(new_rows[0])
                     if not finite:
                         opt.zero_grad(set_to_none=True)
                         bad += 1

@@ -38,6 +38,7 @@ log = logging.getLogger("edge_omen.trainer")
 
 EXIT_FAILED = 1  # the job failed for good (recorded in its row); the daemon does not retry it
 STEP_PHASES = ("pseudo_label", "filter", "replay_selection", "stage1", "stage2")
+DEVICE_MEMORY_KEY = "daemon.trainer_device_memory_mb"
 
 
 def registry_for(cfg: Config, must_exist: bool = False) -> Registry:
@@ -60,9 +61,12 @@ def _manifest(store: Store, pack_id: str) -> dict[str, Any]:
 
 
 def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
+    import torch
+
     from ..continual.masks import masks_directory
     from ..continual.step import StepSpec, run_step
     from ..train.device import resolve_device
+    from ..train.device_memory import cap_device_memory, out_of_memory
     from ..train.threads import phase_threads
 
     adaptive = cfg.daemon.trainer_threads == 0  # follow the cores the vehicle's other processes leave free
@@ -95,6 +99,7 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
 
     try:
         device = resolve_device(cfg.daemon.trainer_device, 0, "daemon.trainer_device")  # none there: the job fails
+        cap_device_memory(device, cfg.daemon.trainer_device_memory_mb, DEVICE_MEMORY_KEY)  # gate and trial too
         if job.phase in (None, *STEP_PHASES):
             labelled = views.select(store, label_set=f"pack-{job.pack_id}", require_label_set=True)
             relabelled = {i.path for i in labelled}  # pinned for the pack too, but labelled by its label set
@@ -112,7 +117,9 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
                             epochs_stage2=t.get("epochs_stage2"), lr_scale=0.5 * t.get("lr_scale", 1.0),
                             memory_budget_mb=cfg.daemon.memory_budget_mb,
                             new_labels=views.label_source(store, labelled) if labelled else None,
-                            adaptive_threads=adaptive, device=device)
+                            adaptive_threads=adaptive, device=device,
+                            device_memory_mb=cfg.daemon.trainer_device_memory_mb,
+                            device_memory_setting=DEVICE_MEMORY_KEY)
             result = run_step(spec, progress=progress, stop=stop)
             for ls in result.label_sets:
                 seq = store.get(ls.sequence_id)
@@ -122,6 +129,7 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
             slot = registry.stage(result.checkpoint, source={"job": job.id, "pack": job.pack_id}, parent=active.version)
             step_summary = {"filter": result.filter_stats, "phase_seconds": result.phase_seconds,
                             "peak_rss_mb": result.peak_rss_mb, "memory_plan": result.memory, "device": str(device),
+                            **({"device_peak_mb": result.device_peak_mb} if result.device_peak_mb is not None else {}),
                             "buffer": [b.to_json() for b in result.buffer]}
             job = jobs.update(job.id, phase="gate", progress=0.0, model=slot.version,
                               result={"step": step_summary})
@@ -165,6 +173,9 @@ def run_job(cfg: Config, job_id: int, stop: threading.Event) -> int:
         return EXIT_INTERRUPTED
     except EdgeOmenError as e:
         return _fail(cfg, jobs, jobs.get(job.id), str(e))
+    except torch.OutOfMemoryError as e:  # outside training's keyframes (which halve their micro-batch): gate, trial
+        job = jobs.get(job.id)
+        return _fail(cfg, jobs, job, str(out_of_memory(e, f"the job's {job.phase or 'start'}")))
     finally:
         store.close()
 

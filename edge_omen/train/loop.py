@@ -8,10 +8,12 @@ parts train as SparseDrive's do. The bank starts empty at each clip.
 The batch is split into micro-batches (`forward_backward`, shared with continual/trainer.py) that each
 keep their own bank state, normalise their losses by the *whole* batch's label weights and pad denoising
 queries to the batch's label count, so accumulation gives the full batch's gradient; a memory budget
-(memory.py) chooses and adapts the split. The schedule is a pure function of (step, total) or of elapsed
-time; the sampler is deterministic per (seed, epoch) and sharded by rank under torchrun (distributed.py);
-denoising noise is a pure function of (seed, position, global row). So a run stopped between two
-keyframes resumes exactly from its resume file, and ranks or micro-batches do not change the result.
+(memory.py) chooses and adapts the split, and on a GPU a keyframe that runs out of the device's memory
+is trained again at half the micro-batch (device_memory.py, `fit_keyframe`). The schedule is a pure
+function of (step, total) or of elapsed time; the sampler is deterministic per (seed, epoch) and sharded
+by rank under torchrun (distributed.py); denoising noise is a pure function of (seed, position, global
+row). So a run stopped between two keyframes resumes exactly from its resume file, and ranks or
+micro-batches do not change the result.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from collections import defaultdict
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Literal
+from typing import Any, Callable, Iterator, Literal, NoReturn, TypeVar
 
 import numpy as np
 import torch
@@ -40,6 +42,7 @@ from ..model.losses import LossNorm, Targets, dense_terms, total_loss
 from ..model.matching import matched_keys, track_keys
 from ..model.sparse_drive import FrameInput, FrameOutput, SparseDrive
 from .data import ClipDataset, collate
+from .device_memory import halve_after_oom, is_device_oom, out_of_device_memory
 from .distributed import Dist
 from .memory import (FIRST_STEP_MB, MB, PLAN_FRACTION, MemoryGuard, MemoryPlan, measure_sample, peak_rss_mb,
                      plan_memory, too_small)
@@ -81,6 +84,7 @@ class TrainConfig:
     clock: Literal["wall", "cpu"] = "wall"  # what max_minutes and snapshots count (cpu: CPU seconds / threads)
     checkpoint_every: int = 0  # optimiser steps between resume files (0: only when stopped)
     memory_budget_mb: int = 0  # 0: none; else peak RSS (VmHWM) stays under it (fit_memory_budget)
+    device_memory_mb: int = 0  # on a GPU, torch allocates at most this much there (device_memory.py); 0: all of it
     assign_k: int = 1  # predictions matched per label; > 1: one-to-many (matching.one_to_many), evaluate with NMS
     adaptive_threads: bool = False  # follow the cores other processes leave free (threads.py); not bit-repeatable
 
@@ -277,6 +281,32 @@ def forward_backward(model: SparseDrive, frame: FrameInput, targets: list[Target
     return finite, parts
 
 
+T = TypeVar("T")
+
+
+def fit_keyframe(run: Callable[[list[list[int]], list[BankState | None]], T], rows: list[list[int]],
+                 states: list[BankState | None], device: torch.device, log: Log, where: dict[str, Any],
+                 zero_grad: Callable[[], None], give_up: Callable[[list[BankState | None]], NoReturn]
+                 ) -> tuple[T, list[list[int]], list[BankState | None]]:
+    """`run(rows, states)`: one keyframe's forward and backward (forward_backward, which replaces `states`'
+    items). When the GPU runs out of memory in it, its partial gradients are dropped and the keyframe runs
+    again from the same bank states at half the micro-batch; at micro-batch 1 `give_up(states before)`
+    (which saves a resume state and raises). -> (what run returned, the rows and states it ran with)."""
+    n = sum(len(r) for r in rows)
+    while True:
+        before = list(states)
+        try:
+            return run(rows, states), rows, states
+        except torch.OutOfMemoryError as e:
+            if not is_device_oom(e, device):
+                raise
+        zero_grad()  # outside the except: its traceback no longer holds the keyframe's activations
+        if len(rows[0]) == 1:
+            give_up(before)
+        rows = micro_batches(n, halve_after_oom(device, len(rows[0]), log, where))
+        states = split_bank(merge_banks(before), rows)
+
+
 def dense_backward(model: SparseDrive, frame: FrameInput, targets: list[Targets], micro_rows: list[list[int]],
                    norm: LossNorm) -> tuple[bool, dict[str, float]]:
     """Stage 0, one keyframe of a batch: the image encoder and the dense head alone on the labels (no queries,
@@ -337,7 +367,7 @@ def _fingerprint(cfg: TrainConfig, stages: list[Stage], dataset: ClipDataset, wo
     """What the run's result depends on; a resume file written under anything else is refused."""
     keep = {k: v for k, v in cfg.__dict__.items()
             if k not in ("micro_batch_size", "log_every", "snapshot_every_min", "checkpoint_every", "memory_budget_mb",
-                         "adaptive_threads")}
+                         "device_memory_mb", "adaptive_threads")}
     return json.dumps({"config": keep, "stages": list(stages), "world_size": world_size, "classes": dataset.classes,
                        "sequences": [str(p) for p in dataset.sequences], "steps": {str(k): v for k, v in steps_planned.items()}},
                       sort_keys=True)
@@ -500,13 +530,25 @@ def train(model: SparseDrive, dataset: ClipDataset, cfg: TrainConfig, stages: li
                         norm, dn_pad = _global_norm(targets, dn_groups, dist)
                         noise = row_noise(cfg.seed, (stage, epoch, bi, f), dist.rank * cfg.batch_size, len(targets)) \
                             if dn_groups else None
-                        if stage == 0:
-                            finite, parts = dense_backward(model, frame, targets, rows, norm)
-                        else:
-                            finite, parts = forward_backward(model, frame, targets, rows, states, norm,
-                                                             with_motion=with_motion, dn_groups=dn_groups,
-                                                             dense=cfg.dense_aux and stage == 1, noise=noise,
-                                                             dn_pad=dn_pad, assign_k=cfg.assign_k)
+
+                        def keyframe(rows: list[list[int]], states: list[BankState | None]
+                                     ) -> tuple[bool, dict[str, float]]:
+                            if stage == 0:
+                                return dense_backward(model, frame, targets, rows, norm)
+                            return forward_backward(model, frame, targets, rows, states, norm, with_motion=with_motion,
+                                                    dn_groups=dn_groups, dense=cfg.dense_aux and stage == 1,
+                                                    noise=noise, dn_pad=dn_pad, assign_k=cfg.assign_k)
+
+                        def give_up(before: list[BankState | None]) -> NoReturn:
+                            if dist.world_size == 1:  # a resume file needs every rank (a gather): alone only
+                                save(before, (epoch, bi, f), opt, stage_t0)
+                            raise out_of_device_memory(device, cfg.device_memory_mb)
+
+                        (finite, parts), new_rows, states = fit_keyframe(
+                            keyframe, rows, states, device, log, {"stage": stage, "step": pos.step},
+                            lambda: opt.zero_grad(set_to_none=True), give_up)
+                        if new_rows is not rows:  # the GPU ran out: the smaller micro-batch from now on
+                            rows, micro = new_rows, len(new_rows[0])
                         nonfinite, stops = dist.sync_gradients(params, [float(not finite),
                                                                         float(stop is not None and stop.is_set())])
                         if nonfinite:

@@ -24,6 +24,7 @@ from ..model.checkpoint import CheckpointMeta, load_checkpoint, save_checkpoint
 from ..model.config import ModelConfig
 from ..model.sparse_drive import SparseDrive
 from .data import ClipDataset, LabelSource
+from .device_memory import cap_device_memory, device_peak_mb
 from .distributed import Dist
 from .loop import Log, Stage, TrainConfig, build_model, check_data, fit_memory_budget, train
 from .memory import MemoryPlan, peak_rss_mb
@@ -115,6 +116,8 @@ def run_training(req: TrainRequest, log: Log, progress: bool = True, stop: threa
     durable.check_target(req.out)
     t0 = time.monotonic()
     model, dataset, init_meta = _prepare(req, log)
+    if capped := cap_device_memory(req.device, req.train.device_memory_mb):
+        log({"event": "device_memory", **capped})
     sim_version = dataset.sim_version
     prep_s = time.monotonic() - t0
 
@@ -138,6 +141,7 @@ def run_training(req: TrainRequest, log: Log, progress: bool = True, stop: threa
         "wall_minutes": history[-1]["wall_minutes"] if history else 0.0,
         "cpu_minutes": history[-1]["cpu_minutes"] if history else 0.0, "prepare_s": round(prep_s, 1), "peak_rss_mb": round(peak_rss_mb(), 1),
         "steps": sum(h["steps"] for h in history), "config": req.train.__dict__, "device": str(req.device),
+        **({"device_peak_mb": peak} if (peak := device_peak_mb(req.device)) is not None else {}),
     }
     prev_stages = init_meta.stages if init_meta else []
     prev_history = init_meta.history if init_meta else []

@@ -1,7 +1,8 @@
 """A step on a GPU, proven on tests/fake_gpu.py's device (in a child process): every phase that runs a
 model (pseudo-labelling, stage 1 and 2, LwF's teacher, replay selection) keeps its tensors on the
-model's device, the step ends with the labels, buffer and weights of the same step on the CPU, and one
-stopped on the device resumes there exactly."""
+model's device, the step ends with the labels, buffer and weights of the same step on the CPU, also
+when its keyframes run out of the device's memory share, and one stopped on the device resumes there
+exactly."""
 
 from __future__ import annotations
 
@@ -65,13 +66,23 @@ def test_a_step_on_the_device_ends_where_the_same_step_on_the_cpu_does(world, co
     for model, out in ((confident_base, "cpu"), (tmp_path / "nudged.pt", "nudged")):
         assert main(_argv(world, model, mask_dir, method, tmp_path / out / "s.pt")) == 0
         reports[out] = json.loads(capsys.readouterr().out)
-    env = child_env()
+    env = {**child_env(), "FAKE_GPU_SCALE": "4"}  # tests/fake_gpu.py: each byte counts 4 times
+    # OMEN's step on the device within 9 MB of it, where its batch of 2 peaks at 10.1 MB and a batch of 1 at
+    # 7.0: the first keyframe of each stage that runs out trains again one clip at a time, and so do the
+    # rest (the same gradient); LwF's on the whole device
+    cap = ["--device-memory-mb", "9"] if method == "omen" else []
     p = subprocess.run([sys.executable, str(CHILD), "cli", *_argv(world, confident_base, mask_dir, method,
-                                                                  tmp_path / "dev" / "s.pt"), "--device", "fakegpu:0"],
-                       capture_output=True, text=True, env=env, timeout=600)
+                                                                  tmp_path / "dev" / "s.pt"), "--device", "fakegpu:0",
+                        *cap], capture_output=True, text=True, env=env, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     on_cpu, on_device = reports["cpu"], json.loads(p.stdout)
     assert (on_cpu["device"], on_device["device"]) == ("cpu", "fakegpu:0")
+    adapted = [line for line in p.stderr.splitlines() if "event=device_memory_adapt" in line]
+    if cap:
+        assert 0 < on_device["device_peak_mb"] <= 9 and len(adapted) == 2, p.stderr[-3000:]  # once in each stage
+        assert all("micro_batch_size=1" in line for line in adapted)
+    else:
+        assert on_device["device_peak_mb"] > 9 and not adapted
     assert on_device["filter_stats"] == on_cpu["filter_stats"]
     a, b = _labels(on_cpu), _labels(on_device)
     assert a.keys() == b.keys() and (sum(map(len, a.values())) > 20 if method == "omen" else not a)

@@ -50,7 +50,8 @@ def vehicle(tmp_path):
 def test_gate_failure_rolls_back(vehicle):
     cfg, store, reg, jobs, job, staged = vehicle
     jobs.update(job.id, phase="gate", model=staged.version,
-                result={"step": {"buffer": [], "peak_rss_mb": 812.4, "device": "cuda:0", "memory_plan": {"stage1": {
+                result={"step": {"buffer": [], "peak_rss_mb": 812.4, "device": "cuda:0", "device_peak_mb": 2310.7,
+                                  "memory_plan": {"stage1": {
                     "micro_batch_size": 1, "batch_size": 2, "floor_mb": 700.2, "predicted_mb": 790.6, "budget_mb": 900.0}}}})
     assert run_job(cfg, job.id, threading.Event()) == 1
     job = jobs.get(job.id)
@@ -70,7 +71,7 @@ def test_gate_failure_rolls_back(vehicle):
     assert f"car               {g['old']['car']['before']:.3f}         {g['old']['car']['after']:.3f}" in shown
     assert f"pedestrian (new)  -             {g['new']['pedestrian']:.3f}" in shown
     assert f"gate   {g['seconds']:.1f}" in shown and "trial" not in shown
-    assert "peak RSS of the step: 812 MB, on cuda:0\nmemory plan of stage1: micro-batch 1 of 2, floor 700 MB, " \
+    assert "peak RSS of the step: 812 MB, on cuda:0 (at most 2311 MB allocated there)\nmemory plan of stage1: micro-batch 1 of 2, floor 700 MB, " \
            "predicted 791 MB of the 900 MB budget\n" in shown
 
 
@@ -162,4 +163,29 @@ def test_a_configured_gpu_the_vehicle_lacks_fails_the_job_and_keeps_the_model(ve
     assert job.state == "failed" and reason.startswith("daemon.trainer_device cuda: no CUDA GPU is usable here"), reason
     assert 'set daemon.trainer_device = "cpu"' in reason
     assert "gate" not in job.result and reg.active_version() == "v0001"
+    assert json.loads((cfg.packs.outbox / "ped-1.json").read_text())["state"] == "failed"
+
+
+def test_a_gpu_that_runs_out_of_memory_in_the_gate_fails_the_job_in_one_line_and_keeps_the_model(vehicle,
+                                                                                                  monkeypatch):
+    """Training halves its micro-batch when the GPU runs out (tests/train/test_device.py); the gate and the
+    trial have no smaller way to run, so the job fails with torch's first line and the vehicle drives on."""
+    import torch
+
+    import edge_omen.daemon.trainer as trainer
+
+    def gate(*args, **kwargs):
+        raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 20.00 MiB. GPU 0 has a total capacity "
+                                     "of 7.60 GiB of which 3.12 MiB is free.\nOf the allocated memory 5.2 GiB ...")
+
+    monkeypatch.setattr(trainer, "gate", gate)
+    cfg, store, reg, jobs, job, staged = vehicle
+    jobs.update(job.id, phase="gate", model=staged.version, result={"step": {"buffer": []}})
+    assert run_job(cfg, job.id, threading.Event()) == 1
+    job = jobs.get(job.id)
+    reason = job.result["reason"]
+    assert job.state == "failed" and reason.startswith("out of memory during the job's gate: CUDA out of memory. "
+                                                       "Tried to allocate 20.00 MiB"), reason
+    assert "\n" not in reason and "daemon.trainer_device_memory_mb" in reason
+    assert reg.active_version() == "v0001"
     assert json.loads((cfg.packs.outbox / "ped-1.json").read_text())["state"] == "failed"

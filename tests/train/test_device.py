@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from edge_omen.cli import main
-from edge_omen.errors import EXIT_INTERRUPTED, EXIT_UNAVAILABLE, Unavailable, UsageError
+from edge_omen.errors import EXIT_INTERRUPTED, EXIT_RESOURCE, EXIT_UNAVAILABLE, Unavailable, UsageError
 from edge_omen.model.checkpoint import load_checkpoint, save_checkpoint
 from edge_omen.sim.generate import DatasetSpec, generate_sequence
 from edge_omen.sim.rig import preset
@@ -25,6 +25,7 @@ from edge_omen.train.device_check import make_detect
 from train_child import child_env
 
 CHILD = Path(__file__).with_name("fake_gpu_child.py")
+SCALE = 8  # tests/fake_gpu.py counts each device byte this many times: the tiny model's shares are whole MB
 ARGS = ["--model-preset", "tiny", "--epochs", "1", "--clip-length", "4", "--log-every", "1", "--lr", "1e-3",
         "--max-steps", "6", "--checkpoint-every", "100", "--device", "fakegpu:0"]
 
@@ -36,6 +37,20 @@ def _train_argv(data: Path, out: Path) -> list[str]:
 
 def _records(text: str) -> list[dict]:
     return [json.loads(line) for line in text.splitlines() if line.startswith("{")]
+
+
+def _train(data: Path, out: Path, *more: str) -> subprocess.CompletedProcess:
+    return subprocess.run(_train_argv(data, out) + list(more), capture_output=True, text=True,
+                          env={**child_env(), "FAKE_GPU_SCALE": str(SCALE)}, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def whole(sample_dir, tmp_path_factory) -> tuple[Path, list[dict]]:
+    """Six steps on the device, uninterrupted and on all of its memory: the checkpoint and the log."""
+    out = tmp_path_factory.mktemp("whole") / "whole.pt"
+    p = _train(sample_dir, out)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return out, _records(p.stdout)
 
 
 def test_gradients_and_predictions_on_the_device_equal_the_cpus(sample_dir, tmp_path):
@@ -58,11 +73,9 @@ def test_gradients_and_predictions_on_the_device_equal_the_cpus(sample_dir, tmp_
     assert pred["max_score_diff"] < 1e-5 and pred["max_mode_diff"] < 1e-3, pred
 
 
-def test_a_run_on_the_device_stopped_and_resumed_ends_where_an_uninterrupted_one_does(sample_dir, tmp_path, capsys):
-    whole = tmp_path / "whole.pt"
-    p = subprocess.run(_train_argv(sample_dir, whole), capture_output=True, text=True, env=child_env(), timeout=300)
-    assert p.returncode == 0, p.stderr[-3000:]
-    assert _records(p.stdout)[-1]["device"] == "fakegpu:0"
+def test_a_run_on_the_device_stopped_and_resumed_ends_where_an_uninterrupted_one_does(sample_dir, tmp_path, whole):
+    whole, records = whole
+    assert records[-1]["device"] == "fakegpu:0"
 
     out = tmp_path / "m.pt"
     child = subprocess.Popen(_train_argv(sample_dir, out), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -75,7 +88,7 @@ def test_a_run_on_the_device_stopped_and_resumed_ends_where_an_uninterrupted_one
             break
     _, err = child.communicate(timeout=120)
     assert child.returncode == EXIT_INTERRUPTED, err[-3000:]
-    p = subprocess.run(_train_argv(sample_dir, out), capture_output=True, text=True, env=child_env(), timeout=300)
+    p = _train(sample_dir, out)
     assert p.returncode == 0, p.stderr[-3000:]
     assert _records(p.stdout)[0]["event"] == "resume"
 
@@ -102,6 +115,38 @@ def test_a_run_on_the_device_stopped_and_resumed_ends_where_an_uninterrupted_one
     assert a.keys() == b.keys()
     for k in a:
         assert torch.equal(a[k], b[k]), k
+
+
+def test_a_keyframe_past_the_gpu_share_trains_again_at_half_the_micro_batch_and_below_one_clip_stops(
+        sample_dir, tmp_path, whole):
+    """Measured on the fake device (its allocator counts as CUDA's, tests/fake_gpu.py): the batch of 2 peaks
+    at 21.4 MB there, micro-batch 1 at 16.2."""
+    whole, records = whole
+    assert records[-1]["device_peak_mb"] > 19
+    p = _train(sample_dir, tmp_path / "capped.pt", "--device-memory-mb", "19")
+    assert p.returncode == 0, p.stderr[-3000:]
+    records = _records(p.stdout)
+    cap = records[0]  # set with the model on the device already (its weights, 0.34 MB counted 8 times)
+    assert (cap["event"], cap["device_memory_mb"], cap["device_total_mb"]) == ("device_memory", 19, 2048)
+    assert 2040 < cap["device_free_mb"] < 2048
+    # the first step fits; the second, with AdamW's moments now there too, does not, and trains again at
+    # one clip, as does the rest
+    [adapt] = [r for r in records if r["event"] == "device_memory_adapt"]
+    assert (adapt["stage"], adapt["step"], adapt["micro_batch_size"]) == (1, 1, 1)
+    assert [r["micro_batch_size"] for r in records if r["event"] == "step"] == [2, 1, 1, 1, 1, 1]
+    assert records[-1]["steps"] == 6 and records[-1]["device_peak_mb"] <= 19
+    a, b = (load_checkpoint(f)[0].state_dict() for f in (whole, tmp_path / "capped.pt"))
+    assert max(float((a[k] - b[k]).abs().max()) for k in a) < 1e-3  # the whole batch's gradient, in two halves
+
+    p = _train(sample_dir, tmp_path / "small.pt", "--device-memory-mb", "8")  # below one clip: nothing to halve
+    err = p.stderr.strip().splitlines()
+    assert p.returncode == EXIT_RESOURCE and len(err) == 1, p.stderr[-3000:]
+    assert "fakegpu:0 ran out of memory at micro-batch 1" in err[0] and "raise --device-memory-mb" in err[0]
+    assert not (tmp_path / "small.pt").exists()
+    _, _, resume = load_checkpoint(tmp_path / "small.pt.resume.pt")  # the same command continues from it
+    position = json.loads(resume["position"])
+    assert (position["stage_index"], position["epoch"], position["batch"], position["frame"], position["step"]) == \
+        (0, 0, 0, 0, 0)  # the keyframe it could not train
 
 
 def test_auto_and_cpu_resolve_to_the_cpu_here(monkeypatch):
