@@ -7,6 +7,8 @@
   on each, and inference per keyframe, with their ratios; the GPU's peak memory;
 - the command: `edge-omen train --device DEVICE --max-steps N` in a child, its checkpoint loaded here and
   all of it CPU tensors;
+- the share (a GPU only): the same command within `--device-memory-mb` of 80 % of its peak there, which
+  should halve its micro-batch (`device_memory_adapt`) and stay under the cap, or stop with exit 79;
 - the step: `edge-omen step --device DEVICE` (OMEN) against the same step on the CPU: seconds side by side,
   the filter's counts and the buffer, and how far the weights are apart.
 
@@ -108,19 +110,22 @@ def _edge_omen(cmd: list[str]) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": path}, check=False)
 
 
-def the_command(data: Path, out: Path, device: str, model_preset: str, steps: int) -> dict[str, Any]:
+def the_command(data: Path, out: Path, device: str, model_preset: str, steps: int, *more: str) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "edge_omen", "train", "--data", str(data), "--classes", ",".join(CLASSES),
            "--out", str(out), "--model-preset", model_preset, "--epochs", "1", "--clip-length", "2",
-           "--max-steps", str(steps), "--device", device, "--json"]
+           "--max-steps", str(steps), "--device", device, "--json", *more]
     t0 = time.perf_counter()
     p = _edge_omen(cmd)
     took = time.perf_counter() - t0
+    records = [json.loads(line) for line in p.stdout.splitlines() if line.startswith("{")]
+    adapted = [r["micro_batch_size"] for r in records if r.get("event") == "device_memory_adapt"]
     if p.returncode != 0:
-        return {"rc": p.returncode, "error": p.stderr.strip().splitlines()[-1:] or [""]}
-    done = [json.loads(line) for line in p.stdout.splitlines() if line.startswith("{")][-1]
+        return {"rc": p.returncode, "error": p.stderr.strip().splitlines()[-1:] or [""], "adapted_to": adapted}
+    done = records[-1]
     model, _, _ = load_checkpoint(out)
     return {"rc": 0, "seconds": round(took, 1), "steps": done["steps"], "device": done["device"],
-            "checkpoint_devices": sorted({str(t.device) for t in model.state_dict().values()})}
+            "checkpoint_devices": sorted({str(t.device) for t in model.state_dict().values()}),
+            **({"device_peak_mb": done["device_peak_mb"], "adapted_to": adapted} if "device_peak_mb" in done else {})}
 
 
 def the_step(d: Path, device: str, model_preset: str, keyframes: int) -> dict[str, Any]:
@@ -206,6 +211,10 @@ def main() -> int:
         if device.type == "cuda":
             out["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated(device) / 2**20, 1)
         out["command"] = the_command(data, Path(d) / "m.pt", args.device, args.preset, args.steps)
+        if out["command"].get("device_peak_mb"):  # a GPU: the same run within 80 % of what it took there
+            cap = max(1, int(0.8 * out["command"]["device_peak_mb"]))
+            out["share"] = {"device_memory_mb": cap, **the_command(data, Path(d) / "share.pt", args.device, args.preset,
+                                                                   args.steps, "--device-memory-mb", str(cap))}
         out["step"] = the_step(Path(d), args.device, args.preset, args.keyframes)
     print(json.dumps(out))
     return 0

@@ -30,6 +30,7 @@ def test_on_the_cpu_it_measures_every_part_and_finds_no_difference():
     assert pred["want"] == pred["got"] > 10 and pred["same_tracks"] and pred["max_score_diff"] == 0.0
     assert out["train_steps_per_s"]["cpu"] > 0 and out["inference_ms_per_keyframe"]["device"] > 0
     assert out["command"] == {**out["command"], "rc": 0, "steps": 1, "device": "cpu", "checkpoint_devices": ["cpu"]}
+    assert "device_peak_mb" not in out["command"] and "share" not in out  # the CPU has no GPU memory to share
     step = out["step"]
     assert step["rc"] == 0 and step["device"] == "cpu" and step["same_filter_stats"] and step["same_buffer"], step
     assert step["weights_relative"] == {"median": 0.0, "max": 0.0} and step["seconds"]["device"] > 0
