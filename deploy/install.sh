@@ -6,13 +6,15 @@
 #   sudo deploy/install.sh                 # install from this checkout
 #   sudo deploy/install.sh --uninstall     # remove the package, units and user (state and config stay)
 #   deploy/install.sh --root /tmp/stage    # into a staging root (image builds, tests)
-#   options: --pip-args "ARGS" (e.g. --no-index --find-links WHEELS for offline vehicles)
+#   options: --pip-args "ARGS" (e.g. --no-index --find-links WHEELS for offline vehicles),
+#            --gpu (the trainer unit's drop-in for an NVIDIA GPU, deploy/trainer-gpu.conf; kept by later runs)
 set -euo pipefail
 
 ROOT=""
 UNINSTALL=0
 PURGE=0
 PIP_ARGS=""
+GPU=0
 SRC="$(cd "$(dirname "$0")/.." && pwd)"
 PYTHON="${PYTHON:-python3}"
 while [ $# -gt 0 ]; do
@@ -21,7 +23,8 @@ while [ $# -gt 0 ]; do
     --uninstall) UNINSTALL=1; shift ;;
     --purge) UNINSTALL=1; PURGE=1; shift ;;
     --pip-args) PIP_ARGS="$2"; shift 2 ;;
-    -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
+    --gpu) GPU=1; shift ;;
+    -h|--help) sed -n '2,10p' "$0"; exit 0 ;;
     *) echo "install.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -30,6 +33,7 @@ OPT="$ROOT/opt/edge-omen"
 ETC="$ROOT/etc/edge-omen"
 UNITS="$ROOT/etc/systemd/system"
 STATE="$ROOT/var/lib/edge-omen"
+DROP_IN="$UNITS/edge-omen-trainer.service.d"
 USER_NAME=edge-omen
 user_args=()
 [ -n "$ROOT" ] && user_args=(--prefix "$ROOT")
@@ -39,6 +43,8 @@ if [ "$UNINSTALL" = 1 ]; then
   for u in edge-omen.service edge-omen-trainer.service edge-omen-trainer.path; do
     rm -f "$UNITS/$u" "$UNITS/multi-user.target.wants/$u"
   done
+  rm -f "$DROP_IN/gpu.conf"
+  rmdir "$DROP_IN" 2>/dev/null || true
   rm -rf "$OPT"
   if [ "$PURGE" = 1 ]; then rm -rf "$ETC" "$STATE"; fi
   if getent passwd "$USER_NAME" >/dev/null 2>&1 && [ -z "$ROOT" ]; then userdel "$USER_NAME" || true
@@ -89,6 +95,11 @@ install -d "$UNITS"
 for u in edge-omen.service edge-omen-trainer.service edge-omen-trainer.path; do
   install -m 0644 "$SRC/systemd/$u" "$UNITS/$u"
 done
+if [ "$GPU" = 1 ]; then
+  install -d "$DROP_IN"
+  install -m 0644 "$SRC/deploy/trainer-gpu.conf" "$DROP_IN/gpu.conf"
+  say "installed the trainer's GPU drop-in $DROP_IN/gpu.conf: set daemon.trainer_device = \"auto\" to use it"
+fi
 [ -z "$ROOT" ] && command -v systemctl >/dev/null && systemctl daemon-reload || true
 
 say "installed edge-omen $("$OPT/venv/bin/python" -c 'import edge_omen; print(edge_omen.__version__)' 2>/dev/null || echo '(package not importable yet)') into $OPT"

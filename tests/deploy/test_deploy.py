@@ -1,3 +1,4 @@
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -13,8 +14,20 @@ REPO = Path(__file__).parents[2]
 def test_units_verify_cleanly_and_are_hardened():
     proc = subprocess.run([str(REPO / "deploy" / "verify-units.sh")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    scores = {line.split()[1]: float(line.split()[3]) for line in proc.stdout.splitlines() if "exposure" in line}
-    assert scores["edge-omen.service"] <= 2.0 and scores["edge-omen-trainer.service"] <= 1.0
+    scores = dict(re.findall(r"^verify-units: (.+) exposure ([0-9.]+) ", proc.stdout, re.M))
+    assert scores.keys() == {"edge-omen.service", "edge-omen-trainer.service",
+                             "edge-omen-trainer.service with deploy/trainer-gpu.conf"}, proc.stdout
+    assert float(scores["edge-omen.service"]) <= 2.0 and float(scores["edge-omen-trainer.service"]) <= 1.0
+    assert float(scores["edge-omen-trainer.service with deploy/trainer-gpu.conf"]) <= 1.0  # no network there either
+
+
+def test_the_gpu_drop_in_opens_the_gpus_devices_and_nothing_else():
+    """What deploy/trainer-gpu.conf changes in the trainer unit (verify-units.sh checks it parses)."""
+    conf = (REPO / "deploy" / "trainer-gpu.conf").read_text()
+    keys = [line.split("=")[0] for line in conf.splitlines() if "=" in line and not line.startswith("#")]
+    assert sorted(set(keys)) == ["DeviceAllow", "DevicePolicy", "PrivateDevices", "ProcSubset", "SystemCallFilter"]
+    assert "DeviceAllow=char-nvidia* rw" in conf and "DevicePolicy=closed" in conf
+    assert "SystemCallFilter=~@privileged" in conf  # the filter is narrowed, not dropped
 
 
 def test_units_keep_what_the_vehicle_needs():
@@ -53,8 +66,11 @@ def test_install_into_a_staging_root_is_idempotent_and_uninstalls(tmp_path):
     assert oct((root / "etc/edge-omen/trust").stat().st_mode & 0o777) == "0o750"
     cfg = root / "etc/edge-omen/edge-omen.toml"
     cfg.write_text(cfg.read_text() + "\n# edited by the integrator\n")
-    second = run("--pip-args", "--no-deps")
+    assert not (root / "etc/systemd/system/edge-omen-trainer.service.d").exists()  # no GPU unless asked
+    second = run("--pip-args", "--no-deps", "--gpu")
     assert second.returncode == 0 and "created user" not in second.stdout
+    assert (root / "etc/systemd/system/edge-omen-trainer.service.d/gpu.conf").read_text() == \
+        (REPO / "deploy" / "trainer-gpu.conf").read_text()
     assert cfg.read_text().endswith("# edited by the integrator\n")  # kept
     assert [ln.split(":")[0] for ln in (root / "etc/passwd").read_text().splitlines()] == ["edge-omen"]
     gone = run("--uninstall")
