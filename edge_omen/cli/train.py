@@ -212,6 +212,8 @@ def _train(args: argparse.Namespace, classes: list[str], stages: list[int], cfg:
         if not dist.is_main:
             return
         line = json.dumps(record)
+        if record.get("event") == "warning" and not args.json:  # the one record a person must see
+            sys.stderr.write(f"edge-omen: warning: {record['message']}\n")
         if args.json:
             sys.stdout.write(line + "\n")
             sys.stdout.flush()

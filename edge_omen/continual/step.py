@@ -334,7 +334,10 @@ def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: threadin
     reset_peak_rss()  # StepResult.peak_rss_mb is this step's, not the largest of earlier work in this process
     st = _open(spec, progress, stop)
     if capped := cap_device_memory(spec.device, spec.device_memory_mb, spec.device_memory_setting):
-        _log_memory({"event": "device_memory", **capped})
+        if "ignored" in capped:
+            log.warning(capped["ignored"])
+        else:
+            _log_memory({"event": "device_memory", **capped})
     label_sets, stats = _labels(st)
     _train(st, label_sets, stats)
     buffer = _buffer(st, label_sets)

@@ -34,9 +34,12 @@ def on_gpu(device: torch.device) -> bool:
 
 def cap_device_memory(device: torch.device, mb: int, setting: str = "--device-memory-mb") -> dict[str, Any]:
     """Let torch allocate at most `mb` MB on `device` (0: the whole device). -> what was set, for the log.
-    Nothing to cap on the CPU, whose memory the RSS budget bounds (memory.py)."""
-    if not mb or not on_gpu(device):
+    Nothing to cap on the CPU, whose memory the RSS budget bounds (memory.py): the record says so."""
+    if not mb:
         return {}
+    if not on_gpu(device):
+        return {"device_memory_mb": mb, "ignored": f"{setting} caps a GPU's memory; on the CPU the memory budget "
+                                                   "bounds the process (--memory-budget-mb, daemon.memory_budget_mb)"}
     free, total = _backend(device).mem_get_info(device)
     if mb * MB > total:
         raise UsageError(f"{setting} {mb} is more than {device}'s {total / MB:.0f} MB",

@@ -149,6 +149,15 @@ def test_a_keyframe_past_the_gpu_share_trains_again_at_half_the_micro_batch_and_
         (0, 0, 0, 0, 0)  # the keyframe it could not train
 
 
+def test_a_gpu_share_asked_of_a_run_on_the_cpu_is_said_to_do_nothing(sample_dir, tmp_path, capsys):
+    code = main(["train", "--data", str(sample_dir), "--classes", "car", "--out", str(tmp_path / "m.pt"),
+                 "--model-preset", "tiny", "--epochs", "1", "--clip-length", "2", "--max-steps", "1",
+                 "--threads", "1", "--device-memory-mb", "100"])
+    err = capsys.readouterr().err
+    assert code == 0 and "edge-omen: warning: --device-memory-mb caps a GPU's memory; on the CPU the memory " \
+        "budget bounds the process (--memory-budget-mb" in err, err
+
+
 def test_auto_and_cpu_resolve_to_the_cpu_here(monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     assert resolve_device("auto") == resolve_device("CPU") == torch.device("cpu")
