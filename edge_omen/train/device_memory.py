@@ -59,7 +59,8 @@ def is_device_oom(error: BaseException, device: torch.device) -> bool:
     return on_gpu(device) and isinstance(error, torch.OutOfMemoryError)
 
 
-def halve_after_oom(device: torch.device, micro: int, log: Callable[[dict[str, Any]], None], where: dict[str, Any]) -> int:
+def halve_after_oom(device: torch.device, micro: int, log: Callable[[dict[str, Any]], None],
+                    where: dict[str, Any]) -> int:
     """After the GPU ran out at micro-batch `micro` (> 1): free the allocator's cached blocks, -> the
     micro-batch to train the same keyframe again with."""
     gc.collect()  # the failed keyframe's frames and tensors may sit in reference cycles
