@@ -334,10 +334,7 @@ def run_step(spec: StepSpec, *, progress: Progress | None = None, stop: threadin
     reset_peak_rss()  # StepResult.peak_rss_mb is this step's, not the largest of earlier work in this process
     st = _open(spec, progress, stop)
     if capped := cap_device_memory(spec.device, spec.device_memory_mb, spec.device_memory_setting):
-        if "ignored" in capped:
-            log.warning(capped["ignored"])
-        else:
-            _log_memory({"event": "device_memory", **capped})
+        _log_event(capped)
     label_sets, stats = _labels(st)
     _train(st, label_sets, stats)
     buffer = _buffer(st, label_sets)
@@ -420,9 +417,9 @@ def _train(st: _Step, label_sets: dict[Path, LabelSet], stats: dict[str, dict[st
         st.restart_peak()
         plan = fit_memory_budget(model, data, cfg, [stage], warm=st.trained)  # type: ignore[list-item]
         state.doc.setdefault("memory", {})[f"stage{stage}"] = planned = plan.to_json()
-        _log_memory({"event": "memory_plan", "stage": stage, **planned})
+        _log_event({"event": "memory_plan", "stage": stage, **planned})
         state.save()
-        return plan.micro_batch_size, MemoryGuard(plan, lambda mb: data.set_cache_bytes(cache_bytes_for(mb)), _log_memory)
+        return plan.micro_batch_size, MemoryGuard(plan, lambda mb: data.set_cache_bytes(cache_bytes_for(mb)), _log_event)
 
     def stage_cfg(stage: int, epochs: int, micro: int) -> StageConfig:
         return StageConfig(stage, epochs, lr[stage - 1], spec.batch_size, micro, spec.clip_length,  # type: ignore[arg-type]
@@ -446,7 +443,8 @@ def _train(st: _Step, label_sets: dict[Path, LabelSet], stats: dict[str, dict[st
             if e1:
                 micro, guard = budgeted(1, model, data)
                 hist = train_stage(model, data, stage_cfg(1, e1, micro), sampler.batches, work / "stage1.resume.pt",
-                                   teacher=teacher, stop=st.stop, progress=lambda f: report("stage1", f), guard=guard)
+                                   teacher=teacher, stop=st.stop, progress=lambda f: report("stage1", f), guard=guard,
+                                   log=_log_event)
                 st.trained = True
             save_checkpoint(work / "stage1.pt", model, CheckpointMeta([], {}, data.sim_version, history=hist))
         (work / "stage1.resume.pt").unlink(missing_ok=True)
@@ -468,7 +466,8 @@ def _train(st: _Step, label_sets: dict[Path, LabelSet], stats: dict[str, dict[st
         if e2:
             micro, guard = budgeted(2, model, data)
             hist = train_stage(model, data, stage_cfg(2, e2, micro), plan, work / "stage2.resume.pt", teacher=teacher,
-                               stop=st.stop, progress=lambda f: report("stage2", f), guard=guard)
+                               stop=st.stop, progress=lambda f: report("stage2", f), guard=guard,
+                               log=_log_event)
         train_info = {"kind": "step", "method": method.name, "init": str(spec.model), "init_sha256": st.model_sha,
                       "new_classes": list(spec.new_classes), "classes": st.classes,
                       "theta": state.doc.get("theta") or spec.theta,
@@ -548,8 +547,12 @@ def _device_memory(st: _Step) -> dict[str, Any]:
     return {"device_peak_mb": peak, "device_memory_mb": st.spec.device_memory_mb}
 
 
-def _log_memory(record: dict[str, Any]) -> None:
-    log.info(" ".join(f"{k}={v}" for k, v in record.items()))
+def _log_event(record: dict[str, Any]) -> None:
+    """A record of the step's training (memory plans and adaptations, the GPU share) as one log line."""
+    if record.get("event") == "warning":
+        log.warning(record["message"])
+    else:
+        log.info(" ".join(f"{k}={v}" for k, v in record.items()))
 
 
 def _load(path: Path, device: torch.device | None) -> SparseDrive:

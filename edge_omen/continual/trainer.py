@@ -19,7 +19,6 @@ of the step count, and the images are decoded again the same way (a test checks 
 from __future__ import annotations
 
 import json
-import logging
 import threading
 import time
 from collections import defaultdict
@@ -75,13 +74,6 @@ class Teacher:
     theta: float
 
 
-log = logging.getLogger(__name__)
-
-
-def _log_device(record: dict[str, Any]) -> None:
-    log.info(" ".join(f"{k}={v}" for k, v in record.items()))
-
-
 def _check_divergence(bad: int, stage: int, step: int) -> None:
     if bad > MAX_BAD_STEPS:
         raise TrainingDiverged(f"{bad} consecutive non-finite losses in stage {stage} at step {step}",
@@ -90,10 +82,12 @@ def _check_divergence(bad: int, stage: int, step: int) -> None:
 
 def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan: Plan, resume: Path, *,
                 teacher: Teacher | None = None, stop: threading.Event | None = None,
-                progress: Callable[[float], None] | None = None, guard: MemoryGuard | None = None) -> list[dict[str, Any]]:
+                progress: Callable[[float], None] | None = None, guard: MemoryGuard | None = None,
+                log: Callable[[dict[str, Any]], None] = lambda record: None) -> list[dict[str, Any]]:
     """Train `model` in place for one stage; returns its per-epoch history. Raises Interrupted when
     `stop` (a threading.Event) is set, after the current optimiser step and a resume file. `guard` (a
-    memory budget's, train/memory.py) may shrink the micro-batch or the image cache after any step."""
+    memory budget's, train/memory.py) may shrink the micro-batch or the image cache after any step; `log`
+    gets the records of a GPU that runs out (train/device_memory.py)."""
     if list(model.classes) != list(dataset.classes):
         raise BadInput(f"model classes {model.classes} differ from the data's {dataset.classes}")
     stage, length = cfg.stage, cfg.clip_length
@@ -189,7 +183,7 @@ def train_stage(model: SparseDrive, dataset: ClipDataset, cfg: StageConfig, plan
                         raise out_of_device_memory(model.device, cfg.device_memory_mb, cfg.device_memory_setting)
 
                     (finite, parts), new_rows, states = fit_keyframe(
-                        keyframe, micro_rows, states, model.device, _log_device, {"stage": stage, "step": step},
+                        keyframe, micro_rows, states, model.device, log, {"stage": stage, "step": step},
                         lambda: opt.zero_grad(set_to_none=True), give_up)
                     if new_rows is not micro_rows:  # the smaller micro-batch from now on
                         micro_rows, micro = new_rows, len(new_rows[0])

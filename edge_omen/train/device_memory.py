@@ -33,19 +33,21 @@ def on_gpu(device: torch.device) -> bool:
 
 
 def cap_device_memory(device: torch.device, mb: int, setting: str = "--device-memory-mb") -> dict[str, Any]:
-    """Let torch allocate at most `mb` MB on `device` (0: the whole device). -> what was set, for the log.
-    Nothing to cap on the CPU, whose memory the RSS budget bounds (memory.py): the record says so."""
+    """Let torch allocate at most `mb` MB on `device` (0: the whole device). -> the log record of what was set
+    ({} when nothing was asked). Nothing to cap on the CPU, whose memory the RSS budget bounds (memory.py):
+    the record is then a warning that says so."""
     if not mb:
         return {}
     if not on_gpu(device):
-        return {"device_memory_mb": mb, "ignored": f"{setting} caps a GPU's memory; on the CPU the memory budget "
-                                                   "bounds the process (--memory-budget-mb, daemon.memory_budget_mb)"}
+        return {"event": "warning", "message": f"{setting} caps a GPU's memory; on the CPU the memory budget "
+                                               "bounds the process (--memory-budget-mb, daemon.memory_budget_mb)"}
     free, total = _backend(device).mem_get_info(device)
     if mb * MB > total:
         raise UsageError(f"{setting} {mb} is more than {device}'s {total / MB:.0f} MB",
                          f"give at most {total // MB} (0: the whole device)")
     _backend(device).set_per_process_memory_fraction(mb * MB / total, device)
-    return {"device_memory_mb": mb, "device_total_mb": round(total / MB), "device_free_mb": round(free / MB)}
+    return {"event": "device_memory", "device_memory_mb": mb, "device_total_mb": round(total / MB),
+            "device_free_mb": round(free / MB)}
 
 
 def device_peak_mb(device: torch.device) -> float | None:

@@ -117,8 +117,7 @@ def run_training(req: TrainRequest, log: Log, progress: bool = True, stop: threa
     t0 = time.monotonic()
     model, dataset, init_meta = _prepare(req, log)
     if capped := cap_device_memory(req.device, req.train.device_memory_mb):
-        log({"event": "warning", "message": capped["ignored"]} if "ignored" in capped else
-            {"event": "device_memory", **capped})
+        log(capped)
     sim_version = dataset.sim_version
     prep_s = time.monotonic() - t0
 
